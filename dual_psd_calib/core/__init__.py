@@ -1,0 +1,1 @@
+"""Plain-Python numerical core: no ROS imports anywhere below this package."""

@@ -1,0 +1,40 @@
+"""Our own exceptions.
+
+Every message is one line a user can act on. They are caught once, at the
+edge (the CLI, a service callback); nothing in between turns them into
+tracebacks or into partial results.
+"""
+
+
+class CalibError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+    exit_code = 1
+
+
+class InputError(CalibError):
+    """The user's input is unusable: a file, a value, a count, a name."""
+
+    exit_code = 2
+
+
+class ModelError(InputError):
+    """A robot model or cell configuration file is missing or invalid."""
+
+
+class BagError(InputError):
+    """A bag is missing, corrupt, empty or holds the wrong messages."""
+
+
+class DataError(InputError):
+    """Joint sets that cannot be used: too few, wrong shape, non-finite."""
+
+
+class IdentificationError(CalibError):
+    """The solver could not produce a trustworthy result."""
+
+    exit_code = 3
+
+
+class KinematicsError(CalibError):
+    """No inverse-kinematics solution, or a pose outside the joint limits."""
