@@ -1,0 +1,38 @@
+# The default simulated calibration cell. Everything under `truth` is hidden
+# from the estimator: only sim_robot / psd_driver (mode sim) may read it.
+robot_model: irb120.yaml
+truth:
+  # True joint zero offsets delta_1..delta_6 [rad]: (0, 1.2, 0.8, -1.4, -0.6, -1.0) deg, the paper's Table 3.
+  offsets_rad: [0.0, 0.020943951023931952, 0.013962634015954637, -0.024434609527920613, -0.010471975511965976, -0.017453292519943295]
+  laser:
+    origin_m: [0.0, 0.0, 0.0]
+    direction: [1.0, 0.0, 0.0]
+device:
+  separation_m: 0.06        # PSD1 centre to PSD2 centre
+  incidence_rad: 0.5235987755982988   # 30 deg angle of incidence on PSD1
+  half_width_m: 0.005       # 10 mm square active areas
+placements:
+  # Three stands of the device on the table; each one gives one unknown line.
+  - label: front
+    psd1_position_m: [0.255, 0.064, 0.279]
+    incident_direction: [0.37, 0.12, -1.0]
+    roll_rad: -2.26
+    standoff_m: 0.30        # laser to PSD1 at the pose the operator jogs to
+  - label: left
+    psd1_position_m: [0.091, 0.268, 0.294]
+    incident_direction: [0.06, 0.07, -1.0]
+    roll_rad: 1.6
+    standoff_m: 0.30
+  - label: right
+    psd1_position_m: [0.166, -0.31, 0.298]
+    incident_direction: [0.22, -0.09, -1.0]
+    roll_rad: -0.1
+    standoff_m: 0.30
+design:
+  s_m: [-0.12, 0.0, 0.12]        # slide along the beam [m], + towards the device
+  phi_rad: [-1.5707963267948966, 0.0, 1.5707963267948966]   # roll about the beam [rad]
+noise:
+  encoder_noise_rad: 1.7453292519943295e-05   # 0.001 deg
+  encoder_resolution_rad: 0.0
+  psd_noise_m: 2.0e-06
+seed: 7

@@ -1,0 +1,1 @@
+"""The ``dual-psd-calib`` command line tool."""

@@ -1,0 +1,184 @@
+"""``dual-psd-calib``: offline identification, the paper reproduced, a simulated cell.
+
+Errors of our own (``CalibError``) are caught here, once, and become one
+line on stderr and an exit code (2 bad input, 3 not converged/identifiable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..errors import CalibError, InputError
+
+
+def _config(args, model):
+    from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig
+    for name in ("sigma_q_deg", "sigma_psd_um", "psd1_clearance_m", "separation_m"):
+        v = getattr(args, name)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+    return IdentificationConfig(
+        parameters=MOUNT_PARAMETERS if args.estimate_mount else OFFSET_PARAMETERS,
+        method=args.method,
+        sigma_q_rad=None if args.sigma_q_deg is None else np.radians(args.sigma_q_deg),
+        sigma_psd_m=2e-6 if args.sigma_psd_um is None else args.sigma_psd_um * 1e-6,
+        station_offsets_m=(args.psd1_clearance_m or 0.18, (args.psd1_clearance_m or 0.18) + (args.separation_m or 0.06)),
+    )
+
+
+def _print_result_table(res, truth_rad=None, predicted=None, out=sys.stdout) -> None:
+    names = res.joint_names
+    head = f"{'joint':<9}{'offset [deg]':>14}{'1-sigma [deg]':>15}"
+    if truth_rad is not None:
+        head += f"{'true [deg]':>12}{'error [deg]':>13}"
+    if predicted is not None:
+        head += f"{'CRLB [deg]':>12}"
+    print(head, file=out)
+    for i in range(6):
+        p = f"delta_{i + 1}"
+        val = np.degrees(res.offsets_rad[i])
+        sd = f"{np.degrees(res.std_of(p)):.5f}" if p in res.parameters else "fixed"
+        line = f"{names[i]:<9}{val:>14.5f}{sd:>15}"
+        if truth_rad is not None:
+            err = val - np.degrees(truth_rad[i])
+            line += f"{np.degrees(truth_rad[i]):>12.5f}{err:>+13.5f}" if i else f"{np.degrees(truth_rad[i]):>12.5f}{'':>13}"
+        if predicted is not None:
+            line += f"{np.degrees(predicted[p]):>12.5f}" if p in predicted else f"{'':>12}"
+        print(line, file=out)
+    print(f"converged: {res.converged} in {res.iterations} iterations; condition number {res.condition_number:.1f}; "
+          f"residual rms {res.residual_rms_m * 1e6:.2f} um; {res.n_joint_sets} joint sets, "
+          f"{res.n_placements} placement(s)", file=out)
+    if res.mount_estimated:
+        mp = res.mount.params
+        print(f"laser mount: b2 = {mp['b2']:+.6f}, origin oy = {mp['oy'] * 1e3:+.4f} mm, oz = {mp['oz'] * 1e3:+.4f} mm "
+              "(b1 is absorbed by joint_6)", file=out)
+    for w in res.warnings:
+        print(f"warning: {w}", file=out)
+
+
+def cmd_identify(args) -> int:
+    from ..core.identification import identify
+    from ..core.model import load_model
+    from ..io.bag import read_joint_sets
+    from ..io.results import dumps, result_dict, result_yaml, write_new
+
+    if args.output and Path(args.output).exists():     # refuse before any work is done
+        raise InputError(f"{args.output} exists already; not overwriting (choose another --output)")
+    model = load_model(args.model)
+    config = _config(args, model)
+    data = read_joint_sets(args.bag, joint_names=model.joint_names)
+    res = identify(model, data, config)
+    if args.output:
+        write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve())))
+    if args.json:
+        print(dumps(result_dict(res)))
+    else:
+        _print_result_table(res)
+    return 0 if res.ok else 3
+
+
+def cmd_paper(args) -> int:
+    from ..cli.paper_report import run
+    return run(args)
+
+
+def cmd_simulate(args) -> int:
+    from ..core.design import predicted_std
+    from ..core.identification import identify
+    from ..core.simcell import load_cell, simulate_campaign
+    from ..io.results import dumps, result_dict
+
+    t0 = time.monotonic()
+    cell = load_cell(args.cell)
+    if args.bag and Path(args.bag).exists():
+        raise InputError(f"{args.bag} exists already; not overwriting")
+    campaign = simulate_campaign(cell, np.random.default_rng(args.seed if args.seed is not None else cell.seed))
+    res = identify(cell.model, campaign.joint_sets)
+    pred = predicted_std(cell.model, campaign.exact_joint_sets, cell.offsets_rad, cell.mount)
+    if args.bag:
+        from ..io.bag import write_joint_sets
+        write_joint_sets(args.bag, campaign.joint_sets, storage=args.storage,
+                         custom_data={"source": "dual-psd-calib simulate", "software_version": __version__,
+                                      "robot_model": cell.model.name})
+    wall = time.monotonic() - t0
+    errors = {cell.model.joint_names[i]: float(np.degrees(res.offsets_rad[i] - cell.offsets_rad[i])) for i in range(1, 6)}
+    if args.json:
+        doc = {
+            "truth_offsets_deg": {cell.model.joint_names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
+            "result": result_dict(res),
+            "errors_deg": errors,
+            "predicted_std_deg": {cell.model.joint_names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
+            "skipped_design_points": {k: len(v) for k, v in campaign.skipped.items()},
+            "wall_s": wall,
+        }
+        print(dumps(doc))
+    else:
+        print(f"simulated cell {cell.path}: {len(cell.placements)} placements, {len(campaign.joint_sets)} aimed joint "
+              f"sets, encoder noise {np.degrees(cell.encoder_noise_rad):.4f} deg, PSD noise {cell.psd_noise_m * 1e6:.1f} um")
+        _print_result_table(res, truth_rad=cell.offsets_rad, predicted=pred)
+        print(f"max |error| {max(abs(v) for v in errors.values()):.5f} deg; wall {wall:.2f} s")
+        if args.bag:
+            print(f"joint sets written to {args.bag}")
+    return 0 if res.ok else 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dual-psd-calib", description=__doc__.splitlines()[0])
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("identify", help="identify joint offsets from a bag of aimed joint sets")
+    p.add_argument("bag", help="rosbag2 directory (sqlite3 or mcap) or a single .mcap file")
+    p.add_argument("--json", action="store_true", help="print the result as JSON (nothing else on stdout)")
+    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
+    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount (b2, oy, oz)")
+    p.add_argument("--output", help="write the result YAML to this new file")
+    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric",
+                   help="residual: symmetric line deviations (default) or the paper's ratios")
+    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
+    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
+    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
+    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
+    p.set_defaults(func=cmd_identify)
+
+    p = sub.add_parser("paper", help="reproduce the paper's simulation (Section III, Tables 2 and 3)")
+    p.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    p.set_defaults(func=cmd_paper)
+
+    p = sub.add_parser("simulate", help="offline simulation + identification of a sim cell")
+    p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--seed", type=int, help="noise seed (default: the cell's)")
+    p.add_argument("--bag", help="also write the simulated joint sets to this new bag")
+    p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="bag storage (default sqlite3)")
+    p.set_defaults(func=cmd_simulate)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except CalibError as exc:
+        print(f"dual-psd-calib {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"dual-psd-calib {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the one edge where a bug must not become a traceback
+        if os.environ.get("DUAL_PSD_CALIB_DEBUG"):
+            raise
+        print(f"dual-psd-calib {args.command}: internal error ({type(exc).__name__}: {exc}); "
+              "set DUAL_PSD_CALIB_DEBUG=1 for the traceback and please report it", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

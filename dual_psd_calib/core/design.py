@@ -1,0 +1,134 @@
+"""Pose design: aimed configurations on a line, and their predicted precision.
+
+From a first aimed pose, the design slides the beam origin along the line
+(s) and rolls the flange about it (phi); every (s, phi) is a pose with the
+beam on the same line, solved by analytic IK on a chosen branch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError, KinematicsError
+from .geometry import rotation, unit
+from .identification import ALL_PARAMETERS, IdentificationConfig, predicted_covariance
+from .jointsets import JointSets
+from .kinematics import beam, fk, ik
+from .model import LaserMount, RobotModel
+
+
+@dataclass(frozen=True)
+class PoseDesign:
+    """An (s, phi) grid relative to the first aimed pose; s > 0 moves towards the device."""
+
+    s_m: tuple[float, ...] = (-0.1, 0.0, 0.1)
+    phi_rad: tuple[float, ...] = (-np.pi / 2, 0.0, np.pi / 2)
+    wrist_margin_rad: float = np.radians(5.0)      # keep |theta_5| away from the wrist singularity
+    limit_margin_rad: float = np.radians(2.0)
+
+    def __post_init__(self) -> None:
+        if not self.s_m or not self.phi_rad:
+            raise InputError("pose design: s_m and phi_rad must each have at least one value")
+        if not all(np.isfinite(self.s_m)) or not all(np.isfinite(self.phi_rad)):
+            raise InputError("pose design: s_m and phi_rad must be finite")
+
+    def grid(self) -> list[tuple[float, float]]:
+        """(s, phi) pairs, the first pose (0, 0) first, then in a serpentine order that keeps moves short."""
+        pts = []
+        for i, phi in enumerate(self.phi_rad):
+            ss = list(self.s_m) if i % 2 == 0 else list(self.s_m)[::-1]
+            pts.extend((float(s), float(phi)) for s in ss)
+        pts.sort(key=lambda p: (p != (0.0, 0.0)))
+        return pts
+
+
+def aim_pose(point: np.ndarray, direction: np.ndarray, s: float, phi: float,
+             R_ref: np.ndarray, mount: LaserMount) -> np.ndarray:
+    """Flange pose with the beam origin at point + s*direction, rolled by phi from R_ref."""
+    u = unit(direction)
+    R = rotation(u, phi) @ R_ref
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = point + s * u - R @ mount.origin_m
+    return T
+
+
+def _align(R: np.ndarray, mount: LaserMount, u: np.ndarray) -> np.ndarray:
+    """R turned by the smallest rotation that puts the beam exactly along u."""
+    d = R @ mount.direction
+    axis = np.cross(d, u)
+    s = np.linalg.norm(axis)
+    return R if s < 1e-15 else rotation(axis / s, np.arctan2(s, d @ u)) @ R
+
+
+@dataclass
+class DesignedPoses:
+    q_rad: np.ndarray                    # (M, 6) readings
+    s_phi: list[tuple[float, float]]     # the design point of each row
+    skipped: list[tuple[float, float]]   # design points with no IK solution within limits
+
+
+def aimed_configurations(model: RobotModel, line_point: np.ndarray, line_direction: np.ndarray,
+                         q_first: np.ndarray, design: PoseDesign, *, delta: np.ndarray | None = None,
+                         mount: LaserMount | None = None, branches: str = "nearest") -> DesignedPoses:
+    """Readings of the design's aimed poses on a line.
+
+    ``q_first`` fixes the roll reference and the start of the line
+    parametrisation (s = 0 is its beam origin projected on the line).
+    ``branches``: "nearest" (one solution per point, closest to the previous
+    pose, so the robot moves little) or "all" (every IK branch within limits).
+    ``delta``/``mount`` are the kinematics to solve with: the truth when
+    simulating, the nominal model when planning on a real robot.
+    """
+    if branches not in ("nearest", "all"):
+        raise InputError("branches must be 'nearest' or 'all'")
+    mount = model.laser if mount is None else mount
+    u = unit(line_direction)
+    p = np.asarray(line_point, dtype=float)
+    T0 = fk(model, q_first, delta)
+    o0 = T0[:3, 3] + T0[:3, :3] @ mount.origin_m
+    start = p + ((o0 - p) @ u) * u
+    R_ref = _align(T0[:3, :3], mount, u)
+    rows, used, skipped = [], [], []
+    prev = np.asarray(q_first, dtype=float)
+    for s, phi in design.grid():
+        sols = ik(model, aim_pose(start, u, s, phi, R_ref, mount), delta)
+        sols = sols[model.within_limits(sols, design.limit_margin_rad)] if len(sols) else sols
+        if len(sols):
+            theta5 = sols[:, 4] + model.theta_home_rad[4] + (0.0 if delta is None else delta[4])
+            sols = sols[np.abs(np.sin(theta5)) > np.sin(design.wrist_margin_rad)]
+        if not len(sols):
+            skipped.append((s, phi))
+            continue
+        if branches == "all":
+            rows.extend(sols)
+            used.extend([(s, phi)] * len(sols))
+        else:
+            best = sols[np.argmin(np.abs(sols - prev).max(axis=1))]
+            rows.append(best)
+            used.append((s, phi))
+            prev = best
+    if not rows:
+        raise KinematicsError("no pose of the design is reachable within the joint limits")
+    return DesignedPoses(np.array(rows), used, skipped)
+
+
+def truth_vector(offsets_rad: np.ndarray, mount: LaserMount) -> np.ndarray:
+    """All ten model parameters (delta_1..6, b1, b2, oy, oz) of a robot."""
+    mp = mount.params
+    return np.concatenate([np.asarray(offsets_rad, dtype=float), [mp["b1"], mp["b2"], mp["oy"], mp["oz"]]])
+
+
+def predicted_std(model: RobotModel, data: JointSets, offsets_rad: np.ndarray, mount: LaserMount | None = None,
+                  config: IdentificationConfig | None = None) -> dict[str, float]:
+    """Cramer-Rao bound (1-sigma) of each identified parameter for exact aimed joint sets."""
+    config = config or IdentificationConfig()
+    mount = model.laser if mount is None else mount
+    cov = predicted_covariance(model, data, truth_vector(offsets_rad, mount), config)
+    return {n: float(np.sqrt(cov[i, i])) for i, n in enumerate(config.parameters)}
+
+
+__all__ = ["PoseDesign", "aim_pose", "aimed_configurations", "DesignedPoses", "predicted_std", "truth_vector",
+           "ALL_PARAMETERS", "beam"]

@@ -1,0 +1,69 @@
+"""Small rigid-body and line helpers shared by optics, design and identification."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues rotation about a unit axis."""
+    k = unit(axis)
+    K = skew(k)
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (the ROS fixed-axis convention)."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def perpendicular_basis(u: np.ndarray) -> np.ndarray:
+    """A deterministic 3x2 orthonormal basis of the plane normal to unit u."""
+    u = unit(u)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = unit(np.cross(helper, u))
+    e2 = np.cross(u, e1)
+    return np.column_stack([e1, e2])
+
+
+def fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares line through points (N, 3): (centroid, unit direction)."""
+    pts = np.asarray(points, dtype=float)
+    c = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - c)
+    return c, vt[0]
+
+
+def distance_to_line(points: np.ndarray, point: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    u = unit(direction)
+    r = np.asarray(points, dtype=float) - point
+    return np.linalg.norm(r - np.outer(r @ u, u), axis=-1)
+
+
+def closest_line_to_rays(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The line closest to a bundle of nearly parallel rays.
+
+    Direction: principal axis of the ray directions (sign-aligned to the
+    first); point: the least-squares point closest to all rays.
+    """
+    d = unit(directions)
+    d = d * np.sign(d @ d[0])[:, None]
+    u = unit(d.mean(axis=0))
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    p = np.linalg.solve(P.sum(axis=0), np.einsum("nij,nj->i", P, origins))
+    return p, u

@@ -1,0 +1,466 @@
+"""Identification of joint zero offsets (and optionally the laser mount).
+
+Two residual formulations share one Gauss-Newton / Levenberg-Marquardt
+solver:
+
+* ``symmetric`` (default): per device placement an unknown line; per joint
+  set the beam's deviation from that line at two stations along it (4
+  numbers, metres), weighted by its covariance C_j = s_psd^2 I +
+  s_q^2 J_q J_q^T. The line parameters enter linearly, so they are
+  eliminated exactly (variable projection) and the solver iterates over the
+  kinematic parameters only.
+* ``paper``: the ratio residuals of the paper's eqs. (9)-(12), configuration
+  1 of each placement as the reference; kept to reproduce the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..errors import DataError, IdentificationError
+from .geometry import perpendicular_basis, unit
+from .jointsets import JointSets
+from .kinematics import beam_jacobians
+from .model import LaserMount, RobotModel
+
+ALL_PARAMETERS = ("delta_1", "delta_2", "delta_3", "delta_4", "delta_5", "delta_6", "b1", "b2", "oy", "oz")
+OFFSET_PARAMETERS = ALL_PARAMETERS[1:6]
+# delta_6 and b1 are exactly confounded (joint 6 turns about the flange Z),
+# so the mount adds b2, oy, oz only.
+MOUNT_PARAMETERS = OFFSET_PARAMETERS + ("b2", "oy", "oz")
+METHODS = ("symmetric", "paper")
+_INDEX = {n: i for i, n in enumerate(ALL_PARAMETERS)}
+# Above this condition number of the whitened Jacobian we warn: a good
+# design (several placements, s and roll spread) stays below 10.
+COND_WARNING = 30.0
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    parameters: tuple[str, ...] = OFFSET_PARAMETERS
+    method: str = "symmetric"
+    sigma_q_rad: float | None = None          # None: the model's encoder_noise_rad
+    sigma_psd_m: float = 2e-6
+    weighted: bool = True
+    max_iterations: int = 100
+    step_tolerance: float = 1e-12             # rad (or m) on the largest step component
+    # Where the residual is measured, along each line, from the most forward
+    # laser position: PSD1 (the clearance left at the closest pose) and the
+    # mirror image of PSD2 (PSD1 + the device's separation). Matching the
+    # device makes the PSD-noise weighting right (Monte Carlo = CRLB).
+    station_offsets_m: tuple[float, float] = (0.18, 0.24)
+    rank_tolerance: float = 1e-7              # relative singular value of the scaled Jacobian
+    initial: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.parameters if p not in _INDEX]
+        if unknown:
+            raise DataError(f"unknown parameter(s) {', '.join(unknown)}; choose from {', '.join(ALL_PARAMETERS)}")
+        if len(set(self.parameters)) != len(self.parameters) or not self.parameters:
+            raise DataError("parameters must be a non-empty list without repeats")
+        if self.method not in METHODS:
+            raise DataError(f"unknown method '{self.method}'; choose from {', '.join(METHODS)}")
+        if not (self.sigma_psd_m > 0 and (self.sigma_q_rad is None or self.sigma_q_rad >= 0)):
+            raise DataError("noise levels must be positive (sigma_psd_m > 0, sigma_q_rad >= 0)")
+        a, b = self.station_offsets_m
+        if not b > a:
+            raise DataError("station_offsets_m must be increasing")
+        bad = [k for k in self.initial if k not in _INDEX]
+        if bad:
+            raise DataError(f"unknown initial value(s) for {', '.join(bad)}")
+
+
+@dataclass
+class IdentificationResult:
+    method: str
+    parameters: tuple[str, ...]
+    values: np.ndarray                 # estimated parameters, SI (rad, m, dimensionless b)
+    offsets_rad: np.ndarray            # all six delta (non-estimated ones at their fixed value)
+    mount: LaserMount
+    mount_estimated: bool
+    converged: bool
+    iterations: int
+    covariance: np.ndarray
+    std: np.ndarray
+    correlation: np.ndarray
+    singular_values: np.ndarray
+    condition_number: float
+    observability: dict[str, float]
+    rank: int
+    unobservable: list[str]
+    residuals_m: np.ndarray            # (N, 4) per joint set, line parameters eliminated
+    residual_rms_m: float
+    variance_factor: float
+    cost_history: list[float]
+    lines: dict[str, tuple[np.ndarray, np.ndarray]]
+    n_joint_sets: int
+    n_placements: int
+    joint_names: tuple[str, ...]
+    warnings: list[str]
+
+    @property
+    def identifiable(self) -> bool:
+        return self.rank == len(self.parameters)
+
+    @property
+    def ok(self) -> bool:
+        return self.converged and self.identifiable
+
+    def value(self, name: str) -> float:
+        return float(self.values[self.parameters.index(name)])
+
+    def std_of(self, name: str) -> float:
+        return float(self.std[self.parameters.index(name)])
+
+
+# ---------------------------------------------------------------- residuals
+
+
+class _Problem:
+    """Residual r(x) and Jacobian of one formulation, over the estimated parameters."""
+
+    def __init__(self, model: RobotModel, data: JointSets, config: IdentificationConfig):
+        self.model = model
+        self.q = data.q_rad
+        self.config = config
+        self.est = np.array([_INDEX[p] for p in config.parameters])
+        base = np.zeros(len(ALL_PARAMETERS))
+        mp = model.laser.params
+        for k in ("b1", "b2", "oy", "oz"):
+            base[_INDEX[k]] = mp[k]
+        for k, v in config.initial.items():
+            base[_INDEX[k]] = float(v)
+        self.base = base
+        self.groups = [np.flatnonzero(data.placement_index() == k) for k in range(len(data.placement_labels))]
+        self.labels = data.placement_labels
+        self.sigma_q = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
+
+    def full(self, x: np.ndarray) -> np.ndarray:
+        p = self.base.copy()
+        p[self.est] = x
+        return p
+
+    def beams(self, x: np.ndarray, jac: bool = True):
+        """Beam o, d and (if jac) their derivatives w.r.t. joints and w.r.t. x."""
+        p = self.full(x)
+        b1, b2, oy, oz = p[6:]
+        mount = LaserMount.from_params(b1, b2, oy, oz)
+        o, d, J_o, J_d, R = beam_jacobians(self.model, self.q, p[:6], mount)
+        if not jac:
+            return o, d, None, None, None
+        # d/d(parameters): delta_i acts like q_i; b and o act through the mount.
+        n = len(o)
+        Jo_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
+        Jd_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
+        Jo_x[:, :, :6] = J_o
+        Jd_x[:, :, :6] = J_d
+        v = np.array([1.0, b1, b2])
+        nv = np.linalg.norm(v)
+        df = (np.eye(3) - np.outer(v, v) / nv ** 2) / nv     # d(v/|v|)/dv
+        Jd_x[:, :, 6] = R @ df[:, 1]
+        Jd_x[:, :, 7] = R @ df[:, 2]
+        Jo_x[:, :, 8] = R[:, :, 1]
+        Jo_x[:, :, 9] = R[:, :, 2]
+        return o, d, J_o, J_d, (Jo_x[:, :, self.est], Jd_x[:, :, self.est])
+
+
+class _Symmetric(_Problem):
+    def frame(self, x: np.ndarray):
+        """Per placement: line direction u, in-plane basis E and the two station points."""
+        o, d, *_ = self.beams(x, jac=False)
+        a_off, b_off = self.config.station_offsets_m
+        frames = []
+        for g in self.groups:
+            u = unit(d[g].sum(axis=0))
+            c0 = o[g].mean(axis=0)
+            s_max = float(((o[g] - c0) @ u).max())
+            frames.append((u, perpendicular_basis(u), c0 + (s_max + a_off) * u, c0 + (s_max + b_off) * u))
+        return frames
+
+    def _deviation(self, o, d, Jo, Jd, fr, want_jac):
+        """Beam deviations f (n, 4) from each frame's stations, and df/d(Jo,Jd columns)."""
+        u, E, Pa, Pb = fr
+        du = d @ u
+        f = np.empty((len(o), 4))
+        Jf = None if not want_jac else [np.empty((len(o), 4, J.shape[-1])) for J in Jo]
+        P = np.eye(3)[None] - d[:, :, None] * u[None, None, :] / du[:, None, None]
+        for s, Ps in ((0, Pa), (2, Pb)):
+            t = ((Ps - o) @ u) / du
+            f[:, s:s + 2] = (o + t[:, None] * d - Ps) @ E
+            if want_jac:
+                PE = E.T[None] @ P
+                for k, (jo, jd) in enumerate(zip(Jo, Jd)):
+                    Jf[k][:, s:s + 2, :] = PE @ (jo + t[:, None, None] * jd)
+        return f, Jf
+
+    def weights(self, x: np.ndarray, frames):
+        """Per joint-set information matrices C_j^-1 and whitening W_j (n, 4, 4)."""
+        o, d, J_o, J_d, _ = self.beams(x)
+        n = len(o)
+        C = np.empty((n, 4, 4))
+        for g, fr in zip(self.groups, frames):
+            _, (Jq,) = self._deviation(o[g], d[g], (J_o[g],), (J_d[g],), fr, True)
+            if self.config.weighted:
+                C[g] = self.config.sigma_psd_m ** 2 * np.eye(4) + self.sigma_q ** 2 * Jq @ np.swapaxes(Jq, 1, 2)
+            else:
+                C[g] = self.config.sigma_psd_m ** 2 * np.eye(4)
+        L = np.linalg.cholesky(C)
+        W = np.linalg.inv(L)
+        return np.swapaxes(W, 1, 2) @ W, W
+
+    def evaluate(self, x, frames, weights, want_jac=True):
+        Lam, W = weights
+        o, d, _, _, Jx = self.beams(x, jac=want_jac)
+        n = len(o)
+        r = np.empty((n, 4))
+        e_all = np.empty((n, 4))
+        J = np.empty((n, 4, len(x))) if want_jac else None
+        lines = []
+        for g, fr in zip(self.groups, frames):
+            if want_jac:
+                f, (F,) = self._deviation(o[g], d[g], (Jx[0][g],), (Jx[1][g],), fr, True)
+            else:
+                f, _ = self._deviation(o[g], d[g], (), (), fr, False)
+            S = np.linalg.inv(Lam[g].sum(axis=0))
+            ell = S @ np.einsum("nij,nj->i", Lam[g], f)
+            e = f - ell
+            e_all[g] = e
+            r[g] = np.einsum("nij,nj->ni", W[g], e)
+            if want_jac:
+                M = S @ np.einsum("nij,njk->ik", Lam[g], F)
+                J[g] = W[g] @ (F - M[None])
+            lines.append(ell)
+        return r.reshape(-1), (None if J is None else J.reshape(-1, len(x))), e_all, lines
+
+    def line_of(self, fr, ell):
+        u, E, Pa, Pb = fr
+        a = Pa + E @ ell[:2]
+        b = Pb + E @ ell[2:]
+        return a, unit(b - a)
+
+
+class _Paper(_Problem):
+    """Paper eqs. (9)-(12): psi_j = [dx_j - dx_1, dy_j - dy_1,
+    dx_1/dy_1 - (ox_j-ox_1)/(oy_j-oy_1), dy_1/dz_1 - (oy_j-oy_1)/(oz_j-oz_1)]."""
+
+    def __init__(self, model, data, config):
+        super().__init__(model, data, config)
+        for label, g in zip(self.labels, self.groups):
+            if len(g) < 2:
+                raise DataError(f"placement '{label}': the paper method needs at least 2 joint sets per placement")
+
+    def frame(self, x):
+        return None
+
+    def weights(self, x, frames):
+        return None
+
+    def evaluate(self, x, frames, weights, want_jac=True):
+        o, d, _, _, Jx = self.beams(x, jac=want_jac)
+        rs, Js = [], []
+        for label, g in zip(self.labels, self.groups):
+            i1, js = g[0], g[1:]
+            dd = d[js] - d[i1]
+            do = o[js] - o[i1]
+            if (np.abs(do[:, 1]) < 1e-12).any() or (np.abs(do[:, 2]) < 1e-12).any() \
+                    or abs(d[i1, 1]) < 1e-12 or abs(d[i1, 2]) < 1e-12:
+                raise IdentificationError(
+                    f"placement '{label}': the paper's ratio residuals are 0/0 here (two joint sets share a beam "
+                    "origin coordinate, or the beam has no y/z component); use method 'symmetric'")
+            r = np.column_stack([
+                dd[:, 0], dd[:, 1],
+                d[i1, 0] / d[i1, 1] - do[:, 0] / do[:, 1],
+                d[i1, 1] / d[i1, 2] - do[:, 1] / do[:, 2],
+            ])
+            rs.append(r)
+            if want_jac:
+                Jo, Jd = Jx
+                dJd = Jd[js] - Jd[i1][None]
+                dJo = Jo[js] - Jo[i1][None]
+                J = np.empty((len(js), 4, len(x)))
+                J[:, 0] = dJd[:, 0]
+                J[:, 1] = dJd[:, 1]
+                J[:, 2] = ((Jd[i1][0] * d[i1, 1] - d[i1, 0] * Jd[i1][1]) / d[i1, 1] ** 2)[None] \
+                    - (dJo[:, 0] * do[:, 1, None] - do[:, 0, None] * dJo[:, 1]) / do[:, 1, None] ** 2
+                J[:, 3] = ((Jd[i1][1] * d[i1, 2] - d[i1, 1] * Jd[i1][2]) / d[i1, 2] ** 2)[None] \
+                    - (dJo[:, 1] * do[:, 2, None] - do[:, 1, None] * dJo[:, 2]) / do[:, 2, None] ** 2
+                Js.append(J)
+        r = np.concatenate(rs).reshape(-1)
+        J = np.concatenate(Js).reshape(-1, len(x)) if want_jac else None
+        return r, J, None, None
+
+
+# ------------------------------------------------------------------- solver
+
+
+def _scaled_svd(J: np.ndarray):
+    # Jacobi column scaling (parameters have different units), floored so that
+    # a column that is ~0 (an unobservable parameter) is not blown up to 1.
+    scale = np.linalg.norm(J, axis=0)
+    scale = np.maximum(scale, 1e-6 * scale.max() if scale.max() > 0 else 1.0)
+    U, s, Vt = np.linalg.svd(J / scale, full_matrices=False)
+    return U, s, Vt, scale
+
+
+def _gn_step(J, r, rank_tol):
+    U, s, Vt, scale = _scaled_svd(J)
+    keep = s > rank_tol * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
+    y = (U[:, keep].T @ r) / s[keep]
+    return -(Vt[keep].T @ y) / scale
+
+
+def _lm_step(J, r, mu):
+    H = J.T @ J
+    D = np.diag(np.diag(H)) + 1e-300
+    return -np.linalg.solve(H + mu * D, J.T @ r)
+
+
+def _describe(v: np.ndarray, names: tuple[str, ...]) -> str:
+    v = v / v[np.argmax(np.abs(v))]
+    terms = [f"{c:+.3g}*{n}" for c, n in zip(v, names) if abs(c) > 1e-3]
+    return " ".join(terms).lstrip("+")
+
+
+def check_data(data: JointSets, config: IdentificationConfig) -> None:
+    """Refuse joint sets that cannot identify anything, with the reason."""
+    n = len(data)
+    if n < 3:
+        raise DataError(f"{n} joint set{'s' if n != 1 else ''}: at least 3 aimed configurations are needed "
+                        "(2 are always rank-deficient)")
+    for label, count in zip(data.placement_labels, np.bincount(data.placement_index())):
+        if count < 2:
+            raise DataError(f"placement '{label}' has {count} joint set; each placement needs at least 2 "
+                            "(3 for it to constrain the offsets on its own)")
+    n_unknown = len(config.parameters) + 4 * len(data.placement_labels)
+    if 4 * n < n_unknown:
+        raise DataError(f"{n} joint sets give {4 * n} equations for {n_unknown} unknowns "
+                        f"({len(config.parameters)} parameters + 4 per placement line); record more joint sets")
+
+
+def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
+             *, progress: Callable[[int, float], None] | None = None) -> IdentificationResult:
+    """Identify the configured parameters from aimed joint sets.
+
+    Raises DataError for data that cannot be used; a result that did not
+    converge or is not identifiable comes back with ``ok`` False and the
+    reasons in ``warnings`` (the caller decides: the CLI exits 3).
+    """
+    config = config or IdentificationConfig()
+    if data.joint_names != model.joint_names:
+        raise DataError(f"joint names {list(data.joint_names)} do not match the model's {list(model.joint_names)}")
+    check_data(data, config)
+    problem = (_Symmetric if config.method == "symmetric" else _Paper)(model, data, config)
+    x = problem.full(np.zeros(len(config.parameters)))[problem.est].copy()
+    converged = False
+    history: list[float] = []
+    mu = 0.0
+    it = 0
+    for it in range(1, config.max_iterations + 1):
+        frames = problem.frame(x)
+        weights = problem.weights(x, frames)
+        r, J, *_ = problem.evaluate(x, frames, weights)
+        cost = float(r @ r)
+        history.append(cost)
+        if not np.isfinite(cost):
+            raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
+        step = _gn_step(J, r, config.rank_tolerance) if mu == 0 else _lm_step(J, r, mu)
+        for _ in range(30):
+            r_try = problem.evaluate(x + step, frames, weights, want_jac=False)[0]
+            c_try = float(r_try @ r_try)
+            if np.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
+                mu = 0.0 if mu < 1e-6 else mu / 10
+                break
+            # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
+            mu = 1e-3 if mu == 0 else mu * 10
+            step = _lm_step(J, r, mu)
+        else:
+            break
+        x = x + step
+        if progress is not None:
+            progress(it, cost)
+        if np.max(np.abs(step)) < config.step_tolerance or (cost - c_try) <= 1e-15 * cost and \
+                np.max(np.abs(step)) < 1e3 * config.step_tolerance:
+            converged = True
+            break
+    return _result(problem, x, it, converged, history)
+
+
+def _result(problem: _Problem, x, iterations, converged, history) -> IdentificationResult:
+    config = problem.config
+    frames = problem.frame(x)
+    weights = problem.weights(x, frames)
+    r, J, e, ells = problem.evaluate(x, frames, weights)
+    names = config.parameters
+    U, s, Vt, scale = _scaled_svd(J)
+    rank = int((s > config.rank_tolerance * s[0]).sum()) if s[0] > 0 else 0
+    unobservable = [_describe(Vt[i] / scale, names) for i in range(rank, len(s))]
+    H = J.T @ J
+    cov = np.linalg.pinv(H, rcond=config.rank_tolerance ** 2)
+    if problem.config.method == "paper":
+        # Unweighted ratio residuals: scale by the a-posteriori variance.
+        dof = max(len(r) - len(x), 1)
+        cov = cov * float(r @ r) / dof
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    if rank < len(names):
+        for i in range(rank, len(s)):
+            std[np.abs(Vt[i] / scale) > 1e-3 * np.abs(Vt[i] / scale).max()] = np.inf
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std, std)
+    sv = np.linalg.svd(J, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    m = J.shape[0]
+    observability = {
+        "O1": float(np.exp(np.mean(np.log(np.maximum(sv, 1e-300)))) / np.sqrt(m)),
+        "O3": float(sv[-1]),
+        "O4": float(sv[-1] ** 2 / sv[0]),
+    }
+    p = problem.full(x)
+    mount_est = any(n in names for n in ("b1", "b2", "oy", "oz"))
+    n_lines = 4 * len(problem.groups) if config.method == "symmetric" else 0
+    dof = max(len(r) - len(x) - n_lines, 1)
+    warnings: list[str] = []
+    if not converged:
+        warnings.append(f"not converged after {iterations} iterations")
+    for u in unobservable:
+        warnings.append(f"not identifiable: the combination {u} is unobservable with these joint sets")
+    # Ratio residuals mix units, so their condition number is not comparable.
+    if rank == len(names) and config.method == "symmetric" and cond > COND_WARNING:
+        warnings.append(f"poorly conditioned design (condition number {cond:.0f}): the offsets amplify "
+                        "reading noise; add poses spread further along and about the beam")
+    if e is not None:
+        rms = float(np.sqrt(np.mean(e ** 2)))
+        lines = {lab: problem.line_of(fr, ell) for lab, fr, ell in zip(problem.labels, frames, ells)}
+    else:
+        rms = float(np.sqrt(np.mean(r ** 2)))
+        lines = {}
+    vf = float(r @ r) / dof
+    if config.method == "symmetric" and config.weighted and vf > 25:
+        warnings.append(f"fit residual {rms * 1e6:.1f} um is {np.sqrt(vf):.0f}x the expected noise: "
+                        "an unmodelled error (laser mount? wrong robot model?) or a bad joint set")
+    return IdentificationResult(
+        method=config.method, parameters=names, values=x.copy(), offsets_rad=p[:6].copy(),
+        mount=LaserMount.from_params(*p[6:]), mount_estimated=mount_est,
+        converged=converged, iterations=iterations, covariance=cov, std=std, correlation=corr,
+        singular_values=sv, condition_number=cond, observability=observability, rank=rank,
+        unobservable=unobservable, residuals_m=(e if e is not None else r.reshape(-1, 4)), residual_rms_m=rms,
+        variance_factor=vf, cost_history=history, lines=lines, n_joint_sets=len(problem.q),
+        n_placements=len(problem.groups), joint_names=problem.model.joint_names, warnings=warnings)
+
+
+def predicted_covariance(model: RobotModel, data: JointSets, truth: np.ndarray,
+                         config: IdentificationConfig | None = None) -> np.ndarray:
+    """Cramer-Rao bound of a design: the parameter covariance at the true values.
+
+    ``truth`` holds all ten parameters (delta_1..6, b1, b2, oy, oz); the joint
+    sets must be the exact aimed configurations of the design.
+    """
+    config = config or IdentificationConfig()
+    problem = _Symmetric(model, data, config)
+    problem.base = np.asarray(truth, dtype=float).copy()
+    x = problem.base[problem.est]
+    frames = problem.frame(x)
+    _, J, *_ = problem.evaluate(x, frames, problem.weights(x, frames))
+    return np.linalg.pinv(J.T @ J)

@@ -1,0 +1,168 @@
+"""Forward kinematics, Jacobians and analytic IK of a standard-DH 6R arm.
+
+Everything is vectorised over a leading batch axis: q has shape (N, 6) (or
+(6,) for one configuration). Angles: theta = q + theta_home + delta.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import KinematicsError
+from .model import LaserMount, RobotModel
+
+
+def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
+    theta = np.asarray(q, dtype=float) + model.theta_home_rad
+    return theta if delta is None else theta + np.asarray(delta, dtype=float)
+
+
+def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
+    """Link transforms A_1..A_6 for joint angles theta (..., 6) -> (..., 6, 4, 4)."""
+    theta = np.asarray(theta, dtype=float)
+    ct, st = np.cos(theta), np.sin(theta)
+    ca, sa = np.cos(model.alpha_rad), np.sin(model.alpha_rad)
+    A = np.zeros(theta.shape + (4, 4))
+    A[..., 0, 0] = ct
+    A[..., 0, 1] = -st * ca
+    A[..., 0, 2] = st * sa
+    A[..., 0, 3] = model.a_m * ct
+    A[..., 1, 0] = st
+    A[..., 1, 1] = ct * ca
+    A[..., 1, 2] = -ct * sa
+    A[..., 1, 3] = model.a_m * st
+    A[..., 2, 1] = sa
+    A[..., 2, 2] = ca
+    A[..., 2, 3] = model.d_m
+    A[..., 3, 3] = 1.0
+    return A
+
+
+def frames(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+    """Base-to-frame transforms T_0 (identity) .. T_6 (flange): (..., 7, 4, 4)."""
+    A = dh_transforms(model, _theta(model, q, delta))
+    T = np.empty(A.shape[:-3] + (7, 4, 4))
+    T[..., 0, :, :] = np.eye(4)
+    for i in range(6):
+        T[..., i + 1, :, :] = T[..., i, :, :] @ A[..., i, :, :]
+    return T
+
+
+def fk(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+    """Flange pose {E} in the base frame: (..., 4, 4)."""
+    return frames(model, q, delta)[..., 6, :, :]
+
+
+def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+    """Flange Jacobian [v; w] (base frame) w.r.t. the six joint angles: (..., 6, 6)."""
+    T = frames(model, q, delta)
+    z = T[..., :6, :3, 2]                     # joint axes z_0..z_5
+    p = T[..., :6, :3, 3]                     # their origins
+    pe = T[..., 6, :3, 3][..., None, :]
+    J = np.empty(T.shape[:-3] + (6, 6))
+    J[..., :3, :] = np.swapaxes(np.cross(z, pe - p), -1, -2)
+    J[..., 3:, :] = np.swapaxes(z, -1, -2)
+    return J
+
+
+def beam(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
+         mount: LaserMount | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World beam origin and unit direction, each (..., 3)."""
+    mount = model.laser if mount is None else mount
+    T = fk(model, q, delta)
+    R, p = T[..., :3, :3], T[..., :3, 3]
+    return p + R @ mount.origin_m, R @ mount.direction
+
+
+def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
+                   mount: LaserMount | None = None):
+    """Beam (o, d) and their Jacobians w.r.t. the joint angles.
+
+    Returns o (..., 3), d (..., 3), J_o (..., 3, 6), J_d (..., 3, 6), plus
+    the flange rotation R (..., 3, 3) that the mount derivatives need.
+    Joint i turns everything beyond it about z_{i-1} through p_{i-1}:
+    do = z x (o - p), dd = z x d.
+    """
+    mount = model.laser if mount is None else mount
+    T = frames(model, q, delta)
+    R, pe = T[..., 6, :3, :3], T[..., 6, :3, 3]
+    o = pe + R @ mount.origin_m
+    d = R @ mount.direction
+    z = T[..., :6, :3, 2]
+    p = T[..., :6, :3, 3]
+    J_o = np.swapaxes(np.cross(z, o[..., None, :] - p), -1, -2)
+    J_d = np.swapaxes(np.cross(z, np.broadcast_to(d[..., None, :], z.shape)), -1, -2)
+    return o, d, J_o, J_d, R
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
+       *, within_limits: bool = False, tol: float = 1e-9) -> np.ndarray:
+    """All analytic IK branches (up to 8) of one flange pose T (4, 4).
+
+    Valid for arms with a spherical wrist in the IRB120 arrangement
+    (a1 = 0 shoulder, a2, a3/d4 elbow, intersecting wrist axes, d6 flange).
+    Returns readings q (K, 6) with q = theta - theta_home - delta, each
+    wrapped to (-pi, pi]; every branch is verified by FK to ``tol``.
+    """
+    T = np.asarray(T, dtype=float)
+    if not (abs(model.a_m[0]) < 1e-12 and abs(model.a_m[3]) < 1e-12 and abs(model.a_m[4]) < 1e-12
+            and abs(model.d_m[1]) < 1e-12 and abs(model.d_m[2]) < 1e-12 and abs(model.d_m[4]) < 1e-12):
+        raise KinematicsError(f"model {model.name}: analytic IK needs a spherical wrist (IRB120-like DH)")
+    delta = np.zeros(6) if delta is None else np.asarray(delta, dtype=float)
+    R, p = T[:3, :3], T[:3, 3]
+    pw = p - model.d_m[5] * R[:, 2]           # wrist centre
+    a2, a3, d4, d1 = model.a_m[1], model.a_m[2], model.d_m[3], model.d_m[0]
+    rho = np.hypot(a3, d4)
+    beta = np.arctan2(d4, a3)
+    sols = []
+    base = np.arctan2(pw[1], pw[0])
+    for th1 in (base, base + np.pi):
+        A1 = dh_transforms(model, np.array([th1, 0, 0, 0, 0, 0]))[0]
+        pw1 = A1[:3, :3].T @ (pw - A1[:3, 3])    # wrist centre in frame 1 (arm plane x1-y1)
+        r2 = pw1[0] ** 2 + pw1[1] ** 2
+        k = (r2 - a2 ** 2 - rho ** 2) / (2 * a2)
+        if abs(k) > rho * (1 + 1e-12):
+            continue
+        acos = np.arccos(np.clip(k / rho, -1.0, 1.0))
+        for th3 in (beta + acos, beta - acos):
+            u = a2 + a3 * np.cos(th3) + d4 * np.sin(th3)
+            v = a3 * np.sin(th3) - d4 * np.cos(th3)
+            th2 = np.arctan2(pw1[1], pw1[0]) - np.arctan2(v, u)
+            th123 = np.array([th1, th2, th3, 0.0, 0.0, 0.0])
+            T3 = np.eye(4)
+            A = dh_transforms(model, th123)
+            for i in range(3):
+                T3 = T3 @ A[i]
+            # R36 = Rz(th4) Rx(alpha4) Rz(th5) Rx(alpha5) Rz(th6); for alpha4 = -alpha5
+            # = -90 deg this is Rz(th4) Ry(th5) Rz(th6) (ZYZ Euler angles).
+            R36 = T3[:3, :3].T @ R
+            s5 = np.hypot(R36[0, 2], R36[1, 2])
+            for sign in (1.0, -1.0):
+                th5 = np.arctan2(sign * s5, R36[2, 2])
+                if s5 < 1e-12:             # wrist singularity: th4 + th6 fixed; put it all in th6
+                    th4 = 0.0
+                    th6 = np.arctan2(R36[1, 0], R36[0, 0])
+                else:
+                    th4 = np.arctan2(sign * R36[1, 2], sign * R36[0, 2])
+                    th6 = np.arctan2(sign * R36[2, 1], -sign * R36[2, 0])
+                sols.append([th1, th2, th3, th4, th5, th6])
+    if not sols:
+        return np.zeros((0, 6))
+    theta = np.array(sols)
+    q = _wrap(theta - model.theta_home_rad - delta)
+    ok = np.linalg.norm((fk(model, q, delta) - T).reshape(len(q), -1), axis=1) < tol
+    q = q[ok]
+    if within_limits:
+        q = q[model.within_limits(q)]
+    # Drop duplicates (singular cases produce the same branch twice).
+    if len(q) > 1:
+        keep = [0]
+        for i in range(1, len(q)):
+            if all(np.max(np.abs(_wrap(q[i] - q[j]))) > 1e-9 for j in keep):
+                keep.append(i)
+        q = q[keep]
+    return q

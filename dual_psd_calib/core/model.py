@@ -1,0 +1,157 @@
+"""Robot and laser-mount models, loaded from YAML (SI units)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..errors import ModelError
+
+N_JOINTS = 6
+
+
+def _vec(raw, key: str, n: int, where: str) -> np.ndarray:
+    try:
+        v = np.asarray(raw[key], dtype=float).reshape(-1)
+    except KeyError:
+        raise ModelError(f"{where}: missing key '{key}'") from None
+    except (TypeError, ValueError):
+        raise ModelError(f"{where}: '{key}' must be a list of numbers") from None
+    if v.shape != (n,):
+        raise ModelError(f"{where}: '{key}' must have {n} values, has {v.size}")
+    if not np.isfinite(v).all():
+        raise ModelError(f"{where}: '{key}' has a non-finite value")
+    return v
+
+
+def _frozen(a) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class LaserMount:
+    """Beam origin and unit direction in the flange frame {E}.
+
+    The identifiable parametrisation is direction ∝ (1, b1, b2) and origin
+    (0, oy, oz): the offset along the beam changes nothing we can observe.
+    """
+
+    origin_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
+
+    def __post_init__(self) -> None:
+        o = np.asarray(self.origin_m, dtype=float).reshape(3)
+        d = np.asarray(self.direction, dtype=float).reshape(3)
+        n = np.linalg.norm(d)
+        if not (np.isfinite(o).all() and np.isfinite(d).all()) or n < 1e-12:
+            raise ModelError("laser mount: origin and direction must be finite, direction non-zero")
+        object.__setattr__(self, "origin_m", _frozen(o))
+        object.__setattr__(self, "direction", _frozen(d / n))
+
+    @classmethod
+    def from_params(cls, b1: float = 0.0, b2: float = 0.0, oy_m: float = 0.0, oz_m: float = 0.0) -> "LaserMount":
+        return cls(origin_m=np.array([0.0, oy_m, oz_m]), direction=np.array([1.0, b1, b2]))
+
+    @property
+    def params(self) -> dict[str, float]:
+        """(b1, b2, oy, oz) of this mount; the origin is moved along the beam to x = 0."""
+        d = self.direction
+        if abs(d[0]) < 1e-9:
+            raise ModelError("laser mount: beam direction must have a +X component")
+        o = self.origin_m - self.origin_m[0] / d[0] * d
+        return {"b1": d[1] / d[0], "b2": d[2] / d[0], "oy": float(o[1]), "oz": float(o[2])}
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """Standard-DH serial arm: theta_i = q_i + theta_home_i + delta_i."""
+
+    name: str
+    joint_names: tuple[str, ...]
+    a_m: np.ndarray
+    alpha_rad: np.ndarray
+    d_m: np.ndarray
+    theta_home_rad: np.ndarray
+    lower_rad: np.ndarray
+    upper_rad: np.ndarray
+    max_velocity_rad_s: np.ndarray
+    encoder_noise_rad: float = 1.7453292519943295e-05
+    laser: LaserMount = field(default_factory=LaserMount)
+
+    def __post_init__(self) -> None:
+        for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s"):
+            object.__setattr__(self, k, _frozen(getattr(self, k)))
+        if len(self.joint_names) != N_JOINTS or len(set(self.joint_names)) != N_JOINTS:
+            raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
+        if not (self.lower_rad < self.upper_rad).all():
+            raise ModelError(f"model {self.name}: every lower joint limit must be below its upper limit")
+
+    def within_limits(self, q: np.ndarray, margin_rad: float = 0.0) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        return ((q >= self.lower_rad + margin_rad) & (q <= self.upper_rad - margin_rad)).all(axis=-1)
+
+    @classmethod
+    def from_dict(cls, raw: dict, where: str = "model") -> "RobotModel":
+        if not isinstance(raw, dict):
+            raise ModelError(f"{where}: expected a mapping at the top level")
+        dh = raw.get("dh")
+        if not isinstance(dh, dict):
+            raise ModelError(f"{where}: missing 'dh' section")
+        names = raw.get("joint_names", [f"joint_{i + 1}" for i in range(N_JOINTS)])
+        if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+            raise ModelError(f"{where}: 'joint_names' must be a list of non-empty strings")
+        laser_raw = raw.get("laser") or {}
+        try:
+            laser = LaserMount(origin_m=laser_raw.get("origin_m", [0, 0, 0]),
+                               direction=laser_raw.get("direction", [1, 0, 0]))
+        except (TypeError, ValueError, AttributeError):
+            raise ModelError(f"{where}: 'laser' needs origin_m and direction as 3-vectors") from None
+        noise = raw.get("encoder_noise_rad", 1.7453292519943295e-05)
+        if not isinstance(noise, (int, float)) or not np.isfinite(noise) or noise < 0:
+            raise ModelError(f"{where}: 'encoder_noise_rad' must be a non-negative number")
+        return cls(
+            name=str(raw.get("name", "robot")),
+            joint_names=tuple(names),
+            a_m=_vec(dh, "a_m", N_JOINTS, where),
+            alpha_rad=_vec(dh, "alpha_rad", N_JOINTS, where),
+            d_m=_vec(dh, "d_m", N_JOINTS, where),
+            theta_home_rad=_vec(dh, "theta_home_rad", N_JOINTS, where),
+            lower_rad=_vec(raw, "lower_rad", N_JOINTS, where),
+            upper_rad=_vec(raw, "upper_rad", N_JOINTS, where),
+            max_velocity_rad_s=_vec(raw, "max_velocity_rad_s", N_JOINTS, where)
+            if "max_velocity_rad_s" in raw else np.full(N_JOINTS, np.pi),
+            encoder_noise_rad=float(noise),
+            laser=laser,
+        )
+
+
+def load_yaml(path: str | Path, what: str = "file") -> dict:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ModelError(f"{what} {p}: no such file") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{what} {p}: cannot read ({exc.__class__.__name__})") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        at = f" at line {line + 1}" if line is not None else ""
+        raise ModelError(f"{what} {p}: not valid YAML{at}") from None
+    if not isinstance(raw, dict):
+        raise ModelError(f"{what} {p}: expected a mapping at the top level")
+    return raw
+
+
+def load_model(path: str | Path | None = None) -> RobotModel:
+    """Load a robot model YAML; default: the packaged IRB120."""
+    if path is None:
+        from ..resources import config_path
+        path = config_path("irb120.yaml")
+    return RobotModel.from_dict(load_yaml(path, "robot model"), where=f"robot model {path}")

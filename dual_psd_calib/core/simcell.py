@@ -1,0 +1,197 @@
+"""A simulated calibration cell: the hidden truth and an offline campaign.
+
+The same kinematics and optics as the estimator are used to make the data;
+only the parameters differ (true offsets and mount, where the estimator
+starts from the nominal model).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, ModelError
+from .design import PoseDesign, aimed_configurations
+from .jointsets import JointSets
+from .kinematics import beam_jacobians, ik
+from .model import LaserMount, RobotModel, load_model, load_yaml
+from .optics import DualPSD, image_jacobian, pose_from_incident_line, spots
+from .design import aim_pose, _align  # noqa: F401  (re-exported for the sim nodes)
+from .geometry import perpendicular_basis
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the device stands, and the pose an operator jogs the robot to first."""
+
+    label: str
+    psd1_position_m: np.ndarray
+    incident_direction: np.ndarray
+    roll_rad: float = 0.0
+    standoff_m: float = 0.35          # laser origin to PSD1 at the first aimed pose
+    start_roll_rad: float = 0.0       # flange roll about the beam at the first pose
+
+
+@dataclass(frozen=True)
+class SimCell:
+    model: RobotModel
+    device: DualPSD
+    offsets_rad: np.ndarray
+    mount: LaserMount
+    placements: tuple[Placement, ...]
+    design: PoseDesign
+    encoder_noise_rad: float
+    encoder_resolution_rad: float
+    psd_noise_m: float
+    seed: int = 1
+    path: Path | None = field(default=None, compare=False)
+
+    def placed_device(self, placement: Placement) -> DualPSD:
+        R, t = pose_from_incident_line(self.device, placement.psd1_position_m, placement.incident_direction,
+                                       placement.roll_rad)
+        return self.device.placed(R, t)
+
+    def first_aimed_pose(self, placement: Placement) -> np.ndarray:
+        """True-robot readings with the beam on the placement's line, standoff_m before PSD1."""
+        dev = self.placed_device(placement)
+        c1, d = dev.incident_line()
+        E = perpendicular_basis(d)
+        # Roll reference: flange Z as close to "up" in the plane normal to the beam as possible.
+        z = E[:, 1] if abs(E[:, 1][2]) > abs(E[:, 0][2]) else E[:, 0]
+        z = z * np.sign(z[2] or 1.0)
+        R = np.column_stack([d, np.cross(z, d), z])
+        R_ref = _align(R, self.mount, d)
+        best = None
+        for phi in np.radians(np.arange(0, 360, 15)) + placement.start_roll_rad:
+            T = aim_pose(c1, d, -placement.standoff_m, phi, R_ref, self.mount)
+            sols = ik(self.model, T, self.offsets_rad, within_limits=True)
+            if len(sols):
+                theta5 = sols[:, 4] + self.model.theta_home_rad[4] + self.offsets_rad[4]
+                sols = sols[np.abs(np.sin(theta5)) > 0.2]
+            for s in sols:
+                score = np.abs(s).max()
+                if best is None or score < best[0]:
+                    best = (score, s)
+        if best is None:
+            raise InputError(f"placement '{placement.label}': no reachable aimed pose {placement.standoff_m} m "
+                             "before PSD1; move the device closer to the robot")
+        return best[1]
+
+
+def _arr(raw: dict, key: str, n: int, where: str) -> np.ndarray:
+    try:
+        v = np.asarray(raw[key], dtype=float).reshape(-1)
+    except KeyError:
+        raise ModelError(f"{where}: missing '{key}'") from None
+    except (TypeError, ValueError):
+        raise ModelError(f"{where}: '{key}' must be numbers") from None
+    if v.shape != (n,) or not np.isfinite(v).all():
+        raise ModelError(f"{where}: '{key}' must be {n} finite numbers")
+    return v
+
+
+def _num(raw: dict, key: str, default: float, where: str, minimum: float = 0.0) -> float:
+    v = raw.get(key, default)
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < minimum:
+        raise ModelError(f"{where}: '{key}' must be a number >= {minimum}")
+    return float(v)
+
+
+def load_cell(path: str | Path | None = None) -> SimCell:
+    """Load a sim cell YAML (default: the packaged ``config/sim_cell.yaml``)."""
+    from ..resources import config_path
+    path = Path(path) if path is not None else config_path("sim_cell.yaml")
+    raw = load_yaml(path, "sim cell")
+    where = f"sim cell {path}"
+    model_ref = raw.get("robot_model", "irb120.yaml")
+    model_path = Path(model_ref)
+    if not model_path.is_absolute():
+        local = path.parent / model_path
+        model_path = local if local.is_file() else config_path(str(model_ref))
+    model = load_model(model_path)
+    truth = raw.get("truth") or {}
+    offsets = _arr(truth, "offsets_rad", 6, where + " truth")
+    laser = truth.get("laser") or {}
+    try:
+        mount = LaserMount(origin_m=laser.get("origin_m", [0, 0, 0]), direction=laser.get("direction", [1, 0, 0]))
+    except (TypeError, ValueError, AttributeError):
+        raise ModelError(f"{where}: truth.laser needs origin_m and direction 3-vectors") from None
+    dev = raw.get("device") or {}
+    device = DualPSD.standard(separation_m=_num(dev, "separation_m", 0.06, where),
+                              incidence_rad=_num(dev, "incidence_rad", np.radians(30), where),
+                              half_width_m=_num(dev, "half_width_m", 5e-3, where))
+    placements = []
+    for i, p in enumerate(raw.get("placements") or []):
+        w = f"{where} placement {i + 1}"
+        if not isinstance(p, dict):
+            raise ModelError(f"{w}: must be a mapping")
+        placements.append(Placement(
+            label=str(p.get("label", f"placement_{i + 1}")),
+            psd1_position_m=_arr(p, "psd1_position_m", 3, w),
+            incident_direction=_arr(p, "incident_direction", 3, w),
+            roll_rad=_num(p, "roll_rad", 0.0, w, minimum=-np.inf),
+            standoff_m=_num(p, "standoff_m", 0.35, w),
+            start_roll_rad=_num(p, "start_roll_rad", 0.0, w, minimum=-np.inf),
+        ))
+    if not placements:
+        raise ModelError(f"{where}: needs at least one entry under 'placements'")
+    if len({p.label for p in placements}) != len(placements):
+        raise ModelError(f"{where}: placement labels must be distinct")
+    des = raw.get("design") or {}
+    design = PoseDesign(s_m=tuple(float(v) for v in des.get("s_m", (-0.1, 0.0, 0.1))),
+                        phi_rad=tuple(float(v) for v in des.get("phi_rad", (-np.pi / 2, 0.0, np.pi / 2))))
+    noise = raw.get("noise") or {}
+    return SimCell(
+        model=model, device=device, offsets_rad=offsets, mount=mount, placements=tuple(placements),
+        design=design,
+        encoder_noise_rad=_num(noise, "encoder_noise_rad", model.encoder_noise_rad, where),
+        encoder_resolution_rad=_num(noise, "encoder_resolution_rad", 0.0, where),
+        psd_noise_m=_num(noise, "psd_noise_m", 2e-6, where),
+        seed=int(raw.get("seed", 1)),
+        path=path,
+    )
+
+
+def aim_with_error(cell: SimCell, device: DualPSD, q: np.ndarray, target: np.ndarray, iterations: int = 3) -> np.ndarray:
+    """True-robot readings whose spots sit at ``target`` (N, 4) [m]: Newton on the true image Jacobian."""
+    q = np.array(q, dtype=float)
+    for _ in range(iterations):
+        o, d, J_o, J_d, _ = beam_jacobians(cell.model, q, cell.offsets_rad, cell.mount)
+        e = spots(device, o, d).vector - target
+        Ji = image_jacobian(device, o, d, J_o, J_d)
+        q = q - np.einsum("nij,nj->ni", np.linalg.pinv(Ji), e)
+    return q
+
+
+@dataclass
+class OfflineCampaign:
+    joint_sets: JointSets
+    exact_joint_sets: JointSets          # the same poses, perfectly aimed and read
+    skipped: dict[str, list[tuple[float, float]]]
+
+
+def simulate_campaign(cell: SimCell, rng: np.random.Generator | None = None) -> OfflineCampaign:
+    """Every placement's design, aimed with PSD noise and read with encoder noise."""
+    rng = np.random.default_rng(cell.seed) if rng is None else rng
+    qs, exact, labels, skipped = [], [], [], {}
+    for pl in cell.placements:
+        dev = cell.placed_device(pl)
+        c1, d = dev.incident_line()
+        q0 = cell.first_aimed_pose(pl)
+        poses = aimed_configurations(cell.model, c1, d, q0, cell.design, delta=cell.offsets_rad, mount=cell.mount)
+        skipped[pl.label] = poses.skipped
+        # The aimer stops when the *measured* spots are centred: the true spots
+        # are off by the measurement noise.
+        target = rng.normal(0.0, cell.psd_noise_m, (len(poses.q_rad), 4))
+        q_aimed = aim_with_error(cell, dev, poses.q_rad, target) if cell.psd_noise_m > 0 else poses.q_rad
+        q_read = q_aimed + rng.normal(0.0, cell.encoder_noise_rad, q_aimed.shape)
+        if cell.encoder_resolution_rad > 0:
+            q_read = np.round(q_read / cell.encoder_resolution_rad) * cell.encoder_resolution_rad
+        qs.append(q_read)
+        exact.append(poses.q_rad)
+        labels += [pl.label] * len(q_read)
+    names = cell.model.joint_names
+    return OfflineCampaign(JointSets(np.vstack(qs), tuple(labels), names),
+                           JointSets(np.vstack(exact), tuple(labels), names), skipped)

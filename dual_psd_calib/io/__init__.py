@@ -1,0 +1,1 @@
+"""Bag and result file I/O."""

@@ -1,0 +1,391 @@
+"""Joint sets in rosbag2 bags: read them for identification, write them.
+
+A bag is a rosbag2 directory (sqlite3 or mcap storage, with metadata.yaml)
+or a single ``.mcap`` / ``.db3`` storage file. The joint sets are the
+``sensor_msgs/msg/JointState`` messages on ``/calibration/joint_sets``: six
+names, six positions [rad], ``header.stamp`` = time of recording,
+``header.frame_id`` = device placement label.
+
+Every problem with a bag is raised as one-line :class:`BagError` naming the
+bag and the cause; no rosbags, sqlite, YAML or struct exception escapes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import shutil
+import sqlite3
+import struct
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import yaml
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
+
+from ..core.jointsets import JointSets
+from ..errors import BagError, DataError
+
+try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
+    import apsw
+
+    _SQLITE_ERRORS: tuple[type[BaseException], ...] = (sqlite3.Error, apsw.Error)
+except ImportError:  # pragma: no cover
+    _SQLITE_ERRORS = (sqlite3.Error,)
+
+__all__ = [
+    "JOINT_SETS_TOPIC",
+    "JOINT_STATE_TYPE",
+    "N_JOINTS",
+    "read_custom_data",
+    "read_joint_sets",
+    "typestore",
+    "write_joint_sets",
+]
+
+JOINT_SETS_TOPIC = "/calibration/joint_sets"
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+N_JOINTS = 6
+
+# What reading a broken bag can raise inside rosbags. TypeError: rosbags'
+# mcap reader calls ord() on an empty read at end of file. MemoryError and
+# OverflowError: it allocates whatever a corrupt record length field says.
+# KeyError/IndexError/ValueError: malformed metadata and records
+# (UnicodeDecodeError is a ValueError).
+_READ_ERRORS: tuple[type[BaseException], ...] = (
+    ReaderError,
+    SerdeError,
+    *_SQLITE_ERRORS,
+    OSError,
+    EOFError,
+    yaml.YAMLError,
+    KeyError,
+    IndexError,
+    ValueError,
+    TypeError,
+    MemoryError,
+    OverflowError,
+    struct.error,
+)
+_WRITE_ERRORS: tuple[type[BaseException], ...] = (
+    WriterError,
+    SerdeError,
+    *_SQLITE_ERRORS,
+    OSError,
+    ValueError,
+    TypeError,
+    struct.error,
+)
+_STORAGE_SUFFIXES = (".mcap", ".db3")
+_STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
+# rmw's "infinite" duration, as ROS 2 Jazzy writes it into bag metadata.
+_INFINITE = QosTime(sec=9223372036, nsec=854775807)
+_NS = 1_000_000_000
+
+
+@functools.cache
+def typestore() -> Typestore:
+    """The rosbags typestore for ROS 2 Jazzy (built once, shared)."""
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's text on one line (YAML and sqlite errors span several)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def _check_bag_path(p: Path) -> None:
+    """Reject what rosbags' Reader would fail on with a less helpful message."""
+    if not p.exists():
+        raise BagError(f"bag {p}: no such file or directory")
+    if p.is_dir():
+        if not (p / "metadata.yaml").is_file():
+            raise BagError(f"bag {p}: not a rosbag2 directory: no metadata.yaml")
+    elif p.suffix not in _STORAGE_SUFFIXES:
+        raise BagError(
+            f"bag {p}: not a rosbag2 bag (expected a directory with metadata.yaml, "
+            f"a .mcap or a .db3 file)")
+
+
+def _latched_qos(depth: int) -> Qos:
+    """Reliable, transient-local: a replayed joint-set topic stays latched."""
+    return Qos(
+        history=QosHistory.KEEP_LAST,
+        depth=depth,
+        reliability=QosReliability.RELIABLE,
+        durability=QosDurability.TRANSIENT_LOCAL,
+        deadline=_INFINITE,
+        lifespan=_INFINITE,
+        liveliness=QosLiveliness.AUTOMATIC,
+        liveliness_lease_duration=_INFINITE,
+        avoid_ros_namespace_conventions=False,
+    )
+
+
+def _check_joint_names(joint_names: Sequence[str]) -> tuple[str, ...]:
+    names = tuple(joint_names)
+    if any(not isinstance(n, str) or not n for n in names):
+        raise DataError(f"joint names must be non-empty strings, got {list(names)}")
+    if len(names) != N_JOINTS or len(set(names)) != N_JOINTS:
+        raise DataError(f"joint names must be {N_JOINTS} distinct names, got {list(names)}")
+    return names
+
+
+def read_joint_sets(
+    path: str | Path,
+    *,
+    topic: str = JOINT_SETS_TOPIC,
+    joint_names: Sequence[str] | None = None,
+) -> JointSets:
+    """Read the joint sets recorded on ``topic`` in the bag at ``path``.
+
+    Positions are ordered as ``joint_names``; by default, the order of the
+    names in the first message. Every message must name the same six
+    joints (in any order), one position each, all finite, and carry a
+    non-empty placement label in ``header.frame_id``.
+
+    Raises:
+        BagError: the bag is missing, unreadable or corrupt, the topic is
+            missing, of another type or empty, or a message breaks the
+            joint-set contract.
+        DataError: ``joint_names`` is not six distinct names.
+    """
+    p = Path(path)
+    expected = _check_joint_names(joint_names) if joint_names is not None else None
+    _check_bag_path(p)
+    try:
+        with Reader(p) as reader:
+            connections = [c for c in reader.connections if c.topic == topic]
+            if not connections:
+                topics = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
+                raise BagError(f"bag {p}: topic {topic} not found (topics: {topics})")
+            for conn in connections:
+                if conn.msgtype != JOINT_STATE_TYPE:
+                    raise BagError(
+                        f"bag {p}: topic {topic} has type {conn.msgtype}, "
+                        f"expected {JOINT_STATE_TYPE}")
+            # Raw records first: a corrupt storage fails here, a corrupt
+            # message fails below with its index.
+            raw = [(conn.msgtype, data) for conn, _, data in reader.messages(connections)]
+    except _READ_ERRORS as exc:
+        raise BagError(f"bag {p}: cannot read: {_one_line(exc)}") from exc
+    if not raw:
+        raise BagError(f"bag {p}: no joint sets on {topic}")
+
+    rows: list[np.ndarray] = []
+    labels: list[str] = []
+    stamps: list[int] = []
+    for index, (msgtype, data) in enumerate(raw, start=1):
+        where = f"bag {p}: joint set {index} of {len(raw)} on {topic}"
+        try:
+            msg = typestore().deserialize_cdr(data, msgtype)
+            names = [str(n) for n in msg.name]
+            position = np.asarray(msg.position, dtype=np.float64)
+            label = str(msg.header.frame_id)
+            stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+        except (SerdeError, struct.error, IndexError, ValueError, TypeError, AttributeError) as exc:
+            raise BagError(f"{where}: cannot decode: {_one_line(exc)}") from exc
+        if len(names) != len(set(names)):
+            raise BagError(f"{where}: duplicate joint names {names}")
+        if position.shape != (len(names),):
+            raise BagError(f"{where}: {position.size} positions for {len(names)} joint names")
+        if expected is None:
+            if len(names) != N_JOINTS:
+                raise BagError(f"{where}: {len(names)} joint names {names}, expected {N_JOINTS}")
+            expected = tuple(names)
+        if set(names) != set(expected):
+            raise BagError(f"{where}: joint names {names}, expected {list(expected)}")
+        row = position[[names.index(n) for n in expected]]
+        if not np.isfinite(row).all():
+            bad = expected[int(np.flatnonzero(~np.isfinite(row))[0])]
+            raise BagError(f"{where}: non-finite position for {bad}")
+        if not label.strip():
+            raise BagError(f"{where}: empty header.frame_id (the placement label)")
+        rows.append(row)
+        labels.append(label)
+        stamps.append(stamp)
+
+    assert expected is not None  # raw is non-empty, so the loop set it
+    return JointSets(
+        q_rad=np.vstack(rows), placements=tuple(labels), joint_names=expected,
+        stamps_ns=tuple(stamps))
+
+
+def write_joint_sets(
+    path: str | Path,
+    joint_sets: JointSets,
+    *,
+    storage: str = "sqlite3",
+    custom_data: Mapping[str, str] | None = None,
+    topic: str = JOINT_SETS_TOPIC,
+) -> Path:
+    """Write ``joint_sets`` as a new rosbag2 bag (format version 9) at ``path``.
+
+    One JointState per joint set, on a reliable, transient-local connection.
+    The record time of each message is its stamp; records are kept in order
+    (each at least 1 ns after the previous one) so a reader sees them in the
+    order given. Without stamps, the current time plus 1 µs per joint set is
+    used, in the header as well.
+
+    Returns:
+        The bag directory.
+
+    Raises:
+        BagError: ``path`` exists already (nothing is touched), unknown
+            ``storage``, or the bag cannot be written.
+        DataError: not six distinct joint names, or non-string custom data.
+    """
+    p = Path(path)
+    if p.exists() or p.is_symlink():
+        raise BagError(f"bag {p}: exists already; not overwriting")
+    plugin = _STORAGES.get(storage)
+    if plugin is None:
+        raise BagError(f"bag {p}: unknown storage {storage!r} (use sqlite3 or mcap)")
+    names = _check_joint_names(joint_sets.joint_names)
+    # The reader rejects blank labels; refuse to write a bag it cannot read.
+    if blank := [j + 1 for j, label in enumerate(joint_sets.placements) if not label.strip()]:
+        raise DataError(f"joint set {blank[0]} of {len(joint_sets)} has a blank placement label")
+    custom = dict(custom_data or {})
+    for key, value in custom.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise DataError(f"custom_data {key!r}: keys and values must be strings")
+
+    n = len(joint_sets)
+    if joint_sets.stamps_ns:
+        stamps = list(joint_sets.stamps_ns)
+    else:
+        now = time.time_ns()
+        stamps = [now + 1000 * j for j in range(n)]
+    records: list[int] = []
+    for stamp in stamps:
+        records.append(max(stamp, records[-1] + 1 if records else 0))
+
+    store = typestore()
+    joint_state = store.types[JOINT_STATE_TYPE]
+    header = store.types["std_msgs/msg/Header"]
+    time_msg = store.types["builtin_interfaces/msg/Time"]
+    empty = np.zeros(0, dtype=np.float64)
+
+    writer: Writer | None = None
+    opened = False
+    try:
+        writer = Writer(p, version=9, storage_plugin=plugin)
+        writer.open()
+        opened = True
+        for key, value in custom.items():
+            writer.set_custom_data(key, value)
+        conn = writer.add_connection(
+            topic, JOINT_STATE_TYPE, typestore=store,
+            offered_qos_profiles=[_latched_qos(max(n, 1))])
+        for j in range(n):
+            sec, nanosec = divmod(stamps[j], _NS)
+            msg = joint_state(
+                header=header(stamp=time_msg(sec=sec, nanosec=nanosec),
+                              frame_id=joint_sets.placements[j]),
+                name=list(names),
+                position=np.array(joint_sets.q_rad[j], dtype=np.float64),
+                velocity=empty,
+                effort=empty,
+            )
+            writer.write(conn, records[j], store.serialize_cdr(msg, JOINT_STATE_TYPE))
+        writer.close()
+    except _WRITE_ERRORS as exc:
+        if writer is not None and opened:
+            # Leave no half-written bag behind; the directory is ours, created by open().
+            with contextlib.suppress(*_WRITE_ERRORS):
+                writer.abort()
+            shutil.rmtree(p, ignore_errors=True)
+        raise BagError(f"bag {p}: cannot write: {_one_line(exc)}") from exc
+    return p
+
+
+def read_custom_data(path: str | Path) -> dict[str, str]:
+    """The ``custom_data`` of the bag's rosbag2 metadata; ``{}`` if it has none.
+
+    For a directory this is metadata.yaml; for a single storage file, the
+    metadata rosbag2 embeds in it (the mcap ``rosbag2`` metadata record, the
+    sqlite3 ``metadata`` table).
+
+    Raises:
+        BagError: the bag is missing or its metadata is unreadable.
+    """
+    p = Path(path)
+    _check_bag_path(p)
+    try:
+        if p.is_dir():
+            info = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))
+        elif p.suffix == ".mcap":
+            info = _mcap_metadata(p)
+        else:
+            info = _db3_metadata(p)
+    except _READ_ERRORS as exc:
+        raise BagError(f"bag {p}: cannot read metadata: {_one_line(exc)}") from exc
+    if info is None:
+        return {}
+    if isinstance(info, dict) and "rosbag2_bagfile_information" in info:
+        info = info["rosbag2_bagfile_information"]
+    if not isinstance(info, dict):
+        raise BagError(f"bag {p}: invalid metadata: not a mapping")
+    custom = info.get("custom_data") or {}
+    if not isinstance(custom, dict):
+        raise BagError(f"bag {p}: invalid metadata: custom_data is not a mapping")
+    return {str(k): str(v) for k, v in custom.items()}
+
+
+def _mcap_metadata(p: Path) -> object:
+    """The YAML in the ``rosbag2`` metadata record of an mcap file, or None."""
+
+    def string(buf: bytes, pos: int) -> tuple[str, int]:
+        (size,) = struct.unpack_from("<I", buf, pos)
+        end = pos + 4 + size
+        if end > len(buf):
+            raise ValueError("mcap string runs past its record")
+        return buf[pos + 4:end].decode("utf-8"), end
+
+    file_size = p.stat().st_size
+    with p.open("rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise ValueError("not an mcap file (bad magic)")
+        while head := f.read(9):
+            op, size = struct.unpack("<BQ", head)
+            if op == 0x02:  # footer
+                break
+            if size > file_size - f.tell():
+                raise ValueError(f"mcap record at offset {f.tell() - 9} runs past the end")
+            if op != 0x0C:  # not a metadata record: skip it
+                f.seek(size, 1)
+                continue
+            body = f.read(size)
+            name, pos = string(body, 0)
+            if name != "rosbag2":
+                continue
+            (map_size,) = struct.unpack_from("<I", body, pos)
+            pos += 4
+            end = pos + map_size
+            while pos < end:
+                key, pos = string(body, pos)
+                value, pos = string(body, pos)
+                if key == "serialized_metadata":
+                    return yaml.safe_load(value)
+    return None
+
+
+def _db3_metadata(p: Path) -> object:
+    """The YAML in the ``metadata`` table of a sqlite3 storage file, or None."""
+    con = sqlite3.connect(f"file:{p}?mode=ro&immutable=1", uri=True)
+    try:
+        has_table = con.execute(
+            "SELECT 1 FROM sqlite_master WHERE type='table' AND name='metadata'").fetchone()
+        if not has_table:
+            return None
+        row = con.execute("SELECT metadata FROM metadata ORDER BY id DESC LIMIT 1").fetchone()
+    finally:
+        con.close()
+    return yaml.safe_load(row[0]) if row else None

@@ -1,0 +1,99 @@
+"""Result documents: the identify JSON of the contract and the result YAML."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .. import __version__
+from ..core.identification import IdentificationResult
+from ..errors import InputError
+
+
+def _num(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None      # JSON has no NaN/inf: null means "not determined"
+
+
+def result_dict(res: IdentificationResult) -> dict:
+    """The ``identify --json`` object of the contract (plus a few extra keys)."""
+    names = res.joint_names
+    offsets = {names[i]: float(res.offsets_rad[i]) for i in range(1, 6)}
+    std = {}
+    for i in range(1, 6):
+        p = f"delta_{i + 1}"
+        std[names[i]] = _num(np.degrees(res.std_of(p))) if p in res.parameters else 0.0
+    mount = None
+    if res.mount_estimated:
+        mount = {"direction": [float(v) for v in res.mount.direction],
+                 "origin_m": [float(v) for v in res.mount.origin_m]}
+    return {
+        "converged": bool(res.converged),
+        "iterations": int(res.iterations),
+        "n_joint_sets": int(res.n_joint_sets),
+        "n_placements": int(res.n_placements),
+        "parameters": list(res.parameters),
+        "offsets_rad": offsets,
+        "offsets_deg": {k: float(np.degrees(v)) for k, v in offsets.items()},
+        "std_deg": std,
+        "condition_number": _num(res.condition_number),
+        "residual_rms_m": _num(res.residual_rms_m),
+        "mount": mount,
+        "warnings": list(res.warnings),
+        "method": res.method,
+        "identifiable": bool(res.identifiable),
+        "rank": int(res.rank),
+        "unobservable": list(res.unobservable),
+        "fixed": {names[0]: 0.0},
+        "variance_factor": _num(res.variance_factor),
+        "observability": {k: _num(v) for k, v in res.observability.items()},
+        "values": {p: float(v) for p, v in zip(res.parameters, res.values)},
+        "std": {p: _num(v) for p, v in zip(res.parameters, res.std)},
+    }
+
+
+def dumps(doc: dict) -> str:
+    return json.dumps(doc, indent=2, allow_nan=False)
+
+
+def write_new(path: str | Path, text: str) -> Path:
+    """Write a new file; never overwrite (O_EXCL), never leave a partial one."""
+    p = Path(path)
+    if p.exists():
+        raise InputError(f"{p} exists already; not overwriting (choose another --output)")
+    if not p.parent.is_dir():
+        raise InputError(f"{p.parent}: no such directory for the output file")
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "x") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.link(tmp, p)            # atomic, and fails if p appeared meanwhile
+    except FileExistsError:
+        raise InputError(f"{p} exists already; not overwriting (choose another --output)") from None
+    except OSError as exc:
+        raise InputError(f"cannot write {p}: {exc.strerror}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+    return p
+
+
+def result_yaml(res: IdentificationResult, *, model_name: str, source: str) -> str:
+    doc = result_dict(res)
+    doc = {
+        "dual_psd_calib_result": 1,
+        "software_version": __version__,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "robot_model": model_name,
+        "source": source,
+        "sign_convention": "theta_i = q_i + theta_home_i + delta_i (q_i: controller reading)",
+        **doc,
+    }
+    return yaml.safe_dump(doc, sort_keys=False)

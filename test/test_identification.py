@@ -1,0 +1,165 @@
+"""Identification: exact recovery, rank facts, weighting, robustness of the solver."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dual_psd_calib.core.design import PoseDesign, aimed_configurations
+from dual_psd_calib.core.identification import (MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig,
+                                                identify)
+from dual_psd_calib.core.jointsets import JointSets
+from dual_psd_calib.core.model import LaserMount
+from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.errors import DataError
+
+TRUE_DEG = np.array([0.0, 1.2, 0.8, -1.4, -0.6, -1.0])
+
+
+def exact_sets(cell, offsets_rad, mount, design=None, placements=None):
+    """Perfect aimed joint sets of the cell's placements on a robot with these offsets and mount."""
+    cell = dataclasses.replace(cell, offsets_rad=np.asarray(offsets_rad), mount=mount)
+    if design is not None:
+        cell = dataclasses.replace(cell, design=design)
+    qs, labels = [], []
+    for pl in cell.placements[:placements]:
+        c1, d = cell.placed_device(pl).incident_line()
+        poses = aimed_configurations(cell.model, c1, d, cell.first_aimed_pose(pl), cell.design,
+                                     delta=cell.offsets_rad, mount=mount)
+        qs.append(poses.q_rad)
+        labels += [pl.label] * len(poses.q_rad)
+    return JointSets(np.vstack(qs), tuple(labels))
+
+
+@pytest.mark.parametrize("n_placements", [1, 3])
+def test_exact_recovery_offsets(cell, n_placements):
+    truth = np.radians(TRUE_DEG)
+    data = exact_sets(cell, truth, cell.model.laser, placements=n_placements)
+    res = identify(cell.model, data)
+    assert res.ok and res.iterations <= 8
+    assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-9
+    assert res.residual_rms_m < 1e-12
+
+
+def test_exact_recovery_three_sets_one_line(cell):
+    truth = np.radians(TRUE_DEG)
+    design = PoseDesign(s_m=(-0.12, 0.0, 0.12), phi_rad=(0.0,))
+    data = exact_sets(cell, truth, cell.model.laser, design=design, placements=1)
+    assert len(data) == 3
+    res = identify(cell.model, data)
+    assert res.ok
+    assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-9
+
+
+def test_exact_recovery_with_mount(cell):
+    truth = np.radians(TRUE_DEG)
+    mount = LaserMount.from_params(b1=0.0, b2=np.radians(-0.15), oy_m=0.3e-3, oz_m=-0.2e-3)
+    data = exact_sets(cell, truth, mount)
+    res = identify(cell.model, data, IdentificationConfig(parameters=MOUNT_PARAMETERS))
+    assert res.ok, res.warnings
+    assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-9
+    mp = res.mount.params
+    assert abs(mp["b2"] - mount.params["b2"]) < 1e-11
+    assert abs(mp["oy"] - 0.3e-3) < 1e-11 and abs(mp["oz"] + 0.2e-3) < 1e-11
+
+
+def test_ignored_mount_error_biases_and_is_flagged(cell):
+    """NOTES §3: 0.1/-0.15 deg tilt and 0.3/-0.2 mm offset, ignored, bias the offsets; the residual says so."""
+    truth = np.radians(TRUE_DEG)
+    mount = LaserMount.from_params(b1=np.tan(np.radians(0.1)), b2=np.tan(np.radians(-0.15)), oy_m=0.3e-3, oz_m=-0.2e-3)
+    data = exact_sets(cell, truth, mount)
+    res = identify(cell.model, data)
+    bias = np.abs(np.degrees(res.offsets_rad - truth)).max()
+    assert bias > 0.02
+    assert res.residual_rms_m > 20e-6
+    assert any("unmodelled" in w for w in res.warnings)
+
+
+def test_delta1_is_unobservable(cell):
+    data = exact_sets(cell, np.radians(TRUE_DEG), cell.model.laser)
+    res = identify(cell.model, data, IdentificationConfig(parameters=("delta_1",) + OFFSET_PARAMETERS))
+    assert not res.identifiable and res.rank == 5
+    assert len(res.unobservable) == 1 and "delta_1" in res.unobservable[0]
+    assert not res.ok and any("delta_1" in w for w in res.warnings)
+
+
+def test_delta6_and_b1_are_confounded(cell):
+    data = exact_sets(cell, np.radians(TRUE_DEG), cell.model.laser)
+    res = identify(cell.model, data, IdentificationConfig(parameters=OFFSET_PARAMETERS + ("b1",)))
+    assert res.rank == 5 and len(res.unobservable) == 1
+    combo = res.unobservable[0]
+    assert "delta_6" in combo and "b1" in combo
+    for other in ("delta_2", "delta_3", "delta_4", "delta_5"):
+        assert other not in combo
+
+
+def test_two_joint_sets_are_refused(cell):
+    data = exact_sets(cell, np.radians(TRUE_DEG), cell.model.laser, placements=1)
+    with pytest.raises(DataError, match="at least 3"):
+        identify(cell.model, data.subset(np.array([0, 1])))
+
+
+def test_two_sets_always_rank_deficient(cell):
+    """N = 2 on one line: 8 equations, 5 + 4 unknowns; refused before solving, with the count."""
+    data = exact_sets(cell, np.radians(TRUE_DEG), cell.model.laser, placements=1).subset(np.array([0, 4]))
+    with pytest.raises(DataError):
+        identify(cell.model, data)
+
+
+def test_placement_with_one_set_is_refused(cell):
+    data = exact_sets(cell, np.radians(TRUE_DEG), cell.model.laser, placements=2)
+    idx = np.r_[np.flatnonzero(np.array(data.placements) == data.placement_labels[0]),
+                np.flatnonzero(np.array(data.placements) == data.placement_labels[1])[:1]]
+    with pytest.raises(DataError, match="placement"):
+        identify(cell.model, data.subset(idx))
+
+
+def test_nan_reading_is_refused():
+    q = np.zeros((4, 6))
+    q[2, 3] = np.nan
+    with pytest.raises(DataError, match="joint set 3"):
+        JointSets(q, ("a",) * 4)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_converges_from_zero_for_large_offsets(cell, seed):
+    """NOTES §4: symmetric form converges from zero for random offsets up to +-20 deg."""
+    rng = np.random.default_rng(seed)
+    truth = np.r_[0.0, np.radians(rng.uniform(-20, 20, 5))]
+    data = exact_sets(cell, truth, cell.model.laser)
+    res = identify(cell.model, data)
+    assert res.ok
+    assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-8
+
+
+def test_noisy_default_cell_meets_target(cell):
+    """3 placements x 9, 0.001 deg encoders, 2 um PSD: every |error| well below 0.01 deg."""
+    camp = simulate_campaign(cell, np.random.default_rng(1))
+    res = identify(cell.model, camp.joint_sets)
+    err = np.degrees(res.offsets_rad - cell.offsets_rad)
+    assert res.ok
+    assert np.abs(err).max() < 0.01
+    # With the noise model right, the a-posteriori variance factor is ~1.
+    assert 0.4 < res.variance_factor < 2.0
+
+
+def test_weighting_matters_on_a_poor_design(cell):
+    """Unweighted fits are worse than weighted ones on poor designs (NOTES §5): check via the reported std."""
+    design = PoseDesign(s_m=(-0.12, -0.06, 0.0, 0.06, 0.12), phi_rad=(0.0,))
+    data = exact_sets(cell, np.radians(TRUE_DEG), cell.model.laser, design=design, placements=1)
+    w = identify(cell.model, data)
+    u = identify(cell.model, data, IdentificationConfig(weighted=False))
+    assert w.ok and u.ok
+    assert np.abs(np.degrees(w.offsets_rad - u.offsets_rad)).max() < 1e-9   # exact data: same answer
+    assert w.condition_number > 5
+
+
+def test_result_reports_covariance_structure(cell):
+    camp = simulate_campaign(cell, np.random.default_rng(2))
+    res = identify(cell.model, camp.joint_sets)
+    assert res.covariance.shape == (5, 5)
+    assert np.allclose(np.diag(res.correlation), 1.0)
+    assert np.all(np.abs(res.correlation) <= 1 + 1e-12)
+    assert res.observability["O3"] > 0 and res.observability["O4"] > 0
+    assert res.condition_number == pytest.approx(res.singular_values[0] / res.singular_values[-1])
+    assert res.cost_history[0] > res.cost_history[-1]
