@@ -289,11 +289,6 @@ def test_ik_rejects_non_spherical_wrist():
         ik(bad, fk(bad, np.zeros(6)))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "kinematics.ik: near the wrist singularity (1e-12 < |sin th5| < ~3e-7) theta4/theta6 are taken from "
-    "atan2 of O(s5) terms, the branch misses T by ~1e-6 and the FK check (tol 1e-9) drops the whole "
-    "arm branch: q = (0.3, 0.2, 0.1, 0.4, 1e-10, 0.5) is not returned (and within_limits=True "
-    "returns only a different arm configuration)."))
 def test_ik_near_wrist_singularity_keeps_the_branch():
     q = np.array([0.3, 0.2, 0.1, 0.4, 1e-10, 0.5])
     T = fk(MODEL, q)

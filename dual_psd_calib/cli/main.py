@@ -33,7 +33,8 @@ def _config(args, model):
     )
 
 
-def _print_result_table(res, truth_rad=None, predicted=None, out=sys.stdout) -> None:
+def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
+    out = out or sys.stdout
     names = res.joint_names
     head = f"{'joint':<9}{'offset [deg]':>14}{'1-sigma [deg]':>15}"
     if truth_rad is not None:

@@ -106,7 +106,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     Valid for arms with a spherical wrist in the IRB120 arrangement
     (a1 = 0 shoulder, a2, a3/d4 elbow, intersecting wrist axes, d6 flange).
     Returns readings q (K, 6) with q = theta - theta_home - delta, each
-    wrapped to (-pi, pi]; every branch is verified by FK to ``tol``.
+    wrapped to [-pi, pi); every branch is verified by FK to ``tol``.
     """
     T = np.asarray(T, dtype=float)
     if not (abs(model.a_m[0]) < 1e-12 and abs(model.a_m[3]) < 1e-12 and abs(model.a_m[4]) < 1e-12
@@ -143,12 +143,14 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
             s5 = np.hypot(R36[0, 2], R36[1, 2])
             for sign in (1.0, -1.0):
                 th5 = np.arctan2(sign * s5, R36[2, 2])
-                if s5 < 1e-12:             # wrist singularity: th4 + th6 fixed; put it all in th6
-                    th4 = 0.0
-                    th6 = np.arctan2(R36[1, 0], R36[0, 0])
-                else:
-                    th4 = np.arctan2(sign * R36[1, 2], sign * R36[0, 2])
-                    th6 = np.arctan2(sign * R36[2, 1], -sign * R36[2, 0])
+                # At the wrist singularity only th4 + th6 is fixed: put it all in th6.
+                th4 = np.arctan2(sign * R36[1, 2], sign * R36[0, 2]) if s5 > 1e-12 else 0.0
+                # th6 from what th4 and th5 leave, not from its own small entries:
+                # near the singularity those carry large relative errors.
+                c4, s4, c5, s5_ = np.cos(th4), np.sin(th4), np.cos(th5), np.sin(th5)
+                R45 = np.array([[c4 * c5, -s4, c4 * s5_], [s4 * c5, c4, s4 * s5_], [-s5_, 0.0, c5]])
+                R6 = R45.T @ R36
+                th6 = np.arctan2(R6[1, 0], R6[0, 0])
                 sols.append([th1, th2, th3, th4, th5, th6])
     if not sols:
         return np.zeros((0, 6))

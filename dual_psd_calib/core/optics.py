@@ -112,14 +112,16 @@ class Spots:
 
 def _hit(plane: PSDPlane, o: np.ndarray, d: np.ndarray):
     dn = d @ plane.normal
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # A beam parallel to the plane gives t = inf: flagged invalid below, silently.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t = ((plane.centre_m - o) @ plane.normal) / dn
-    h = o + t[..., None] * d
-    spot = (h - plane.centre_m) @ plane.axes
+        h = o + t[..., None] * d
+        spot = (h - plane.centre_m) @ plane.axes
     # Valid: the beam meets the sensor's front face, ahead of where it starts,
     # inside the active area.
     ok = (dn < -_GRAZING) & (t > 0) & np.isfinite(t)
-    ok &= (np.abs(spot) <= plane.half_width_m).all(axis=-1)
+    with np.errstate(invalid="ignore"):
+        ok &= (np.abs(spot) <= plane.half_width_m).all(axis=-1)
     return t, h, spot, ok
 
 

@@ -1,0 +1,64 @@
+"""Pose design and its predicted precision (CRLB) against a Monte Carlo of the estimator."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dual_psd_calib.core.design import PoseDesign, aimed_configurations, predicted_std
+from dual_psd_calib.core.identification import identify
+from dual_psd_calib.core.kinematics import beam
+from dual_psd_calib.core.optics import spots
+from dual_psd_calib.core.simcell import simulate_campaign
+
+
+def test_designed_poses_are_aimed(cell):
+    pl = cell.placements[0]
+    dev = cell.placed_device(pl)
+    c1, d = dev.incident_line()
+    poses = aimed_configurations(cell.model, c1, d, cell.first_aimed_pose(pl), cell.design,
+                                 delta=cell.offsets_rad, mount=cell.mount)
+    assert len(poses.q_rad) == 9 and not poses.skipped
+    o, dd = beam(cell.model, poses.q_rad, cell.offsets_rad, cell.mount)
+    sp = spots(dev, o, dd)
+    assert sp.valid.all()
+    assert np.abs(sp.vector).max() < 1e-12                  # spot = 0 at every aimed pose
+    assert np.all(cell.model.within_limits(poses.q_rad))
+    s = (o - c1) @ d
+    assert s.max() - s.min() == pytest.approx(0.24, abs=1e-9)
+
+
+def test_all_branches_are_aimed(cell):
+    pl = cell.placements[0]
+    dev = cell.placed_device(pl)
+    c1, d = dev.incident_line()
+    poses = aimed_configurations(cell.model, c1, d, cell.first_aimed_pose(pl), PoseDesign(s_m=(0.0,), phi_rad=(0.0,)),
+                                 delta=cell.offsets_rad, mount=cell.mount, branches="all")
+    assert len(poses.q_rad) >= 2
+    o, dd = beam(cell.model, poses.q_rad, cell.offsets_rad, cell.mount)
+    assert np.abs(spots(dev, o, dd).vector).max() < 1e-12
+
+
+def test_roll_only_design_is_worse_than_grid(cell):
+    camp = simulate_campaign(dataclasses.replace(cell, design=PoseDesign(s_m=(-0.12, 0.0, 0.12), phi_rad=(0.0,))))
+    narrow = predicted_std(cell.model, camp.exact_joint_sets, cell.offsets_rad)
+    grid = predicted_std(cell.model, simulate_campaign(cell).exact_joint_sets, cell.offsets_rad)
+    assert all(narrow[k] > 1.5 * grid[k] for k in grid)
+
+
+def test_crlb_matches_monte_carlo(cell):
+    """The predicted std of the default design within 15 % of the estimator's Monte Carlo spread."""
+    errs = []
+    rng = np.random.default_rng(2024)
+    for _ in range(150):
+        camp = simulate_campaign(cell, rng)
+        res = identify(cell.model, camp.joint_sets)
+        assert res.ok
+        errs.append(res.offsets_rad[1:] - cell.offsets_rad[1:])
+    mc = np.std(errs, axis=0, ddof=1)
+    pred = predicted_std(cell.model, camp.exact_joint_sets, cell.offsets_rad)
+    crlb = np.array([pred[f"delta_{i}"] for i in range(2, 7)])
+    ratio = mc / crlb
+    assert np.all(np.abs(ratio - 1) < 0.15), ratio
+    # Unbiased: the mean error is within 3 standard errors of zero.
+    assert np.all(np.abs(np.mean(errs, axis=0)) < 3 * mc / np.sqrt(len(errs)))
