@@ -34,10 +34,14 @@ def rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 def perpendicular_basis(u: np.ndarray) -> np.ndarray:
     """A deterministic 3x2 orthonormal basis of the plane normal to unit u."""
-    u = unit(u)
-    helper = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    e1 = unit(np.cross(helper, u))
-    e2 = np.cross(u, e1)
+    x, y, z = np.asarray(u, dtype=float) / np.sqrt(u[0] ** 2 + u[1] ** 2 + u[2] ** 2)
+    # e1 = helper x u with helper = z (or x when u is near z); e2 = u x e1.
+    if abs(z) < 0.9:
+        e1 = np.array([-y, x, 0.0])
+    else:
+        e1 = np.array([0.0, -z, y])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([y * e1[2] - z * e1[1], z * e1[0] - x * e1[2], x * e1[1] - y * e1[0]])
     return np.column_stack([e1, e2])
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import DataError, IdentificationError
 from .geometry import perpendicular_basis, unit
 from .jointsets import JointSets
-from .kinematics import beam_jacobians
+from .kinematics import beam, beam_jacobians
 from .model import LaserMount, RobotModel
 
 ALL_PARAMETERS = ("delta_1", "delta_2", "delta_3", "delta_4", "delta_5", "delta_6", "b1", "b2", "oy", "oz")
@@ -137,6 +137,7 @@ class _Problem:
         self.groups = [np.flatnonzero(data.placement_index() == k) for k in range(len(data.placement_labels))]
         self.labels = data.placement_labels
         self.sigma_q = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
+        self._cache = None
 
     def full(self, x: np.ndarray) -> np.ndarray:
         p = self.base.copy()
@@ -144,13 +145,23 @@ class _Problem:
         return p
 
     def beams(self, x: np.ndarray, jac: bool = True):
-        """Beam o, d and (if jac) their derivatives w.r.t. joints and w.r.t. x."""
+        """Beam o, d and (if jac) their derivatives w.r.t. joints and w.r.t. x.
+
+        The last evaluation is cached: frame, weights and residual of one
+        iteration all need the beams at the same x.
+        """
+        key = (x.tobytes(), jac)
+        if self._cache is not None and (self._cache[0] == key or (not jac and self._cache[0] == (key[0], True))):
+            return self._cache[1]
         p = self.full(x)
         b1, b2, oy, oz = p[6:]
         mount = LaserMount.from_params(b1, b2, oy, oz)
-        o, d, J_o, J_d, R = beam_jacobians(self.model, self.q, p[:6], mount)
         if not jac:
-            return o, d, None, None, None
+            o, d = beam(self.model, self.q, p[:6], mount)
+            out = (o, d, None, None, None)
+            self._cache = (key, out)
+            return out
+        o, d, J_o, J_d, R = beam_jacobians(self.model, self.q, p[:6], mount)
         # d/d(parameters): delta_i acts like q_i; b and o act through the mount.
         n = len(o)
         Jo_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
@@ -164,76 +175,79 @@ class _Problem:
         Jd_x[:, :, 7] = R @ df[:, 2]
         Jo_x[:, :, 8] = R[:, :, 1]
         Jo_x[:, :, 9] = R[:, :, 2]
-        return o, d, J_o, J_d, (Jo_x[:, :, self.est], Jd_x[:, :, self.est])
+        out = (o, d, J_o, J_d, (Jo_x[:, :, self.est], Jd_x[:, :, self.est]))
+        self._cache = (key, out)
+        return out
 
 
 class _Symmetric(_Problem):
+    """Vectorised over all joint sets; per-placement quantities are gathered by index."""
+
+    def __init__(self, model, data, config):
+        super().__init__(model, data, config)
+        self.gi = data.placement_index()
+        self.onehot = np.eye(len(self.groups))[self.gi]          # (N, K): sums over each placement
+        self.onehotT = np.ascontiguousarray(self.onehot.T)
+        self.member = self.onehotT.astype(bool)
+        self.counts = self.onehot.sum(axis=0)
+
+    def _group_sum(self, A: np.ndarray) -> np.ndarray:
+        return (self.onehotT @ A.reshape(len(A), -1)).reshape((self.onehotT.shape[0],) + A.shape[1:])
+
     def frame(self, x: np.ndarray):
         """Per placement: line direction u, in-plane basis E and the two station points."""
         o, d, *_ = self.beams(x, jac=False)
         a_off, b_off = self.config.station_offsets_m
-        frames = []
-        for g in self.groups:
-            u = unit(d[g].sum(axis=0))
-            c0 = o[g].mean(axis=0)
-            s_max = float(((o[g] - c0) @ u).max())
-            frames.append((u, perpendicular_basis(u), c0 + (s_max + a_off) * u, c0 + (s_max + b_off) * u))
-        return frames
+        U = unit(self._group_sum(d))
+        c0 = self._group_sum(o) / self.counts[:, None]
+        s = np.einsum("ni,ni->n", o - c0[self.gi], U[self.gi])
+        s_max = np.where(self.member, s[None, :], -np.inf).max(axis=1)
+        E = np.stack([perpendicular_basis(u) for u in U])
+        Pa = c0 + (s_max + a_off)[:, None] * U
+        Pb = c0 + (s_max + b_off)[:, None] * U
+        return U, E, Pa, Pb
 
     def _deviation(self, o, d, Jo, Jd, fr, want_jac):
-        """Beam deviations f (n, 4) from each frame's stations, and df/d(Jo,Jd columns)."""
-        u, E, Pa, Pb = fr
-        du = d @ u
+        """Beam deviations f (N, 4) from the stations of each row's placement, and df/dcolumns of (Jo, Jd)."""
+        U, E, Pa, Pb = (a[self.gi] for a in fr)
+        du = np.einsum("ni,ni->n", d, U)
         f = np.empty((len(o), 4))
-        Jf = None if not want_jac else [np.empty((len(o), 4, J.shape[-1])) for J in Jo]
-        P = np.eye(3)[None] - d[:, :, None] * u[None, None, :] / du[:, None, None]
+        Jf = np.empty((len(o), 4, Jo.shape[-1])) if want_jac else None
+        if want_jac:
+            # (I - d u^T / (d.u)) projected on the plane axes: E^T - (E^T d) u^T / (d.u)
+            Ed = np.einsum("nik,ni->nk", E, d)
+            PE = np.swapaxes(E, 1, 2) - Ed[:, :, None] * (U / du[:, None])[:, None, :]
         for s, Ps in ((0, Pa), (2, Pb)):
-            t = ((Ps - o) @ u) / du
-            f[:, s:s + 2] = (o + t[:, None] * d - Ps) @ E
+            t = np.einsum("ni,ni->n", Ps - o, U) / du
+            f[:, s:s + 2] = np.einsum("ni,nik->nk", o + t[:, None] * d - Ps, E)
             if want_jac:
-                PE = E.T[None] @ P
-                for k, (jo, jd) in enumerate(zip(Jo, Jd)):
-                    Jf[k][:, s:s + 2, :] = PE @ (jo + t[:, None, None] * jd)
+                Jf[:, s:s + 2, :] = PE @ (Jo + t[:, None, None] * Jd)
         return f, Jf
 
     def weights(self, x: np.ndarray, frames):
-        """Per joint-set information matrices C_j^-1 and whitening W_j (n, 4, 4)."""
-        o, d, J_o, J_d, _ = self.beams(x)
-        n = len(o)
-        C = np.empty((n, 4, 4))
-        for g, fr in zip(self.groups, frames):
-            _, (Jq,) = self._deviation(o[g], d[g], (J_o[g],), (J_d[g],), fr, True)
-            if self.config.weighted:
-                C[g] = self.config.sigma_psd_m ** 2 * np.eye(4) + self.sigma_q ** 2 * Jq @ np.swapaxes(Jq, 1, 2)
-            else:
-                C[g] = self.config.sigma_psd_m ** 2 * np.eye(4)
-        L = np.linalg.cholesky(C)
-        W = np.linalg.inv(L)
+        """Per joint-set information matrices C_j^-1 and whitening W_j (N, 4, 4)."""
+        n = len(self.q)
+        C = np.broadcast_to(self.config.sigma_psd_m ** 2 * np.eye(4), (n, 4, 4)).copy()
+        if self.config.weighted and self.sigma_q > 0:
+            o, d, J_o, J_d, _ = self.beams(x)
+            _, Jq = self._deviation(o, d, J_o, J_d, frames, True)
+            C += self.sigma_q ** 2 * Jq @ np.swapaxes(Jq, 1, 2)
+        W = np.linalg.inv(np.linalg.cholesky(C))
         return np.swapaxes(W, 1, 2) @ W, W
 
     def evaluate(self, x, frames, weights, want_jac=True):
         Lam, W = weights
         o, d, _, _, Jx = self.beams(x, jac=want_jac)
-        n = len(o)
-        r = np.empty((n, 4))
-        e_all = np.empty((n, 4))
-        J = np.empty((n, 4, len(x))) if want_jac else None
-        lines = []
-        for g, fr in zip(self.groups, frames):
-            if want_jac:
-                f, (F,) = self._deviation(o[g], d[g], (Jx[0][g],), (Jx[1][g],), fr, True)
-            else:
-                f, _ = self._deviation(o[g], d[g], (), (), fr, False)
-            S = np.linalg.inv(Lam[g].sum(axis=0))
-            ell = S @ np.einsum("nij,nj->i", Lam[g], f)
-            e = f - ell
-            e_all[g] = e
-            r[g] = np.einsum("nij,nj->ni", W[g], e)
-            if want_jac:
-                M = S @ np.einsum("nij,njk->ik", Lam[g], F)
-                J[g] = W[g] @ (F - M[None])
-            lines.append(ell)
-        return r.reshape(-1), (None if J is None else J.reshape(-1, len(x))), e_all, lines
+        f, F = self._deviation(o, d, *(Jx if want_jac else (None, None)), frames, want_jac)
+        S = np.linalg.inv(self._group_sum(Lam))                      # (K, 4, 4)
+        ell = np.einsum("kij,kj->ki", S, self._group_sum(np.einsum("nij,nj->ni", Lam, f)))
+        e = f - ell[self.gi]
+        r = np.einsum("nij,nj->ni", W, e)
+        J = None
+        if want_jac:
+            M = S @ self._group_sum(Lam @ F)                          # (K, 4, p)
+            J = (W @ (F - M[self.gi])).reshape(-1, len(x))
+        return r.reshape(-1), J, e, list(ell)
 
     def line_of(self, fr, ell):
         u, E, Pa, Pb = fr
@@ -432,7 +446,7 @@ def _result(problem: _Problem, x, iterations, converged, history) -> Identificat
                         "reading noise; add poses spread further along and about the beam")
     if e is not None:
         rms = float(np.sqrt(np.mean(e ** 2)))
-        lines = {lab: problem.line_of(fr, ell) for lab, fr, ell in zip(problem.labels, frames, ells)}
+        lines = {lab: problem.line_of(tuple(a[k] for a in frames), ells[k]) for k, lab in enumerate(problem.labels)}
     else:
         rms = float(np.sqrt(np.mean(r ** 2)))
         lines = {}
@@ -464,3 +478,33 @@ def predicted_covariance(model: RobotModel, data: JointSets, truth: np.ndarray,
     frames = problem.frame(x)
     _, J, *_ = problem.evaluate(x, frames, problem.weights(x, frames))
     return np.linalg.pinv(J.T @ J)
+
+
+def residual_functions(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
+                       at: np.ndarray | None = None):
+    """The symmetric residual as plain functions, for an independent solver to compare with ours.
+
+    Frames and weights are frozen at ``at`` (estimated parameters; default
+    nominal). Returns ``(reduced, full, n_lines)``: ``reduced(x)`` is the
+    whitened residual with the lines eliminated (what ``identify``
+    minimises); ``full(z)`` takes z = [x, line parameters (4 per placement)]
+    and is the same residual with the lines as explicit unknowns.
+    """
+    config = config or IdentificationConfig()
+    problem = _Symmetric(model, data, config)
+    x_at = problem.full(np.zeros(len(config.parameters)))[problem.est] if at is None else np.asarray(at, dtype=float)
+    frames = problem.frame(x_at)
+    Lam, W = problem.weights(x_at, frames)
+    n = len(config.parameters)
+
+    def reduced(x):
+        return problem.evaluate(np.asarray(x, dtype=float), frames, (Lam, W), want_jac=False)[0]
+
+    def full(z):
+        z = np.asarray(z, dtype=float)
+        o, d, *_ = problem.beams(z[:n], jac=False)
+        f, _ = problem._deviation(o, d, None, None, frames, False)
+        ell = z[n:].reshape(-1, 4)
+        return np.einsum("nij,nj->ni", W, f - ell[problem.gi]).reshape(-1)
+
+    return reduced, full, 4 * len(problem.groups)

@@ -12,6 +12,13 @@ from ..errors import KinematicsError
 from .model import LaserMount, RobotModel
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis; np.cross spends most of its time on axis bookkeeping."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
     theta = np.asarray(q, dtype=float) + model.theta_home_rad
     return theta if delta is None else theta + np.asarray(delta, dtype=float)
@@ -60,7 +67,7 @@ def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | Non
     p = T[..., :6, :3, 3]                     # their origins
     pe = T[..., 6, :3, 3][..., None, :]
     J = np.empty(T.shape[:-3] + (6, 6))
-    J[..., :3, :] = np.swapaxes(np.cross(z, pe - p), -1, -2)
+    J[..., :3, :] = np.swapaxes(_cross(z, pe - p), -1, -2)
     J[..., 3:, :] = np.swapaxes(z, -1, -2)
     return J
 
@@ -90,8 +97,8 @@ def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = 
     d = R @ mount.direction
     z = T[..., :6, :3, 2]
     p = T[..., :6, :3, 3]
-    J_o = np.swapaxes(np.cross(z, o[..., None, :] - p), -1, -2)
-    J_d = np.swapaxes(np.cross(z, np.broadcast_to(d[..., None, :], z.shape)), -1, -2)
+    J_o = np.swapaxes(_cross(z, o[..., None, :] - p), -1, -2)
+    J_d = np.swapaxes(_cross(z, d[..., None, :]), -1, -2)
     return o, d, J_o, J_d, R
 
 

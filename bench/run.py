@@ -1,0 +1,102 @@
+"""`make bench`: solver speed against scipy on the same residual, and scaling in N.
+
+Ratios are measured in this run, against a baseline measured in this run.
+Writes bench/results.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy
+from scipy.optimize import least_squares
+
+from dual_psd_calib.core.design import PoseDesign
+from dual_psd_calib.core.identification import identify, residual_functions
+from dual_psd_calib.core.simcell import load_cell, simulate_campaign
+
+
+def median_time(fn, repeats: int) -> tuple[float, object]:
+    out = fn()                               # warm-up (imports, caches)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def bench_solver(cell) -> dict:
+    data = simulate_campaign(cell, np.random.default_rng(11)).joint_sets
+    t_ours, res = median_time(lambda: identify(cell.model, data), 50)
+    reduced, full, n_lines = residual_functions(cell.model, data)
+    x0 = np.zeros(5)
+    opts = dict(method="trf", jac="2-point", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    t_red, sol_red = median_time(lambda: least_squares(reduced, x0, **opts), 10)
+    t_full, sol_full = median_time(lambda: least_squares(full, np.zeros(5 + n_lines), **opts), 10)
+    # The scipy runs minimise with frames/weights frozen at the nominal model; ours
+    # re-weights every iteration. Compare solutions at the same weighting too:
+    reduced_at, _, _ = residual_functions(cell.model, data, at=res.values)
+    sol_same = least_squares(reduced_at, res.values, **opts)
+    return {
+        "n_joint_sets": len(data), "n_placements": 3,
+        "ours_s": t_ours, "ours_iterations": res.iterations,
+        "scipy_fd_full_s": t_full, "scipy_fd_full_nfev": int(sol_full.nfev),
+        "scipy_fd_reduced_s": t_red, "scipy_fd_reduced_nfev": int(sol_red.nfev),
+        "ratio_vs_full": t_full / t_ours, "ratio_vs_reduced": t_red / t_ours,
+        "max_solution_diff_rad_full": float(np.abs(sol_full.x[:5] - res.values).max()),
+        "max_solution_diff_rad_reduced": float(np.abs(sol_red.x - res.values).max()),
+        "max_solution_diff_rad_same_weights": float(np.abs(sol_same.x - res.values).max()),
+    }
+
+
+def bench_scaling(cell) -> list[dict]:
+    big = dataclasses.replace(cell, design=PoseDesign(s_m=tuple(np.linspace(-0.12, 0.12, 37)),
+                                                      phi_rad=tuple(np.linspace(-np.pi / 2, np.pi / 2, 91))))
+    data = simulate_campaign(big, np.random.default_rng(5)).joint_sets
+    rows = []
+    rng = np.random.default_rng(0)
+    for n in (1000, 3000, 10000):
+        idx = np.sort(rng.choice(len(data), size=min(n, len(data)), replace=False))
+        sub = data.subset(idx)
+        t, res = median_time(lambda: identify(cell.model, sub), 5)
+        rows.append({"n_joint_sets": len(sub), "seconds": t, "iterations": res.iterations,
+                     "us_per_joint_set": 1e6 * t / len(sub),
+                     "max_error_deg": float(np.degrees(np.abs(res.offsets_rad - cell.offsets_rad)).max())})
+    return rows
+
+
+def main() -> int:
+    cell = load_cell()
+    solver = bench_solver(cell)
+    scaling = bench_scaling(cell)
+    out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
+                       "platform": platform.platform()},
+           "solver": solver, "scaling": scaling}
+    path = Path(__file__).resolve().parent / "results.json"
+    path.write_text(json.dumps(out, indent=2))
+    s = solver
+    print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (median)")
+    print(f"  ours (analytic GN, lines eliminated)   {s['ours_s'] * 1e3:9.2f} ms  {s['ours_iterations']} iterations")
+    print(f"  scipy FD, lines as unknowns (17 par.)  {s['scipy_fd_full_s'] * 1e3:9.2f} ms  {s['scipy_fd_full_nfev']} evaluations"
+          f"  ratio {s['ratio_vs_full']:6.1f}x  max |dx| {s['max_solution_diff_rad_full']:.1e} rad")
+    print(f"  scipy FD, lines eliminated (5 par.)    {s['scipy_fd_reduced_s'] * 1e3:9.2f} ms  {s['scipy_fd_reduced_nfev']} evaluations"
+          f"  ratio {s['ratio_vs_reduced']:6.1f}x  max |dx| {s['max_solution_diff_rad_reduced']:.1e} rad")
+    print(f"  same weights as ours: max |dx| {s['max_solution_diff_rad_same_weights']:.1e} rad")
+    print("scaling")
+    for r in scaling:
+        print(f"  N = {r['n_joint_sets']:6d}  {r['seconds'] * 1e3:8.1f} ms  {r['us_per_joint_set']:6.1f} us/set"
+              f"  {r['iterations']} iterations  max error {r['max_error_deg']:.2e} deg")
+    print(f"written {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
