@@ -6,17 +6,6 @@ from setuptools import find_packages, setup
 
 PACKAGE = "dual_psd_calib"
 
-# ROS executables; each is also installed to lib/dual_psd_calib (setup.cfg)
-# so that `ros2 run dual_psd_calib <name>` resolves after `colcon build`.
-NODES = {
-    "psd_driver": "dual_psd_calib.nodes.psd_driver:main",
-    "sim_robot": "dual_psd_calib.nodes.sim_robot:main",
-    "aimer": "dual_psd_calib.nodes.aimer:main",
-    "recorder": "dual_psd_calib.nodes.recorder:main",
-    "calibration_service": "dual_psd_calib.nodes.calibration_service:main",
-    "bag_replay": "dual_psd_calib.nodes.bag_replay:main",
-}
-
 setup(
     name=PACKAGE,
     version="0.1.0",
