@@ -2,7 +2,6 @@
 
 import json
 import os
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +12,6 @@ from rosbags.rosbag2 import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from dual_psd_calib.cli.main import main
-from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.simcell import simulate_campaign
 from dual_psd_calib.io.bag import write_joint_sets
 

@@ -13,9 +13,9 @@ import numpy as np
 
 from ..errors import InputError, KinematicsError
 from .geometry import rotation, unit
-from .identification import ALL_PARAMETERS, IdentificationConfig, predicted_covariance
+from .identification import IdentificationConfig, predicted_covariance
 from .jointsets import JointSets
-from .kinematics import beam, fk, ik
+from .kinematics import fk, ik
 from .model import LaserMount, RobotModel
 
 
@@ -129,6 +129,3 @@ def predicted_std(model: RobotModel, data: JointSets, offsets_rad: np.ndarray, m
     cov = predicted_covariance(model, data, truth_vector(offsets_rad, mount), config)
     return {n: float(np.sqrt(cov[i, i])) for i, n in enumerate(config.parameters)}
 
-
-__all__ = ["PoseDesign", "aim_pose", "aimed_configurations", "DesignedPoses", "predicted_std", "truth_vector",
-           "ALL_PARAMETERS", "beam"]

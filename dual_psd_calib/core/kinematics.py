@@ -122,7 +122,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     delta = np.zeros(6) if delta is None else np.asarray(delta, dtype=float)
     R, p = T[:3, :3], T[:3, 3]
     pw = p - model.d_m[5] * R[:, 2]           # wrist centre
-    a2, a3, d4, d1 = model.a_m[1], model.a_m[2], model.d_m[3], model.d_m[0]
+    a2, a3, d4 = model.a_m[1], model.a_m[2], model.d_m[3]
     rho = np.hypot(a3, d4)
     beta = np.arctan2(d4, a3)
     sols = []

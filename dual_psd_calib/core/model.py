@@ -13,7 +13,8 @@ from ..errors import ModelError
 N_JOINTS = 6
 
 
-def _vec(raw, key: str, n: int, where: str) -> np.ndarray:
+def read_vector(raw, key: str, n: int, where: str) -> np.ndarray:
+    """raw[key] as n finite floats, or a ModelError naming the file and the key."""
     try:
         v = np.asarray(raw[key], dtype=float).reshape(-1)
     except KeyError:
@@ -117,13 +118,13 @@ class RobotModel:
         return cls(
             name=str(raw.get("name", "robot")),
             joint_names=tuple(names),
-            a_m=_vec(dh, "a_m", N_JOINTS, where),
-            alpha_rad=_vec(dh, "alpha_rad", N_JOINTS, where),
-            d_m=_vec(dh, "d_m", N_JOINTS, where),
-            theta_home_rad=_vec(dh, "theta_home_rad", N_JOINTS, where),
-            lower_rad=_vec(raw, "lower_rad", N_JOINTS, where),
-            upper_rad=_vec(raw, "upper_rad", N_JOINTS, where),
-            max_velocity_rad_s=_vec(raw, "max_velocity_rad_s", N_JOINTS, where)
+            a_m=read_vector(dh, "a_m", N_JOINTS, where),
+            alpha_rad=read_vector(dh, "alpha_rad", N_JOINTS, where),
+            d_m=read_vector(dh, "d_m", N_JOINTS, where),
+            theta_home_rad=read_vector(dh, "theta_home_rad", N_JOINTS, where),
+            lower_rad=read_vector(raw, "lower_rad", N_JOINTS, where),
+            upper_rad=read_vector(raw, "upper_rad", N_JOINTS, where),
+            max_velocity_rad_s=read_vector(raw, "max_velocity_rad_s", N_JOINTS, where)
             if "max_velocity_rad_s" in raw else np.full(N_JOINTS, np.pi),
             encoder_noise_rad=float(noise),
             laser=laser,

@@ -13,12 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, ModelError
-from .design import PoseDesign, aimed_configurations
+from .design import PoseDesign, _align, aim_pose, aimed_configurations
 from .jointsets import JointSets
 from .kinematics import beam_jacobians, ik
-from .model import LaserMount, RobotModel, load_model, load_yaml
+from .model import LaserMount, RobotModel, load_model, load_yaml, read_vector
 from .optics import DualPSD, image_jacobian, pose_from_incident_line, spots
-from .design import aim_pose, _align  # noqa: F401  (re-exported for the sim nodes)
 from .geometry import perpendicular_basis
 
 
@@ -80,18 +79,6 @@ class SimCell:
         return best[1]
 
 
-def _arr(raw: dict, key: str, n: int, where: str) -> np.ndarray:
-    try:
-        v = np.asarray(raw[key], dtype=float).reshape(-1)
-    except KeyError:
-        raise ModelError(f"{where}: missing '{key}'") from None
-    except (TypeError, ValueError):
-        raise ModelError(f"{where}: '{key}' must be numbers") from None
-    if v.shape != (n,) or not np.isfinite(v).all():
-        raise ModelError(f"{where}: '{key}' must be {n} finite numbers")
-    return v
-
-
 def _num(raw: dict, key: str, default: float, where: str, minimum: float = 0.0) -> float:
     v = raw.get(key, default)
     if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < minimum:
@@ -112,7 +99,7 @@ def load_cell(path: str | Path | None = None) -> SimCell:
         model_path = local if local.is_file() else config_path(str(model_ref))
     model = load_model(model_path)
     truth = raw.get("truth") or {}
-    offsets = _arr(truth, "offsets_rad", 6, where + " truth")
+    offsets = read_vector(truth, "offsets_rad", 6, where + " truth")
     laser = truth.get("laser") or {}
     try:
         mount = LaserMount(origin_m=laser.get("origin_m", [0, 0, 0]), direction=laser.get("direction", [1, 0, 0]))
@@ -129,8 +116,8 @@ def load_cell(path: str | Path | None = None) -> SimCell:
             raise ModelError(f"{w}: must be a mapping")
         placements.append(Placement(
             label=str(p.get("label", f"placement_{i + 1}")),
-            psd1_position_m=_arr(p, "psd1_position_m", 3, w),
-            incident_direction=_arr(p, "incident_direction", 3, w),
+            psd1_position_m=read_vector(p, "psd1_position_m", 3, w),
+            incident_direction=read_vector(p, "incident_direction", 3, w),
             roll_rad=_num(p, "roll_rad", 0.0, w, minimum=-np.inf),
             standoff_m=_num(p, "standoff_m", 0.35, w),
             start_roll_rad=_num(p, "start_roll_rad", 0.0, w, minimum=-np.inf),
