@@ -139,6 +139,9 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, campaign, capsys):
     db = next(bag.glob("*.db3"))
     db.write_bytes(db.read_bytes()[: db.stat().st_size // 3])
     _bad(bag, capsys)
+    # a bag with the topic but no joint set on it
+    empty = write_bag_with_rosbags(tmp_path / "none", np.zeros((0, 6)), ())
+    assert "no joint sets" in _bad(empty, capsys)
     # two joint sets
     two = write_bag_with_rosbags(tmp_path / "two", c.q_rad[:2], c.placements[:2])
     assert "at least 3" in _bad(two, capsys)

@@ -163,3 +163,21 @@ def test_result_reports_covariance_structure(cell):
     assert res.observability["O3"] > 0 and res.observability["O4"] > 0
     assert res.condition_number == pytest.approx(res.singular_values[0] / res.singular_values[-1])
     assert res.cost_history[0] > res.cost_history[-1]
+
+
+def test_levenberg_marquardt_fallback_rescues_a_far_start(cell):
+    """Offsets of up to 40 deg: plain Gauss-Newton overshoots on this one, the LM fallback recovers."""
+    rng = np.random.default_rng(3)
+    truth = np.r_[0.0, np.radians(rng.uniform(-40, 40, 5))]
+    res = identify(cell.model, exact_sets(cell, truth, cell.model.laser))
+    assert res.lm_steps > 0
+    assert res.converged
+    assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-8
+    assert res.cost_history[-1] < 1e-12 * res.cost_history[0]
+    assert any("beyond" in w for w in res.warnings)      # 40 deg offsets are flagged as implausible
+
+
+def test_pure_gauss_newton_on_normal_data(cell):
+    res = identify(cell.model, simulate_campaign(cell).joint_sets)
+    assert res.lm_steps == 0 and res.iterations <= 5
+    assert not any("beyond" in w for w in res.warnings)

@@ -36,6 +36,11 @@ _INDEX = {n: i for i, n in enumerate(ALL_PARAMETERS)}
 # Above this condition number of the whitened Jacobian we warn: a good
 # design (several placements, s and roll spread) stays below 10.
 COND_WARNING = 30.0
+# Zero offsets beyond this are implausible (wrong model or joint order, or a
+# far-off minimum such as delta_6 + 180 deg, which reverses the beam on its line).
+_MAX_PLAUSIBLE_OFFSET = np.radians(20.0)
+# Steps below this (rad or m) are taken without a line search.
+_TRUST_STEP = 1e-8
 
 
 @dataclass(frozen=True)
@@ -46,7 +51,10 @@ class IdentificationConfig:
     sigma_psd_m: float = 2e-6
     weighted: bool = True
     max_iterations: int = 100
-    step_tolerance: float = 1e-12             # rad (or m) on the largest step component
+    # Converged when the largest Gauss-Newton step component is below this
+    # (rad or m); GN converges quadratically here, so the error left after
+    # that step is orders of magnitude smaller still.
+    step_tolerance: float = 1e-10
     # Where the residual is measured, along each line, from the most forward
     # laser position: PSD1 (the clearance left at the closest pose) and the
     # mirror image of PSD2 (PSD1 + the device's separation). Matching the
@@ -95,6 +103,7 @@ class IdentificationResult:
     residual_rms_m: float
     variance_factor: float
     cost_history: list[float]
+    lm_steps: int                      # Levenberg-Marquardt fallbacks taken (0: pure Gauss-Newton)
     lines: dict[str, tuple[np.ndarray, np.ndarray]]
     n_joint_sets: int
     n_placements: int
@@ -372,41 +381,46 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
     history: list[float] = []
     mu = 0.0
     it = 0
-    for it in range(1, config.max_iterations + 1):
+    lm_steps = 0
+    while True:
+        # Linearise at x. The last linearisation (at the solution) is also the
+        # one the covariance and the report are computed from.
         frames = problem.frame(x)
         weights = problem.weights(x, frames)
-        r, J, *_ = problem.evaluate(x, frames, weights)
+        r, J, e, ells = problem.evaluate(x, frames, weights)
         cost = float(r @ r)
         history.append(cost)
         if not np.isfinite(cost):
             raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
-        step = _gn_step(J, r, config.rank_tolerance) if mu == 0 else _lm_step(J, r, mu)
-        for _ in range(30):
-            r_try = problem.evaluate(x + step, frames, weights, want_jac=False)[0]
-            c_try = float(r_try @ r_try)
-            if np.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
-                mu = 0.0 if mu < 1e-6 else mu / 10
-                break
-            # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
-            mu = 1e-3 if mu == 0 else mu * 10
-            step = _lm_step(J, r, mu)
-        else:
+        if converged or it >= config.max_iterations:
             break
+        it += 1
+        step = _gn_step(J, r, config.rank_tolerance) if mu == 0 else _lm_step(J, r, mu)
+        if mu == 0 and np.max(np.abs(step)) < _TRUST_STEP:
+            pass        # a Gauss-Newton step this small is safe to take without a line search
+        else:
+            for _ in range(30):
+                r_try = problem.evaluate(x + step, frames, weights, want_jac=False)[0]
+                c_try = float(r_try @ r_try)
+                if np.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
+                    mu = 0.0 if mu < 1e-6 else mu / 10
+                    break
+                # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
+                mu = 1e-3 if mu == 0 else mu * 10
+                lm_steps += 1
+                step = _lm_step(J, r, mu)
+            else:
+                break           # no step lowers the cost: stuck, reported as not converged
         x = x + step
         if progress is not None:
             progress(it, cost)
-        if np.max(np.abs(step)) < config.step_tolerance or (cost - c_try) <= 1e-15 * cost and \
-                np.max(np.abs(step)) < 1e3 * config.step_tolerance:
-            converged = True
-            break
-    return _result(problem, x, it, converged, history)
+        converged = bool(np.max(np.abs(step)) < config.step_tolerance)
+    return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells), lm_steps)
 
 
-def _result(problem: _Problem, x, iterations, converged, history) -> IdentificationResult:
+def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps) -> IdentificationResult:
     config = problem.config
-    frames = problem.frame(x)
-    weights = problem.weights(x, frames)
-    r, J, e, ells = problem.evaluate(x, frames, weights)
+    frames, weights, r, J, e, ells = lin
     names = config.parameters
     U, s, Vt, scale = _scaled_svd(J)
     rank = int((s > config.rank_tolerance * s[0]).sum()) if s[0] > 0 else 0
@@ -444,6 +458,10 @@ def _result(problem: _Problem, x, iterations, converged, history) -> Identificat
     if rank == len(names) and config.method == "symmetric" and cond > COND_WARNING:
         warnings.append(f"poorly conditioned design (condition number {cond:.0f}): the offsets amplify "
                         "reading noise; add poses spread further along and about the beam")
+    big = [f"delta_{i + 1}" for i in range(6) if abs(p[i]) > _MAX_PLAUSIBLE_OFFSET]
+    if big:
+        warnings.append(f"{', '.join(big)} came out beyond +-{np.degrees(_MAX_PLAUSIBLE_OFFSET):.0f} deg: far outside "
+                        "what a zero offset can be; check the joint order and the robot model")
     if e is not None:
         rms = float(np.sqrt(np.mean(e ** 2)))
         lines = {lab: problem.line_of(tuple(a[k] for a in frames), ells[k]) for k, lab in enumerate(problem.labels)}
@@ -460,7 +478,7 @@ def _result(problem: _Problem, x, iterations, converged, history) -> Identificat
         converged=converged, iterations=iterations, covariance=cov, std=std, correlation=corr,
         singular_values=sv, condition_number=cond, observability=observability, rank=rank,
         unobservable=unobservable, residuals_m=(e if e is not None else r.reshape(-1, 4)), residual_rms_m=rms,
-        variance_factor=vf, cost_history=history, lines=lines, n_joint_sets=len(problem.q),
+        variance_factor=vf, cost_history=history, lm_steps=lm_steps, lines=lines, n_joint_sets=len(problem.q),
         n_placements=len(problem.groups), joint_names=problem.model.joint_names, warnings=warnings)
 
 
