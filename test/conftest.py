@@ -18,3 +18,9 @@ def cell():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path.insert(0, str(_Path(__file__).parent))      # test helpers (rostest) importable

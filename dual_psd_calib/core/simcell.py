@@ -31,6 +31,9 @@ class Placement:
     roll_rad: float = 0.0
     standoff_m: float = 0.35          # laser origin to PSD1 at the first aimed pose
     start_roll_rad: float = 0.0       # flange roll about the beam at the first pose
+    # Where the operator leaves the robot before aiming: the first aimed pose
+    # plus this error (readings, rad): a few millimetres off both PSDs.
+    start_error_rad: tuple[float, ...] = (0.0015, -0.001, 0.001, 0.002, -0.002, 0.0)
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,16 @@ class SimCell:
                              "before PSD1; move the device closer to the robot")
         return best[1]
 
+    def start_pose(self, placement: Placement) -> np.ndarray:
+        """The pose an operator jogs to for this placement: near, not on, the line."""
+        return self.first_aimed_pose(placement) + np.asarray(placement.start_error_rad)
+
+    def placement(self, label: str) -> Placement:
+        for p in self.placements:
+            if p.label == label:
+                return p
+        raise InputError(f"sim cell: no placement '{label}' (have: {', '.join(p.label for p in self.placements)})")
+
 
 def _num(raw: dict, key: str, default: float, where: str, minimum: float = 0.0) -> float:
     v = raw.get(key, default)
@@ -121,6 +134,7 @@ def load_cell(path: str | Path | None = None) -> SimCell:
             roll_rad=_num(p, "roll_rad", 0.0, w, minimum=-np.inf),
             standoff_m=_num(p, "standoff_m", 0.35, w),
             start_roll_rad=_num(p, "start_roll_rad", 0.0, w, minimum=-np.inf),
+            **({"start_error_rad": tuple(read_vector(p, "start_error_rad", 6, w))} if "start_error_rad" in p else {}),
         ))
     if not placements:
         raise ModelError(f"{where}: needs at least one entry under 'placements'")

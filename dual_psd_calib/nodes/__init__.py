@@ -1,0 +1,1 @@
+"""rclpy nodes: thin shells around ``dual_psd_calib.core`` (parameters in, topics and services out)."""

@@ -1,0 +1,109 @@
+"""What every node of the graph shares: parameters with descriptors, QoS,
+diagnostics, and a main() with a clean shutdown on SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Callable, Sequence
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..errors import CalibError
+
+# Default names of the contract. Relative, so that a namespace or a remap moves them.
+JOINT_STATES = "joint_states"
+PSD1_SPOT = "psd1/spot"
+PSD2_SPOT = "psd2/spot"
+POSITION_COMMANDS = "forward_position_controller/commands"
+TRAJECTORY_COMMANDS = "joint_trajectory_controller/joint_trajectory"
+JOINT_SETS = "calibration/joint_sets"
+OFFSETS = "calibration/offsets"
+IDENTIFY = "calibration/identify"
+DIAGNOSTICS = "/diagnostics"
+# Simulation only: the noise-free joint positions, so the virtual PSD sees
+# where the simulated arm really is (the readings on /joint_states are noisy).
+SIM_TRUE_JOINT_STATES = "sim/true_joint_states"
+
+# Joint sets and offsets are latched: a late subscriber gets all of them.
+LATCHED = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STREAM = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+
+OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR, DiagnosticStatus.STALE)
+
+
+def declare(node: Node, name: str, default, description: str, *, lo: float | None = None,
+            hi: float | None = None, read_only: bool = False, choices: Sequence[str] | None = None):
+    """Declare a parameter with a description (and range) and return its value."""
+    desc = description + (f" (one of: {', '.join(choices)})" if choices else "")
+    d = ParameterDescriptor(description=desc, read_only=read_only)
+    if lo is not None and hi is not None:
+        if isinstance(default, bool):
+            pass
+        elif isinstance(default, int):
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        elif isinstance(default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    value = node.declare_parameter(name, default, d).value
+    if choices is not None and value not in choices:
+        raise CalibError(f"parameter {name}: '{value}' is not one of {', '.join(choices)}")
+    return value
+
+
+class Diagnostics:
+    """Publishes one DiagnosticStatus per registered check on /diagnostics, at a fixed rate."""
+
+    def __init__(self, node: Node, period_s: float = 1.0, hardware_id: str = ""):
+        self._node = node
+        self._checks: list[tuple[str, Callable[[], tuple[int, str, dict]]]] = []
+        self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self._hw = hardware_id or node.get_name()
+        self._timer = node.create_timer(period_s, self.publish)
+
+    def add(self, name: str, check: Callable[[], tuple[int, str, dict]]) -> None:
+        self._checks.append((f"{self._node.get_name()}: {name}", check))
+
+    def publish(self) -> None:
+        msg = DiagnosticArray()
+        msg.header.stamp = self._node.get_clock().now().to_msg()
+        for name, check in self._checks:
+            level, text, values = check()
+            msg.status.append(DiagnosticStatus(
+                level=bytes([level]) if isinstance(level, int) else level, name=name, message=text,
+                hardware_id=self._hw, values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
+        self._pub.publish(msg)
+
+
+def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 4) -> int:
+    """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = node_cls()
+        executor = MultiThreadedExecutor(num_threads=threads)
+        executor.add_node(node)
+        # SIGTERM (from a supervisor or the demo) shuts down like Ctrl-C.
+        signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start())
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except CalibError as exc:
+        name = getattr(node_cls, "NODE_NAME", getattr(node_cls, "__name__", "node"))
+        print(f"[{name}] fatal: {exc}", file=sys.stderr)
+        code = exc.exit_code
+    finally:
+        if node is not None:
+            if hasattr(node, "shutdown"):
+                node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,124 @@
+"""Helpers for tests over real rclpy: an isolated ROS environment, node processes that are always reaped.
+
+Every test gets its own random ROS_DOMAIN_ID, localhost-only discovery and a
+ROS_LOG_DIR in its temp dir; one rclpy Context per test, always shut down.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+
+
+def ros_env(tmp_path: Path) -> dict:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
+    env.setdefault("HOME", str(tmp_path))
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+class NodeProcesses:
+    """Starts node processes; stop_all() sends SIGINT, then SIGKILL after a grace period, and reaps."""
+
+    def __init__(self, env: dict, tmp_path: Path):
+        self.env = env
+        self.tmp = tmp_path
+        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+
+    def start(self, module: str, *ros_args: str, name: str | None = None) -> subprocess.Popen:
+        name = name or module.rsplit(".", 1)[-1]
+        log = self.tmp / f"{name}.log"
+        cmd = [sys.executable, "-m", f"dual_psd_calib.nodes.{module}", "--ros-args", *ros_args]
+        fh = open(log, "w")
+        p = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        fh.close()
+        self.procs.append((name, p, log))
+        return p
+
+    def log(self, name: str) -> str:
+        for n, _, log in self.procs:
+            if n == name:
+                return log.read_text()
+        raise KeyError(name)
+
+    def stop(self, p: subprocess.Popen, timeout: float = 10.0) -> int:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+        return p.returncode
+
+    def stop_all(self) -> dict[str, int]:
+        return {n: self.stop(p) for n, p, _ in self.procs}
+
+
+@pytest.fixture
+def ros(tmp_path, monkeypatch):
+    """An isolated ROS environment, a Context + node for the test, and a process starter.
+
+    Yields an object with .env, .node, .executor, .procs, .spin_until(pred, timeout).
+    """
+    env = ros_env(tmp_path)
+    for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "HOME"):
+        monkeypatch.setenv(k, env[k])
+    context = rclpy.context.Context()
+    rclpy.init(context=context, domain_id=int(env["ROS_DOMAIN_ID"]))
+    node = rclpy.create_node("test_client", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    procs = NodeProcesses(env, tmp_path)
+
+    class R:
+        pass
+
+    r = R()
+    r.env, r.node, r.executor, r.procs, r.context, r.tmp = env, node, executor, procs, context, tmp_path
+
+    def spin_until(pred, timeout: float = 10.0, step: float = 0.02) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=step)
+            if pred():
+                return True
+        return bool(pred())
+
+    def call(client, request, timeout: float = 30.0):
+        assert client.wait_for_service(timeout_sec=timeout), f"service {client.srv_name} not available"
+        fut = client.call_async(request)
+        assert spin_until(fut.done, timeout), f"service {client.srv_name} did not answer in {timeout} s"
+        return fut.result()
+
+    r.spin_until = spin_until
+    r.call = call
+    try:
+        yield r
+    finally:
+        codes = procs.stop_all()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        r.exit_codes = codes
+
+
+@contextmanager
+def timeout_guard(seconds: float):
+    start = time.monotonic()
+    yield
+    assert time.monotonic() - start < seconds
