@@ -13,20 +13,22 @@ device:
   half_width_m: 0.005       # 10 mm square active areas
 placements:
   # Three stands of the device on the table; each one gives one unknown line.
-  - label: front
-    psd1_position_m: [0.255, 0.064, 0.279]
-    incident_direction: [0.37, 0.12, -1.0]
+  # Chosen so the whole 3x3 design can be walked continuously (one IK branch)
+  # within the joint limits.
+  - label: left
+    psd1_position_m: [0.231, 0.242, 0.226]
+    incident_direction: [0.19, 0.54, -1.0]
     roll_rad: -2.26
     standoff_m: 0.30        # laser to PSD1 at the pose the operator jogs to
-  - label: left
-    psd1_position_m: [0.091, 0.268, 0.294]
-    incident_direction: [0.06, 0.07, -1.0]
-    roll_rad: 1.6
-    standoff_m: 0.30
   - label: right
-    psd1_position_m: [0.166, -0.31, 0.298]
-    incident_direction: [0.22, -0.09, -1.0]
-    roll_rad: -0.1
+    psd1_position_m: [0.274, -0.149, 0.218]
+    incident_direction: [0.13, -0.18, -1.0]
+    roll_rad: -2.04
+    standoff_m: 0.30
+  - label: front
+    psd1_position_m: [0.364, 0.143, 0.28]
+    incident_direction: [0.33, 0.25, -1.0]
+    roll_rad: -2.98
     standoff_m: 0.30
 design:
   s_m: [-0.12, 0.0, 0.12]        # slide along the beam [m], + towards the device

@@ -38,3 +38,7 @@ class IdentificationError(CalibError):
 
 class KinematicsError(CalibError):
     """No inverse-kinematics solution, or a pose outside the joint limits."""
+
+
+class AimingError(CalibError):
+    """The visual servo refused or failed: spots lost, a joint limit ahead, no convergence."""

@@ -166,15 +166,31 @@ def test_result_reports_covariance_structure(cell):
 
 
 def test_levenberg_marquardt_fallback_rescues_a_far_start(cell):
-    """Offsets of up to 40 deg: plain Gauss-Newton overshoots on this one, the LM fallback recovers."""
-    rng = np.random.default_rng(3)
-    truth = np.r_[0.0, np.radians(rng.uniform(-40, 40, 5))]
-    res = identify(cell.model, exact_sets(cell, truth, cell.model.laser))
+    """Started 50 deg away: plain Gauss-Newton overshoots here, the LM fallback recovers."""
+    truth = np.radians(TRUE_DEG)
+    init = np.radians(np.random.default_rng(8).uniform(-50, 50, 5))
+    cfg = IdentificationConfig(initial={f"delta_{i + 2}": v for i, v in enumerate(init)})
+    res = identify(cell.model, exact_sets(cell, truth, cell.model.laser), cfg)
     assert res.lm_steps > 0
     assert res.converged
     assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-8
     assert res.cost_history[-1] < 1e-12 * res.cost_history[0]
-    assert any("beyond" in w for w in res.warnings)      # 40 deg offsets are flagged as implausible
+
+
+def test_offsets_are_wrapped_to_half_turn(cell):
+    """An offset found a full turn away is the same offset: reported in [-180, 180) deg."""
+    truth = np.radians(TRUE_DEG)
+    init = np.radians(np.random.default_rng(13).uniform(-50, 50, 5))
+    cfg = IdentificationConfig(initial={f"delta_{i + 2}": v for i, v in enumerate(init)})
+    res = identify(cell.model, exact_sets(cell, truth, cell.model.laser), cfg)
+    assert np.all(np.abs(res.offsets_rad) <= np.pi)
+    assert np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-8
+
+
+def test_far_offsets_are_flagged(cell):
+    truth = np.radians([0.0, 25.0, 0.8, -1.4, -0.6, -1.0])
+    res = identify(cell.model, exact_sets(cell, truth, cell.model.laser, placements=1))
+    assert res.ok and any("beyond" in w and "delta_2" in w for w in res.warnings)
 
 
 def test_pure_gauss_newton_on_normal_data(cell):

@@ -15,7 +15,7 @@ from ..errors import InputError, KinematicsError
 from .geometry import rotation, unit
 from .identification import IdentificationConfig, predicted_covariance
 from .jointsets import JointSets
-from .kinematics import fk, ik
+from .kinematics import beam, fk, geometric_jacobian, ik
 from .model import LaserMount, RobotModel
 
 
@@ -112,6 +112,70 @@ def aimed_configurations(model: RobotModel, line_point: np.ndarray, line_directi
             prev = best
     if not rows:
         raise KinematicsError("no pose of the design is reachable within the joint limits")
+    return DesignedPoses(np.array(rows), used, skipped)
+
+
+def beam_twist_step(model: RobotModel, q: np.ndarray, ds_m: float, dphi_rad: float, *,
+                    delta: np.ndarray | None = None, mount: LaserMount | None = None) -> np.ndarray:
+    """Joint step that slides the beam origin ds along the beam and rolls the flange dphi about it.
+
+    Linearised through the robot Jacobian of the given kinematics (the
+    nominal model on a real cell: no device pose is needed).
+    """
+    mount = model.laser if mount is None else mount
+    T = fk(model, q, delta)
+    o, d = beam(model, q, delta, mount)
+    w = dphi_rad * d
+    v = ds_m * d + np.cross(w, T[:3, 3] - o)      # rolling about the axis through o moves the flange
+    dq, *_ = np.linalg.lstsq(geometric_jacobian(model, q, delta), np.concatenate([v, w]), rcond=None)
+    return dq
+
+
+def trace_design(model: RobotModel, line_point: np.ndarray, line_direction: np.ndarray, q_first: np.ndarray,
+                 design: PoseDesign, *, delta: np.ndarray | None = None, mount: LaserMount | None = None,
+                 step_rad: float = np.radians(2.0)) -> DesignedPoses:
+    """The design as a robot can walk it: continuously along/about the beam from ``q_first``.
+
+    Unlike :func:`aimed_configurations` (which may jump between IK branches),
+    every pose here is reached from the previous one by capped steps that
+    keep the beam on the line, as the aimer moves the real robot. A design
+    point whose path would come within ``design.limit_margin_rad`` of a
+    joint limit, or near the wrist singularity, is skipped and the walk
+    continues from the last pose reached.
+    """
+    mount = model.laser if mount is None else mount
+    u = unit(line_direction)
+    p = np.asarray(line_point, dtype=float)
+    T0 = fk(model, q_first, delta)
+    o0 = T0[:3, 3] + T0[:3, :3] @ mount.origin_m
+    start = p + ((o0 - p) @ u) * u
+    R_ref = _align(T0[:3, :3], mount, u)
+    home5 = model.theta_home_rad[4] + (0.0 if delta is None else delta[4])
+    rows, used, skipped = [], [], []
+    q_at, sp_at = np.asarray(q_first, dtype=float), (0.0, 0.0)
+    for s, phi in design.grid():
+        q, (s0, phi0), ok = q_at.copy(), sp_at, True
+        while ok and (abs(s - s0) > 1e-12 or abs(phi - phi0) > 1e-12):
+            full = beam_twist_step(model, q, s - s0, phi - phi0, delta=delta, mount=mount)
+            frac = min(1.0, step_rad / max(np.max(np.abs(full)), 1e-15))
+            s0, phi0 = s0 + frac * (s - s0), phi0 + frac * (phi - phi0)
+            # Snap onto the exact pose of (s0, phi0) on the branch we are on.
+            sols = ik(model, aim_pose(start, u, s0, phi0, R_ref, mount), delta)
+            if not len(sols):
+                ok = False
+                break
+            guess = q + full * frac
+            q = sols[np.argmin(np.abs(sols - guess).max(axis=1))]
+            ok = (np.abs(q - guess).max() < np.radians(5.0)
+                  and bool(model.within_limits(q, design.limit_margin_rad))
+                  and abs(np.sin(q[4] + home5)) > np.sin(design.wrist_margin_rad))
+        if not ok:
+            skipped.append((s, phi))
+            continue
+        if (s, phi) != (0.0, 0.0) or not rows:
+            rows.append(q)
+            used.append((s, phi))
+        q_at, sp_at = q, (s, phi)
     return DesignedPoses(np.array(rows), used, skipped)
 
 

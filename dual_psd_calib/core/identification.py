@@ -376,7 +376,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         raise DataError(f"joint names {list(data.joint_names)} do not match the model's {list(model.joint_names)}")
     check_data(data, config)
     problem = (_Symmetric if config.method == "symmetric" else _Paper)(model, data, config)
-    x = problem.full(np.zeros(len(config.parameters)))[problem.est].copy()
+    x = problem.base[problem.est].copy()         # the nominal model, or config.initial
     converged = False
     history: list[float] = []
     mu = 0.0
@@ -420,6 +420,10 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
 
 def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps) -> IdentificationResult:
     config = problem.config
+    # A joint offset is an angle: one a full turn away is the same offset.
+    x = x.copy()
+    is_delta = np.array([p.startswith("delta_") for p in config.parameters])
+    x[is_delta] = (x[is_delta] + np.pi) % (2 * np.pi) - np.pi
     frames, weights, r, J, e, ells = lin
     names = config.parameters
     U, s, Vt, scale = _scaled_svd(J)

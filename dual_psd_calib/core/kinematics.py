@@ -169,9 +169,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
         q = q[model.within_limits(q)]
     # Drop duplicates (singular cases produce the same branch twice).
     if len(q) > 1:
-        keep = [0]
-        for i in range(1, len(q)):
-            if all(np.max(np.abs(_wrap(q[i] - q[j]))) > 1e-9 for j in keep):
-                keep.append(i)
-        q = q[keep]
+        same = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1) <= 1e-9
+        first = np.argmax(same, axis=1)           # index of the first copy of each row
+        q = q[first == np.arange(len(q))]
     return q

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, ModelError
-from .design import PoseDesign, _align, aim_pose, aimed_configurations
+from .design import PoseDesign, _align, aim_pose, trace_design
 from .jointsets import JointSets
 from .kinematics import beam_jacobians, ik
 from .model import LaserMount, RobotModel, load_model, load_yaml, read_vector
@@ -49,6 +49,7 @@ class SimCell:
     psd_noise_m: float
     seed: int = 1
     path: Path | None = field(default=None, compare=False)
+    _designs: dict = field(default_factory=dict, compare=False, repr=False, init=False)
 
     def placed_device(self, placement: Placement) -> DualPSD:
         R, t = pose_from_incident_line(self.device, placement.psd1_position_m, placement.incident_direction,
@@ -80,6 +81,14 @@ class SimCell:
             raise InputError(f"placement '{placement.label}': no reachable aimed pose {placement.standoff_m} m "
                              "before PSD1; move the device closer to the robot")
         return best[1]
+
+    def designed_poses(self, placement: Placement):
+        """The exact aimed poses of the design at this placement, walked as the aimer walks it (cached)."""
+        if placement.label not in self._designs:
+            c1, d = self.placed_device(placement).incident_line()
+            self._designs[placement.label] = trace_design(self.model, c1, d, self.first_aimed_pose(placement),
+                                                          self.design, delta=self.offsets_rad, mount=self.mount)
+        return self._designs[placement.label]
 
     def start_pose(self, placement: Placement) -> np.ndarray:
         """The pose an operator jogs to for this placement: near, not on, the line."""
@@ -179,9 +188,7 @@ def simulate_campaign(cell: SimCell, rng: np.random.Generator | None = None) -> 
     qs, exact, labels, skipped = [], [], [], {}
     for pl in cell.placements:
         dev = cell.placed_device(pl)
-        c1, d = dev.incident_line()
-        q0 = cell.first_aimed_pose(pl)
-        poses = aimed_configurations(cell.model, c1, d, q0, cell.design, delta=cell.offsets_rad, mount=cell.mount)
+        poses = cell.designed_poses(pl)
         skipped[pl.label] = poses.skipped
         # The aimer stops when the *measured* spots are centred: the true spots
         # are off by the measurement noise.
