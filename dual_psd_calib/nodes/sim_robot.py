@@ -1,0 +1,244 @@
+"""``sim_robot``: a simulated IRB120 behind ros2_control-style command topics.
+
+Stands in for a robot driver: takes position commands
+(``forward_position_controller/commands``) or joint trajectories
+(``joint_trajectory_controller/joint_trajectory``), moves a simulated arm
+within its velocity, acceleration and joint limits, and publishes the noisy
+encoder readings on ``joint_states`` and the noise-free positions on
+``sim/true_joint_states`` (for the virtual PSD), at ``rate_hz``.
+The true joint offsets of the sim cell are not used here.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from ..core.robot_sim import EncoderModel, JointFollower
+from ..core.simcell import load_cell
+from ..errors import InputError
+from . import common
+from .common import OK, WARN, declare, run
+
+# At most this many integration steps per timer callback: if the process
+# stalls for longer, the simulation drops the backlog instead of racing.
+MAX_CATCH_UP_STEPS = 50
+
+
+class SimRobot(Node):
+    NODE_NAME = "sim_robot"
+
+    def __init__(self):
+        super().__init__(self.NODE_NAME)
+        try:
+            self._declare_parameters()
+        except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+            # e.g. rate_hz:=200 (an integer) or a value outside its range: one line, exit code 2
+            raise InputError(f"bad parameter: {str(exc).splitlines()[0]}") from None
+        p = self.params
+
+        self.cell = load_cell(p["cell_file"] or None)
+        self.model = self.cell.model
+        self.joint_names = list(self.model.joint_names)
+        q0 = self._initial_positions(p)
+        self.follower = JointFollower.from_model(self.model, q0, velocity_scale=p["velocity_scale"],
+                                                 max_acceleration_rad_s2=p["max_acceleration_rad_s2"])
+        self.encoder = EncoderModel(n_joints=len(self.joint_names), noise_rad=p["encoder_noise_rad"],
+                                    bias_rad=p["encoder_bias_rad"], resolution_rad=p["encoder_resolution_rad"],
+                                    seed=p["seed"])
+
+        self.dt = 1.0 / p["rate_hz"]
+        self.n_received = self.n_rejected = self.n_clamped = 0
+        self._n_published = 0
+        self._last_diag = (time.monotonic(), 0, 0, 0)       # time, published, rejected, clamped
+
+        self.pub_states = self.create_publisher(JointState, common.JOINT_STATES, common.STREAM)
+        self.pub_true = self.create_publisher(JointState, common.SIM_TRUE_JOINT_STATES, common.STREAM)
+        if p["command_interface"] == "position":
+            self.sub = self.create_subscription(Float64MultiArray, common.POSITION_COMMANDS, self._on_position,
+                                                common.STREAM)
+        else:
+            self.sub = self.create_subscription(JointTrajectory, common.TRAJECTORY_COMMANDS, self._on_trajectory,
+                                                common.STREAM)
+        self.diagnostics = common.Diagnostics(self, 1.0)
+        self.diagnostics.add("robot", self._check)
+
+        self._t0 = time.monotonic()
+        self._steps = 0
+        self._publish()
+        self.timer = self.create_timer(self.dt, self._tick)
+        self.get_logger().info(
+            f"{self.model.name}: {p['command_interface']} interface at {p['rate_hz']:g} Hz, start "
+            f"[{', '.join(f'{v:.4f}' for v in self.follower.q)}] rad ({self._start_from})")
+
+    # ------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> None:
+        d = {}
+        d["cell_file"] = declare(self, "cell_file", "", "sim cell YAML ('' = the packaged sim cell)", read_only=True)
+        d["rate_hz"] = declare(self, "rate_hz", 250.0, "simulation and joint_states publish rate [Hz]",
+                               lo=10.0, hi=2000.0, read_only=True)
+        d["command_interface"] = declare(self, "command_interface", "position", "which command topic to follow",
+                                         choices=("position", "trajectory"), read_only=True)
+        d["max_acceleration_rad_s2"] = declare(self, "max_acceleration_rad_s2", 30.0,
+                                               "acceleration limit of every joint [rad/s^2]",
+                                               lo=0.1, hi=1000.0, read_only=True)
+        d["velocity_scale"] = declare(self, "velocity_scale", 1.0,
+                                      "fraction of the model's rated joint speeds", lo=0.01, hi=1.0, read_only=True)
+        d["encoder_noise_rad"] = declare(self, "encoder_noise_rad", 1e-5,
+                                         "white noise std of each joint reading, per sample [rad]",
+                                         lo=0.0, hi=0.01, read_only=True)
+        d["encoder_bias_rad"] = declare(self, "encoder_bias_rad", 1.7453292519943295e-05,
+                                        "std of the reading bias, redrawn each time the arm comes to rest [rad]",
+                                        lo=0.0, hi=0.01, read_only=True)
+        d["encoder_resolution_rad"] = declare(self, "encoder_resolution_rad", 0.0,
+                                              "reading quantisation step [rad] (0 = none)",
+                                              lo=0.0, hi=0.01, read_only=True)
+        d["initial_placement"] = declare(self, "initial_placement", "",
+                                         "start at this sim-cell placement's start pose ('' = the first placement)",
+                                         read_only=True)
+        d["initial_positions"] = declare(self, "initial_positions", Parameter.Type.DOUBLE_ARRAY,
+                                         "six start joint readings [rad] (empty = the placement's start pose)",
+                                         read_only=True)
+        d["seed"] = declare(self, "seed", 0, "seed of the encoder noise generator", read_only=True)
+        if d["initial_positions"] is None:
+            d["initial_positions"] = []
+        self.params = d
+
+    def _initial_positions(self, p: dict) -> np.ndarray:
+        if len(p["initial_positions"]):
+            q0 = np.asarray(p["initial_positions"], dtype=float)
+            if q0.shape != (len(self.joint_names),) or not np.isfinite(q0).all():
+                raise InputError(f"parameter initial_positions: needs {len(self.joint_names)} finite values "
+                                 f"[rad], has {q0.size}")
+            if not self.model.within_limits(q0):
+                raise InputError("parameter initial_positions: outside the joint limits of " + self.model.name)
+            self._start_from = "initial_positions"
+            return q0
+        placement = self.cell.placement(p["initial_placement"]) if p["initial_placement"] else self.cell.placements[0]
+        self._start_from = f"placement '{placement.label}'"
+        return np.clip(self.cell.start_pose(placement), self.model.lower_rad, self.model.upper_rad)
+
+    # -------------------------------------------------------------- commands
+    def _reject(self, why: str) -> None:
+        self.n_rejected += 1
+        self.get_logger().warning(f"command ignored: {why}", throttle_duration_sec=2.0)
+
+    def _clamped(self) -> None:
+        self.n_clamped += 1
+        names = [n for n, c in zip(self.joint_names, self.follower.last_clamped) if c]
+        self.get_logger().warning(f"command clamped to the joint limits ({', '.join(names)})",
+                                  throttle_duration_sec=2.0)
+
+    def _on_position(self, msg: Float64MultiArray) -> None:
+        self.n_received += 1
+        q = np.asarray(msg.data, dtype=float)
+        if q.shape != (len(self.joint_names),):
+            return self._reject(f"{q.size} values, expected {len(self.joint_names)}")
+        if not np.isfinite(q).all():
+            return self._reject("non-finite value")
+        if self.follower.set_target(q):
+            self._clamped()
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        self.n_received += 1
+        names = list(msg.joint_names)
+        if not msg.points:
+            if names and sorted(names) != sorted(self.joint_names):
+                return self._reject(f"joint names {names}, expected {self.joint_names}")
+            self.follower.stop()            # ros2_control: an empty trajectory means stop and hold
+            return
+        if len(set(names)) != len(names) or sorted(names) != sorted(self.joint_names):
+            return self._reject(f"joint names {names}, expected {self.joint_names}")
+        order = [names.index(n) for n in self.joint_names]
+        n = len(names)
+        times, points = [], []
+        for k, pt in enumerate(msg.points):
+            if len(pt.positions) != n:
+                return self._reject(f"point {k}: {len(pt.positions)} positions for {n} joint names")
+            times.append(pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9)
+            points.append([pt.positions[i] for i in order])
+        times = np.asarray(times)
+        points = np.asarray(points, dtype=float)
+        if not np.isfinite(points).all():
+            return self._reject("non-finite position")
+        # A stamp in the future delays the start; zero (or past) starts now.
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        if stamp > 0:
+            delay = stamp - self.get_clock().now().nanoseconds * 1e-9
+            if delay > 0:
+                times = times + delay
+        if (times < 0).any() or (np.diff(times) <= 0).any():
+            return self._reject("time_from_start must be >= 0 and strictly increasing")
+        try:
+            clamped = self.follower.set_trajectory(times, points)
+        except InputError as exc:
+            return self._reject(str(exc))
+        if clamped:
+            self._clamped()
+
+    # ------------------------------------------------------------ simulation
+    def _tick(self) -> None:
+        due = int((time.monotonic() - self._t0) / self.dt)
+        n = due - self._steps
+        if n <= 0:
+            return
+        if n > MAX_CATCH_UP_STEPS:
+            self._steps = due - MAX_CATCH_UP_STEPS
+            n = MAX_CATCH_UP_STEPS
+        for _ in range(n):
+            self.follower.step(self.dt)
+        self._steps += n
+        self._publish()
+
+    def _publish(self) -> None:
+        f = self.follower
+        moving = f.moving
+        stamp = self.get_clock().now().to_msg()
+        velocity = f.qd.tolist()
+        readings = JointState(name=self.joint_names, position=self.encoder.read(f.q, moving).tolist(),
+                              velocity=velocity)
+        truth = JointState(name=self.joint_names, position=f.q.tolist(), velocity=velocity)
+        readings.header.stamp = truth.header.stamp = stamp
+        self.pub_states.publish(readings)
+        self.pub_true.publish(truth)
+        self._n_published += 1
+
+    # ----------------------------------------------------------- diagnostics
+    def _check(self) -> tuple[int, str, dict]:
+        now = time.monotonic()
+        t, published, rejected, clamped = self._last_diag
+        self._last_diag = (now, self._n_published, self.n_rejected, self.n_clamped)
+        rate = (self._n_published - published) / max(now - t, 1e-9)
+        new_rejected, new_clamped = self.n_rejected - rejected, self.n_clamped - clamped
+        problems = []
+        if new_rejected:
+            problems.append(f"{new_rejected} command(s) rejected")
+        if new_clamped:
+            problems.append(f"{new_clamped} command(s) clamped to the joint limits")
+        level, text = (WARN, "; ".join(problems)) if problems else (OK, "moving" if self.follower.moving else "at rest")
+        return level, text, {
+            "moving": self.follower.moving,
+            "commands received": self.n_received,
+            "commands rejected": self.n_rejected,
+            "commands clamped": self.n_clamped,
+            "publish rate achieved [Hz]": f"{rate:.1f}",
+            "publish rate requested [Hz]": f"{self.params['rate_hz']:g}",
+            "command interface": self.params["command_interface"],
+            "settled for [s]": f"{self.follower.settled_for_s:.3f}",
+        }
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run(SimRobot, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""sim_robot over real rclpy: commands in, joint states and diagnostics out, clean shutdown."""
+
+import time
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from dual_psd_calib.nodes import common
+from rostest import ros  # noqa: F401  (fixture)
+
+NAMES = [f"joint_{i}" for i in range(1, 7)]
+EXACT = ("-p", "rate_hz:=200.0", "-p", "encoder_noise_rad:=0.0", "-p", "encoder_bias_rad:=0.0")
+
+
+class Latest:
+    """Keeps the last message of a topic and counts them."""
+
+    def __init__(self, ros, msg_type, topic, qos=common.STREAM):
+        self.msg, self.count = None, 0
+        self.sub = ros.node.create_subscription(msg_type, topic, self._cb, qos)
+
+    def _cb(self, msg):
+        self.msg, self.count = msg, self.count + 1
+
+    def position(self, names=NAMES):
+        idx = [list(self.msg.name).index(n) for n in names]
+        return np.array(self.msg.position)[idx]
+
+
+def start(ros, *args):
+    p = ros.procs.start("sim_robot", *args)
+    states = Latest(ros, JointState, common.JOINT_STATES)
+    assert ros.spin_until(lambda: states.count > 0 or p.poll() is not None, 8.0), "no joint_states"
+    assert p.poll() is None, ros.procs.log("sim_robot")
+    return p, states
+
+
+def at_rest_at(states, goal):
+    return lambda: (np.abs(states.position() - goal).max() <= 1e-9
+                    and np.abs(np.array(states.msg.velocity)).max() == 0.0)
+
+
+def send_until(ros, pub, msg, pred, timeout=5.0, resend_s=0.5):
+    """Publish msg once the node subscribes, again every resend_s until pred() holds (a lost first message)."""
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0, 5.0), "sim_robot did not subscribe"
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        pub.publish(msg)
+        if ros.spin_until(pred, min(resend_s, end - time.monotonic())):
+            return True
+    return bool(pred())
+
+
+def test_position_command_converges_exactly(ros, cell):
+    p, states = start(ros, *EXACT)
+    # starts at rest at the start pose of the cell's first placement
+    assert states.position() == pytest.approx(cell.start_pose(cell.placements[0]), abs=1e-12)
+    truth = Latest(ros, JointState, common.SIM_TRUE_JOINT_STATES)
+    assert ros.spin_until(lambda: truth.count > 0, 3.0), "no sim/true_joint_states"
+    assert list(states.msg.name) == NAMES
+    assert len(states.msg.velocity) == 6
+    start_q = states.position()
+    target = start_q + np.array([0.05, -0.04, 0.03, 0.1, -0.1, 0.2])
+    pub = ros.node.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, common.STREAM)
+    assert send_until(ros, pub, Float64MultiArray(data=target.tolist()), at_rest_at(states, target), 6.0), \
+        f"readings {states.position()} did not reach {target}"
+    assert ros.spin_until(lambda: np.abs(truth.position() - target).max() <= 1e-9, 1.0)
+    assert ros.procs.stop(p) == 0
+    assert "Traceback" not in ros.procs.log("sim_robot")
+
+
+def test_malformed_command_ignored_and_diagnosed(ros):
+    p, states = start(ros, *EXACT)
+    diags = []
+    ros.node.create_subscription(DiagnosticArray, common.DIAGNOSTICS,
+                                 lambda m: diags.extend(s for s in m.status if s.name.startswith("sim_robot")), 10)
+    before = states.position()
+    pub = ros.node.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, common.STREAM)
+
+    def warned():
+        return any(s.level == DiagnosticStatus.WARN for s in diags)
+
+    assert send_until(ros, pub, Float64MultiArray(data=[0.3] * 5), warned, 4.0), \
+        "no WARN diagnostics after a malformed command"
+    ros.spin_until(lambda: False, 0.3)
+    assert np.abs(states.position() - before).max() == 0.0
+    warn = next(s for s in diags if s.level == DiagnosticStatus.WARN)
+    values = {kv.key: kv.value for kv in warn.values}
+    assert int(values["commands rejected"]) >= 1
+    assert int(values["commands received"]) >= int(values["commands rejected"])
+    assert values["moving"] == "False"
+    assert float(values["publish rate achieved [Hz]"]) > 20.0   # 200 requested; loose under load
+    assert "rejected" in warn.message
+    assert "command ignored" in ros.procs.log("sim_robot")
+    # a target beyond the joint limits is clamped, counted and warned about
+    far = before.copy()
+    far[1] = 5.0                                           # joint 2: +-110 deg
+    diags.clear()
+    assert send_until(ros, pub, Float64MultiArray(data=far.tolist()),
+                      lambda: any(int({kv.key: kv.value for kv in s.values}["commands clamped"]) >= 1
+                                  and s.level == DiagnosticStatus.WARN for s in diags), 4.0)
+    assert ros.spin_until(lambda: states.position()[1] > 1.5, 3.0)
+    assert "clamped" in ros.procs.log("sim_robot")
+
+
+def test_trajectory_interface_by_name(ros):
+    p, states = start(ros, *EXACT, "-p", "command_interface:=trajectory")
+    q0 = states.position()
+    goal = q0 + np.array([0.02, 0.03, -0.02, 0.05, 0.04, -0.06])
+    order = NAMES[::-1]                                    # any order: matched by name
+    pub = ros.node.create_publisher(JointTrajectory, common.TRAJECTORY_COMMANDS, common.STREAM)
+    msg = JointTrajectory(joint_names=order)
+    for t, frac in ((0.2, 0.5), (0.4, 1.0)):
+        q = q0 + frac * (goal - q0)
+        msg.points.append(JointTrajectoryPoint(positions=[float(q[NAMES.index(n)]) for n in order],
+                                               time_from_start=Duration(sec=0, nanosec=int(t * 1e9))))
+    # resent (restarting the trajectory) only if it was lost: it takes 0.4 s
+    assert send_until(ros, pub, msg, at_rest_at(states, goal), 6.0, resend_s=2.0), \
+        f"readings {states.position()} did not reach {goal}"
+    # unknown joint names are ignored
+    bad = JointTrajectory(joint_names=["a", "b", "c", "d", "e", "f"],
+                          points=[JointTrajectoryPoint(positions=[0.0] * 6, time_from_start=Duration(sec=1))])
+    for _ in range(5):
+        pub.publish(bad)
+        ros.spin_until(lambda: False, 0.05)
+    assert np.abs(states.position() - goal).max() <= 1e-9
+    assert ros.procs.stop(p) == 0
+
+
+def test_noisy_readings_and_truth(ros):
+    p, states = start(ros, "-p", "encoder_noise_rad:=1e-4", "-p", "seed:=3")
+    truth = Latest(ros, JointState, common.SIM_TRUE_JOINT_STATES)
+    readings, truths = [], []
+
+    def collect():
+        if states.msg is not None and truth.msg is not None:
+            readings.append(states.position())
+            truths.append(truth.position())
+        return len(readings) >= 60
+
+    assert ros.spin_until(collect, 5.0)
+    r, t = np.array(readings), np.array(truths)
+    assert np.ptp(t, axis=0).max() == 0.0                  # the arm stands still
+    assert 2e-5 < np.std(r - t) < 5e-4                     # the readings are noisy
+    assert ros.procs.stop(p) == 0
+
+
+def test_sigint_exits_zero_and_bad_parameter_exits_two(ros):
+    p, states = start(ros, "-p", "initial_positions:=[0.1, -0.2, 0.3, 0.0, 0.5, 0.0]", "-p", "rate_hz:=100.0")
+    assert states.position() == pytest.approx([0.1, -0.2, 0.3, 0.0, 0.5, 0.0], abs=2e-4)
+    assert ros.procs.stop(p) == 0
+    log = ros.procs.log("sim_robot")
+    assert "Traceback" not in log and "initial_positions" in log
+    bad = ros.procs.start("sim_robot", "-p", "initial_placement:=nowhere", name="bad")
+    assert bad.wait(10) == 2
+    assert "no placement 'nowhere'" in ros.procs.log("bad")
+    assert "Traceback" not in ros.procs.log("bad")
+
+
+@pytest.mark.parametrize("arg", ["rate_hz:=200", "velocity_scale:=2.0"])
+def test_bad_parameter_types_one_line(ros, arg):
+    bad = ros.procs.start("sim_robot", "-p", arg, name="bad")
+    assert bad.wait(10) == 2
+    log = ros.procs.log("bad")
+    assert "fatal" in log and "Traceback" not in log
