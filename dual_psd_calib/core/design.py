@@ -131,6 +131,28 @@ def beam_twist_step(model: RobotModel, q: np.ndarray, ds_m: float, dphi_rad: flo
     return dq
 
 
+def beam_motion(model: RobotModel, q: np.ndarray, ds_m: float, dphi_rad: float, *,
+                delta: np.ndarray | None = None, mount: LaserMount | None = None) -> np.ndarray:
+    """Readings after sliding ds along and rolling dphi about the beam, exactly (by IK).
+
+    The flange pose is moved rigidly (roll about the beam axis through the
+    beam origin, then slide along it) and solved on the IK branch nearest to
+    q, so the beam of these kinematics stays on its line to round-off even
+    for large steps (a linearised step leaves it at second order).
+    """
+    mount = model.laser if mount is None else mount
+    T = fk(model, q, delta)
+    o, d = beam(model, q, delta, mount)
+    M = np.eye(4)
+    M[:3, :3] = rotation(d, dphi_rad)
+    M[:3, 3] = o + ds_m * d - M[:3, :3] @ o
+    sols = ik(model, M @ T, delta)
+    guess = q + beam_twist_step(model, q, ds_m, dphi_rad, delta=delta, mount=mount)
+    if not len(sols):
+        raise KinematicsError("the move along the beam leaves the robot's workspace")
+    return sols[np.argmin(np.abs(sols - guess).max(axis=1))]
+
+
 def trace_design(model: RobotModel, line_point: np.ndarray, line_direction: np.ndarray, q_first: np.ndarray,
                  design: PoseDesign, *, delta: np.ndarray | None = None, mount: LaserMount | None = None,
                  step_rad: float = np.radians(2.0)) -> DesignedPoses:

@@ -71,3 +71,28 @@ def closest_line_to_rays(origins: np.ndarray, directions: np.ndarray) -> tuple[n
     P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
     p = np.linalg.solve(P.sum(axis=0), np.einsum("nij,nj->i", P, origins))
     return p, u
+
+
+def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, Pa: np.ndarray, Pb: np.ndarray,
+                   Jo: np.ndarray | None = None, Jd: np.ndarray | None = None):
+    """Where beams (o, d) cross two planes normal to a line, in the planes' axes: (N, 4) [m].
+
+    Per row: line direction U (3,), plane axes E (3, 2), plane points Pa,
+    Pb (3,). With the beam Jacobians Jo, Jd (N, 3, k) also returns the
+    (N, 4, k) Jacobian, dh = (I - d u^T / (d.u)) (do + t dd). This is the
+    residual of the identification and the sensor model of the aimer.
+    """
+    du = np.einsum("ni,ni->n", d, U)
+    f = np.empty((len(o), 4))
+    want_jac = Jo is not None
+    Jf = np.empty((len(o), 4, Jo.shape[-1])) if want_jac else None
+    if want_jac:
+        # (I - d u^T / (d.u)) projected on the plane axes: E^T - (E^T d) u^T / (d.u)
+        Ed = np.einsum("nik,ni->nk", E, d)
+        PE = np.swapaxes(E, 1, 2) - Ed[:, :, None] * (U / du[:, None])[:, None, :]
+    for s, Ps in ((0, Pa), (2, Pb)):
+        t = np.einsum("ni,ni->n", Ps - o, U) / du
+        f[:, s:s + 2] = np.einsum("ni,nik->nk", o + t[:, None] * d - Ps, E)
+        if want_jac:
+            Jf[:, s:s + 2, :] = PE @ (Jo + t[:, None, None] * Jd)
+    return f, Jf

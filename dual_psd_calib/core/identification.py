@@ -21,7 +21,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..errors import DataError, IdentificationError
-from .geometry import perpendicular_basis, unit
+from .geometry import line_deviation, perpendicular_basis, unit
 from .jointsets import JointSets
 from .kinematics import beam, beam_jacobians
 from .model import LaserMount, RobotModel
@@ -217,21 +217,8 @@ class _Symmetric(_Problem):
         return U, E, Pa, Pb
 
     def _deviation(self, o, d, Jo, Jd, fr, want_jac):
-        """Beam deviations f (N, 4) from the stations of each row's placement, and df/dcolumns of (Jo, Jd)."""
-        U, E, Pa, Pb = (a[self.gi] for a in fr)
-        du = np.einsum("ni,ni->n", d, U)
-        f = np.empty((len(o), 4))
-        Jf = np.empty((len(o), 4, Jo.shape[-1])) if want_jac else None
-        if want_jac:
-            # (I - d u^T / (d.u)) projected on the plane axes: E^T - (E^T d) u^T / (d.u)
-            Ed = np.einsum("nik,ni->nk", E, d)
-            PE = np.swapaxes(E, 1, 2) - Ed[:, :, None] * (U / du[:, None])[:, None, :]
-        for s, Ps in ((0, Pa), (2, Pb)):
-            t = np.einsum("ni,ni->n", Ps - o, U) / du
-            f[:, s:s + 2] = np.einsum("ni,nik->nk", o + t[:, None] * d - Ps, E)
-            if want_jac:
-                Jf[:, s:s + 2, :] = PE @ (Jo + t[:, None, None] * Jd)
-        return f, Jf
+        """Beam deviations f (N, 4) from the stations of each row's placement, and their Jacobian."""
+        return line_deviation(o, d, *(a[self.gi] for a in fr), Jo if want_jac else None, Jd if want_jac else None)
 
     def weights(self, x: np.ndarray, frames):
         """Per joint-set information matrices C_j^-1 and whitening W_j (N, 4, 4)."""

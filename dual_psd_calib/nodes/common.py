@@ -12,10 +12,12 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..errors import CalibError
+from ..errors import CalibError, InputError
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
 JOINT_STATES = "joint_states"
@@ -52,9 +54,15 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
             d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
         elif isinstance(default, float):
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-    value = node.declare_parameter(name, default, d).value
+    try:
+        value = node.declare_parameter(name, default, d).value
+    except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+        kind = type(default).__name__ if not isinstance(default, Parameter.Type) else default.name.lower()
+        hint = " (write floats with a decimal point, e.g. 200.0)" if isinstance(default, float) else ""
+        raise InputError(f"parameter {name}: {exc.__class__.__name__.replace('Exception', '')}: "
+                         f"expected {kind}{hint}" + (f" in [{lo}, {hi}]" if lo is not None else "")) from None
     if choices is not None and value not in choices:
-        raise CalibError(f"parameter {name}: '{value}' is not one of {', '.join(choices)}")
+        raise InputError(f"parameter {name}: '{value}' is not one of {', '.join(choices)}")
     return value
 
 

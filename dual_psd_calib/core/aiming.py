@@ -1,0 +1,276 @@
+"""The visual servo that aims the beam at both PSD centres, and the campaign that walks a design.
+
+No device pose is known. The image Jacobian (4 spot coordinates per joint)
+is estimated by small probing moves and refined by Broyden updates while
+servoing; the law is damped least squares with optional null-space motion:
+
+    dq = -gain * J^T (J J^T + mu^2 I)^-1 e + (I - J^+ J) z
+
+Moves to the next pose of a design slide along and roll about the beam
+with the *nominal* robot model (that needs no device pose), in capped joint
+steps; the drift the model's errors cause is measured after each step and
+compensated in the next, so the spots never run off the sensors.
+
+The robot and the sensor are reached through two callables, so this runs
+the same against ROS topics (the aimer node) and against a simulation:
+``move(q)`` commands readings q and returns when the robot is still there;
+``measure()`` returns the 4 averaged spot coordinates [m] (NaN if invalid).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..errors import AimingError, KinematicsError
+from .design import PoseDesign, beam_motion, beam_twist_step
+from .geometry import line_deviation, perpendicular_basis
+from .kinematics import beam, beam_jacobians
+from .model import RobotModel
+
+
+@dataclass(frozen=True)
+class AimConfig:
+    gain: float = 1.0
+    damping_m_per_rad: float = 1e-3          # mu of the damped least squares
+    tolerance_m: float = 2e-6                # aimed when every spot coordinate is within this
+    max_iterations: int = 10                 # servo budget of one aim
+    max_step_rad: float = np.radians(0.5)    # cap of one servo step, per joint
+    probe_step_rad: float = np.radians(0.01)
+    move_step_rad: float = np.radians(15.0)  # largest step of a move along/about the beam, per joint
+    drift_limit_m: float = 1e-3              # moves shorten their steps when the spots drift further
+    limit_margin_rad: float = np.radians(1.0)
+    broyden: bool = True
+
+    def __post_init__(self) -> None:
+        for k in ("gain", "damping_m_per_rad", "tolerance_m", "max_step_rad",
+                  "probe_step_rad", "move_step_rad", "drift_limit_m"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise AimingError(f"aim config: {k} must be positive, got {v}")
+        if self.max_iterations < 1:
+            raise AimingError("aim config: max_iterations must be >= 1")
+
+
+def dls_step(J: np.ndarray, e: np.ndarray, gain: float, mu: float, z: np.ndarray | None = None) -> np.ndarray:
+    """Damped least-squares servo step for spot error e (4,) with image Jacobian J (4, 6)."""
+    JJt = J @ J.T
+    dq = -gain * J.T @ np.linalg.solve(JJt + mu ** 2 * np.eye(len(e)), e)
+    if z is not None:
+        Jp = np.linalg.pinv(J)
+        dq = dq + (np.eye(J.shape[1]) - Jp @ J) @ z
+    return dq
+
+
+def cap(dq: np.ndarray, max_abs: float) -> np.ndarray:
+    """Scale a joint step uniformly so no joint moves more than max_abs (direction kept)."""
+    m = np.max(np.abs(dq))
+    return dq if m <= max_abs else dq * (max_abs / m)
+
+
+def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray) -> np.ndarray:
+    """Rank-one secant update: the new J maps dq exactly onto the observed de."""
+    n = float(dq @ dq)
+    if n < 1e-18:
+        return J
+    return J + np.outer(de - J @ dq, dq) / n
+
+
+@dataclass
+class AimReport:
+    iterations: int
+    spots_m: np.ndarray
+    q: np.ndarray
+    history_m: list[float] = field(default_factory=list)   # max |spot| before and after each iteration
+
+
+class DeviceSensitivity:
+    """Spots as a linear map S (4x4) of the beam's deviation from the aimed line.
+
+    Every aimed pose of one placement has its beam on the same line, so how
+    the spots respond to a deviation of the beam from that line is a property
+    of the device alone: S is measured once (from one probed image Jacobian)
+    and J(q) = S @ dDev/dq(q), with the deviation Jacobian from the nominal
+    robot model, gives the image Jacobian at every other pose of the design.
+    The deviation is measured at two planes ``stations_m`` ahead of the laser.
+    """
+
+    def __init__(self, model: RobotModel, q: np.ndarray, J_image: np.ndarray, stations_m=(0.3, 0.36)):
+        self.model = model
+        o, d = beam(model, q)
+        self.frame = (d, perpendicular_basis(d), o + stations_m[0] * d, o + stations_m[1] * d)
+        Jd = self.deviation_jacobian(q)
+        self.S = J_image @ np.linalg.pinv(Jd)
+
+    def deviation_jacobian(self, q: np.ndarray) -> np.ndarray:
+        o, d, J_o, J_d, _ = beam_jacobians(self.model, np.asarray(q)[None])
+        _, J = line_deviation(o, d, *(np.asarray(a)[None] for a in self.frame), J_o, J_d)
+        return J[0]
+
+    def image_jacobian(self, q: np.ndarray) -> np.ndarray:
+        return self.S @ self.deviation_jacobian(q)
+
+    def update(self, q: np.ndarray, dq: np.ndarray, de: np.ndarray) -> None:
+        """Broyden update of S from an observed spot change de for the joint step dq."""
+        dv = self.deviation_jacobian(q) @ dq
+        self.S = broyden_update(self.S, dv, de)
+
+
+class Aimer:
+    """Aiming and campaigns over a robot reached through ``move`` and ``measure``."""
+
+    def __init__(self, model: RobotModel, config: AimConfig, move: Callable[[np.ndarray], None],
+                 measure: Callable[[], np.ndarray], q0: np.ndarray,
+                 log: Callable[[str], None] | None = None):
+        self.model = model
+        self.cfg = config
+        self._move = move
+        self._measure = measure
+        self.q = np.array(q0, dtype=float)       # the last commanded readings
+        self.sensitivity: DeviceSensitivity | None = None
+        self.log = log or (lambda _m: None)
+        self.probes = 0
+        self.moves = 0
+
+    # -- primitives ---------------------------------------------------------------------
+
+    def _spots(self) -> np.ndarray:
+        e = np.asarray(self._measure(), dtype=float)
+        if e.shape != (4,) or not np.isfinite(e).all():
+            raise AimingError("spots lost: the beam is not on both PSDs (a NaN spot); jog the robot back "
+                              "so the beam hits both sensors, then aim again")
+        return e
+
+    def _go(self, q: np.ndarray) -> None:
+        lo = self.model.lower_rad + self.cfg.limit_margin_rad
+        hi = self.model.upper_rad - self.cfg.limit_margin_rad
+        if np.any(q < lo) or np.any(q > hi):
+            j = int(np.flatnonzero((q < lo) | (q > hi))[0])
+            raise AimingError(f"refusing to move: {self.model.joint_names[j]} would reach "
+                              f"{np.degrees(q[j]):.2f} deg, within {np.degrees(self.cfg.limit_margin_rad):.1f} deg "
+                              "of its limit")
+        self._move(q)
+        self.moves += 1
+        self.q = np.array(q, dtype=float)
+
+    # -- image Jacobian -----------------------------------------------------------------
+
+    def probe(self) -> np.ndarray:
+        """Measure the image Jacobian by moving each joint +-probe_step (central differences)."""
+        h = self.cfg.probe_step_rad
+        q0 = self.q.copy()
+        J = np.empty((4, 6))
+        for i in range(6):
+            dq = np.zeros(6)
+            dq[i] = h
+            self._go(q0 + dq)
+            ep = self._spots()
+            self._go(q0 - dq)
+            em = self._spots()
+            J[:, i] = (ep - em) / (2 * h)
+        self._go(q0)
+        if np.linalg.matrix_rank(J, tol=1e-6 * max(np.abs(J).max(), 1e-300)) < 4:
+            raise AimingError("probing found fewer than 4 independent spot motions: the beam is grazing a "
+                              "sensor or the spots are saturated; move closer to the aimed pose")
+        self.sensitivity = DeviceSensitivity(self.model, q0, J)
+        self.probes += 1
+        return J
+
+    def jacobian(self) -> np.ndarray:
+        if self.sensitivity is None:
+            self.probe()
+        return self.sensitivity.image_jacobian(self.q)
+
+    def forget(self) -> None:
+        """The device moved (a new placement): the next aim measures its sensitivity again."""
+        self.sensitivity = None
+
+    # -- aiming ---------------------------------------------------------------------------
+
+    def _servo(self, e: np.ndarray) -> np.ndarray:
+        dq = dls_step(self.jacobian(), e, self.cfg.gain, self.cfg.damping_m_per_rad)
+        return cap(dq, self.cfg.max_step_rad)
+
+    def aim(self, tolerance_m: float | None = None, max_iterations: int | None = None) -> AimReport:
+        """Servo until every spot coordinate is within tolerance; probe first if needed."""
+        tol = self.cfg.tolerance_m if tolerance_m is None else tolerance_m
+        budget = self.cfg.max_iterations if max_iterations is None else max_iterations
+        if self.sensitivity is None:
+            self.probe()
+        e = self._spots()
+        history = [float(np.max(np.abs(e)))]
+        it = 0
+        while np.max(np.abs(e)) > tol:
+            if it >= budget:
+                raise AimingError(f"aiming did not converge in {budget} iterations: spots still "
+                                  f"{np.max(np.abs(e)) * 1e6:.1f} um off (tolerance {tol * 1e6:.1f} um)")
+            it += 1
+            q_before = self.q.copy()
+            dq = self._servo(e)
+            self._go(self.q + dq)
+            e_new = self._spots()
+            if self.cfg.broyden:
+                self.sensitivity.update(q_before, dq, e_new - e)
+            e = e_new
+            history.append(float(np.max(np.abs(e))))
+        return AimReport(it, e, self.q.copy(), history)
+
+    def move_along_beam(self, ds_m: float, dphi_rad: float) -> int:
+        """Slide/roll the beam by (ds, dphi) in capped steps, compensating the drift as it goes.
+
+        The steps follow the nominal robot Jacobian (no device pose needed).
+        Because the nominal model is off by the very offsets being calibrated,
+        the true beam drifts off the line at a steady rate along the move; that
+        rate (spot change per unit of the move) is measured after each step
+        and fed forward, together with a servo correction of the drift so far,
+        into the next step. The first step is short, to learn the rate safely.
+        """
+        lam, steps = 0.0, 0
+        rate = np.zeros(4)                          # d(spots)/d(lambda) of the drift
+        e = self._spots()
+        cap_rad = self.cfg.move_step_rad / 4        # learning step
+        while lam < 1.0 - 1e-12:
+            full = beam_twist_step(self.model, self.q, (1 - lam) * ds_m, (1 - lam) * dphi_rad)
+            dlam = (1 - lam) * min(1.0, cap_rad / max(np.max(np.abs(full)), 1e-15))
+            try:
+                step = beam_motion(self.model, self.q, dlam * ds_m, dlam * dphi_rad) - self.q
+            except KinematicsError as exc:
+                raise AimingError(f"cannot continue the move: {exc}") from None
+            J = self.jacobian()
+            target = e + rate * dlam                # where the spots would go with no correction
+            corr = dls_step(J, target, self.cfg.gain, self.cfg.damping_m_per_rad)
+            corr = cap(corr, self.cfg.max_step_rad)
+            self._go(self.q + step + corr)
+            e_new = self._spots()
+            # Observed drift rate: what the correction did not explain.
+            rate = (e_new - (e + J @ corr)) / dlam
+            e = e_new
+            lam += dlam
+            steps += 1
+            # Adapt the step to how well the drift was predicted: the spots
+            # must stay well inside the sensors (a few mm).
+            off = np.max(np.abs(e))
+            if off > self.cfg.drift_limit_m:
+                cap_rad = max(cap_rad / 2, np.radians(0.25))
+            elif off < self.cfg.drift_limit_m / 4:
+                cap_rad = min(cap_rad * 1.5, self.cfg.move_step_rad)
+        return steps
+
+    def run_campaign(self, design: PoseDesign, record: Callable[[tuple[float, float]], None],
+                     progress: Callable[[int, int, tuple[float, float]], None] | None = None) -> int:
+        """Aim, record, and walk the (s, phi) design from the current pose; returns sets recorded."""
+        points = design.grid()
+        s0, phi0 = 0.0, 0.0
+        n = 0
+        for k, (s, phi) in enumerate(points):
+            if (s, phi) != (s0, phi0):
+                self.move_along_beam(s - s0, phi - phi0)
+                s0, phi0 = s, phi
+            self.aim()
+            record((s, phi))
+            n += 1
+            if progress is not None:
+                progress(k + 1, len(points), (s, phi))
+        return n

@@ -1,0 +1,156 @@
+"""The visual servo and the campaign, against the simulated cell (no ROS)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dual_psd_calib.core.aiming import AimConfig, Aimer, broyden_update, cap, dls_step
+from dual_psd_calib.core.design import PoseDesign
+from dual_psd_calib.core.identification import identify
+from dual_psd_calib.core.jointsets import JointSets
+from dual_psd_calib.core.kinematics import beam
+from dual_psd_calib.core.optics import spots
+from dual_psd_calib.errors import AimingError
+
+
+class FakeCell:
+    """An instantly moving robot with the cell's true kinematics, and its true spots plus noise."""
+
+    def __init__(self, cell, placement, noise_m=0.6e-6, seed=0, q0=None):
+        self.cell, self.dev = cell, cell.placed_device(placement)
+        self.q = np.array(cell.start_pose(placement) if q0 is None else q0, dtype=float)
+        self.rng = np.random.default_rng(seed)
+        self.noise = noise_m
+        self.moves = 0
+
+    def move(self, q):
+        self.q = np.array(q, dtype=float)
+        self.moves += 1
+
+    def true_spots(self):
+        o, d = beam(self.cell.model, self.q, self.cell.offsets_rad, self.cell.mount)
+        return spots(self.dev, o[None], d[None]).vector[0]
+
+    def measure(self):
+        return self.true_spots() + self.rng.normal(0, self.noise, 4)
+
+
+def make(cell, placement=None, **kw):
+    fake = FakeCell(cell, placement or cell.placements[0], **{k: v for k, v in kw.items() if k in ("noise_m", "seed", "q0")})
+    cfg = AimConfig(**{k: v for k, v in kw.items() if k in AimConfig.__dataclass_fields__})
+    return fake, Aimer(cell.model, cfg, fake.move, fake.measure, fake.q)
+
+
+def test_dls_step_solves_a_linear_sensor():
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(4, 6))
+    e = rng.normal(size=4) * 1e-3
+    dq = dls_step(J, e, 1.0, 0.0)
+    assert np.allclose(J @ dq, -e, atol=1e-12)
+    z = rng.normal(size=6)
+    dq_z = dls_step(J, e, 1.0, 0.0, z)
+    assert np.allclose(J @ dq_z, -e, atol=1e-10)      # null-space motion leaves the spots alone
+    assert not np.allclose(dq_z, dq)
+
+
+def test_cap_and_broyden():
+    assert np.max(np.abs(cap(np.array([1.0, -3.0, 0.5]), 0.3))) == pytest.approx(0.3)
+    J = np.zeros((4, 6))
+    dq = np.array([1e-3, 0, 0, 0, 0, 0])
+    de = np.array([1e-4, 2e-4, 0, 0])
+    assert np.allclose(broyden_update(J, dq, de) @ dq, de)
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_aims_from_millimetres_to_2um_in_few_iterations(cell, k):
+    pl = cell.placements[k]
+    fake, aimer = make(cell, pl)
+    before = np.max(np.abs(fake.true_spots()))
+    assert before > 300e-6                                  # the operator's start: ~0.3-1.3 mm off
+    rep = aimer.aim()
+    assert rep.iterations <= 10
+    assert np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6
+    assert np.max(np.abs(rep.spots_m)) <= 2e-6
+
+
+def test_aim_refuses_when_spots_are_lost(cell):
+    pl = cell.placements[0]
+    fake, aimer = make(cell, pl, q0=cell.start_pose(pl) + np.radians([0, 0, 0, 0, 5, 0]))
+    assert not np.isfinite(fake.true_spots()).all()
+    with pytest.raises(AimingError, match="spots lost"):
+        aimer.aim()
+    assert fake.moves == 0 or np.max(np.abs(fake.q - cell.start_pose(pl))) < np.radians(5.1)
+
+
+def test_aim_refuses_to_cross_a_joint_limit(cell):
+    """A margin that the very first probing move would violate: refused, the robot not moved."""
+    pl = cell.placements[0]
+    q = cell.start_pose(pl)
+    room = np.minimum(q - cell.model.lower_rad, cell.model.upper_rad - q)
+    fake, aimer = make(cell, pl, limit_margin_rad=float(room.min()) + np.radians(0.005))
+    with pytest.raises(AimingError, match="limit"):
+        aimer.aim()
+    assert fake.moves == 0 and np.array_equal(fake.q, q)
+
+
+def test_aim_reports_non_convergence(cell):
+    fake, aimer = make(cell, max_iterations=1, tolerance_m=1e-9)
+    with pytest.raises(AimingError, match="did not converge in 1"):
+        aimer.aim()
+
+
+def test_campaign_records_the_design_and_calibrates(cell):
+    qs, labels, iterations = [], [], []
+    rng = np.random.default_rng(5)
+    for k, pl in enumerate(cell.placements):
+        fake, aimer = make(cell, pl, seed=k)
+        original = aimer.aim
+
+        def aim(*a, _orig=original, **kw):
+            rep = _orig(*a, **kw)
+            iterations.append(rep.iterations)
+            return rep
+
+        aimer.aim = aim
+
+        def record(_sp, fake=fake, label=pl.label):
+            assert np.max(np.abs(fake.true_spots())) < 4e-6
+            qs.append(fake.q + rng.normal(0, cell.encoder_noise_rad, 6))
+            labels.append(label)
+
+        assert aimer.run_campaign(cell.design, record) == 9
+        assert aimer.probes == 1                   # one probe per placement; the rest is the model
+    assert max(iterations) <= 10
+    res = identify(cell.model, JointSets(np.array(qs), tuple(labels)))
+    assert res.ok
+    assert np.abs(np.degrees(res.offsets_rad - cell.offsets_rad)).max() < 0.01
+
+
+def test_a_move_keeps_the_spots_on_the_sensors(cell):
+    fake, aimer = make(cell)
+    aimer.aim()
+    worst = []
+    original = aimer._spots
+
+    def spy():
+        e = original()
+        worst.append(np.max(np.abs(e)))
+        return e
+
+    aimer._spots = spy
+    aimer.move_along_beam(-0.12, -np.pi / 2)
+    assert max(worst) < 4e-3                       # the sensors are +-5 mm
+    assert np.max(np.abs(fake.true_spots())) < 4e-3
+
+
+def test_design_grid_order_starts_at_first_pose():
+    g = PoseDesign().grid()
+    assert g[0] == (0.0, 0.0) and len(g) == 9 and len(set(g)) == 9
+
+
+def test_invalid_config():
+    with pytest.raises(AimingError):
+        AimConfig(gain=0.0)
+    with pytest.raises(AimingError):
+        dataclasses.replace(AimConfig(), max_iterations=0)
