@@ -6,6 +6,10 @@ from setuptools import find_packages, setup
 
 PACKAGE = "dual_psd_calib"
 
+# ROS executables; setup.cfg installs them to lib/dual_psd_calib so that
+# `ros2 run dual_psd_calib <name>` finds them after `colcon build`.
+NODES = ("sim_robot", "psd_driver", "aimer", "recorder", "calibration_service")
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -26,6 +30,7 @@ setup(
     entry_points={
         "console_scripts": [
             "dual-psd-calib = dual_psd_calib.cli.main:main",
+            *(f"{n} = dual_psd_calib.nodes.{n}:main" for n in NODES),
         ],
     },
 )

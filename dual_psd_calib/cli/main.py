@@ -90,6 +90,11 @@ def cmd_paper(args) -> int:
     return run(args)
 
 
+def cmd_demo(args) -> int:
+    from .demo import cmd_demo as run
+    return run(args)
+
+
 def cmd_simulate(args) -> int:
     from ..core.design import predicted_std
     from ..core.identification import identify
@@ -152,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("paper", help="reproduce the paper's simulation (Section III, Tables 2 and 3)")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON")
     p.set_defaults(func=cmd_paper)
+
+    p = sub.add_parser("demo", help="the simulated cell end to end: every node its own process, on a private ROS domain")
+    p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("simulate", help="offline simulation + identification of a sim cell")
     p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")

@@ -38,7 +38,7 @@ class AimConfig:
     tolerance_m: float = 2e-6                # aimed when every spot coordinate is within this
     max_iterations: int = 10                 # servo budget of one aim
     max_step_rad: float = np.radians(0.5)    # cap of one servo step, per joint
-    probe_step_rad: float = np.radians(0.01)
+    probe_step_rad: float = np.radians(0.05)     # ~0.3 mm of spot motion: well above noise and readings' scatter
     move_step_rad: float = np.radians(15.0)  # largest step of a move along/about the beam, per joint
     drift_limit_m: float = 1e-3              # moves shorten their steps when the spots drift further
     limit_margin_rad: float = np.radians(1.0)
@@ -227,7 +227,7 @@ class Aimer:
         and fed forward, together with a servo correction of the drift so far,
         into the next step. The first step is short, to learn the rate safely.
         """
-        lam, steps = 0.0, 0
+        lam, steps, retries = 0.0, 0, 0
         rate = np.zeros(4)                          # d(spots)/d(lambda) of the drift
         e = self._spots()
         cap_rad = self.cfg.move_step_rad / 4        # learning step
@@ -242,8 +242,20 @@ class Aimer:
             target = e + rate * dlam                # where the spots would go with no correction
             corr = dls_step(J, target, self.cfg.gain, self.cfg.damping_m_per_rad)
             corr = cap(corr, self.cfg.max_step_rad)
+            q_prev = self.q.copy()
             self._go(self.q + step + corr)
-            e_new = self._spots()
+            try:
+                e_new = self._spots()
+            except AimingError:
+                # The beam ran off a sensor: back to where it was seen, and shorter steps.
+                if retries >= 4:
+                    raise
+                retries += 1
+                self._go(q_prev)
+                e = self._spots()
+                rate = np.zeros(4)
+                cap_rad = max(cap_rad / 3, np.radians(0.25))
+                continue
             # Observed drift rate: what the correction did not explain.
             rate = (e_new - (e + J @ corr)) / dlam
             e = e_new
@@ -265,11 +277,15 @@ class Aimer:
         s0, phi0 = 0.0, 0.0
         n = 0
         for k, (s, phi) in enumerate(points):
-            if (s, phi) != (s0, phi0):
-                self.move_along_beam(s - s0, phi - phi0)
-                s0, phi0 = s, phi
-            self.aim()
-            record((s, phi))
+            try:
+                if (s, phi) != (s0, phi0):
+                    self.move_along_beam(s - s0, phi - phi0)
+                    s0, phi0 = s, phi
+                self.aim()
+                record((s, phi))
+            except AimingError as exc:
+                raise AimingError(f"pose {k + 1}/{len(points)} (s = {s:+.3f} m, phi = {np.degrees(phi):+.0f} deg), "
+                                  f"{n} joint sets recorded before: {exc}") from None
             n += 1
             if progress is not None:
                 progress(k + 1, len(points), (s, phi))

@@ -11,7 +11,7 @@ from typing import Callable, Sequence
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -90,14 +90,16 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
-def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 4) -> int:
+def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 1) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2."""
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     code = 0
     try:
         node = node_cls()
-        executor = MultiThreadedExecutor(num_threads=threads)
+        # rclpy's multi-threaded executor costs several times more CPU per
+        # message: only nodes that block in a callback (the aimer) use it.
+        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         executor.add_node(node)
         # SIGTERM (from a supervisor or the demo) shuts down like Ctrl-C.
         signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start())

@@ -1,0 +1,165 @@
+"""``dual-psd-calib demo``: the simulated cell end to end, every node its own process.
+
+For each device placement of the cell: the device is (virtually) moved, the
+robot jogged to the operator's start pose, ``/aimer/run_campaign`` walks the
+pose design and records every aimed joint set; then ``/calibration/identify``
+is called as a client would, and the identified offsets are compared with
+the cell's hidden truth.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from ..core.design import predicted_std
+from ..core.identification import IdentificationConfig
+from ..core.jointsets import JointSets
+from ..core.simcell import SimCell, load_cell
+from ..errors import CalibError
+from .graph import Graph
+
+
+class DemoError(CalibError):
+    exit_code = 1
+
+
+def _ros_client(graph: Graph):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=graph.domain_id)
+    node = rclpy.create_node("demo_client", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    return rclpy, ctx, node, ex
+
+
+def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0) -> dict:
+    """Run the graph on ``cell`` and return the demo document (see the CLI's --json)."""
+    from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from geometry_msgs.msg import PointStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+    from std_srvs.srv import Trigger
+
+    t0 = time.monotonic()
+    graph = Graph.create(workdir)
+    cell_file = str(cell.path)
+    first = cell.placements[0].label
+    say(f"starting the graph on ROS domain {graph.domain_id} (logs in {graph.workdir})")
+    # 125 Hz joint states and spots keep five Python processes well within two cores.
+    graph.start("sim_robot", {"cell_file": cell_file, "initial_placement": first, "max_acceleration_rad_s2": 60.0,
+                              "rate_hz": 125.0,
+                              "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
+    graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 125.0})
+    graph.start("recorder", {"output_dir": str(graph.workdir / "runs"), "still_tolerance_rad": 4e-5})
+    graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
+    graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
+                          "spot_samples": 6})
+    rclpy, ctx, node, ex = _ros_client(graph)
+    deadline = t0 + timeout_s
+    try:
+        latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        state = {"q": None, "qd": None, "result": None}
+        node.create_subscription(JointState, "/joint_states",
+                                 lambda m: state.update(q=np.array(m.position), qd=np.array(m.velocity)), 10)
+        node.create_subscription(String, "/calibration/result", lambda m: state.update(result=m.data), latched)
+        node.create_subscription(String, "/aimer/progress", lambda m: say(f"  {m.data}"), 10)
+        cmd = node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
+
+        def check_alive():
+            dead = graph.dead()
+            if dead:
+                raise DemoError(f"node {dead[0]} exited: {graph.log_tail(dead[0], 3)}")
+
+        def spin_until(pred, what: str, limit: float):
+            end = min(deadline, time.monotonic() + limit)
+            while not pred():
+                check_alive()
+                if time.monotonic() > end:
+                    raise DemoError(f"timed out waiting for {what}")
+                ex.spin_once(timeout_sec=0.05)
+
+        def call(srv_type, name: str, request, limit: float):
+            cli = node.create_client(srv_type, name)
+            spin_until(cli.service_is_ready, f"service {name}", 30.0)
+            fut = cli.call_async(request)
+            spin_until(fut.done, f"the answer of {name}", limit)
+            return fut.result()
+
+        # Discovery takes a few seconds: start once valid spots and joint states flow.
+        spot = {"valid": False}
+        node.create_subscription(PointStamped, "/psd1/spot",
+                                 lambda m: spot.update(valid=bool(np.isfinite(m.point.x))), 10)
+        spin_until(lambda: spot["valid"] and state["q"] is not None, "valid spots and joint states", 60.0)
+        for k, pl in enumerate(cell.placements):
+            say(f"placement {k + 1}/{len(cell.placements)} '{pl.label}': device placed, robot jogged to the start pose")
+            if k > 0:
+                req = SetParameters.Request(parameters=[ParamMsg(name="placement", value=ParameterValue(
+                    type=ParameterType.PARAMETER_STRING, string_value=pl.label))])
+                res = call(SetParameters, "/psd_driver/set_parameters", req, 10.0)
+                if not res.results[0].successful:
+                    raise DemoError(f"psd_driver refused placement {pl.label}: {res.results[0].reason}")
+                q_start = cell.start_pose(pl)
+                cmd.publish(Float64MultiArray(data=[float(v) for v in q_start]))
+                spin_until(lambda: state["q"] is not None and np.max(np.abs(state["q"] - q_start)) < 2e-4
+                           and np.max(np.abs(state["qd"])) < 1e-3, "the robot to reach the start pose", 30.0)
+                res = call(Trigger, "/recorder/next_placement", Trigger.Request(), 10.0)
+                if not res.success:
+                    raise DemoError(f"recorder: {res.message}")
+            res = call(Trigger, "/aimer/run_campaign", Trigger.Request(), 300.0)
+            if not res.success:
+                raise DemoError(res.message)
+            say(f"  {res.message}")
+        res = call(Trigger, "/calibration/identify", Trigger.Request(), 60.0)
+        if not res.success:
+            raise DemoError(f"identify failed: {res.message}")
+        say(f"identify: {res.message}")
+        spin_until(lambda: state["result"] is not None, "the result on /calibration/result", 10.0)
+        result = json.loads(state["result"])
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        codes = graph.stop()
+    names = cell.model.joint_names
+    exact = [cell.designed_poses(p) for p in cell.placements]
+    design_sets = JointSets(np.vstack([e.q_rad for e in exact]),
+                            tuple(p.label for p, e in zip(cell.placements, exact) for _ in e.q_rad))
+    pred = predicted_std(cell.model, design_sets, cell.offsets_rad, cell.mount, IdentificationConfig())
+    return {
+        "truth_offsets_deg": {names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
+        "result": result,
+        "errors_deg": {names[i]: float(result["offsets_deg"][names[i]] - np.degrees(cell.offsets_rad[i]))
+                       for i in range(1, 6)},
+        "predicted_std_deg": {names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
+        "wall_s": time.monotonic() - t0,
+        "workdir": str(graph.workdir),
+        "exit_codes": codes,
+    }
+
+
+def cmd_demo(args) -> int:
+    cell = load_cell(args.cell)
+    quiet = args.json
+    say = (lambda _m: None) if quiet else (lambda m: print(m, flush=True))
+    doc = run_demo(cell, say=say)
+    if args.json:
+        print(json.dumps(doc, indent=2, allow_nan=False))
+        return 0
+    r = doc["result"]
+    print()
+    print(f"{'joint':<9}{'true [deg]':>12}{'identified':>13}{'error':>11}{'1-sigma':>10}{'CRLB':>10}")
+    for j in doc["errors_deg"]:
+        print(f"{j:<9}{doc['truth_offsets_deg'][j]:>12.5f}{r['offsets_deg'][j]:>13.5f}{doc['errors_deg'][j]:>+11.5f}"
+              f"{r['std_deg'][j]:>10.5f}{doc['predicted_std_deg'][j]:>10.5f}")
+    print(f"{r['n_joint_sets']} joint sets, {r['n_placements']} placements, condition number "
+          f"{r['condition_number']:.1f}, residual rms {r['residual_rms_m'] * 1e6:.2f} um; "
+          f"max |error| {max(abs(v) for v in doc['errors_deg'].values()):.5f} deg; wall {doc['wall_s']:.1f} s")
+    return 0

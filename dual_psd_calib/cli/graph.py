@@ -1,0 +1,95 @@
+"""Start the node graph as separate processes on a private ROS domain, and always stop it.
+
+Used by ``dual-psd-calib demo`` and by the end-to-end tests.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+NODES = ("sim_robot", "psd_driver", "recorder", "calibration_service", "aimer")
+
+
+def private_ros_env(log_dir: Path, domain_id: int | None = None) -> dict:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else random.SystemRandom().randint(1, 100))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_LOG_DIR"] = str(log_dir)
+    env.setdefault("HOME", str(log_dir))
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _param(name: str, value) -> list[str]:
+    if isinstance(value, bool):
+        v = "true" if value else "false"
+    elif isinstance(value, (list, tuple)):
+        v = "[" + ",".join(repr(float(x)) for x in value) + "]"
+    elif isinstance(value, float):
+        v = repr(value)
+    else:
+        v = str(value)
+    return ["-p", f"{name}:={v}"]
+
+
+@dataclass
+class Graph:
+    """The running processes of one graph; ``stop()`` is idempotent and always reaps."""
+
+    workdir: Path
+    env: dict
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+
+    @classmethod
+    def create(cls, workdir: str | Path | None = None, domain_id: int | None = None) -> "Graph":
+        wd = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="dual_psd_calib_"))
+        wd.mkdir(parents=True, exist_ok=True)
+        (wd / "ros_log").mkdir(exist_ok=True)
+        return cls(wd, private_ros_env(wd / "ros_log", domain_id))
+
+    @property
+    def domain_id(self) -> int:
+        return int(self.env["ROS_DOMAIN_ID"])
+
+    def start(self, node: str, params: dict | None = None, remaps: dict | None = None) -> subprocess.Popen:
+        args = []
+        for k, v in (params or {}).items():
+            args += _param(k, v)
+        for a, b in (remaps or {}).items():
+            args += ["-r", f"{a}:={b}"]
+        log = open(self.workdir / f"{node}.log", "w")
+        cmd = [sys.executable, "-m", f"dual_psd_calib.nodes.{node}", "--ros-args", *args]
+        p = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        log.close()
+        self.procs[node] = p
+        return p
+
+    def dead(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def log_tail(self, node: str, lines: int = 5) -> str:
+        path = self.workdir / f"{node}.log"
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
+
+    def stop(self, grace_s: float = 5.0) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + grace_s
+        codes = {}
+        for n, p in self.procs.items():
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+            codes[n] = p.returncode
+        return codes
