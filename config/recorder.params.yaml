@@ -1,0 +1,25 @@
+# Parameters of the recorder node, every one at its default.
+# ros2 run dual_psd_calib recorder --ros-args --params-file recorder.params.yaml
+/**/recorder:
+  ros__parameters:
+    # Directory for the joint-set logs; each run writes a new <UTC time>_<n>/joint_sets.jsonl
+    # (never overwritten). ~ is expanded; created if missing.
+    output_dir: "~/.ros/dual_psd_calib/runs"
+    # Placement labels are <prefix>_1, <prefix>_2, ... (header.frame_id of each joint set).
+    placement_prefix: "placement"
+    # Each spot, averaged over the settle window, must be within this of its PSD centre [m] (1e-7 .. 1e-3).
+    spot_tolerance_m: 5.0e-6
+    # Still: no joint moves more than this within the settle window [rad] (spread of the window's
+    # thirds' averages, so encoder reading noise is not taken for motion) (1e-7 .. 1e-2).
+    still_tolerance_rad: 2.0e-5
+    # Readings are averaged over this window, in which the arm must be still [s] (0.02 .. 5).
+    settle_window_s: 0.3
+    # Spots older than this are stale: record refuses [s] (0.005 .. 10).
+    spot_max_age_s: 0.2
+    # joint_states older than this are stale: record refuses [s] (0.005 .. 10).
+    joint_states_max_age_s: 0.2
+    # If > 0 and joint_states carry velocities, every joint's RMS velocity over the settle window
+    # must be below this [rad/s]; 0 = velocities not checked (0 .. 10).
+    still_velocity_tolerance_rad_s: 0.0
+    # The arm's six joint names in the model's order (the order of every joint set).
+    joint_names: ["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"]

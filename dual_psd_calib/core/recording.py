@@ -1,0 +1,445 @@
+"""Recording aimed joint sets: when is the arm still, are the spots centred, and a crash-safe log.
+
+Plain Python + numpy (no ROS): the recorder node feeds these with the
+arrival time of every message (its clock, in seconds) and asks them at the
+moment a ``record`` request comes in.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import warnings
+from collections import deque
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..errors import DataError, InputError
+from .jointsets import JointSets
+
+LOG_NAME = "joint_sets.jsonl"
+# Reading noise must not count as motion: the spread is taken over the
+# averages of this many consecutive parts of the settle window (a raw
+# peak-to-peak of 60 samples is ~4.6 sigma of the encoder noise).
+STILL_BINS = 3
+_MAX_SAMPLES = 200_000          # a bound on memory whatever the rates and windows
+
+
+class LogWarning(UserWarning):
+    """Something in a joint-set log was skipped (a truncated last line)."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A yes/no with the reason when no; ``bool(verdict)`` is ``verdict.ok``."""
+
+    ok: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+def _age(seconds: float) -> str:
+    return f"{seconds:.1f} s" if seconds < 100 else f"{seconds:.0f} s"
+
+
+# ------------------------------------------------------------------ stillness
+
+
+class StillnessDetector:
+    """Is the arm still over the last ``window_s``, and what did it read meanwhile.
+
+    ``add(t, q, velocity=None)`` with t in seconds (any monotonic time base,
+    the same as ``now``); ``still(now)`` is true when the samples cover the
+    whole window, the newest is not older than ``max_age_s``, every joint's
+    spread within the window (ending at the newest sample) is below ``tol_rad`` (the spread of the window's
+    ``bins`` part-averages, so reading noise is not motion) and, when
+    ``velocity_tol_rad_s`` > 0 and velocities are reported, every joint's RMS
+    velocity over the window is below it. ``mean(now)`` is the average reading
+    over the window: the joint set.
+    """
+
+    def __init__(self, window_s: float, tol_rad: float, *, max_age_s: float = 0.2,
+                 velocity_tol_rad_s: float = 0.0, joint_names: Sequence[str] | None = None,
+                 bins: int = STILL_BINS):
+        if not (window_s > 0 and tol_rad > 0 and max_age_s > 0 and velocity_tol_rad_s >= 0 and bins >= 1):
+            raise InputError("stillness: window, tolerance and max age must be positive")
+        self.window_s = float(window_s)
+        self.tol_rad = float(tol_rad)
+        self.max_age_s = float(max_age_s)
+        self.velocity_tol = float(velocity_tol_rad_s)
+        self.joint_names = tuple(joint_names) if joint_names is not None else None
+        self.bins = int(bins)
+        self._t: deque[float] = deque()
+        self._q: deque[np.ndarray] = deque()
+        self._v: deque[np.ndarray | None] = deque()
+
+    def reset(self) -> None:
+        self._t.clear()
+        self._q.clear()
+        self._v.clear()
+
+    def add(self, t: float, q: Sequence[float], velocity: Sequence[float] | None = None) -> None:
+        q = np.asarray(q, dtype=float).reshape(-1)
+        v = None if velocity is None or len(velocity) == 0 else np.asarray(velocity, dtype=float).reshape(-1)
+        if v is not None and v.shape != q.shape:
+            v = None
+        if self._t and (t < self._t[-1] or q.shape != self._q[-1].shape):
+            self.reset()        # the clock went back (sim time restarted) or another arm: start over
+        self._t.append(float(t))
+        self._q.append(q)
+        self._v.append(v)
+        # Keep one sample at or before the window start, so "full" can be told.
+        edge = self._t[-1] - self.window_s
+        while len(self._t) > 2 and (self._t[1] <= edge or len(self._t) > _MAX_SAMPLES):
+            self._t.popleft()
+            self._q.popleft()
+            self._v.popleft()
+
+    def _window(self, now: float) -> list[int]:
+        # The window ends at the newest sample (not later than now): a reader that lags
+        # behind its stream (a loaded machine) still sees a full window; max_age_s bounds the lag.
+        end = min(now, self._t[-1]) if self._t else now
+        start = end - self.window_s
+        return [i for i, t in enumerate(self._t) if start <= t <= end]
+
+    def _name(self, i: int) -> str:
+        return self.joint_names[i] if self.joint_names and i < len(self.joint_names) else f"joint {i + 1}"
+
+    def spread(self, now: float) -> np.ndarray | None:
+        """Per joint: peak-to-peak of the window's part-averages (None: no samples)."""
+        idx = self._window(now)
+        if not idx:
+            return None
+        Q = np.array([self._q[i] for i in idx])
+        parts = [p for p in np.array_split(Q, min(self.bins, len(Q))) if len(p)]
+        means = np.array([p.mean(axis=0) for p in parts])
+        return means.max(axis=0) - means.min(axis=0)
+
+    def still(self, now: float) -> Verdict:
+        if not self._t:
+            return Verdict(False, "no joint_states yet")
+        age = now - self._t[-1]
+        if age > self.max_age_s:
+            return Verdict(False, f"joint_states stale ({_age(age)} old)")
+        covered = min(now, self._t[-1]) - self._t[0]
+        if covered < self.window_s - 1e-9:
+            return Verdict(False, f"settle window not full ({covered:.2f} of {self.window_s:.2f} s of joint_states)")
+        idx = self._window(now)
+        if len(idx) < 2:
+            return Verdict(False, f"too few joint_states in the {self.window_s:.2f} s settle window ({len(idx)})")
+        Q = np.array([self._q[i] for i in idx])
+        if not np.isfinite(Q).all():
+            j = int(np.flatnonzero(~np.isfinite(Q).all(axis=0))[0])
+            return Verdict(False, f"{self._name(j)} reading is not finite")
+        spread = self.spread(now)
+        j = int(np.argmax(spread / self.tol_rad))
+        if spread[j] >= self.tol_rad:
+            return Verdict(False, f"robot moving: {self._name(j)} moved {spread[j] * 1e6:.1f} urad within "
+                                  f"{self.window_s:.2f} s (tolerance {self.tol_rad * 1e6:.1f} urad)")
+        if self.velocity_tol > 0:
+            V = [self._v[i] for i in idx if self._v[i] is not None]
+            if V:
+                rms = np.sqrt(np.mean(np.square(V), axis=0))
+                j = int(np.argmax(rms))
+                if not rms[j] < self.velocity_tol:
+                    return Verdict(False, f"robot moving: {self._name(j)} velocity {rms[j]:.2g} rad/s "
+                                          f"(tolerance {self.velocity_tol:.2g} rad/s)")
+        return Verdict(True)
+
+    def mean(self, now: float) -> np.ndarray:
+        """Average reading over the window (raises DataError when the window is empty)."""
+        idx = self._window(now)
+        if not idx:
+            raise DataError("no joint_states in the settle window")
+        return np.mean([self._q[i] for i in idx], axis=0)
+
+    def samples(self, now: float) -> int:
+        return len(self._window(now))
+
+
+# ---------------------------------------------------------------------- spots
+
+
+class SpotMonitor:
+    """Are both spots centred: fresh, valid (not NaN) and, averaged over ``window_s``, within ``tol_m``.
+
+    ``add(t, spot1, spot2)`` with spots as (x, y) in metres (NaN: no valid
+    spot); ``add_one(i, t, spot)`` for PSD i (1 or 2) alone, as the two
+    topics arrive separately. ``centred(now)`` gives the reason when not;
+    ``mean(now)`` the average spots over the window (for the record).
+    """
+
+    def __init__(self, tol_m: float, max_age_s: float, window_s: float = 0.3):
+        if not (tol_m > 0 and max_age_s > 0 and window_s > 0):
+            raise InputError("spot monitor: tolerance, max age and window must be positive")
+        self.tol_m = float(tol_m)
+        self.max_age_s = float(max_age_s)
+        self.window_s = float(window_s)
+        self._s: tuple[deque, deque] = (deque(), deque())     # (t, x, y) per PSD
+
+    def reset(self) -> None:
+        for d in self._s:
+            d.clear()
+
+    def add(self, t: float, spot1: Sequence[float], spot2: Sequence[float]) -> None:
+        self.add_one(1, t, spot1)
+        self.add_one(2, t, spot2)
+
+    def add_one(self, psd: int, t: float, spot: Sequence[float]) -> None:
+        if psd not in (1, 2):
+            raise ValueError(f"PSD index must be 1 or 2, got {psd}")
+        d = self._s[psd - 1]
+        x, y = float(spot[0]), float(spot[1])
+        if d and t < d[-1][0]:
+            d.clear()
+        d.append((float(t), x, y))
+        edge = t - max(self.window_s, self.max_age_s)
+        while len(d) > 1 and (d[0][0] < edge or len(d) > _MAX_SAMPLES):
+            d.popleft()
+
+    def _window(self, psd: int, now: float) -> list[tuple[float, float, float]]:
+        d = self._s[psd - 1]
+        end = min(now, d[-1][0]) if d else now          # as StillnessDetector: ends at the newest sample
+        w = [s for s in d if end - self.window_s <= s[0] <= end]
+        return w or ([d[-1]] if d else [])
+
+    def mean(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Average (x, y) of each spot over the window (NaN if there is no valid sample)."""
+        out = []
+        for psd in (1, 2):
+            w = np.array([(x, y) for _, x, y in self._window(psd, now)], dtype=float).reshape(-1, 2)
+            ok = np.isfinite(w).all(axis=1)
+            out.append(w[ok].mean(axis=0) if ok.any() else np.full(2, np.nan))
+        return out[0], out[1]
+
+    def offsets(self, now: float) -> tuple[float, float]:
+        """Distance of each averaged spot from its PSD centre [m] (NaN: none)."""
+        m1, m2 = self.mean(now)
+        return float(np.hypot(*m1)), float(np.hypot(*m2))
+
+    def centred(self, now: float) -> Verdict:
+        have = [bool(d) for d in self._s]
+        if not any(have):
+            return Verdict(False, "no spots yet")
+        if not all(have):
+            return Verdict(False, f"no PSD{have.index(False) + 1} spot yet")
+        ages = [now - d[-1][0] for d in self._s]
+        stale = [a > self.max_age_s for a in ages]
+        if all(stale):
+            return Verdict(False, f"spots stale ({_age(min(ages))} old)")
+        if any(stale):
+            i = stale.index(True)
+            return Verdict(False, f"PSD{i + 1} spot stale ({_age(ages[i])} old)")
+        reasons = []
+        for psd in (1, 2):
+            d = self._s[psd - 1]
+            if not (math.isfinite(d[-1][1]) and math.isfinite(d[-1][2])):
+                reasons.append(f"PSD{psd} spot invalid (NaN)")
+            elif not all(math.isfinite(x) and math.isfinite(y) for _, x, y in self._window(psd, now)):
+                reasons.append(f"PSD{psd} spot invalid (NaN) within the last {self.window_s:.2f} s")
+        if reasons:
+            return Verdict(False, "; ".join(reasons))
+        for psd, r in zip((1, 2), self.offsets(now)):
+            if not r <= self.tol_m:
+                reasons.append(f"PSD{psd} spot {r * 1e6:.1f} um off centre (tolerance {self.tol_m * 1e6:.1f} um)")
+        return Verdict(not reasons, "; ".join(reasons))
+
+
+# ------------------------------------------------------------------------ log
+
+
+@dataclass(frozen=True)
+class JointSet:
+    """One recorded aimed configuration (what goes on /calibration/joint_sets and in the log)."""
+
+    names: tuple[str, ...]
+    positions: tuple[float, ...]
+    stamp_ns: int
+    placement: str
+    spot1_m: tuple[float, float] | None = None
+    spot2_m: tuple[float, float] | None = None
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = {"names": list(self.names), "positions": [float(p) for p in self.positions],
+             "stamp_ns": int(self.stamp_ns), "placement": self.placement}
+        for k in ("spot1_m", "spot2_m"):
+            v = getattr(self, k)
+            if v is not None:
+                d[k] = [float(c) if math.isfinite(c) else None for c in v]
+        d.update(self.extra)
+        return d
+
+
+class JointSetLog:
+    """Append-only JSON-lines log of joint sets in a new run directory of its own.
+
+    The run directory ``<directory>/<UTC timestamp>_<counter>`` is created
+    new (never reused); ``append`` writes one line, flushes and fsyncs before
+    it returns, so a crash loses nothing already recorded.
+    """
+
+    def __init__(self, directory: str | Path, *, now: datetime | None = None):
+        base = Path(directory).expanduser()
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create the log directory {base}: {exc.strerror or exc}") from None
+        stamp = (now or datetime.now(timezone.utc)).strftime("%Y%m%dT%H%M%SZ")
+        for counter in range(1, 100_000):
+            run = base / f"{stamp}_{counter:03d}"
+            try:
+                run.mkdir()
+                break
+            except FileExistsError:
+                continue
+            except OSError as exc:
+                raise InputError(f"cannot create a run directory in {base}: {exc.strerror or exc}") from None
+        else:
+            raise InputError(f"{base}: no free run directory name for {stamp}")
+        self.run_dir = run
+        self.path = run / LOG_NAME
+        try:
+            self._fh = open(self.path, "x", encoding="utf-8")
+            os.fsync(self._fh.fileno())
+            _fsync_dir(run)
+            _fsync_dir(base)
+        except OSError as exc:
+            raise InputError(f"cannot create {self.path}: {exc.strerror or exc}") from None
+        self.count = 0
+
+    def append(self, joint_set: JointSet) -> None:
+        """Write one joint set durably (raises InputError if the disk refuses)."""
+        if self._fh is None:
+            raise InputError(f"{self.path}: the log is closed")
+        line = json.dumps(joint_set.to_dict(), allow_nan=False, separators=(",", ":")) + "\n"
+        try:
+            self._fh.write(line)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot write {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
+        self.count += 1
+
+    def close(self) -> None:
+        if self._fh is not None:
+            try:
+                self._fh.close()
+            finally:
+                self._fh = None
+
+    def __enter__(self) -> "JointSetLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _fsync_dir(p: Path) -> None:
+    try:
+        fd = os.open(p, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _parse_line(text: str, where: str) -> JointSet:
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{where}: not valid JSON ({exc.msg})") from None
+    if not isinstance(d, dict):
+        raise DataError(f"{where}: expected a JSON object")
+    names, pos, stamp, label = d.get("names"), d.get("positions"), d.get("stamp_ns"), d.get("placement")
+    if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names) \
+            or len(set(names)) != len(names):
+        raise DataError(f"{where}: 'names' must be a list of distinct non-empty strings")
+    if not isinstance(pos, list) or len(pos) != len(names) \
+            or not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in pos):
+        raise DataError(f"{where}: 'positions' must be {len(names)} finite numbers")
+    if not isinstance(stamp, int) or isinstance(stamp, bool):
+        raise DataError(f"{where}: 'stamp_ns' must be an integer")
+    if not isinstance(label, str) or not label.strip():
+        raise DataError(f"{where}: 'placement' must be a non-empty string")
+    return JointSet(tuple(names), tuple(float(p) for p in pos), stamp, label)
+
+
+def read_log(path: str | Path, *, joint_names: Sequence[str] | None = None,
+             warn: Callable[[str], None] | None = None) -> JointSets:
+    """Read a joint-set log (the ``.jsonl`` file or its run directory) into JointSets.
+
+    Positions are ordered as ``joint_names`` (default: the names of the first
+    line). A truncated last line (a crash while writing it) is skipped with a
+    warning (``warn``, default ``warnings.warn`` with LogWarning); any other
+    malformed line raises DataError with its line number.
+    """
+    p = Path(path).expanduser()
+    if p.is_dir():
+        p = p / LOG_NAME
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{p}: no such joint-set log") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc.__class__.__name__})") from None
+    warn = warn or (lambda m: warnings.warn(m, LogWarning, stacklevel=3))
+    lines = text.split("\n")
+    truncated_tail = not text.endswith("\n")          # the last element is then an unfinished line
+    expected = tuple(joint_names) if joint_names is not None else None
+    rows, labels, stamps = [], [], []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        where = f"{p}: line {number}"
+        last = number == len(lines)
+        try:
+            js = _parse_line(line, where)
+        except DataError:
+            if last and truncated_tail:
+                warn(f"{where}: skipped a truncated last line (written when the recorder stopped?)")
+                continue
+            raise
+        if expected is None:
+            expected = js.names
+        if set(js.names) != set(expected) or len(js.names) != len(expected):
+            raise DataError(f"{where}: joint names {list(js.names)}, expected {list(expected)}")
+        rows.append([js.positions[js.names.index(n)] for n in expected])
+        labels.append(js.placement)
+        stamps.append(js.stamp_ns)
+    if not rows:
+        raise DataError(f"{p}: no joint sets in the log")
+    return JointSets(q_rad=np.array(rows), placements=tuple(labels), joint_names=expected, stamps_ns=tuple(stamps))
+
+
+# ----------------------------------------------------------------- placements
+
+
+class PlacementLabels:
+    """``<prefix>_1``, ``<prefix>_2``, ...: ``current``, and ``next()`` to start the following one."""
+
+    def __init__(self, prefix: str = "placement"):
+        prefix = str(prefix).strip()
+        if not prefix:
+            raise InputError("the placement prefix must be a non-empty string")
+        self.prefix = prefix
+        self.index = 1
+
+    @property
+    def current(self) -> str:
+        return f"{self.prefix}_{self.index}"
+
+    def next(self) -> str:
+        self.index += 1
+        return self.current

@@ -1,0 +1,274 @@
+"""``calibration_service``: collects the latched joint sets and identifies the joint zero offsets on request.
+
+``calibration/identify`` (Trigger) runs the core identification on every
+joint set received so far; on success the offsets go out latched on
+``calibration/offsets``, the full result JSON on ``calibration/result`` and
+the result YAML into a new file in ``output_dir``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import threading
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
+from ..core.jointsets import JointSets
+from ..core.model import load_model
+from ..errors import CalibError, InputError
+from ..io.results import dumps, result_dict, result_yaml, write_new
+from .common import IDENTIFY, JOINT_SETS, LATCHED, OFFSETS, OK, WARN, Diagnostics, declare, run
+
+RESULT = "calibration/result"
+CLEAR = "calibration/clear"
+DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/results"
+# The current offsets / result: latched, but only the newest one.
+LATEST = QoSProfile(depth=1, history=LATCHED.history, reliability=LATCHED.reliability, durability=LATCHED.durability)
+
+
+def identification_config(*, estimate_mount: bool, method: str, sigma_q_rad: float, sigma_psd_m: float,
+                          psd1_clearance_m: float, separation_m: float) -> IdentificationConfig:
+    """The IdentificationConfig of these parameters: the same options as ``dual-psd-calib identify``."""
+    for name, v in (("sigma_psd_m", sigma_psd_m), ("psd1_clearance_m", psd1_clearance_m),
+                    ("separation_m", separation_m)):
+        if not (math.isfinite(v) and v > 0):
+            raise InputError(f"parameter {name} must be a positive number, got {v}")
+    if not math.isfinite(sigma_q_rad):
+        raise InputError(f"parameter sigma_q_rad must be a number (< 0: the model's), got {sigma_q_rad}")
+    return IdentificationConfig(
+        parameters=MOUNT_PARAMETERS if estimate_mount else OFFSET_PARAMETERS,
+        method=method,
+        sigma_q_rad=None if sigma_q_rad < 0 else float(sigma_q_rad),
+        sigma_psd_m=float(sigma_psd_m),
+        station_offsets_m=(float(psd1_clearance_m), float(psd1_clearance_m) + float(separation_m)),
+    )
+
+
+def summary(res, path: Path | None = None) -> str:
+    """The one-line answer: offsets, 1-sigma, condition, residual, where the YAML went."""
+    names = res.joint_names
+    parts = []
+    for i in range(1, 6):
+        p = f"delta_{i + 1}"
+        sd = res.std_of(p) if p in res.parameters else 0.0
+        parts.append(f"{names[i]} {np.degrees(res.offsets_rad[i]):+.4f} deg (1s {np.degrees(sd):.4f})")
+    text = (f"identified {res.n_joint_sets} joint sets, {res.n_placements} placement"
+            f"{'s' if res.n_placements != 1 else ''}: " + ", ".join(parts))
+    if res.mount_estimated:
+        mp = res.mount.params
+        text += f"; mount b2 {mp['b2']:+.6f}, oy {mp['oy'] * 1e3:+.4f} mm, oz {mp['oz'] * 1e3:+.4f} mm"
+    text += f"; cond {res.condition_number:.1f}, rms {res.residual_rms_m * 1e6:.1f} um"
+    if path is not None:
+        text += f"; wrote {path}"
+    if res.warnings:
+        text += "; warning: " + "; ".join(res.warnings)
+    return text
+
+
+class CalibrationService(Node):
+    NODE_NAME = "calibration_service"
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
+        model_file = declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)")
+        estimate_mount = declare(self, "estimate_mount", False,
+                                 "also identify the laser mount (b2, oy, oz; b1 is absorbed by joint_6)")
+        method = declare(self, "method", "symmetric",
+                         "residual: symmetric line deviations, or the paper's ratios", choices=("symmetric", "paper"))
+        sigma_q = declare(self, "sigma_q_rad", -1.0, "encoder noise per joint [rad] (< 0: the model's)",
+                          lo=-1.0, hi=0.1)
+        sigma_psd = declare(self, "sigma_psd_m", 2e-6, "PSD spot noise [m]", lo=1e-9, hi=1e-2)
+        clearance = declare(self, "psd1_clearance_m", 0.18,
+                            "PSD1 distance beyond the closest laser position [m]", lo=1e-3, hi=10.0)
+        separation = declare(self, "separation_m", 0.06, "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0)
+        out = declare(self, "output_dir", DEFAULT_OUTPUT_DIR,
+                      "directory for the result YAML files, one new file per identification (~ expanded; "
+                      "created if missing)")
+        self.min_sets = declare(self, "min_joint_sets", 3, "identify refuses with fewer joint sets than this",
+                                lo=3, hi=1_000_000)
+
+        self.model = load_model(model_file or None)
+        self.config = identification_config(estimate_mount=estimate_mount, method=method, sigma_q_rad=sigma_q,
+                                            sigma_psd_m=sigma_psd, psd1_clearance_m=clearance,
+                                            separation_m=separation)
+        self.output_dir = Path(os.path.expanduser(out))
+        try:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"parameter output_dir: cannot create {self.output_dir}: {exc.strerror or exc}") from None
+
+        self._lock = threading.Lock()
+        self.rows: list[np.ndarray] = []
+        self.labels: list[str] = []
+        self.stamps: list[int] = []
+        self._seen: set[tuple[int, str]] = set()
+        self.rejected = 0
+        self.duplicates = 0
+        self.last_summary = "no identification yet"
+        self.last_ok: bool | None = None
+
+        self.offsets_pub = self.create_publisher(JointState, OFFSETS, LATEST)
+        self.result_pub = self.create_publisher(String, RESULT, LATEST)
+        self.sub = self.create_subscription(JointState, JOINT_SETS, self._on_joint_set, LATCHED)
+        work = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, IDENTIFY, self._identify, callback_group=work)
+        self.create_service(Trigger, CLEAR, self._clear, callback_group=work)
+        self.diagnostics = Diagnostics(self)
+        self.diagnostics.add("identification", self._diagnose)
+        self.get_logger().info(
+            f"model {self.model.name}; method {self.config.method}; parameters {', '.join(self.config.parameters)}; "
+            f"results into {self.output_dir}")
+
+    # ---------------------------------------------------------- joint sets
+
+    def _reject(self, why: str) -> None:
+        with self._lock:
+            self.rejected += 1
+            n = self.rejected
+        self.get_logger().warning(f"rejected a joint set on {self.sub.topic_name}: {why} ({n} rejected so far)",
+                                  throttle_duration_sec=5.0)
+
+    def _on_joint_set(self, msg: JointState) -> None:
+        try:
+            names = [str(n) for n in msg.name]
+            pos = np.asarray(msg.position, dtype=float)
+            label = str(msg.header.frame_id)
+            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            expected = self.model.joint_names
+            if len(names) != len(expected) or set(names) != set(expected):
+                return self._reject(f"joint names {names}, expected {list(expected)}")
+            if pos.shape != (len(names),):
+                return self._reject(f"{pos.size} positions for {len(names)} joint names")
+            row = pos[[names.index(n) for n in expected]]
+            if not np.isfinite(row).all():
+                return self._reject("non-finite position")
+            if not label.strip():
+                return self._reject("empty header.frame_id (the placement label)")
+            with self._lock:
+                key = (stamp, label)
+                if key in self._seen:
+                    self.duplicates += 1
+                    return None
+                self._seen.add(key)
+                self.rows.append(row)
+                self.labels.append(label)
+                self.stamps.append(stamp)
+                n = len(self.rows)
+            self.get_logger().info(f"joint set {n} received ({label})")
+        except Exception as exc:  # noqa: BLE001 - a bad message must never take the node down
+            self._reject(f"cannot use it ({type(exc).__name__}: {exc})")
+        return None
+
+    def _data(self) -> JointSets | None:
+        with self._lock:
+            if not self.rows:
+                return None
+            return JointSets(q_rad=np.vstack(self.rows), placements=tuple(self.labels),
+                             joint_names=self.model.joint_names, stamps_ns=tuple(self.stamps))
+
+    # ------------------------------------------------------------ services
+
+    def _fail(self, response, message: str):
+        response.success = False
+        response.message = message
+        self.last_ok = False
+        self.last_summary = message
+        self.get_logger().warning(f"identify: {message}")
+        return response
+
+    def _identify(self, request, response):
+        try:
+            return self._identify_inner(response)
+        except Exception as exc:  # noqa: BLE001 - the service answers, whatever happens
+            self.get_logger().error(f"identify: internal error: {type(exc).__name__}: {exc}")
+            return self._fail(response, f"internal error ({type(exc).__name__}: {exc})")
+
+    def _identify_inner(self, response):
+        data = self._data()
+        n = 0 if data is None else len(data)
+        if n < self.min_sets:
+            return self._fail(response, f"{n} joint set{'s' if n != 1 else ''} received on {self.sub.topic_name}; "
+                                        f"at least {self.min_sets} are needed")
+        try:
+            res = identify(self.model, data, self.config)
+        except CalibError as exc:
+            return self._fail(response, str(exc))
+        doc = result_dict(res)
+        self.result_pub.publish(String(data=dumps(doc)))
+        if not res.ok:
+            return self._fail(response, "not usable: " + "; ".join(res.warnings) + " (" + summary(res) + ")")
+        try:
+            path = self._write(result_yaml(res, model_name=self.model.name,
+                                           source=f"topic {self.sub.topic_name} ({n} joint sets)"))
+        except CalibError as exc:
+            return self._fail(response, f"{summary(res)}; but the result was not saved: {exc}")
+        msg = JointState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.name = list(self.model.joint_names[1:6])
+        msg.position = [float(v) for v in res.offsets_rad[1:6]]
+        self.offsets_pub.publish(msg)
+        response.success = True
+        response.message = summary(res, path)
+        self.last_ok = True
+        self.last_summary = response.message
+        self.get_logger().info(response.message)
+        return response
+
+    def _write(self, text: str) -> Path:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        for counter in range(1, 10_000):
+            path = self.output_dir / f"calibration_{stamp}_{counter:03d}.yaml"
+            if path.exists():
+                continue
+            try:
+                return write_new(path, text)
+            except InputError:
+                if path.exists():        # taken meanwhile: the next name
+                    continue
+                raise
+        raise InputError(f"{self.output_dir}: no free result file name for {stamp}")
+
+    def _clear(self, request, response):
+        with self._lock:
+            n = len(self.rows)
+            self.rows.clear()
+            self.labels.clear()
+            self.stamps.clear()
+            # Keep _seen: the latched history of a publisher must not bring the forgotten sets back.
+        response.success = True
+        response.message = f"forgot {n} joint set{'s' if n != 1 else ''}"
+        self.get_logger().info(response.message)
+        return response
+
+    # --------------------------------------------------------- diagnostics
+
+    def _diagnose(self):
+        with self._lock:
+            n, rej, dup = len(self.rows), self.rejected, self.duplicates
+            placements = len(set(self.labels))
+        values = {"sets received": n, "placements": placements, "rejected": rej, "duplicates ignored": dup,
+                  "last result": self.last_summary}
+        if self.last_ok is False:
+            return WARN, f"{n} joint sets; last identify failed: {self.last_summary}", values
+        if rej:
+            return WARN, f"{n} joint sets; {rej} malformed joint-set message(s) rejected", values
+        return OK, f"{n} joint sets, {placements} placement(s); {self.last_summary}", values
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(CalibrationService, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,213 @@
+"""The recorder node over real rclpy: refuses while moving / off-centre, records latched + to disk."""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from rostest import ros  # noqa: F401  (fixture)
+
+from dual_psd_calib.core.recording import read_log
+
+from geometry_msgs.msg import PointStamped  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from dual_psd_calib.nodes.common import LATCHED, STREAM  # noqa: E402
+
+NAMES = [f"joint_{i}" for i in range(1, 7)]
+Q0 = np.array([0.05, 0.3, -0.2, 0.4, 0.6, -0.5])
+TRANSIENT = ("stale", "not full", "too few joint_states")
+BUILTIN = {"use_sim_time", "start_type_description_service"}
+CONFIG = Path(__file__).resolve().parent.parent / "config" / "recorder.params.yaml"
+
+
+class Feeder:
+    """Fake robot driver (200 Hz) and PSD driver (500 Hz) on the test's node."""
+
+    def __init__(self, node, rng):
+        self.node, self.rng = node, rng
+        self.q = Q0.copy()
+        self.velocity = np.zeros(6)
+        self.noise = 2e-6
+        self.names = list(NAMES)
+        self.spot1 = np.zeros(2)
+        self.spot2 = np.zeros(2)
+        self.spots_on = True
+        self.t0 = time.monotonic()
+        self.js_pub = node.create_publisher(JointState, "/joint_states", STREAM)
+        self.s1_pub = node.create_publisher(PointStamped, "/psd1/spot", STREAM)
+        self.s2_pub = node.create_publisher(PointStamped, "/psd2/spot", STREAM)
+        node.create_timer(1 / 200, self.joints)
+        node.create_timer(1 / 500, self.spots)
+
+    def truth(self):
+        return self.q + self.velocity * (time.monotonic() - self.t0)
+
+    def joints(self):
+        q = self.truth() + self.rng.normal(0, self.noise, 6)
+        msg = JointState()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        # Reversed order, plus an extra joint: the recorder must pick its six by name.
+        order = [5, 4, 3, 2, 1, 0]
+        msg.name = [self.names[i] for i in order] + ["gripper"]
+        msg.position = [float(q[i]) for i in order] + [0.0]
+        self.js_pub.publish(msg)
+
+    def spots(self):
+        if not self.spots_on:
+            return
+        stamp = self.node.get_clock().now().to_msg()
+        for pub, s, frame in ((self.s1_pub, self.spot1, "psd1"), (self.s2_pub, self.spot2, "psd2")):
+            m = PointStamped()
+            m.header.stamp = stamp
+            m.header.frame_id = frame
+            noisy = s + self.rng.normal(0, 0.5e-6, 2)
+            m.point.x, m.point.y = float(noisy[0]), float(noisy[1])
+            pub.publish(m)
+
+
+def settle(ros, seconds=0.35):
+    end = time.monotonic() + seconds
+    ros.spin_until(lambda: time.monotonic() > end, seconds + 1)
+
+
+def test_recorder(ros, tmp_path):
+    t_start = time.monotonic()
+    out = tmp_path / "runs"
+    # Max ages above the default 0.2 s: a loaded test machine can stall a process that long.
+    ros.procs.start("recorder", "--params-file", str(CONFIG), "-p", f"output_dir:={out}",
+                    "-p", "spot_max_age_s:=0.6", "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
+    feeder = Feeder(ros.node, np.random.default_rng(3))
+    clients = {k: ros.node.create_client(Trigger, f"/recorder/{k}") for k in ("record", "clear", "next_placement")}
+    for c in clients.values():
+        assert c.wait_for_service(timeout_sec=10)
+
+    def record(tries=4):
+        # On a loaded machine a node process can stall for a while; a refusal for a
+        # timing reason (stale, window not full) is then right, and a retry is what the aimer does.
+        for _ in range(tries):
+            r = ros.call(clients["record"], Trigger.Request())
+            if not any(w in r.message for w in TRANSIENT):
+                return r
+            settle(ros, 0.3)
+        return r
+
+    # Moving: 5 mrad/s on joint 3.
+    feeder.velocity[2] = 5e-3
+    settle(ros)
+    r = record()
+    assert not r.success and "moving" in r.message and "joint_3" in r.message, r.message
+
+    # Still, but PSD1 is 20 um off centre.
+    feeder.q, feeder.velocity[:] = feeder.truth(), 0.0
+    feeder.t0 = time.monotonic()
+    feeder.spot1 = np.array([20e-6, 0.0])
+    settle(ros)
+    r = record()
+    assert not r.success and "PSD1" in r.message and "off centre" in r.message, r.message
+
+    # NaN on PSD2.
+    feeder.spot1 = np.zeros(2)
+    feeder.spot2 = np.array([np.nan, np.nan])
+    settle(ros)
+    r = record()
+    assert not r.success and "PSD2 spot invalid (NaN)" in r.message, r.message
+
+    # Still and centred: recorded.
+    feeder.spot2 = np.array([0.5e-6, 0.0])
+    settle(ros)
+    r = record()
+    assert r.success, r.message
+    assert r.message.startswith("joint set 1 (placement_1, 1 in this placement) recorded; spots "), r.message
+
+    # A late subscriber (transient-local) still gets it.
+    got = []
+    ros.node.create_subscription(JointState, "/calibration/joint_sets", got.append, LATCHED)
+    assert ros.spin_until(lambda: len(got) == 1, 5)
+    m = got[0]
+    assert list(m.name) == NAMES and m.header.frame_id == "placement_1"
+    assert np.abs(np.array(m.position) - feeder.q).max() < 3e-6        # averaged readings, in model order
+    stamp_ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+    assert stamp_ns > 0
+
+    # ... and it is on disk, with the very same numbers.
+    logs = list(out.glob("*/joint_sets.jsonl"))
+    assert len(logs) == 1
+    data = read_log(logs[0])
+    assert len(data) == 1 and data.placements == ("placement_1",)
+    assert np.array_equal(data.q_rad[0], np.array(m.position)) and data.stamps_ns == (stamp_ns,)
+
+    # Second set in the same placement, then a new placement.
+    r = record()
+    assert r.success and "joint set 2 (placement_1, 2 in this placement)" in r.message, r.message
+    r = ros.call(clients["next_placement"], Trigger.Request())
+    assert r.success and "placement_2" in r.message
+    r = record()
+    assert r.success and "joint set 3 (placement_2, 1 in this placement)" in r.message, r.message
+    assert ros.spin_until(lambda: len(got) == 3, 5)
+    assert got[2].header.frame_id == "placement_2"
+    assert len(read_log(logs[0])) == 3
+
+    # Joint names that don't match (once the last of ours is stale).
+    feeder.names = ["a1", "a2", "a3", "a4", "a5", "a6"]
+    settle(ros, 0.9)
+    r = record(tries=1)
+    assert not r.success and "joint names" in r.message, r.message
+    feeder.names = list(NAMES)
+    settle(ros)
+
+    # Spots stop: stale.
+    feeder.spots_on = False
+    settle(ros, 0.9)
+    r = record(tries=1)
+    assert not r.success and "stale" in r.message, r.message
+    feeder.spots_on = True
+
+    # clear: says how many, keeps the log; the next set starts from 1 in a new run directory.
+    r = ros.call(clients["clear"], Trigger.Request())
+    assert r.success and "cleared 3 joint sets" in r.message, r.message
+    assert logs[0].exists() and len(read_log(logs[0])) == 3
+    settle(ros)
+    r = record()
+    assert r.success and r.message.startswith("joint set 1 (placement_2, 1 in this placement)"), r.message
+    assert len(list(out.glob("*/joint_sets.jsonl"))) == 2
+    # A subscriber that joins now gets only the set recorded after the clear.
+    late = []
+    ros.node.create_subscription(JointState, "/calibration/joint_sets", late.append, LATCHED)
+    assert ros.spin_until(lambda: len(late) >= 1, 5)
+    settle(ros, 0.3)
+    assert len(late) == 1
+
+    codes = ros.procs.stop_all()
+    assert codes == {"recorder": 0}, ros.procs.log("recorder")
+    assert time.monotonic() - t_start < 30          # typically 3-8 s; a guard against hangs
+
+
+def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
+    """The packaged params file has every parameter of the node, at the node's default."""
+    from rclpy.parameter import Parameter
+    from dual_psd_calib.nodes.recorder import Recorder
+
+    node = Recorder(context=ros.context, parameter_overrides=[Parameter("output_dir", value=str(tmp_path))])
+    try:
+        doc = yaml.safe_load(CONFIG.read_text())
+        params = doc["/**/recorder"]["ros__parameters"]
+        declared = {n for n in node._parameters if n not in BUILTIN}
+        assert set(params) == declared
+        for k, v in params.items():
+            if k == "output_dir":
+                assert v == "~/.ros/dual_psd_calib/runs"
+                continue
+            value = node.get_parameter(k).value
+            assert (list(value) if isinstance(v, list) else value) == v, k
+            assert node.describe_parameter(k).description, k
+    finally:
+        node.destroy_node()
+
+
+def test_bad_parameter_exits_2(ros, tmp_path):
+    p = ros.procs.start("recorder", "-p", f"output_dir:={tmp_path}", "-p", "joint_names:=[a, b]")
+    assert p.wait(15) == 2
+    assert "joint_names" in ros.procs.log("recorder")
