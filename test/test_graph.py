@@ -1,0 +1,164 @@
+"""The node graph as a whole: ros2-run resolution, the launch file, the aimer over topics, end to end."""
+
+import ast
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from rostest import ros  # noqa: F401  (fixture)
+
+ROOT = Path(__file__).resolve().parent.parent
+EXECUTABLES = ("psd_driver", "sim_robot", "aimer", "recorder", "calibration_service")
+
+
+def _setup_nodes():
+    tree = ast.parse((ROOT / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "NODES":
+            return tuple(ast.literal_eval(node.value))
+    raise AssertionError("setup.py has no NODES")
+
+
+def test_every_node_has_an_entry_point_and_a_params_file():
+    nodes = _setup_nodes()
+    assert set(EXECUTABLES) <= set(nodes)
+    for n in nodes:
+        assert (ROOT / "dual_psd_calib" / "nodes" / f"{n}.py").is_file()
+        params = yaml.safe_load((ROOT / "config" / f"{n}.params.yaml").read_text())
+        key = next(iter(params))
+        assert list(params) == [key] and key in (n, f"/**/{n}") and "ros__parameters" in params[key]
+
+
+def test_launch_file_names_real_executables_and_files():
+    src = (ROOT / "launch" / "calibration_cell.launch.py").read_text()
+    tree = ast.parse(src)                                  # syntax
+    names = None
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "NODES":
+            names = ast.literal_eval(node.value)
+    assert names and set(names) <= set(_setup_nodes())
+    assert "generate_launch_description" in src
+    for n in names:
+        assert (ROOT / "config" / f"{n}.params.yaml").is_file()
+
+
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory):
+    ws = tmp_path_factory.mktemp("ws")
+    (ws / "src").mkdir()
+    (ws / "src" / "dual_psd_calib").symlink_to(ROOT)
+    colcon = Path(sys.executable).parent / "colcon"
+    env = dict(os.environ, HOME=str(ws))
+    p = subprocess.run([str(colcon), "build", "--base-paths", "src", "--build-base", "build",
+                        "--install-base", "install"], cwd=ws, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    return ws / "install"
+
+
+def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
+    from ament_index_python.packages import get_package_prefix, get_package_share_directory
+    old = os.environ.get("AMENT_PREFIX_PATH")
+    os.environ["AMENT_PREFIX_PATH"] = str(colcon_install / "dual_psd_calib") + (os.pathsep + old if old else "")
+    try:
+        prefix = Path(get_package_prefix("dual_psd_calib"))
+        share = Path(get_package_share_directory("dual_psd_calib"))
+    finally:
+        if old is None:
+            del os.environ["AMENT_PREFIX_PATH"]
+        else:
+            os.environ["AMENT_PREFIX_PATH"] = old
+    assert prefix == colcon_install / "dual_psd_calib"
+    assert (share / "package.xml").is_file() and (share / "config" / "irb120.yaml").is_file()
+    assert (share / "launch" / "calibration_cell.launch.py").is_file()
+    site = next((prefix / "lib").glob("python3*/site-packages"))
+    env = dict(os.environ, ROS_DOMAIN_ID=str(np.random.default_rng().integers(101, 200)),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_LOG_DIR=str(tmp_path / "log"),
+               PYTHONPATH=str(site), HOME=str(tmp_path))
+    for exe in EXECUTABLES + ("dual-psd-calib",):
+        path = prefix / "lib" / "dual_psd_calib" / exe
+        assert path.is_file() and os.access(path, os.X_OK), exe
+    # Every node starts with --ros-args and shuts down cleanly on SIGINT.
+    procs = {}
+    try:
+        for exe in EXECUTABLES:
+            args = ["--ros-args", "-p", f"output_dir:={tmp_path / exe}"] if exe in ("recorder", "calibration_service") \
+                else ["--ros-args", "-r", "__node:=" + exe]
+            procs[exe] = subprocess.Popen([str(prefix / "lib" / "dual_psd_calib" / exe), *args], env=env,
+                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        time.sleep(4.0)
+        for exe, p in procs.items():
+            assert p.poll() is None, f"{exe} exited: {p.stdout.read().decode()[-500:]}"
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {}
+        for exe, p in procs.items():
+            try:
+                codes[exe] = p.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                codes[exe] = p.wait(5)
+    assert codes == {e: 0 for e in EXECUTABLES}
+    out = subprocess.run([str(prefix / "lib" / "dual_psd_calib" / "dual-psd-calib"), "--version"], env=env,
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and "dual-psd-calib" in out.stdout
+
+
+def _spot_listener(ros):
+    from geometry_msgs.msg import PointStamped
+    got = []
+    ros.node.create_subscription(PointStamped, "/psd1/spot", lambda m: got.append((1, m.point.x, m.point.y)), 50)
+    ros.node.create_subscription(PointStamped, "/psd2/spot", lambda m: got.append((2, m.point.x, m.point.y)), 50)
+    return got
+
+
+def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
+    from std_srvs.srv import Trigger
+    ros.procs.start("sim_robot", "-p", "rate_hz:=125.0", "-p", "max_acceleration_rad_s2:=60.0")
+    ros.procs.start("psd_driver", "-p", "rate_hz:=125.0")
+    ros.procs.start("aimer")
+    got = _spot_listener(ros)
+    assert ros.spin_until(lambda: any(np.isfinite(x) for _, x, _ in got), 30.0)
+    start = np.array([[x, y] for k, x, y in got[-20:] if k == 1 and np.isfinite(x)]).mean(axis=0)
+    assert np.hypot(*start) > 200e-6                       # the operator's start: a few hundred um off
+    res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 60.0)
+    assert res.success, res.message
+    iterations = int(res.message.split("aimed in ")[1].split(" ")[0])
+    assert iterations <= 10
+    got.clear()
+    ros.spin_until(lambda: len(got) > 200, 10.0)
+    s1 = np.array([[x, y] for k, x, y in got if k == 1]).mean(axis=0)
+    s2 = np.array([[x, y] for k, x, y in got if k == 2]).mean(axis=0)
+    assert np.max(np.abs(np.r_[s1, s2])) <= 2e-6
+    # Without spots (the driver gone), the aimer refuses instead of moving blindly.
+    ros.procs.stop(ros.procs.procs[1][1])
+    time.sleep(1.0)
+    res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 30.0)
+    assert not res.success and "spots" in res.message
+
+
+def test_end_to_end_small_cell(tmp_path, cell):
+    """The graph in separate processes calibrates a one-placement cell and recovers its offsets."""
+    from dual_psd_calib.cli.demo import run_demo
+    from dual_psd_calib.core.simcell import load_cell
+    raw = yaml.safe_load(cell.path.read_text())
+    raw["placements"] = raw["placements"][:1]
+    raw["design"] = {"s_m": [-0.12, 0.0, 0.12], "phi_rad": [-1.5707963267948966, 0.0]}
+    raw["robot_model"] = str(cell.path.parent / "irb120.yaml")
+    small = tmp_path / "small_cell.yaml"
+    small.write_text(yaml.safe_dump(raw))
+    doc = run_demo(load_cell(small), say=lambda _m: None, workdir=tmp_path / "run")
+    assert doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
+    for j, err in doc["errors_deg"].items():
+        assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
+    assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
+    json.dumps(doc, allow_nan=False)
