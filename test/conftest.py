@@ -24,3 +24,4 @@ import sys as _sys
 from pathlib import Path as _Path
 
 _sys.path.insert(0, str(_Path(__file__).parent))      # test helpers (rostest) importable
+pytest_plugins = ["rostest"]                          # the `ros` fixture for tests over rclpy

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import yaml
 
-from rostest import ros  # noqa: F401  (fixture)
 from test_identification import exact_sets
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import yaml
 
-from rostest import ros  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parent.parent
 EXECUTABLES = ("psd_driver", "sim_robot", "aimer", "recorder", "calibration_service")

@@ -6,7 +6,6 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from rostest import ros  # noqa: F401  (fixture)
 
 from dual_psd_calib.core.recording import read_log
 

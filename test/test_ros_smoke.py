@@ -1,6 +1,5 @@
 """The ROS test harness itself: an isolated domain, a Context per test, processes reaped."""
 
-from rostest import ros  # noqa: F401  (fixture)
 
 
 def test_context_and_node(ros):

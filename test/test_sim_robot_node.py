@@ -11,7 +11,6 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from dual_psd_calib.nodes import common
-from rostest import ros  # noqa: F401  (fixture)
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 EXACT = ("-p", "rate_hz:=200.0", "-p", "encoder_noise_rad:=0.0", "-p", "encoder_bias_rad:=0.0")

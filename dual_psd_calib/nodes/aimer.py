@@ -20,7 +20,6 @@ from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -226,18 +225,25 @@ class AimerNode(Node):
                 self._cond.wait(min(left, 0.1))
 
     def _record_now(self, point: tuple[float, float]) -> None:
+        """Ask the recorder to record; retry when it only saw the arm settling or its data lagging."""
         time.sleep(self.p["record_settle_s"])
         if not self._record.wait_for_service(timeout_sec=2.0):
             raise AimingError(f"recorder service {self._record.srv_name} is not available")
-        done = threading.Event()
-        fut = self._record.call_async(Trigger.Request())
-        fut.add_done_callback(lambda _f: done.set())
-        if not done.wait(10.0):
-            raise AimingError("the recorder did not answer within 10 s")
-        res = fut.result()
-        if not res.success:
-            raise AimingError(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
-                              f"{res.message}")
+        for attempt in range(3):
+            done = threading.Event()
+            fut = self._record.call_async(Trigger.Request())
+            fut.add_done_callback(lambda _f: done.set())
+            if not done.wait(10.0):
+                raise AimingError("the recorder did not answer within 10 s")
+            res = fut.result()
+            if res.success:
+                return
+            transient = any(w in res.message for w in ("moving", "stale", "window", "no joint", "no spots"))
+            if not transient or attempt == 2:
+                break
+            time.sleep(self.p["record_settle_s"])
+        raise AimingError(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
+                          f"{res.message}")
 
     # -- services ---------------------------------------------------------------------------
 
