@@ -1,0 +1,19 @@
+# psd_driver: every parameter with its default.
+#   ros2 run dual_psd_calib psd_driver --ros-args --params-file config/psd_driver.params.yaml
+psd_driver:
+  ros__parameters:
+    mode: sim                 # spot source: sim (virtual dual-PSD of the sim cell) | serial (not implemented yet)
+    rate_hz: 500.0            # sim: spot publish rate [Hz], 1..5000 (run-time changeable)
+    stale_timeout_s: 0.5      # sim: a joint state older than this gives NaN spots [s] (run-time changeable)
+    # --- sim ---
+    cell_file: ""             # sim cell YAML; "" = the packaged config/sim_cell.yaml
+    placement: ""             # device placement label of the cell; "" = the first (run-time changeable)
+    noise_m: -1.0             # PSD noise, 1-sigma per axis [m]; < 0 = the cell's psd_noise_m (run-time changeable)
+    joint_states_topic: sim/true_joint_states   # the arm's true, noise-free joint positions (from sim_robot)
+    joint_names: [joint_1, joint_2, joint_3, joint_4, joint_5, joint_6]   # model order
+    seed: -1                  # seed of the PSD noise; -1 = from the cell's seed
+    # --- serial (contract; used once mode serial exists) ---
+    port: /dev/ttyUSB0        # serial device path
+    baudrate: 115200
+    frame_format: psd2        # psd2 | quadrant
+    min_intensity: 1.0        # a spot whose sum signal is below this is invalid (published as NaN)

@@ -1,0 +1,460 @@
+"""psd_driver: publishes the spots of the dual-PSD device on psd1/spot and psd2/spot.
+
+Spot sources (parameter ``mode``):
+
+* ``sim`` -- a :class:`~dual_psd_calib.core.virtual_psd.VirtualPSD` in the
+  simulated cell, driven by the arm's true joint positions
+  (``sim/true_joint_states`` from sim_robot), sampled at ``rate_hz`` by a
+  steady-clock timer thread (:class:`SampleTimer`), one ``measure`` call per
+  tick. With no joint state yet, or one older than ``stale_timeout_s``, it
+  publishes NaN spots (never stale ones).
+* ``serial`` -- the real device over a serial line (contract: ``$PSD2`` /
+  ``$PSQ`` frames). Not implemented yet: the node refuses to start.
+
+A source is a small class that calls ``emit(spot1, spot2, stamp_ns)`` once per sample
+(from a timer or a reader thread), reports its own health through
+``status()``, validates/applies its run-time parameters, and is closed at
+shutdown; the node owns the publishers, the shared stamp, the rate and
+validity statistics and ``/diagnostics``. A new source (serial) registers in
+``SOURCES``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import ParameterException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+from ..core.simcell import SimCell, load_cell
+from ..core.virtual_psd import VirtualPSD
+from ..errors import CalibError, InputError
+from .common import ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, WARN, Diagnostics, declare, run
+
+NODE_NAME = "psd_driver"
+FRAME_IDS = ("psd1", "psd2")
+MODES = ("sim", "serial")
+_NAN2 = np.array([math.nan, math.nan])
+
+#: emit(spot1 (2,), spot2 (2,), stamp_ns=None): publish one sample; stamp_ns = its time on the node's
+#: clock [ns] (None: now)
+Emit = Callable[..., None]
+# Sim: a timer tick that comes late publishes the samples it missed (stamped at their scheduled
+# times, never in the future), up to this much backlog; a longer stall drops the backlog.
+MAX_BACKLOG_S = 0.05
+
+
+class SampleTimer:
+    """A periodic timer on the steady clock, in its own thread.
+
+    Why not ``node.create_timer``: under the MultiThreadedExecutor of ``common.run`` a 500 Hz rclpy
+    timer is dispatched late by 5-100 ms at a time (the executor thread re-submits pending work and
+    holds the GIL for whole switch intervals): measured 30-460 Hz of 500 on a loaded 2-core machine,
+    where this thread holds 500 Hz (a late wake-up publishes the samples it owes, see MAX_BACKLOG_S).
+    ``callback()`` does the work due and returns the monotonic time it wants to be called next;
+    ``stop()`` ends the thread.
+    """
+
+    def __init__(self, node: Node, callback: Callable[[], float], name: str):
+        self._node = node
+        self._callback = callback
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        due = time.monotonic()
+        last_error = ""
+        while not self._stop.wait(max(0.0, due - time.monotonic())):
+            try:
+                due = self._callback()
+            except Exception as exc:            # noqa: BLE001 -- a sampling thread must not die silently
+                if self._stop.is_set() or not self._node.context.ok():
+                    return                      # shutting down: the publishers are gone
+                if str(exc) != last_error:
+                    self._node.get_logger().error(f"sampling failed: {type(exc).__name__}: {exc}")
+                    last_error = str(exc)
+                due = time.monotonic() + 0.1
+
+    def stop(self, timeout: float = 1.0) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+
+class SpotSource:
+    """Interface of a spot source: it calls ``emit(spot1 (2,), spot2 (2,), stamp_ns=None)`` once per sample
+    [m], NaN = invalid, from one thread at a time (its timer or its reader thread)."""
+
+    mode = ""
+    #: parameters this source lets the user change at run time
+    runtime_parameters: frozenset[str] = frozenset()
+
+    def start(self) -> None:
+        """Start producing samples (called once the node is complete)."""
+
+    def expected_rate_hz(self) -> float | None:
+        """The rate the source should reach (None: set by the device)."""
+        return None
+
+    def status(self) -> tuple[int, str, dict]:
+        """(level, message, values) for /diagnostics."""
+        return OK, "", {}
+
+    def validate(self, name: str, value) -> str | None:
+        """A reason to reject a run-time change of a parameter, or None."""
+        return None
+
+    def apply(self, name: str, value) -> None:
+        """Apply an accepted run-time change."""
+
+    def close(self) -> None:
+        """Stop producing samples (timers, threads, ports)."""
+
+
+class SimSource(SpotSource):
+    """The virtual dual-PSD of the sim cell, looking at the arm's true joint positions."""
+
+    mode = "sim"
+    runtime_parameters = frozenset({"placement", "noise_m", "rate_hz", "stale_timeout_s"})
+
+    def __init__(self, node: "PSDDriver", emit: Emit):
+        self._node = node
+        self._emit = emit
+        cell_file = _declare(node, "cell_file", "", "sim cell YAML ('' = the packaged config/sim_cell.yaml)",
+                             read_only=True)
+        self.cell: SimCell = load_cell(cell_file or None)
+        self.labels = tuple(p.label for p in self.cell.placements)
+        placement = _declare(node, "placement", "", "device placement label of the sim cell ('' = the first; "
+                             "may be changed at run time)")
+        reason = self.validate("placement", placement)
+        if reason:
+            raise InputError(f"parameter placement: {reason}")
+        self._noise_param = _declare(node, "noise_m", -1.0, "PSD reading noise, 1-sigma per axis [m] "
+                                     "(< 0 = the cell's psd_noise_m)", lo=-1.0, hi=1e-3)
+        self.rate_hz = _declare(node, "rate_hz", 500.0, "spot publish rate [Hz]", lo=1.0, hi=5000.0)
+        self.stale_timeout_s = _declare(node, "stale_timeout_s", 0.5, "a joint state older than this gives "
+                                        "NaN spots [s]", lo=1e-3, hi=60.0)
+        self.topic = _declare(node, "joint_states_topic", SIM_TRUE_JOINT_STATES, "joint states the virtual PSD "
+                              "sees (sim: the arm's true, noise-free positions)", read_only=True)
+        seed = _declare(node, "seed", -1, "seed of the PSD noise (-1 = from the cell's seed)", lo=-1,
+                        hi=2**31 - 1, read_only=True)
+        names = _declare(node, "joint_names", list(self.cell.model.joint_names), "the six joint names, in "
+                         "model order", read_only=True)
+        if len(names) != 6 or len(set(names)) != 6 or not all(names):
+            raise InputError(f"parameter joint_names: needs 6 distinct non-empty names, got {list(names)}")
+        self.joint_names = tuple(names)
+        self._rng = np.random.default_rng(self.cell.seed if seed < 0 else seed)
+        self.vpsd = self._virtual(placement, self._noise_param)
+
+        # Latest usable joint state: (q (6,), monotonic receive time); one reference, swapped atomically.
+        self._latest: tuple[np.ndarray, float] | None = None
+        self._index_cache: tuple[tuple, list[int] | None, str] = ((None,), None, "")
+        self.n_rejected = 0
+        self.reject_reason = ""
+        self._state = "none"          # none | fresh | stale: for one log line per change
+        self._group_sub = MutuallyExclusiveCallbackGroup()
+        self._sub = node.create_subscription(JointState, self.topic, self._on_joint_state, STREAM,
+                                             callback_group=self._group_sub)
+        self._next: float | None = None   # monotonic time of the next sample due
+        self._last_stamp_ns = 0
+        self.n_dropped = 0                # samples given up after a stall longer than MAX_BACKLOG_S
+        self._lock = threading.Lock()     # sampling vs. run-time parameter changes
+        self._timer: SampleTimer | None = None
+
+    def _virtual(self, placement: str, noise_param: float) -> VirtualPSD:
+        noise = None if noise_param < 0 else noise_param
+        return VirtualPSD(self.cell, placement or None, noise_m=noise, rng=self._rng)
+
+    # -- joint states ----------------------------------------------------
+
+    def _indices(self, names: tuple[str, ...], n_pos: int) -> tuple[list[int] | None, str]:
+        key = (names, n_pos)
+        cached_key, idx, reason = self._index_cache
+        if cached_key == key:
+            return idx, reason
+        if not names:
+            idx, reason = (list(range(6)), "") if n_pos == 6 else (None, f"{n_pos} unnamed positions (need 6)")
+        else:
+            where = {n: i for i, n in enumerate(names)}
+            missing = [n for n in self.joint_names if n not in where]
+            if missing:
+                idx, reason = None, f"joint state without {', '.join(missing)}"
+            else:
+                idx, reason = [where[n] for n in self.joint_names], ""
+        self._index_cache = (key, idx, reason)
+        return idx, reason
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        idx, reason = self._indices(tuple(msg.name), len(msg.position))
+        if idx is not None and max(idx) >= len(msg.position):
+            idx, reason = None, f"joint state with {len(msg.name)} names but {len(msg.position)} positions"
+        if idx is None:
+            self._reject(reason)
+            return
+        q = np.asarray(msg.position, dtype=float)[idx]
+        if not np.all(np.isfinite(q)):
+            self._reject("non-finite joint position")
+            return
+        self._latest = (q, time.monotonic())
+
+    def _reject(self, reason: str) -> None:
+        self.n_rejected += 1
+        if reason != self.reject_reason:
+            self._node.get_logger().warning(f"ignoring joint states on {self._sub.topic_name}: {reason}")
+        self.reject_reason = reason
+
+    def age_s(self) -> float | None:
+        latest = self._latest
+        return None if latest is None else time.monotonic() - latest[1]
+
+    # -- sampling --------------------------------------------------------
+
+    def _tick(self) -> float:
+        """Publish the sample(s) due (one, unless the thread woke late); return when the next is due."""
+        with self._lock:
+            return self._sample()
+
+    def _sample(self) -> float:
+        now = time.monotonic()
+        period = 1.0 / self.rate_hz
+        if self._next is None:
+            self._next = now
+        if now < self._next:
+            return self._next
+        k = int((now - self._next) // period) + 1  # samples whose scheduled time has passed
+        if (k - 1) * period > MAX_BACKLOG_S:        # a long stall: drop the backlog, do not burst
+            self.n_dropped += k - 1
+            self._next = now
+            k = 1
+        sched = self._next + period * np.arange(k)
+        self._next += k * period
+        latest = self._latest
+        if latest is None or now - latest[1] > self.stale_timeout_s:
+            s1 = s2 = np.broadcast_to(_NAN2, (k, 2))
+            self._note("none" if latest is None else "stale")
+        else:
+            # One measure() call per tick: vectorised over the samples due.
+            s1, s2 = self.vpsd.measure(latest[0] if k == 1 else np.broadcast_to(latest[0], (k, 6)))
+            s1, s2 = np.reshape(s1, (k, 2)), np.reshape(s2, (k, 2))
+            self._note("fresh")
+        # Stamp each sample at its scheduled time, on the node's clock (read next to the steady one),
+        # strictly increasing whatever the jitter between the two reads.
+        mono, ros_ns = time.monotonic(), self._node.get_clock().now().nanoseconds
+        for i in range(k):
+            stamp = max(ros_ns - int((mono - sched[i]) * 1e9), self._last_stamp_ns + 1)
+            self._last_stamp_ns = stamp
+            self._emit(s1[i], s2[i], stamp)
+        return self._next
+
+    def _note(self, state: str) -> None:
+        if state == self._state:
+            return
+        self._state = state
+        log = self._node.get_logger()
+        if state == "stale":
+            log.warning(f"joint states on {self._sub.topic_name} older than {self.stale_timeout_s} s: "
+                        "publishing NaN spots")
+        elif state == "fresh":
+            log.info(f"joint states on {self._sub.topic_name}: publishing spots")
+
+    # -- SpotSource ------------------------------------------------------
+
+    def start(self) -> None:
+        self._timer = SampleTimer(self._node, self._tick, "psd_sim_sampler")
+
+    def expected_rate_hz(self) -> float | None:
+        return self.rate_hz
+
+    def status(self) -> tuple[int, str, dict]:
+        age = self.age_s()
+        values = {"placement": self.vpsd.label, "noise_m": self.vpsd.noise_m,
+                  "joint_states_topic": self._sub.topic_name,
+                  "joint_state_age_s": "never" if age is None else f"{age:.3f}",
+                  "rejected_joint_states": self.n_rejected, "dropped_samples": self.n_dropped}
+        if age is None:
+            msg = f"no joint states on {self._sub.topic_name}"
+            if self.reject_reason:
+                msg += f" (ignored {self.n_rejected}: {self.reject_reason})"
+            return ERROR, msg, values
+        if age > self.stale_timeout_s:
+            return ERROR, f"joint states stale ({age:.2f} s > {self.stale_timeout_s} s)", values
+        return OK, "", values
+
+    def validate(self, name: str, value) -> str | None:
+        if name == "placement" and value and value not in self.labels:
+            return f"unknown placement '{value}' (have: {', '.join(self.labels)})"
+        if name == "noise_m" and not math.isfinite(value):
+            return "noise_m must be finite"
+        return None
+
+    def apply(self, name: str, value) -> None:
+        with self._lock:
+            self._apply(name, value)
+
+    def _apply(self, name: str, value) -> None:
+        log = self._node.get_logger()
+        if name == "placement":
+            pl = self.vpsd.set_placement(value or None)
+            log.info(f"placement: {pl.label}")
+        elif name == "noise_m":
+            self._noise_param = float(value)
+            self.vpsd = self._virtual(self.vpsd.label, self._noise_param)
+            log.info(f"PSD noise: {self.vpsd.noise_m:g} m")
+        elif name == "stale_timeout_s":
+            self.stale_timeout_s = float(value)
+        elif name == "rate_hz":
+            self.rate_hz = float(value)
+            self._next = None
+            log.info(f"publish rate: {self.rate_hz:g} Hz")
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.stop()
+
+
+def _declare(node: Node, name: str, default, description: str, **kwargs):
+    """common.declare, with a bad override (type, range) as one InputError line instead of a traceback."""
+    try:
+        return declare(node, name, default, description, **kwargs)
+    except ParameterException as exc:
+        text = str(exc)
+        if text.endswith(f": {name}"):
+            text = text[: -len(name) - 2]
+        text = text.split("Reason: ", 1)[-1]
+        if isinstance(default, float) and "'INTEGER'" in text:
+            text += f" (write it as a float, e.g. {float(default)!r})"
+        raise InputError(f"parameter {name}: {text}") from None
+    except CalibError as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(str(exc)) from None
+
+
+def _serial_source(node: "PSDDriver", emit: Emit) -> SpotSource:
+    raise InputError("mode serial is not implemented yet")
+
+
+#: mode -> factory(node, emit) of its spot source
+SOURCES: dict[str, Callable[["PSDDriver", Emit], SpotSource]] = {"sim": SimSource, "serial": _serial_source}
+
+
+class PSDDriver(Node):
+    """Publishes psd1/spot and psd2/spot (PointStamped, same stamp per pair) and /diagnostics."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self._lock = threading.Lock()
+        self._n = 0                 # samples published since the last diagnostics
+        self._n_valid = 0
+        self._window_start = time.monotonic()
+        self.source: SpotSource | None = None
+        self.mode = _declare(self, "mode", "sim", "spot source", choices=MODES, read_only=True)
+        # The serial line (contract); used by mode serial.
+        _declare(self, "port", "/dev/ttyUSB0", "serial device path (mode serial)", read_only=True)
+        _declare(self, "baudrate", 115200, "serial baud rate (mode serial)", lo=1, hi=10_000_000,
+                 read_only=True)
+        _declare(self, "frame_format", "psd2", "serial frame format (mode serial)",
+                 choices=("psd2", "quadrant"), read_only=True)
+        _declare(self, "min_intensity", 1.0, "a spot whose sum signal is below this is invalid (mode serial)",
+                 lo=0.0, hi=1e12)
+        self._pub1 = self.create_publisher(PointStamped, PSD1_SPOT, STREAM)
+        self._pub2 = self.create_publisher(PointStamped, PSD2_SPOT, STREAM)
+        self._msgs = tuple(PointStamped() for _ in FRAME_IDS)
+        for m, frame in zip(self._msgs, FRAME_IDS):
+            m.header.frame_id = frame
+            m.point.z = 0.0
+        self.source = SOURCES[self.mode](self, self._emit)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._post_set_parameters)
+        self._diag = Diagnostics(self, 1.0, hardware_id="dual_psd_device")
+        self._diag.add("spots", self._check)
+        self.source.start()
+        self.get_logger().info(f"mode {self.mode}: publishing {self._pub1.topic_name}, {self._pub2.topic_name}")
+
+    # -- publishing ------------------------------------------------------
+
+    def _emit(self, s1: np.ndarray, s2: np.ndarray, stamp_ns: int | None = None) -> None:
+        """Publish one sample: both spots with one stamp. Called by one thread at a time (the source's)."""
+        if stamp_ns is None:
+            stamp_ns = self.get_clock().now().nanoseconds
+        stamp = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+        m1, m2 = self._msgs          # reused: publish() serialises at once
+        x1, y1, x2, y2 = float(s1[0]), float(s1[1]), float(s2[0]), float(s2[1])
+        m1.header.stamp = stamp
+        m2.header.stamp = stamp
+        m1.point.x, m1.point.y = x1, y1
+        m2.point.x, m2.point.y = x2, y2
+        self._pub1.publish(m1)
+        self._pub2.publish(m2)
+        valid = math.isfinite(x1) and math.isfinite(y1) and math.isfinite(x2) and math.isfinite(y2)
+        with self._lock:
+            self._n += 1
+            self._n_valid += valid
+
+    # -- diagnostics -----------------------------------------------------
+
+    def _check(self) -> tuple[int, str, dict]:
+        now = time.monotonic()
+        with self._lock:
+            n, n_valid = self._n, self._n_valid
+            self._n = self._n_valid = 0
+        elapsed = max(now - self._window_start, 1e-9)
+        self._window_start = now
+        rate = n / elapsed
+        level, msg, src_values = self.source.status()
+        msgs = [msg] if msg else []
+        frac = n_valid / n if n else 0.0
+        if level == OK and n and n_valid < n:
+            level = WARN
+            msgs.append("no valid spot" if n_valid == 0 else f"spots invalid in {100 * (1 - frac):.0f} % of samples")
+        expected = self.source.expected_rate_hz()
+        if expected and rate < 0.8 * expected:
+            level = max(level, WARN)
+            msgs.append(f"publishing at {rate:.0f} Hz, below the {expected:g} Hz asked for")
+        values = {"mode": self.mode, "placement": src_values.pop("placement", ""),
+                  "publish_rate_hz": f"{rate:.1f}", "valid_fraction": f"{frac:.3f}",
+                  "joint_state_age_s": src_values.pop("joint_state_age_s", "n/a"),
+                  "rate_hz": expected if expected else "device", **src_values}
+        return level, "; ".join(msgs) if msgs else "spots valid", values
+
+    # -- parameters ------------------------------------------------------
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        for p in params:
+            if p.name not in self.source.runtime_parameters:
+                continue
+            reason = self.source.validate(p.name, p.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _post_set_parameters(self, params: list[Parameter]) -> None:
+        for p in params:
+            if p.name in self.source.runtime_parameters:
+                self.source.apply(p.name, p.value)
+
+    def shutdown(self) -> None:
+        if self.source is not None:
+            self.source.close()
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run(PSDDriver, args))
+
+
+if __name__ == "__main__":
+    main()
