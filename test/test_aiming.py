@@ -154,3 +154,24 @@ def test_invalid_config():
         AimConfig(gain=0.0)
     with pytest.raises(AimingError):
         dataclasses.replace(AimConfig(), max_iterations=0)
+
+
+def test_null_space_motion_backs_off_a_joint_limit_without_moving_the_spots(cell):
+    """While coarse, the servo uses the null space to move joints away from their limits."""
+    pl = cell.placements[0]
+    plain_fake, plain = make(cell, pl, limit_zone_rad=np.radians(1e-3))
+    plain.aim()
+    fake, aimer = make(cell, pl, limit_zone_rad=np.radians(179.0), null_space_gain=1.0)
+    assert np.any(aimer.limit_avoidance())
+    rep = aimer.aim()
+    assert rep.iterations <= 10 and np.max(np.abs(fake.true_spots())) < 4e-6     # still aimed
+    mid = (cell.model.lower_rad + cell.model.upper_rad) / 2
+    half = (cell.model.upper_rad - cell.model.lower_rad) / 2
+    # Closer to the middle of the ranges than the aim without null-space motion.
+    assert np.max(np.abs(aimer.q - mid) / half) < np.max(np.abs(plain.q - mid) / half)
+
+
+def test_no_null_space_motion_far_from_limits(cell):
+    fake, aimer = make(cell, limit_zone_rad=np.radians(1e-3))
+    aimer.aim()
+    assert not np.any(aimer.limit_avoidance())

@@ -54,13 +54,13 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     say(f"starting the graph on ROS domain {graph.domain_id} (logs in {graph.workdir})")
     # 125 Hz joint states and spots keep five Python processes well within two cores.
     graph.start("sim_robot", {"cell_file": cell_file, "initial_placement": first, "max_acceleration_rad_s2": 60.0,
-                              "rate_hz": 125.0,
+                              "rate_hz": 250.0,
                               "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
-    graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 125.0})
+    graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
     graph.start("recorder", {"output_dir": str(graph.workdir / "runs"), "still_tolerance_rad": 4e-5})
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
-                          "spot_samples": 6})
+                          "spot_samples": 10})
     rclpy, ctx, node, ex = _ros_client(graph)
     deadline = t0 + timeout_s
     try:

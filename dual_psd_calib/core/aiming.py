@@ -42,6 +42,9 @@ class AimConfig:
     move_step_rad: float = np.radians(15.0)  # largest step of a move along/about the beam, per joint
     drift_limit_m: float = 1e-3              # moves shorten their steps when the spots drift further
     limit_margin_rad: float = np.radians(1.0)
+    limit_zone_rad: float = np.radians(10.0)     # null-space limit avoidance acts this close to a limit
+    null_space_gain: float = 0.3                 # fraction of the zone depth corrected per servo step
+    null_space_step_rad: float = np.radians(0.2)  # cap of the null-space motion per servo step
     broyden: bool = True
 
     def __post_init__(self) -> None:
@@ -189,8 +192,25 @@ class Aimer:
 
     # -- aiming ---------------------------------------------------------------------------
 
+    def limit_avoidance(self) -> np.ndarray:
+        """Null-space motion z: push joints that are within ``limit_zone_rad`` of a limit back out.
+
+        Sliding along or rolling about the beam leaves the spots alone, so the
+        servo can use that freedom to keep the arm clear of its joint limits.
+        """
+        lo = self.model.lower_rad + self.cfg.limit_margin_rad
+        hi = self.model.upper_rad - self.cfg.limit_margin_rad
+        zone = self.cfg.limit_zone_rad
+        depth_lo = np.clip(lo + zone - self.q, 0.0, None)
+        depth_hi = np.clip(self.q - (hi - zone), 0.0, None)
+        return self.cfg.null_space_gain * (depth_lo - depth_hi)
+
     def _servo(self, e: np.ndarray) -> np.ndarray:
-        dq = dls_step(self.jacobian(), e, self.cfg.gain, self.cfg.damping_m_per_rad)
+        # Null-space motion only while still coarse: the nominal-model Jacobian is ~1 %
+        # off, so sliding in the null space disturbs the spots a little.
+        z = self.limit_avoidance() if np.max(np.abs(e)) > 20 * self.cfg.tolerance_m else np.zeros(6)
+        z = cap(z, self.cfg.null_space_step_rad)
+        dq = dls_step(self.jacobian(), e, self.cfg.gain, self.cfg.damping_m_per_rad, z if np.any(z) else None)
         return cap(dq, self.cfg.max_step_rad)
 
     def aim(self, tolerance_m: float | None = None, max_iterations: int | None = None) -> AimReport:
