@@ -74,12 +74,19 @@ def bench_scaling(cell) -> list[dict]:
 
 
 def main() -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import graph_bench
     cell = load_cell()
     solver = bench_solver(cell)
     scaling = bench_scaling(cell)
+    aim_core = graph_bench.aim_offline()
+    aim_ros = graph_bench.aim_over_ros()
+    psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
+    demo = graph_bench.demo_wall()
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
                        "platform": platform.platform()},
-           "solver": solver, "scaling": scaling}
+           "solver": solver, "scaling": scaling, "aim_offline": aim_core, "aim_ros": aim_ros,
+           "psd_driver": psd, "demo": demo}
     path = Path(__file__).resolve().parent / "results.json"
     path.write_text(json.dumps(out, indent=2))
     s = solver
@@ -94,6 +101,18 @@ def main() -> int:
     for r in scaling:
         print(f"  N = {r['n_joint_sets']:6d}  {r['seconds'] * 1e3:8.1f} ms  {r['us_per_joint_set']:6.1f} us/set"
               f"  {r['iterations']} iterations  max error {r['max_error_deg']:.2e} deg")
+    print("servo (aim from the operator's start pose, ~0.3-1.3 mm off)")
+    print(f"  core, instant robot: median {aim_core['iterations_median']:.0f} iterations (max "
+          f"{aim_core['iterations_max']}), {aim_core['ms_median']:.1f} ms of computation per aim")
+    print(f"  over ROS (sim_robot + psd_driver + aimer): median {aim_ros['seconds_median']:.2f} s per aim, "
+          f"max {aim_ros['iterations_max']} iterations (incl. the 12 probing moves)")
+    print("psd_driver (mode sim) -> subscriber in another process")
+    for p in psd:
+        print(f"  {p['requested_hz']:6.0f} Hz requested: {p['achieved_hz']:7.1f} Hz received (ratio {p['ratio']:.3f}), "
+              f"latency median {p['latency_ms_median']:.2f} ms, p99 {p['latency_ms_p99']:.2f} ms")
+    print(f"demo (3 placements x 9 poses, 5 processes): wall {demo['wall_s']:.1f} s, max |error| "
+          f"{demo['max_abs_error_deg']:.5f} deg, reported std / CRLB "
+          f"{min(demo['std_over_crlb'].values()):.2f}..{max(demo['std_over_crlb'].values()):.2f}")
     print(f"written {path}")
     return 0
 

@@ -60,7 +60,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     graph.start("recorder", {"output_dir": str(graph.workdir / "runs"), "still_tolerance_rad": 4e-5})
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
-                          "spot_samples": 10})
+                          "spot_samples": 5, "record_settle_s": 0.32})
     rclpy, ctx, node, ex = _ros_client(graph)
     deadline = t0 + timeout_s
     try:

@@ -16,9 +16,9 @@ import time
 from collections import deque
 
 import numpy as np
+import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -109,21 +109,24 @@ class AimerNode(Node):
         self.last_level = OK
         self.aimer: Aimer | None = None
 
-        data = ReentrantCallbackGroup()
-        self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM, callback_group=data)
-        self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM,
-                                 callback_group=data)
-        self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM,
-                                 callback_group=data)
+        self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM)
+        self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM)
+        self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM)
         if p["command_interface"] == "position":
             self._cmd = self.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, 10)
         else:
             self._cmd = self.create_publisher(JointTrajectory, common.TRAJECTORY_COMMANDS, 10)
         self._progress = self.create_publisher(String, "~/progress", 10)
-        self._record = self.create_client(Trigger, p["record_service"], callback_group=ReentrantCallbackGroup())
-        services = MutuallyExclusiveCallbackGroup()          # one aim or campaign at a time
-        self.create_service(Trigger, "~/aim", self._srv_aim, callback_group=services)
-        self.create_service(Trigger, "~/run_campaign", self._srv_campaign, callback_group=services)
+        self._record = self.create_client(Trigger, p["record_service"])
+        self._busy = threading.Lock()                      # one aim or campaign at a time
+        # The services block for seconds: they live on a second node that common.run()
+        # spins on its own thread, under this node's name (/aimer/aim, /aimer/run_campaign).
+        self.service_node = rclpy.create_node(f"{self.get_name()}_services", context=self.context,
+                                              namespace=self.get_namespace())
+        base = self.get_fully_qualified_name()
+        self.service_node.create_service(Trigger, f"{base}/aim", self._srv_aim)
+        self.service_node.create_service(Trigger, f"{base}/run_campaign", self._srv_campaign)
+        self.extra_nodes = [self.service_node]
         self.diag = common.Diagnostics(self)
         self.diag.add("servo", self._check)
 
@@ -141,7 +144,6 @@ class AimerNode(Node):
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with self._cond:
             self._q, self._qd, self._joint_t, self._joint_stamp = q, qd, time.monotonic(), stamp
-            self._cond.notify_all()
 
     def _on_spot(self, k: int, msg: PointStamped) -> None:
         key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
@@ -154,8 +156,8 @@ class AimerNode(Node):
                     self._pending.pop(next(iter(self._pending)))
                 return
             pair = np.concatenate([xy, other[1]] if k == 0 else [other[1], xy])
+            # No notify: the waiting side polls (a wake-up per sample would starve the executor).
             self._spots.append((time.monotonic(), pair, key[0] * 1_000_000_000 + key[1]))
-            self._cond.notify_all()
 
     # -- what the core aimer drives -------------------------------------------------------
 
@@ -176,21 +178,23 @@ class AimerNode(Node):
         self._command(q)
         tol, vtol = self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"]
         deadline = time.monotonic() + self.p["move_timeout_s"]
-        still = 0
+        still, last = 0, None
         with self._cond:
             while True:
-                if self._q is not None and np.max(np.abs(self._q - q)) < tol and np.max(np.abs(self._qd)) < vtol:
-                    still += 1
-                    if still >= 2:
-                        self._arrived_stamp = self._joint_stamp
-                        break
-                else:
-                    still = 0
+                if self._joint_stamp != last:              # judge each joint_states message once
+                    last = self._joint_stamp
+                    if self._q is not None and np.max(np.abs(self._q - q)) < tol and np.max(np.abs(self._qd)) < vtol:
+                        still += 1
+                        if still >= 2:
+                            self._arrived_stamp = self._joint_stamp
+                            break
+                    else:
+                        still = 0
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise AimingError(f"the robot did not reach the commanded pose within {self.p['move_timeout_s']} s;"
                                       " is the driver running, and on the same command interface?")
-                self._cond.wait(min(left, 0.1))
+                self._cond.wait(min(left, 0.004))       # poll at ~the joint_states rate
 
     def measure(self) -> np.ndarray:
         """The spots where the arm now is: a mean of spot pairs, once it stops changing.
@@ -204,25 +208,37 @@ class AimerNode(Node):
         n = self.p["spot_samples"]
         tol = self.p["stable_tolerance_m"]
         deadline = time.monotonic() + self.p["spot_timeout_s"]
-        with self._cond:
-            while True:
-                fresh = np.array([pair for _t, pair, st in self._spots if st > self._arrived_stamp]).reshape(-1, 4)
-                blocks = [fresh[i * n:(i + 1) * n].mean(axis=0) for i in range(len(fresh) // n)]
-                for k in range(1, len(blocks)):
-                    a, b = blocks[k - 1], blocks[k]
-                    if not (np.isfinite(a).all() or np.isfinite(b).all()):
-                        return b                       # NaN twice running: lost; the core refuses it
-                    if np.isfinite(a).all() and np.isfinite(b).all() and \
-                            np.max(np.abs(b - a)) <= max(tol, 0.02 * np.max(np.abs(b))):
-                        if np.max(np.abs(b)) > self.fine_below_m:
-                            return b
-                        if len(blocks) >= k + 3:
-                            return fresh[k * n:(k + 3) * n].mean(axis=0)
-                        break                          # settled near the centre: wait for more samples
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise AimingError(f"no settled spots from the PSD driver within {self.p['spot_timeout_s']} s")
-                self._cond.wait(min(left, 0.1))
+        fresh: list[np.ndarray] = []
+        seen = 0.0                                      # receive time of the last pair taken
+        blocks: list[np.ndarray] = []
+        while True:
+            with self._cond:
+                new = []
+                for t, pair, st in reversed(self._spots):   # newest first: only what came since
+                    if t <= seen:
+                        break
+                    if st > self._arrived_stamp:
+                        new.append((t, pair))
+                new.reverse()
+            if new:
+                seen = new[-1][0]
+                fresh.extend(pair for _t, pair in new)
+            while len(fresh) >= (len(blocks) + 1) * n:
+                blocks.append(np.mean(fresh[len(blocks) * n:(len(blocks) + 1) * n], axis=0))
+            for k in range(1, len(blocks)):
+                a, b = blocks[k - 1], blocks[k]
+                if not (np.isfinite(a).all() or np.isfinite(b).all()):
+                    return b                           # NaN twice running: lost; the core refuses it
+                if np.isfinite(a).all() and np.isfinite(b).all() and \
+                        np.max(np.abs(b - a)) <= max(tol, 0.02 * np.max(np.abs(b))):
+                    if np.max(np.abs(b)) > self.fine_below_m:
+                        return b
+                    if len(blocks) >= k + 3:
+                        return np.mean(blocks[k:k + 3], axis=0)
+                    break                              # settled near the centre: wait for more samples
+            if time.monotonic() > deadline:
+                raise AimingError(f"no settled spots from the PSD driver within {self.p['spot_timeout_s']} s")
+            time.sleep(0.004)
 
     def _record_now(self, point: tuple[float, float]) -> None:
         """Ask the recorder to record; retry when it only saw the arm settling or its data lagging."""
@@ -271,16 +287,21 @@ class AimerNode(Node):
         self.get_logger().info(text)
 
     def _run(self, what: str, fn, response):
+        """Run a blocking aim/campaign. It runs on the service node's own executor thread, so the
+        main executor keeps delivering joint states and spots meanwhile."""
+        if not self._busy.acquire(blocking=False):
+            response.success, response.message = False, f"{what} refused: the aimer is busy ({self.state})"
+            return response
         self.state = what
         try:
             response.success, response.message = True, fn()
-            self.last, self.last_level = response.message, OK
         except CalibError as exc:
             response.success, response.message = False, f"{what} failed: {exc}"
-            self.last, self.last_level = response.message, WARN
-            self.get_logger().warning(response.message)
         finally:
             self.state = "idle"
+            self._busy.release()
+        self.last, self.last_level = response.message, (OK if response.success else WARN)
+        (self.get_logger().info if response.success else self.get_logger().warning)(response.message)
         return response
 
     def _srv_aim(self, _req, response):
@@ -315,7 +336,7 @@ class AimerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    sys.exit(run(AimerNode, args, threads=3))
+    sys.exit(run(AimerNode, args))
 
 
 if __name__ == "__main__":

@@ -90,6 +90,13 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+def _spin_quietly(executor) -> None:
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+
+
 def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 1) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2."""
     rclpy.init(args=args if args is not None else sys.argv)
@@ -103,6 +110,11 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         executor.add_node(node)
         # SIGTERM (from a supervisor or the demo) shuts down like Ctrl-C.
         signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start())
+        # Nodes whose callbacks block (the aimer's services) get their own executor thread.
+        for extra in getattr(node, "extra_nodes", ()):
+            side = SingleThreadedExecutor()
+            side.add_node(extra)
+            threading.Thread(target=_spin_quietly, args=(side,), name=f"spin-{extra.get_name()}", daemon=True).start()
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -114,6 +126,8 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         if node is not None:
             if hasattr(node, "shutdown"):
                 node.shutdown()
+            for extra in getattr(node, "extra_nodes", ()):
+                extra.destroy_node()
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -1,0 +1,138 @@
+"""Benchmarks of the node graph (part of `make bench`): servo, PSD driver rate and latency, the demo."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+
+def _client(graph):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=graph.domain_id)
+    node = rclpy.create_node("bench_client", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    return rclpy, ctx, node, ex
+
+
+def _spin_for(ex, seconds):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.01)
+
+
+def psd_rate_and_latency(rate_hz: float, seconds: float = 5.0) -> dict:
+    """psd_driver in sim mode publishing at rate_hz; a subscriber in another process measures."""
+    from geometry_msgs.msg import PointStamped
+    from dual_psd_calib.cli.graph import Graph
+    from dual_psd_calib.nodes.common import STREAM
+    graph = Graph.create()
+    graph.start("sim_robot", {"rate_hz": 250.0})
+    graph.start("psd_driver", {"rate_hz": float(rate_hz)})
+    rclpy, ctx, node, ex = _client(graph)
+    rx = []
+    try:
+        node.create_subscription(PointStamped, "/psd1/spot",
+                                 lambda m: rx.append((time.time_ns(), m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec,
+                                                      np.isfinite(m.point.x))), STREAM)
+        t_end = time.monotonic() + 30
+        while not (rx and rx[-1][2]) and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        rx.clear()
+        _spin_for(ex, seconds)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        graph.stop()
+    lat = np.array([(r - s) * 1e-6 for r, s, _ in rx])
+    span = (rx[-1][1] - rx[0][1]) * 1e-9 if len(rx) > 1 else float("nan")
+    return {"requested_hz": rate_hz, "achieved_hz": (len(rx) - 1) / span if span else float("nan"),
+            "ratio": ((len(rx) - 1) / span) / rate_hz if span else float("nan"),
+            "latency_ms_median": float(np.median(lat)), "latency_ms_p99": float(np.percentile(lat, 99)),
+            "samples": len(rx)}
+
+
+def aim_over_ros(repeats: int = 3) -> dict:
+    """/aimer/aim from the operator's start pose, over topics, with sim_robot and psd_driver."""
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+    from dual_psd_calib.cli.graph import Graph
+    from dual_psd_calib.core.simcell import load_cell
+    cell = load_cell()
+    graph = Graph.create()
+    graph.start("sim_robot", {"max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6})
+    graph.start("psd_driver", {"rate_hz": 250.0})
+    graph.start("aimer", {})
+    rclpy, ctx, node, ex = _client(graph)
+    out = []
+    try:
+        cli = node.create_client(Trigger, "/aimer/aim")
+        cmd = node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
+        t_end = time.monotonic() + 30
+        while not cli.service_is_ready() and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        _spin_for(ex, 3.0)
+        start = cell.start_pose(cell.placements[0])
+        for _ in range(repeats):
+            cmd.publish(Float64MultiArray(data=[float(v) for v in start]))
+            _spin_for(ex, 1.5)
+            t = time.monotonic()
+            fut = cli.call_async(Trigger.Request())
+            while not fut.done() and time.monotonic() - t < 60:
+                ex.spin_once(timeout_sec=0.01)
+            res = fut.result()
+            if res is None or not res.success:
+                out.append({"ok": False, "message": None if res is None else res.message})
+                continue
+            out.append({"ok": True, "seconds": time.monotonic() - t,
+                        "iterations": int(res.message.split("aimed in ")[1].split(" ")[0])})
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        graph.stop()
+    ok = [r for r in out if r["ok"]]
+    return {"aims": out, "seconds_median": statistics.median(r["seconds"] for r in ok) if ok else None,
+            "iterations_max": max(r["iterations"] for r in ok) if ok else None}
+
+
+def aim_offline(repeats: int = 20) -> dict:
+    """The same servo without ROS: an instant robot and the true optics (the algorithm's own cost)."""
+    from dual_psd_calib.core.aiming import AimConfig, Aimer
+    from dual_psd_calib.core.kinematics import beam
+    from dual_psd_calib.core.optics import spots
+    from dual_psd_calib.core.simcell import load_cell
+    cell = load_cell()
+    its, times = [], []
+    rng = np.random.default_rng(0)
+    for k in range(repeats):
+        pl = cell.placements[k % len(cell.placements)]
+        dev = cell.placed_device(pl)
+        state = {"q": cell.start_pose(pl) + rng.normal(0, 2e-4, 6)}
+
+        def move(q, state=state):
+            state["q"] = np.array(q)
+
+        def measure(state=state, dev=dev):
+            o, d = beam(cell.model, state["q"], cell.offsets_rad, cell.mount)
+            return spots(dev, o[None], d[None]).vector[0] + rng.normal(0, 0.6e-6, 4)
+
+        t = time.perf_counter()
+        rep = Aimer(cell.model, AimConfig(), move, measure, state["q"]).aim()
+        times.append(time.perf_counter() - t)
+        its.append(rep.iterations)
+    return {"iterations_median": float(np.median(its)), "iterations_max": int(max(its)),
+            "ms_median": 1e3 * float(np.median(times))}
+
+
+def demo_wall() -> dict:
+    from dual_psd_calib.cli.demo import run_demo
+    from dual_psd_calib.core.simcell import load_cell
+    doc = run_demo(load_cell(), say=lambda _m: None)
+    return {"wall_s": doc["wall_s"], "max_abs_error_deg": max(abs(v) for v in doc["errors_deg"].values()),
+            "std_over_crlb": {j: doc["result"]["std_deg"][j] / doc["predicted_std_deg"][j] for j in doc["errors_deg"]}}
