@@ -129,7 +129,8 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     assert ros.spin_until(lambda: any(np.isfinite(x) for _, x, _ in got), 30.0)
     start = np.array([[x, y] for k, x, y in got[-20:] if k == 1 and np.isfinite(x)]).mean(axis=0)
     assert np.hypot(*start) > 200e-6                       # the operator's start: a few hundred um off
-    res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 60.0)
+    aim = ros.node.create_client(Trigger, "/aimer/aim")
+    res = ros.call(aim, Trigger.Request(), 60.0)
     assert res.success, res.message
     iterations = int(res.message.split("aimed in ")[1].split(" ")[0])
     assert iterations <= 10
@@ -141,7 +142,7 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     # Without spots (the driver gone), the aimer refuses instead of moving blindly.
     ros.procs.stop(ros.procs.procs[1][1])
     time.sleep(1.0)
-    res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 30.0)
+    res = ros.call(aim, Trigger.Request(), 30.0)
     assert not res.success and "spots" in res.message
 
 

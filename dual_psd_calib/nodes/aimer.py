@@ -301,7 +301,11 @@ class AimerNode(Node):
             self.state = "idle"
             self._busy.release()
         self.last, self.last_level = response.message, (OK if response.success else WARN)
-        (self.get_logger().info if response.success else self.get_logger().warning)(response.message)
+        # (rclpy ties one severity to each logging call site: two separate calls.)
+        if response.success:
+            self.get_logger().info(response.message)
+        else:
+            self.get_logger().warning(response.message)
         return response
 
     def _srv_aim(self, _req, response):

@@ -102,6 +102,7 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     code = 0
+    sides: list = []
     try:
         node = node_cls()
         # rclpy's multi-threaded executor costs several times more CPU per
@@ -114,7 +115,9 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         for extra in getattr(node, "extra_nodes", ()):
             side = SingleThreadedExecutor()
             side.add_node(extra)
-            threading.Thread(target=_spin_quietly, args=(side,), name=f"spin-{extra.get_name()}", daemon=True).start()
+            thread = threading.Thread(target=_spin_quietly, args=(side,), name=f"spin-{extra.get_name()}", daemon=True)
+            thread.start()
+            sides.append((side, thread))
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -123,6 +126,9 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         print(f"[{name}] fatal: {exc}", file=sys.stderr)
         code = exc.exit_code
     finally:
+        for side, thread in sides:
+            side.shutdown(timeout_sec=1.0)
+            thread.join(timeout=2.0)
         if node is not None:
             if hasattr(node, "shutdown"):
                 node.shutdown()
