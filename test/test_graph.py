@@ -138,7 +138,9 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     ros.spin_until(lambda: len(got) > 200, 10.0)
     s1 = np.array([[x, y] for k, x, y in got if k == 1]).mean(axis=0)
     s2 = np.array([[x, y] for k, x, y in got if k == 2]).mean(axis=0)
-    assert np.max(np.abs(np.r_[s1, s2])) <= 2e-6
+    # The aimer judged <= 2 um on its own averages; our independent average (~100 samples of
+    # 2 um noise per coordinate) adds 3 sigma = 0.6 um of measurement uncertainty.
+    assert np.max(np.abs(np.r_[s1, s2])) <= 2e-6 + 0.6e-6
     # Without spots (the driver gone), the aimer refuses instead of moving blindly.
     ros.procs.stop(ros.procs.procs[1][1])
     time.sleep(1.0)
