@@ -57,10 +57,11 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                               "rate_hz": 250.0,
                               "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
     graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
-    graph.start("recorder", {"output_dir": str(graph.workdir / "runs"), "still_tolerance_rad": 4e-5})
+    graph.start("recorder", {"output_dir": str(graph.workdir / "runs"), "still_tolerance_rad": 4e-5,
+                             "settle_window_s": 0.2})
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
-                          "spot_samples": 5, "record_settle_s": 0.32})
+                          "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3})
     rclpy, ctx, node, ex = _ros_client(graph)
     deadline = t0 + timeout_s
     try:
