@@ -7,16 +7,7 @@ import time
 
 import numpy as np
 
-
-def _client(graph):
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, domain_id=graph.domain_id)
-    node = rclpy.create_node("bench_client", context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    return rclpy, ctx, node, ex
+from dual_psd_calib.cli.demo import ros_client
 
 
 def _spin_for(ex, seconds):
@@ -33,7 +24,7 @@ def psd_rate_and_latency(rate_hz: float, seconds: float = 5.0) -> dict:
     graph = Graph.create()
     graph.start("sim_robot", {"rate_hz": 250.0})
     graph.start("psd_driver", {"rate_hz": float(rate_hz)})
-    rclpy, ctx, node, ex = _client(graph)
+    rclpy, ctx, node, ex = ros_client(graph)
     rx = []
     try:
         node.create_subscription(PointStamped, "/psd1/spot",
@@ -68,7 +59,7 @@ def aim_over_ros(repeats: int = 3) -> dict:
     graph.start("sim_robot", {"max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6})
     graph.start("psd_driver", {"rate_hz": 250.0})
     graph.start("aimer", {})
-    rclpy, ctx, node, ex = _client(graph)
+    rclpy, ctx, node, ex = ros_client(graph)
     out = []
     try:
         cli = node.create_client(Trigger, "/aimer/aim")

@@ -105,7 +105,7 @@ def main() -> int:
     print(f"  core, instant robot: median {aim_core['iterations_median']:.0f} iterations (max "
           f"{aim_core['iterations_max']}), {aim_core['ms_median']:.1f} ms of computation per aim")
     print(f"  over ROS (sim_robot + psd_driver + aimer): median {aim_ros['seconds_median']:.2f} s per aim, "
-          f"max {aim_ros['iterations_max']} iterations (incl. the 12 probing moves)")
+          f"max {aim_ros['iterations_max']} servo iterations after the 12 probing moves")
     print("psd_driver (mode sim) -> subscriber in another process")
     for p in psd:
         print(f"  {p['requested_hz']:6.0f} Hz requested: {p['achieved_hz']:7.1f} Hz received (ratio {p['ratio']:.3f}), "

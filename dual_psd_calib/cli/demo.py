@@ -26,7 +26,8 @@ class DemoError(CalibError):
     exit_code = 1
 
 
-def _ros_client(graph: Graph):
+def ros_client(graph: Graph):
+    """rclpy, a Context on the graph's domain, a client node and its executor."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     ctx = rclpy.context.Context()
@@ -62,7 +63,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
                           "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3})
-    rclpy, ctx, node, ex = _ros_client(graph)
+    rclpy, ctx, node, ex = ros_client(graph)
     deadline = t0 + timeout_s
     try:
         latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,

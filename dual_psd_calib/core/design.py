@@ -63,6 +63,16 @@ def _align(R: np.ndarray, mount: LaserMount, u: np.ndarray) -> np.ndarray:
     return R if s < 1e-15 else rotation(axis / s, np.arctan2(s, d @ u)) @ R
 
 
+def _line_frame(model, line_point, line_direction, q_first, delta, mount):
+    """Where a design starts on its line: (mount, unit direction, s = 0 point, roll reference R)."""
+    mount = model.laser if mount is None else mount
+    u = unit(line_direction)
+    p = np.asarray(line_point, dtype=float)
+    T0 = fk(model, q_first, delta)
+    o0 = T0[:3, 3] + T0[:3, :3] @ mount.origin_m
+    return mount, u, p + ((o0 - p) @ u) * u, _align(T0[:3, :3], mount, u)
+
+
 @dataclass
 class DesignedPoses:
     q_rad: np.ndarray                    # (M, 6) readings
@@ -84,13 +94,7 @@ def aimed_configurations(model: RobotModel, line_point: np.ndarray, line_directi
     """
     if branches not in ("nearest", "all"):
         raise InputError("branches must be 'nearest' or 'all'")
-    mount = model.laser if mount is None else mount
-    u = unit(line_direction)
-    p = np.asarray(line_point, dtype=float)
-    T0 = fk(model, q_first, delta)
-    o0 = T0[:3, 3] + T0[:3, :3] @ mount.origin_m
-    start = p + ((o0 - p) @ u) * u
-    R_ref = _align(T0[:3, :3], mount, u)
+    mount, u, start, R_ref = _line_frame(model, line_point, line_direction, q_first, delta, mount)
     rows, used, skipped = [], [], []
     prev = np.asarray(q_first, dtype=float)
     for s, phi in design.grid():
@@ -165,13 +169,7 @@ def trace_design(model: RobotModel, line_point: np.ndarray, line_direction: np.n
     joint limit, or near the wrist singularity, is skipped and the walk
     continues from the last pose reached.
     """
-    mount = model.laser if mount is None else mount
-    u = unit(line_direction)
-    p = np.asarray(line_point, dtype=float)
-    T0 = fk(model, q_first, delta)
-    o0 = T0[:3, 3] + T0[:3, :3] @ mount.origin_m
-    start = p + ((o0 - p) @ u) * u
-    R_ref = _align(T0[:3, :3], mount, u)
+    mount, u, start, R_ref = _line_frame(model, line_point, line_direction, q_first, delta, mount)
     home5 = model.theta_home_rad[4] + (0.0 if delta is None else delta[4])
     rows, used, skipped = [], [], []
     q_at, sp_at = np.asarray(q_first, dtype=float), (0.0, 0.0)
