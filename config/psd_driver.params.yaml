@@ -7,6 +7,7 @@ psd_driver:
     stale_timeout_s: 0.5      # sim: a joint state older than this gives NaN spots [s] (run-time changeable)
     # --- sim ---
     cell_file: ""             # sim cell YAML; "" = the packaged config/sim_cell.yaml
+    saturation_m: 0.0         # sim: readings clip at +-this [m]; 0 = no saturation
     placement: ""             # device placement label of the cell; "" = the first (run-time changeable)
     noise_m: -1.0             # PSD noise, 1-sigma per axis [m]; < 0 = the cell's psd_noise_m (run-time changeable)
     joint_states_topic: sim/true_joint_states   # the arm's true, noise-free joint positions (from sim_robot)

@@ -117,6 +117,17 @@ def test_spots_follow_true_joint_states(ros, cell):
     drv.settle(NAN2, NAN2)
 
 
+def test_saturation_clips_readings(ros, cell):
+    """A saturating sensor reports at most +-saturation_m, however far the spot really is."""
+    pl = cell.placements[0]
+    q = cell.first_aimed_pose(pl) + np.array([2e-4, -3e-4, 1e-4, 5e-4, -4e-4, 3e-4])
+    e1, e2 = VirtualPSD(cell, pl.label, noise_m=0.0).measure(q)
+    sat = 0.5 * float(np.abs(np.r_[e1, e2]).max())
+    drv = Driver(ros, "-p", "noise_m:=0.0", "-p", f"saturation_m:={sat!r}")
+    drv.q = q
+    drv.settle(np.clip(e1, -sat, sat), np.clip(e2, -sat, sat))
+
+
 def _rate(ros, drv, window: float = 2.0) -> float:
     """psd1 samples per second whose stamps fall in a ``window``: the node's rate as received."""
     drv.s1.clear()

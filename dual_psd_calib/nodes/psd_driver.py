@@ -150,6 +150,9 @@ class SimSource(SpotSource):
                               "sees (sim: the arm's true, noise-free positions)", read_only=True)
         seed = _declare(node, "seed", -1, "seed of the PSD noise (-1 = from the cell's seed)", lo=-1,
                         hi=2**31 - 1, read_only=True)
+        sat = _declare(node, "saturation_m", 0.0, "readings clip at +-this [m] (0 = no saturation)",
+                       lo=0.0, hi=0.1, read_only=True)
+        self._saturation = sat if sat > 0 else None
         names = _declare(node, "joint_names", list(self.cell.model.joint_names), "the six joint names, in "
                          "model order", read_only=True)
         if len(names) != 6 or len(set(names)) != 6 or not all(names):
@@ -175,7 +178,7 @@ class SimSource(SpotSource):
 
     def _virtual(self, placement: str, noise_param: float) -> VirtualPSD:
         noise = None if noise_param < 0 else noise_param
-        return VirtualPSD(self.cell, placement or None, noise_m=noise, rng=self._rng)
+        return VirtualPSD(self.cell, placement or None, noise_m=noise, rng=self._rng, saturation_m=self._saturation)
 
     # -- joint states ----------------------------------------------------
 
