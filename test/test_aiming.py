@@ -175,3 +175,23 @@ def test_no_null_space_motion_far_from_limits(cell):
     fake, aimer = make(cell, limit_zone_rad=np.radians(1e-3))
     aimer.aim()
     assert not np.any(aimer.limit_avoidance())
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_aims_from_a_few_millimetres(cell, k):
+    """From 2-4 mm off (well inside the +-5 mm sensors) to 2 um within the 10-iteration budget."""
+    pl = cell.placements[k]
+    q0 = cell.start_pose(pl)
+    fake, _ = make(cell, pl, q0=q0)
+    # Scale the operator's error up until the spots are 2-4 mm off.
+    err = cell.start_pose(pl) - cell.first_aimed_pose(pl)
+    for scale in np.linspace(1.0, 8.0, 57):
+        fake.q = cell.first_aimed_pose(pl) + scale * err
+        off = np.max(np.abs(fake.true_spots()))
+        if 2e-3 <= off <= 4e-3:
+            break
+    assert 2e-3 <= off <= 4e-3
+    fake, aimer = make(cell, pl, q0=fake.q.copy())
+    rep = aimer.aim()
+    assert rep.iterations <= 10
+    assert np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6
