@@ -85,6 +85,28 @@ def cmd_identify(args) -> int:
     return 0 if res.ok else 3
 
 
+def cmd_bag_info(args) -> int:
+    from ..io.bag import summarize
+    from ..io.results import dumps
+    info = summarize(args.bag)
+    if args.json:
+        print(dumps(info.to_dict()))
+        return 0
+    print(f"bag {info.path} ({info.storage}): {info.duration_s:.3f} s")
+    for t in info.topics:
+        print(f"  {t.topic:<40} {t.msgtype:<36} {t.count:>8} messages")
+    n = sum(info.joint_sets_per_placement.values())
+    print(f"joint sets: {n} in {len(info.joint_sets_per_placement)} placement(s)" +
+          "".join(f"\n  {label}: {k}" for label, k in info.joint_sets_per_placement.items()))
+    for sp in info.spots:
+        radius = "no valid spot" if sp.mean_radius_m is None else \
+            f"|spot| mean {sp.mean_radius_m * 1e6:.1f} um, max {sp.max_radius_m * 1e6:.1f} um"
+        print(f"spots {sp.topic}: {sp.count} samples, {100 * sp.valid_fraction:.1f} % valid, {radius}")
+    for k, v in info.custom_data.items():
+        print(f"custom data {k}: {v}")
+    return 0
+
+
 def cmd_paper(args) -> int:
     from ..cli.paper_report import run
     return run(args)
@@ -153,6 +175,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
     p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
     p.set_defaults(func=cmd_identify)
+
+    p = sub.add_parser("bag", help="look into a bag")
+    bag_sub = p.add_subparsers(dest="bag_command", required=True)
+    b = bag_sub.add_parser("info", help="topics, time span, joint sets per placement, spot statistics")
+    b.add_argument("bag", help="rosbag2 directory (sqlite3 or mcap) or a single .mcap file")
+    b.add_argument("--json", action="store_true", help="print the summary as JSON")
+    b.set_defaults(func=cmd_bag_info)
 
     p = sub.add_parser("paper", help="reproduce the paper's simulation (Section III, Tables 2 and 3)")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON")

@@ -19,6 +19,7 @@ import sqlite3
 import struct
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +44,10 @@ __all__ = [
     "JOINT_SETS_TOPIC",
     "JOINT_STATE_TYPE",
     "N_JOINTS",
+    "BagSummary",
     "read_custom_data",
     "read_joint_sets",
+    "summarize",
     "typestore",
     "write_joint_sets",
 ]
@@ -389,3 +392,97 @@ def _db3_metadata(p: Path) -> object:
     finally:
         con.close()
     return yaml.safe_load(row[0]) if row else None
+
+
+SPOT_TOPICS = ("/psd1/spot", "/psd2/spot")
+POINT_TYPE = "geometry_msgs/msg/PointStamped"
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    topic: str
+    msgtype: str
+    count: int
+
+
+@dataclass(frozen=True)
+class SpotSummary:
+    topic: str
+    count: int
+    valid_fraction: float
+    mean_radius_m: float | None       # mean distance from the centre of the valid spots
+    max_radius_m: float | None
+
+
+@dataclass(frozen=True)
+class BagSummary:
+    """What ``dual-psd-calib bag info`` shows of a bag."""
+
+    path: str
+    storage: str
+    start_ns: int | None
+    end_ns: int | None
+    topics: tuple[TopicSummary, ...]
+    joint_sets_per_placement: dict[str, int]
+    spots: tuple[SpotSummary, ...]
+    custom_data: dict[str, str]
+
+    @property
+    def duration_s(self) -> float:
+        return 0.0 if self.start_ns is None else (self.end_ns - self.start_ns) / _NS
+
+    def to_dict(self) -> dict:
+        return {
+            "path": self.path, "storage": self.storage, "start_ns": self.start_ns, "end_ns": self.end_ns,
+            "duration_s": self.duration_s,
+            "topics": [vars(t) for t in self.topics],
+            "joint_sets": sum(self.joint_sets_per_placement.values()),
+            "placements": dict(self.joint_sets_per_placement),
+            "spots": [vars(s) for s in self.spots],
+            "custom_data": dict(self.custom_data),
+        }
+
+
+def summarize(path: str | Path) -> BagSummary:
+    """Topics, time span, joint sets per placement and spot statistics of a bag.
+
+    Raises BagError for a missing, unreadable or corrupt bag. The joint-set
+    topic, if present, must hold valid joint sets (the same checks as
+    :func:`read_joint_sets`); a bag without it is summarised all the same.
+    """
+    p = Path(path)
+    _check_bag_path(p)
+    spot_xy: dict[str, list[tuple[float, float]]] = {t: [] for t in SPOT_TOPICS}
+    try:
+        with Reader(p) as reader:
+            conns = list(reader.connections)
+            counts = {(c.topic, c.msgtype): 0 for c in conns}
+            start = end = None
+            spot_conns = [c for c in conns if c.topic in SPOT_TOPICS and c.msgtype == POINT_TYPE]
+            for conn, t, data in reader.messages():
+                counts[(conn.topic, conn.msgtype)] += 1
+                start = t if start is None or t < start else start
+                end = t if end is None or t > end else end
+                if conn in spot_conns:
+                    m = typestore().deserialize_cdr(data, conn.msgtype)
+                    spot_xy[conn.topic].append((float(m.point.x), float(m.point.y)))
+            storage = "mcap" if p.suffix == ".mcap" or any(p.glob("*.mcap")) else "sqlite3"
+    except _READ_ERRORS + (SerdeError, struct.error) as exc:
+        raise BagError(f"bag {p}: cannot read: {_one_line(exc)}") from exc
+    per_placement: dict[str, int] = {}
+    if any(c.topic == JOINT_SETS_TOPIC for c in conns) and counts.get((JOINT_SETS_TOPIC, JOINT_STATE_TYPE)):
+        for label in read_joint_sets(p).placements:
+            per_placement[label] = per_placement.get(label, 0) + 1
+    spots = []
+    for topic, xy in spot_xy.items():
+        if not xy:
+            continue
+        a = np.asarray(xy)
+        ok = np.isfinite(a).all(axis=1)
+        r = np.hypot(a[ok, 0], a[ok, 1])
+        spots.append(SpotSummary(topic, len(a), float(ok.mean()),
+                                 float(r.mean()) if r.size else None, float(r.max()) if r.size else None))
+    return BagSummary(
+        path=str(p), storage=storage, start_ns=start, end_ns=end,
+        topics=tuple(TopicSummary(t, m, n) for (t, m), n in sorted(counts.items())),
+        joint_sets_per_placement=per_placement, spots=tuple(spots), custom_data=read_custom_data(p))
