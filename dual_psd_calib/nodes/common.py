@@ -118,7 +118,13 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
             thread = threading.Thread(target=_spin_quietly, args=(side,), name=f"spin-{extra.get_name()}", daemon=True)
             thread.start()
             sides.append((side, thread))
-        executor.spin()
+        while rclpy.ok():
+            try:
+                executor.spin_once(timeout_sec=0.5)
+            except RuntimeError as exc:
+                # rclpy failed to take or run one callback (seen: a message taken from an entity
+                # re-created in the same wake-up). One lost message must not take the node down.
+                node.get_logger().warning(f"executor: {str(exc).splitlines()[0]}", throttle_duration_sec=5.0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except CalibError as exc:
