@@ -12,9 +12,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..errors import CalibError, InputError
@@ -56,11 +55,15 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
     try:
         value = node.declare_parameter(name, default, d).value
-    except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
-        kind = type(default).__name__ if not isinstance(default, Parameter.Type) else default.name.lower()
-        hint = " (write floats with a decimal point, e.g. 200.0)" if isinstance(default, float) else ""
-        raise InputError(f"parameter {name}: {exc.__class__.__name__.replace('Exception', '')}: "
-                         f"expected {kind}{hint}" + (f" in [{lo}, {hi}]" if lo is not None else "")) from None
+    except ParameterException as exc:
+        # A bad override (wrong type, out of range): one line instead of rclpy's traceback.
+        text = str(exc)
+        if text.endswith(f": {name}"):
+            text = text[: -len(name) - 2]
+        text = text.split("Reason: ", 1)[-1]
+        if isinstance(default, float) and "'INTEGER'" in text:
+            text += f" (write it as a float, e.g. {float(default)!r})"
+        raise InputError(f"parameter {name}: {text}") from None
     if choices is not None and value not in choices:
         raise InputError(f"parameter {name}: '{value}' is not one of {', '.join(choices)}")
     return value

@@ -32,14 +32,13 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from ..core.simcell import SimCell, load_cell
 from ..core.virtual_psd import VirtualPSD
-from ..errors import CalibError, InputError
+from ..errors import InputError
 from .common import ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, WARN, Diagnostics, declare, run
 
 NODE_NAME = "psd_driver"
@@ -132,28 +131,28 @@ class SimSource(SpotSource):
     def __init__(self, node: "PSDDriver", emit: Emit):
         self._node = node
         self._emit = emit
-        cell_file = _declare(node, "cell_file", "", "sim cell YAML ('' = the packaged config/sim_cell.yaml)",
+        cell_file = declare(node, "cell_file", "", "sim cell YAML ('' = the packaged config/sim_cell.yaml)",
                              read_only=True)
         self.cell: SimCell = load_cell(cell_file or None)
         self.labels = tuple(p.label for p in self.cell.placements)
-        placement = _declare(node, "placement", "", "device placement label of the sim cell ('' = the first; "
+        placement = declare(node, "placement", "", "device placement label of the sim cell ('' = the first; "
                              "may be changed at run time)")
         reason = self.validate("placement", placement)
         if reason:
             raise InputError(f"parameter placement: {reason}")
-        self._noise_param = _declare(node, "noise_m", -1.0, "PSD reading noise, 1-sigma per axis [m] "
+        self._noise_param = declare(node, "noise_m", -1.0, "PSD reading noise, 1-sigma per axis [m] "
                                      "(< 0 = the cell's psd_noise_m)", lo=-1.0, hi=1e-3)
-        self.rate_hz = _declare(node, "rate_hz", 500.0, "spot publish rate [Hz]", lo=1.0, hi=5000.0)
-        self.stale_timeout_s = _declare(node, "stale_timeout_s", 0.5, "a joint state older than this gives "
+        self.rate_hz = declare(node, "rate_hz", 500.0, "spot publish rate [Hz]", lo=1.0, hi=5000.0)
+        self.stale_timeout_s = declare(node, "stale_timeout_s", 0.5, "a joint state older than this gives "
                                         "NaN spots [s]", lo=1e-3, hi=60.0)
-        self.topic = _declare(node, "joint_states_topic", SIM_TRUE_JOINT_STATES, "joint states the virtual PSD "
+        self.topic = declare(node, "joint_states_topic", SIM_TRUE_JOINT_STATES, "joint states the virtual PSD "
                               "sees (sim: the arm's true, noise-free positions)", read_only=True)
-        seed = _declare(node, "seed", -1, "seed of the PSD noise (-1 = from the cell's seed)", lo=-1,
+        seed = declare(node, "seed", -1, "seed of the PSD noise (-1 = from the cell's seed)", lo=-1,
                         hi=2**31 - 1, read_only=True)
-        sat = _declare(node, "saturation_m", 0.0, "readings clip at +-this [m] (0 = no saturation)",
+        sat = declare(node, "saturation_m", 0.0, "readings clip at +-this [m] (0 = no saturation)",
                        lo=0.0, hi=0.1, read_only=True)
         self._saturation = sat if sat > 0 else None
-        names = _declare(node, "joint_names", list(self.cell.model.joint_names), "the six joint names, in "
+        names = declare(node, "joint_names", list(self.cell.model.joint_names), "the six joint names, in "
                          "model order", read_only=True)
         if len(names) != 6 or len(set(names)) != 6 or not all(names):
             raise InputError(f"parameter joint_names: needs 6 distinct non-empty names, got {list(names)}")
@@ -327,24 +326,6 @@ class SimSource(SpotSource):
             self._timer.stop()
 
 
-def _declare(node: Node, name: str, default, description: str, **kwargs):
-    """common.declare, with a bad override (type, range) as one InputError line instead of a traceback."""
-    try:
-        return declare(node, name, default, description, **kwargs)
-    except ParameterException as exc:
-        text = str(exc)
-        if text.endswith(f": {name}"):
-            text = text[: -len(name) - 2]
-        text = text.split("Reason: ", 1)[-1]
-        if isinstance(default, float) and "'INTEGER'" in text:
-            text += f" (write it as a float, e.g. {float(default)!r})"
-        raise InputError(f"parameter {name}: {text}") from None
-    except CalibError as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(str(exc)) from None
-
-
 def _serial_source(node: "PSDDriver", emit: Emit) -> SpotSource:
     raise InputError("mode serial is not implemented yet")
 
@@ -365,14 +346,14 @@ class PSDDriver(Node):
         self._n_valid = 0
         self._window_start = time.monotonic()
         self.source: SpotSource | None = None
-        self.mode = _declare(self, "mode", "sim", "spot source", choices=MODES, read_only=True)
+        self.mode = declare(self, "mode", "sim", "spot source", choices=MODES, read_only=True)
         # The serial line (contract); used by mode serial.
-        _declare(self, "port", "/dev/ttyUSB0", "serial device path (mode serial)", read_only=True)
-        _declare(self, "baudrate", 115200, "serial baud rate (mode serial)", lo=1, hi=10_000_000,
+        declare(self, "port", "/dev/ttyUSB0", "serial device path (mode serial)", read_only=True)
+        declare(self, "baudrate", 115200, "serial baud rate (mode serial)", lo=1, hi=10_000_000,
                  read_only=True)
-        _declare(self, "frame_format", "psd2", "serial frame format (mode serial)",
+        declare(self, "frame_format", "psd2", "serial frame format (mode serial)",
                  choices=("psd2", "quadrant"), read_only=True)
-        _declare(self, "min_intensity", 1.0, "a spot whose sum signal is below this is invalid (mode serial)",
+        declare(self, "min_intensity", 1.0, "a spot whose sum signal is below this is invalid (mode serial)",
                  lo=0.0, hi=1e12)
         self._pub1 = self.create_publisher(PointStamped, PSD1_SPOT, STREAM)
         self._pub2 = self.create_publisher(PointStamped, PSD2_SPOT, STREAM)

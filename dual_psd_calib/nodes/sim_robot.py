@@ -15,7 +15,6 @@ import sys
 import time
 
 import numpy as np
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -38,11 +37,7 @@ class SimRobot(Node):
 
     def __init__(self):
         super().__init__(self.NODE_NAME)
-        try:
-            self._declare_parameters()
-        except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
-            # e.g. rate_hz:=200 (an integer) or a value outside its range: one line, exit code 2
-            raise InputError(f"bad parameter: {str(exc).splitlines()[0]}") from None
+        self._declare_parameters()         # a bad override raises InputError: one line, exit code 2
         p = self.params
 
         self.cell = load_cell(p["cell_file"] or None)
