@@ -14,7 +14,7 @@ $(STAMP): setup.py setup.cfg package.xml requirements-ros.txt requirements-dev.t
 	touch $(STAMP)
 
 demo: $(STAMP)
-	HOME=$${HOME:-$(CURDIR)} $(VENV)/bin/dual-psd-calib simulate
+	HOME=$${HOME:-$(CURDIR)} $(VENV)/bin/dual-psd-calib demo
 
 test: $(STAMP)
 	HOME=$${HOME:-$(CURDIR)} $(PY) -m pytest -q test
