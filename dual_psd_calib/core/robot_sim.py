@@ -26,33 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
+from .checks import non_negative, vector
 
 __all__ = ["JointFollower", "EncoderModel", "bang_bang_time"]
-
-
-def _vector(name: str, value, n: int | None = None) -> np.ndarray:
-    """``value`` as a 1-D array of finite floats (length n if given), or InputError."""
-    try:
-        v = np.array(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a list of numbers") from None
-    if n is not None and v.shape != (n,):
-        raise InputError(f"{name} must have {n} values, has {v.size}")
-    if not np.isfinite(v).all():
-        raise InputError(f"{name} has a non-finite value")
-    return v
-
-
-def _nonneg(name: str, value) -> float:
-    if isinstance(value, bool):
-        raise InputError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v < 0.0:
-        raise InputError(f"{name} must be a finite number >= 0, got {value!r}")
-    return v
 
 
 def bang_bang_time(distance_rad, max_velocity_rad_s, max_acceleration_rad_s2) -> np.ndarray:
@@ -90,22 +66,22 @@ class JointFollower:
     n_clamped: int = field(init=False, default=0)     # commands that had to be clamped
 
     def __post_init__(self) -> None:
-        self.lower_rad = _vector("lower_rad", self.lower_rad)
+        self.lower_rad = vector("lower_rad", self.lower_rad)
         n = self.lower_rad.size
         if n == 0:
             raise InputError("joint follower: needs at least one joint")
-        self.upper_rad = _vector("upper_rad", self.upper_rad, n)
+        self.upper_rad = vector("upper_rad", self.upper_rad, n)
         if not (self.lower_rad < self.upper_rad).all():
             raise InputError("joint follower: every lower joint limit must be below its upper limit")
         self.max_velocity_rad_s = self._positive_per_joint("max_velocity_rad_s", self.max_velocity_rad_s)
         self.max_acceleration_rad_s2 = self._positive_per_joint("max_acceleration_rad_s2",
                                                                 self.max_acceleration_rad_s2)
-        self.tolerance_rad = _nonneg("tolerance_rad", self.tolerance_rad)
-        self.velocity_eps_rad_s = _nonneg("velocity_eps_rad_s", self.velocity_eps_rad_s)
+        self.tolerance_rad = non_negative("tolerance_rad", self.tolerance_rad)
+        self.velocity_eps_rad_s = non_negative("velocity_eps_rad_s", self.velocity_eps_rad_s)
         if self.q0 is None:
             q0 = np.clip(np.zeros(n), self.lower_rad, self.upper_rad)
         else:
-            q0 = _vector("initial joint positions", self.q0, n)
+            q0 = vector("initial joint positions", self.q0, n)
             bad = np.flatnonzero((q0 < self.lower_rad) | (q0 > self.upper_rad))
             if bad.size:
                 raise InputError(f"initial joint positions: joint {bad[0] + 1} at {q0[bad[0]]:.6g} rad is outside "
@@ -121,7 +97,7 @@ class JointFollower:
 
     def _positive_per_joint(self, name: str, value) -> np.ndarray:
         v = np.broadcast_to(np.asarray(value, dtype=float), self.lower_rad.shape).copy() \
-            if np.ndim(value) == 0 else _vector(name, value, self.lower_rad.size)
+            if np.ndim(value) == 0 else vector(name, value, self.lower_rad.size)
         if not (np.isfinite(v).all() and (v > 0).all()):
             raise InputError(f"joint follower: {name} must be finite and > 0 for every joint")
         return v
@@ -171,7 +147,7 @@ class JointFollower:
 
     def set_target(self, q) -> bool:
         """Track the set point ``q`` (cancels a trajectory); True if it had to be clamped into the limits."""
-        q = _vector("joint target", q, self.n_joints)
+        q = vector("joint target", q, self.n_joints)
         q, mask = self._clamp(q)
         self._traj_t = self._traj_q = None
         self.target = q
@@ -184,7 +160,7 @@ class JointFollower:
         finite, >= 0 and strictly increasing.  Returns True if any point had to
         be clamped into the limits.
         """
-        t = _vector("trajectory times", times_s)
+        t = vector("trajectory times", times_s)
         try:
             P = np.array(points, dtype=float).reshape(t.size, self.n_joints) if t.size else None
         except (TypeError, ValueError):
@@ -275,9 +251,9 @@ class EncoderModel:
     def __post_init__(self) -> None:
         if isinstance(self.n_joints, bool) or not isinstance(self.n_joints, (int, np.integer)) or self.n_joints < 1:
             raise InputError(f"encoder: n_joints must be a positive integer, got {self.n_joints!r}")
-        self.noise_rad = _nonneg("encoder noise_rad", self.noise_rad)
-        self.bias_rad = _nonneg("encoder bias_rad", self.bias_rad)
-        self.resolution_rad = _nonneg("encoder resolution_rad", self.resolution_rad)
+        self.noise_rad = non_negative("encoder noise_rad", self.noise_rad)
+        self.bias_rad = non_negative("encoder bias_rad", self.bias_rad)
+        self.resolution_rad = non_negative("encoder resolution_rad", self.resolution_rad)
         if self.rng is None:
             self.rng = np.random.default_rng(self.seed)
         self._was_moving = False

@@ -29,6 +29,7 @@ from scipy.optimize import brentq
 from scipy.special import erf, erfc, erfcinv, log_ndtr
 
 from ..errors import InputError
+from .checks import non_negative, positive, real
 
 __all__ = ["LateralPSD", "QuadrantPSD", "spot_noise"]
 
@@ -38,33 +39,6 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 # --------------------------------------------------------------------------
 # validation helpers
 # --------------------------------------------------------------------------
-
-def _real(name: str, value) -> float:
-    """``value`` as a finite float, or InputError."""
-    if isinstance(value, bool):
-        raise InputError(f"{name} must be a number, got {value!r}")
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(out):
-        raise InputError(f"{name} must be finite, got {value!r}")
-    return out
-
-
-def _positive(name: str, value) -> float:
-    out = _real(name, value)
-    if out <= 0.0:
-        raise InputError(f"{name} must be > 0, got {value!r}")
-    return out
-
-
-def _non_negative(name: str, value) -> float:
-    out = _real(name, value)
-    if out < 0.0:
-        raise InputError(f"{name} must be >= 0, got {value!r}")
-    return out
-
 
 def _check_rng(rng) -> None:
     if rng is not None and not isinstance(rng, np.random.Generator):
@@ -94,7 +68,7 @@ def spot_noise(rng: Optional[np.random.Generator], shape, std_m: float) -> np.nd
     Returns zeros when ``rng`` is None or ``std_m`` is 0, so callers can add
     the result unconditionally.
     """
-    std = _non_negative("noise std", std_m)
+    std = non_negative("noise std", std_m)
     _check_rng(rng)
     if rng is None or std == 0.0:
         return np.zeros(shape)
@@ -122,12 +96,12 @@ class LateralPSD:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "half_width_m",
-                           _positive("PSD half_width_m", self.half_width_m))
+                           positive("PSD half_width_m", self.half_width_m))
         object.__setattr__(self, "noise_std_m",
-                           _non_negative("PSD noise_std_m", self.noise_std_m))
+                           non_negative("PSD noise_std_m", self.noise_std_m))
         if self.saturation_m is not None:
             object.__setattr__(self, "saturation_m",
-                               _positive("PSD saturation_m", self.saturation_m))
+                               positive("PSD saturation_m", self.saturation_m))
 
     def inside(self, spot_xy_m) -> np.ndarray:
         """Boolean (...,) mask: finite spot on the active area."""
@@ -188,9 +162,9 @@ class QuadrantPSD:
     current_noise_rel: float = 0.0
 
     def __post_init__(self) -> None:
-        w = _positive("quadrant spot_radius_m", self.spot_radius_m)
-        g = _non_negative("quadrant gap_m", self.gap_m)
-        hw = _positive("quadrant half_width_m", self.half_width_m)
+        w = positive("quadrant spot_radius_m", self.spot_radius_m)
+        g = non_negative("quadrant gap_m", self.gap_m)
+        hw = positive("quadrant half_width_m", self.half_width_m)
         if g >= 2.0 * hw:
             raise InputError(
                 f"quadrant gap_m ({g!r}) must be smaller than the active width ({2.0 * hw!r})")
@@ -200,8 +174,8 @@ class QuadrantPSD:
             raise InputError(f"quadrant gains must be 4 numbers, got {self.gains!r}") from None
         if len(gains) != 4:
             raise InputError(f"quadrant gains must be 4 numbers (A, B, C, D), got {len(gains)}")
-        gains = tuple(_positive(f"quadrant gain {n}", v) for n, v in zip("ABCD", gains))
-        noise = _non_negative("quadrant current_noise_rel", self.current_noise_rel)
+        gains = tuple(positive(f"quadrant gain {n}", v) for n, v in zip("ABCD", gains))
+        noise = non_negative("quadrant current_noise_rel", self.current_noise_rel)
         object.__setattr__(self, "spot_radius_m", w)
         object.__setattr__(self, "gap_m", g)
         object.__setattr__(self, "half_width_m", hw)
@@ -394,7 +368,7 @@ class QuadrantPSD:
         0.123 w for 1 % and 0.280 w for 5 %.  The active area does not limit
         the value.
         """
-        tol = _real("linear-range tolerance", tol)
+        tol = real("linear-range tolerance", tol)
         if not 0.0 < tol < 1.0:
             raise InputError(f"linear-range tolerance must be in (0, 1), got {tol!r}")
         w, k = self.spot_radius_m, self.slope_per_m
