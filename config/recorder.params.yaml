@@ -2,9 +2,22 @@
 # ros2 run dual_psd_calib recorder --ros-args --params-file recorder.params.yaml
 /**/recorder:
   ros__parameters:
-    # Directory for the joint-set logs; each run writes a new <UTC time>_<n>/joint_sets.jsonl
-    # (never overwritten). ~ is expanded; created if missing.
-    output_dir: "~/.ros/dual_psd_calib/runs"
+    # Directory for the bags: each run (start, or after a clear) is a new rosbag2 bag
+    # <bag_prefix>_<UTC time>[_n] (never overwritten). ~ is expanded; created if missing.
+    output_dir: "~/.ros/dual_psd_calib/bags"
+    # rosbag2 storage: sqlite3 or mcap.
+    storage: "sqlite3"
+    # Also record the raw /joint_states, /psd1/spot, /psd2/spot and command streams (for bag_replay).
+    record_streams: true
+    # The raw streams are committed to disk this often; a killed recorder loses at most this much
+    # of them. Joint sets are committed before record answers [s] (0.05 .. 1).
+    flush_period_s: 0.5
+    # Bag directory names are <bag_prefix>_<UTC time>[_n].
+    bag_prefix: "calib"
+    # Robot model YAML stored in the bag's custom data ("" = the packaged IRB120).
+    model_file: ""
+    # Cell / campaign design YAML stored in the bag's custom data ("" = none).
+    cell_file: ""
     # Placement labels are <prefix>_1, <prefix>_2, ... (header.frame_id of each joint set).
     placement_prefix: "placement"
     # Each spot, averaged over the settle window, must be within this of its PSD centre [m] (1e-7 .. 1e-3).

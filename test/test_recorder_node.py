@@ -7,7 +7,7 @@ import numpy as np
 import yaml
 
 
-from dual_psd_calib.core.recording import read_log
+from dual_psd_calib.io.bag import read_custom_data, read_joint_sets, summarize
 
 from geometry_msgs.msg import PointStamped  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
@@ -131,10 +131,10 @@ def test_recorder(ros, tmp_path):
     stamp_ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
     assert stamp_ns > 0
 
-    # ... and it is on disk, with the very same numbers.
-    logs = list(out.glob("*/joint_sets.jsonl"))
+    # ... and it is in the bag on disk (the recorder is still running), with the very same numbers.
+    logs = sorted(out.glob("calib_*"))
     assert len(logs) == 1
-    data = read_log(logs[0])
+    data = read_joint_sets(logs[0])
     assert len(data) == 1 and data.placements == ("placement_1",)
     assert np.array_equal(data.q_rad[0], np.array(m.position)) and data.stamps_ns == (stamp_ns,)
 
@@ -147,7 +147,7 @@ def test_recorder(ros, tmp_path):
     assert r.success and "joint set 3 (placement_2, 1 in this placement)" in r.message, r.message
     assert ros.spin_until(lambda: len(got) == 3, 5)
     assert got[2].header.frame_id == "placement_2"
-    assert len(read_log(logs[0])) == 3
+    assert len(read_joint_sets(logs[0])) == 3
 
     # Joint names that don't match (once the last of ours is stale).
     feeder.names = ["a1", "a2", "a3", "a4", "a5", "a6"]
@@ -166,12 +166,19 @@ def test_recorder(ros, tmp_path):
 
     # clear: says how many, keeps the log; the next set starts from 1 in a new run directory.
     r = ros.call(clients["clear"], Trigger.Request())
-    assert r.success and "cleared 3 joint sets" in r.message, r.message
-    assert logs[0].exists() and len(read_log(logs[0])) == 3
+    assert r.success and "cleared 3 joint sets" in r.message and f"bag kept: {logs[0]}" in r.message, r.message
+    assert len(read_joint_sets(logs[0])) == 3
+    # The closed bag has the raw streams too, and the experiment's metadata.
+    info = summarize(logs[0])
+    counts = {t.topic: t.count for t in info.topics}
+    assert counts["/joint_states"] > 100 and counts["/psd1/spot"] > 100 and counts["/psd2/spot"] > 100, counts
+    custom = read_custom_data(logs[0])
+    assert custom["dual_psd_calib.version"] and "joint_2" in custom["dual_psd_calib.robot_model"]
     settle(ros)
     r = record()
     assert r.success and r.message.startswith("joint set 1 (placement_2, 1 in this placement)"), r.message
-    assert len(list(out.glob("*/joint_sets.jsonl"))) == 2
+    bags = sorted(out.glob("calib_*"))
+    assert len(bags) == 2 and bags[0] == logs[0], bags
     # A subscriber that joins now gets only the set recorded after the clear.
     late = []
     ros.node.create_subscription(JointState, "/calibration/joint_sets", late.append, LATCHED)
@@ -197,7 +204,7 @@ def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
         assert set(params) == declared
         for k, v in params.items():
             if k == "output_dir":
-                assert v == "~/.ros/dual_psd_calib/runs"
+                assert v == "~/.ros/dual_psd_calib/bags"
                 continue
             value = node.get_parameter(k).value
             assert (list(value) if isinstance(v, list) else value) == v, k

@@ -1,16 +1,10 @@
-"""core.recording: stillness, centred spots, the crash-safe joint-set log, placement labels."""
-
-import json
-import os
-from datetime import datetime, timezone
+"""core.recording: stillness, centred spots, placement labels."""
 
 import numpy as np
 import pytest
 
-from dual_psd_calib.core.jointsets import JointSets
-from dual_psd_calib.core.recording import (JointSet, JointSetLog, LogWarning, PlacementLabels, SpotMonitor,
-                                           StillnessDetector, read_log)
-from dual_psd_calib.errors import DataError, InputError
+from dual_psd_calib.core.recording import PlacementLabels, SpotMonitor, StillnessDetector
+from dual_psd_calib.errors import InputError
 
 NAMES = tuple(f"joint_{i}" for i in range(1, 7))
 Q0 = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6])
@@ -148,127 +142,6 @@ def test_one_psd_missing_or_stale():
     mon.add_one(2, 0.0, (0.0, 0.0))
     mon.add_one(1, 1.0, (0.0, 0.0))
     assert mon.centred(1.0).reason == "PSD2 spot stale (1.0 s old)"
-
-
-# ---------------------------------------------------------------------- log
-
-
-def js(i, placement="placement_1"):
-    return JointSet(NAMES, tuple(Q0 + 1e-3 * i), 1_000_000_000 + i, placement, spot1_m=(1e-7, -2e-7),
-                    spot2_m=(0.0, 3e-7))
-
-
-def test_log_append_is_fsynced(tmp_path, monkeypatch):
-    synced = []
-    real = os.fsync
-    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real(fd))[1])
-    log = JointSetLog(tmp_path)
-    before = len(synced)
-    log.append(js(1))
-    assert len(synced) == before + 1
-    # Readable by another reader immediately, without closing.
-    assert len(read_log(log.path)) == 1
-    log.close()
-
-
-def test_unique_run_directories(tmp_path):
-    when = datetime(2025, 1, 2, 3, 4, 5, tzinfo=timezone.utc)
-    a = JointSetLog(tmp_path / "runs", now=when)
-    b = JointSetLog(tmp_path / "runs", now=when)
-    c = JointSetLog(tmp_path / "runs")
-    assert len({a.run_dir, b.run_dir, c.run_dir}) == 3
-    assert a.run_dir.name == "20250102T030405Z_001" and b.run_dir.name == "20250102T030405Z_002"
-    a.append(js(1))
-    a.close()
-    # An existing run is never touched by a new log.
-    d = JointSetLog(tmp_path / "runs", now=when)
-    assert d.run_dir.name == "20250102T030405Z_003"
-    assert len(read_log(a.run_dir)) == 1
-    for x in (b, c, d):
-        x.close()
-
-
-def test_round_trip(tmp_path):
-    with JointSetLog(tmp_path) as log:
-        for i in range(5):
-            log.append(js(i, "placement_1" if i < 3 else "placement_2"))
-    data = read_log(log.path)
-    assert isinstance(data, JointSets) and len(data) == 5
-    assert data.joint_names == NAMES
-    assert np.array_equal(data.q_rad[4], Q0 + 4e-3)          # exact: floats round-trip through JSON
-    assert data.placements == ("placement_1",) * 3 + ("placement_2",) * 2
-    assert data.stamps_ns == tuple(1_000_000_000 + i for i in range(5))
-    line = json.loads(log.path.read_text().splitlines()[0])
-    assert set(line) >= {"names", "positions", "stamp_ns", "placement"}
-
-
-def test_reordered_names(tmp_path):
-    with JointSetLog(tmp_path) as log:
-        log.append(js(0))
-        log.append(JointSet(NAMES[::-1], tuple((Q0 + 1e-3)[::-1]), 5, "placement_1"))
-    data = read_log(log.run_dir)
-    assert np.array_equal(data.q_rad[1], Q0 + 1e-3)
-
-
-def test_truncated_last_line_is_skipped(tmp_path):
-    with JointSetLog(tmp_path) as log:
-        for i in range(3):
-            log.append(js(i))
-    with open(log.path, "a") as fh:
-        fh.write('{"names": ["joint_1", "joi')          # the recorder died mid-line
-    with pytest.warns(LogWarning, match="truncated"):
-        data = read_log(log.path)
-    assert len(data) == 3
-    seen = []
-    assert len(read_log(log.path, warn=seen.append)) == 3 and "line 4" in seen[0]
-
-
-def test_malformed_middle_line_raises_with_line_number(tmp_path):
-    with JointSetLog(tmp_path) as log:
-        for i in range(3):
-            log.append(js(i))
-    lines = log.path.read_text().splitlines()
-    lines[1] = lines[1].replace('"placement_1"', '""')
-    log.path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(DataError, match="line 2"):
-        read_log(log.path)
-    lines[1] = "{not json"
-    log.path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(DataError, match="line 2"):
-        read_log(log.path)
-
-
-@pytest.mark.parametrize("bad", [
-    '{"names": ["a"], "positions": [1.0, 2.0], "stamp_ns": 1, "placement": "p"}',
-    '{"names": ["joint_1","joint_2","joint_3","joint_4","joint_5","joint_6"], '
-    '"positions": [1, 2, 3, 4, 5, NaN], "stamp_ns": 1, "placement": "p"}',
-    '[1, 2, 3]',
-])
-def test_malformed_complete_last_line_raises(tmp_path, bad):
-    with JointSetLog(tmp_path) as log:
-        log.append(js(0))
-    with open(log.path, "a") as fh:
-        fh.write(bad + "\n")
-    with pytest.raises(DataError, match="line 2"):
-        read_log(log.path)
-
-
-def test_empty_or_missing_log(tmp_path):
-    with JointSetLog(tmp_path) as log:
-        pass
-    with pytest.raises(DataError, match="no joint sets"):
-        read_log(log.path)
-    with pytest.raises(DataError, match="no such"):
-        read_log(tmp_path / "nope.jsonl")
-
-
-def test_unwritable_directory(tmp_path):
-    (tmp_path / "file").write_text("x")
-    with pytest.raises(InputError):
-        JointSetLog(tmp_path / "file" / "runs")
-
-
-# --------------------------------------------------------------- placements
 
 
 def test_placement_labels():

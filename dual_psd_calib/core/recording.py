@@ -1,4 +1,4 @@
-"""Recording aimed joint sets: when is the arm still, are the spots centred, and a crash-safe log.
+"""Recording aimed joint sets: when is the arm still, are the spots centred, which placement.
 
 Plain Python + numpy (no ROS): the recorder node feeds these with the
 arrival time of every message (its clock, in seconds) and asks them at the
@@ -7,31 +7,20 @@ moment a ``record`` request comes in.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import warnings
 from collections import deque
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from ..errors import DataError, InputError
-from .jointsets import JointSets
 
-LOG_NAME = "joint_sets.jsonl"
 # Reading noise must not count as motion: the spread is taken over the
 # averages of this many consecutive parts of the settle window (a raw
 # peak-to-peak of 60 samples is ~4.6 sigma of the encoder noise).
 STILL_BINS = 3
 _MAX_SAMPLES = 200_000          # a bound on memory whatever the rates and windows
-
-
-class LogWarning(UserWarning):
-    """Something in a joint-set log was skipped (a truncated last line)."""
 
 
 @dataclass(frozen=True)
@@ -252,12 +241,12 @@ class SpotMonitor:
         return Verdict(not reasons, "; ".join(reasons))
 
 
-# ------------------------------------------------------------------------ log
+# ---------------------------------------------------------------- joint sets
 
 
 @dataclass(frozen=True)
 class JointSet:
-    """One recorded aimed configuration (what goes on /calibration/joint_sets and in the log)."""
+    """One recorded aimed configuration (what goes on /calibration/joint_sets and into the bag)."""
 
     names: tuple[str, ...]
     positions: tuple[float, ...]
@@ -266,164 +255,6 @@ class JointSet:
     spot1_m: tuple[float, float] | None = None
     spot2_m: tuple[float, float] | None = None
     extra: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        d = {"names": list(self.names), "positions": [float(p) for p in self.positions],
-             "stamp_ns": int(self.stamp_ns), "placement": self.placement}
-        for k in ("spot1_m", "spot2_m"):
-            v = getattr(self, k)
-            if v is not None:
-                d[k] = [float(c) if math.isfinite(c) else None for c in v]
-        d.update(self.extra)
-        return d
-
-
-class JointSetLog:
-    """Append-only JSON-lines log of joint sets in a new run directory of its own.
-
-    The run directory ``<directory>/<UTC timestamp>_<counter>`` is created
-    new (never reused); ``append`` writes one line, flushes and fsyncs before
-    it returns, so a crash loses nothing already recorded.
-    """
-
-    def __init__(self, directory: str | Path, *, now: datetime | None = None):
-        base = Path(directory).expanduser()
-        try:
-            base.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"cannot create the log directory {base}: {exc.strerror or exc}") from None
-        stamp = (now or datetime.now(timezone.utc)).strftime("%Y%m%dT%H%M%SZ")
-        for counter in range(1, 100_000):
-            run = base / f"{stamp}_{counter:03d}"
-            try:
-                run.mkdir()
-                break
-            except FileExistsError:
-                continue
-            except OSError as exc:
-                raise InputError(f"cannot create a run directory in {base}: {exc.strerror or exc}") from None
-        else:
-            raise InputError(f"{base}: no free run directory name for {stamp}")
-        self.run_dir = run
-        self.path = run / LOG_NAME
-        try:
-            self._fh = open(self.path, "x", encoding="utf-8")
-            os.fsync(self._fh.fileno())
-            _fsync_dir(run)
-            _fsync_dir(base)
-        except OSError as exc:
-            raise InputError(f"cannot create {self.path}: {exc.strerror or exc}") from None
-        self.count = 0
-
-    def append(self, joint_set: JointSet) -> None:
-        """Write one joint set durably (raises InputError if the disk refuses)."""
-        if self._fh is None:
-            raise InputError(f"{self.path}: the log is closed")
-        line = json.dumps(joint_set.to_dict(), allow_nan=False, separators=(",", ":")) + "\n"
-        try:
-            self._fh.write(line)
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot write {self.path}: {getattr(exc, 'strerror', None) or exc}") from None
-        self.count += 1
-
-    def close(self) -> None:
-        if self._fh is not None:
-            try:
-                self._fh.close()
-            finally:
-                self._fh = None
-
-    def __enter__(self) -> "JointSetLog":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def _fsync_dir(p: Path) -> None:
-    try:
-        fd = os.open(p, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _parse_line(text: str, where: str) -> JointSet:
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{where}: not valid JSON ({exc.msg})") from None
-    if not isinstance(d, dict):
-        raise DataError(f"{where}: expected a JSON object")
-    names, pos, stamp, label = d.get("names"), d.get("positions"), d.get("stamp_ns"), d.get("placement")
-    if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names) \
-            or len(set(names)) != len(names):
-        raise DataError(f"{where}: 'names' must be a list of distinct non-empty strings")
-    if not isinstance(pos, list) or len(pos) != len(names) \
-            or not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in pos):
-        raise DataError(f"{where}: 'positions' must be {len(names)} finite numbers")
-    if not isinstance(stamp, int) or isinstance(stamp, bool):
-        raise DataError(f"{where}: 'stamp_ns' must be an integer")
-    if not isinstance(label, str) or not label.strip():
-        raise DataError(f"{where}: 'placement' must be a non-empty string")
-    return JointSet(tuple(names), tuple(float(p) for p in pos), stamp, label)
-
-
-def read_log(path: str | Path, *, joint_names: Sequence[str] | None = None,
-             warn: Callable[[str], None] | None = None) -> JointSets:
-    """Read a joint-set log (the ``.jsonl`` file or its run directory) into JointSets.
-
-    Positions are ordered as ``joint_names`` (default: the names of the first
-    line). A truncated last line (a crash while writing it) is skipped with a
-    warning (``warn``, default ``warnings.warn`` with LogWarning); any other
-    malformed line raises DataError with its line number.
-    """
-    p = Path(path).expanduser()
-    if p.is_dir():
-        p = p / LOG_NAME
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{p}: no such joint-set log") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc.__class__.__name__})") from None
-    warn = warn or (lambda m: warnings.warn(m, LogWarning, stacklevel=3))
-    lines = text.split("\n")
-    truncated_tail = not text.endswith("\n")          # the last element is then an unfinished line
-    expected = tuple(joint_names) if joint_names is not None else None
-    rows, labels, stamps = [], [], []
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        where = f"{p}: line {number}"
-        last = number == len(lines)
-        try:
-            js = _parse_line(line, where)
-        except DataError:
-            if last and truncated_tail:
-                warn(f"{where}: skipped a truncated last line (written when the recorder stopped?)")
-                continue
-            raise
-        if expected is None:
-            expected = js.names
-        if set(js.names) != set(expected) or len(js.names) != len(expected):
-            raise DataError(f"{where}: joint names {list(js.names)}, expected {list(expected)}")
-        rows.append([js.positions[js.names.index(n)] for n in expected])
-        labels.append(js.placement)
-        stamps.append(js.stamp_ns)
-    if not rows:
-        raise DataError(f"{p}: no joint sets in the log")
-    return JointSets(q_rad=np.array(rows), placements=tuple(labels), joint_names=expected, stamps_ns=tuple(stamps))
-
-
-# ----------------------------------------------------------------- placements
 
 
 class PlacementLabels:

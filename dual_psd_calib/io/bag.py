@@ -13,7 +13,6 @@ bag and the cause; no rosbags, sqlite, YAML or struct exception escapes.
 from __future__ import annotations
 
 import contextlib
-import functools
 import shutil
 import sqlite3
 import struct
@@ -25,20 +24,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
-from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from ..core.jointsets import JointSets
 from ..errors import BagError, DataError
-
-try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
-    import apsw
-
-    _SQLITE_ERRORS: tuple[type[BaseException], ...] = (sqlite3.Error, apsw.Error)
-except ImportError:  # pragma: no cover
-    _SQLITE_ERRORS = (sqlite3.Error,)
+from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, one_line, open_bag, typestore
 
 __all__ = [
     "JOINT_SETS_TOPIC",
@@ -56,65 +47,22 @@ JOINT_SETS_TOPIC = "/calibration/joint_sets"
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 N_JOINTS = 6
 
-# What reading a broken bag can raise inside rosbags. TypeError: rosbags'
-# mcap reader calls ord() on an empty read at end of file. MemoryError and
-# OverflowError: it allocates whatever a corrupt record length field says.
-# KeyError/IndexError/ValueError: malformed metadata and records
-# (UnicodeDecodeError is a ValueError).
-_READ_ERRORS: tuple[type[BaseException], ...] = (
-    ReaderError,
-    SerdeError,
-    *_SQLITE_ERRORS,
-    OSError,
-    EOFError,
-    yaml.YAMLError,
-    KeyError,
-    IndexError,
-    ValueError,
-    TypeError,
-    MemoryError,
-    OverflowError,
-    struct.error,
-)
 _WRITE_ERRORS: tuple[type[BaseException], ...] = (
     WriterError,
     SerdeError,
-    *_SQLITE_ERRORS,
+    *SQLITE_ERRORS,
     OSError,
     ValueError,
     TypeError,
     struct.error,
 )
-_STORAGE_SUFFIXES = (".mcap", ".db3")
+_READ_ERRORS = READ_ERRORS
+_one_line = one_line
+_check_bag_path = check_bag_path
 _STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 # rmw's "infinite" duration, as ROS 2 Jazzy writes it into bag metadata.
 _INFINITE = QosTime(sec=9223372036, nsec=854775807)
 _NS = 1_000_000_000
-
-
-@functools.cache
-def typestore() -> Typestore:
-    """The rosbags typestore for ROS 2 Jazzy (built once, shared)."""
-    return get_typestore(Stores.ROS2_JAZZY)
-
-
-def _one_line(exc: BaseException) -> str:
-    """An exception's text on one line (YAML and sqlite errors span several)."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if len(text) <= 300 else text[:297] + "..."
-
-
-def _check_bag_path(p: Path) -> None:
-    """Reject what rosbags' Reader would fail on with a less helpful message."""
-    if not p.exists():
-        raise BagError(f"bag {p}: no such file or directory")
-    if p.is_dir():
-        if not (p / "metadata.yaml").is_file():
-            raise BagError(f"bag {p}: not a rosbag2 directory: no metadata.yaml")
-    elif p.suffix not in _STORAGE_SUFFIXES:
-        raise BagError(
-            f"bag {p}: not a rosbag2 bag (expected a directory with metadata.yaml, "
-            f"a .mcap or a .db3 file)")
 
 
 def _latched_qos(depth: int) -> Qos:
@@ -163,22 +111,17 @@ def read_joint_sets(
     p = Path(path)
     expected = _check_joint_names(joint_names) if joint_names is not None else None
     _check_bag_path(p)
-    try:
-        with Reader(p) as reader:
-            connections = [c for c in reader.connections if c.topic == topic]
-            if not connections:
-                topics = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
-                raise BagError(f"bag {p}: topic {topic} not found (topics: {topics})")
-            for conn in connections:
-                if conn.msgtype != JOINT_STATE_TYPE:
-                    raise BagError(
-                        f"bag {p}: topic {topic} has type {conn.msgtype}, "
-                        f"expected {JOINT_STATE_TYPE}")
-            # Raw records first: a corrupt storage fails here, a corrupt
-            # message fails below with its index.
-            raw = [(conn.msgtype, data) for conn, _, data in reader.messages(connections)]
-    except _READ_ERRORS as exc:
-        raise BagError(f"bag {p}: cannot read: {_one_line(exc)}") from exc
+    with open_bag(p) as bag:
+        matching = [t for t in bag.topics if t.name == topic]
+        if not matching:
+            topics = ", ".join(sorted({t.name for t in bag.topics})) or "none"
+            raise BagError(f"bag {p}: topic {topic} not found (topics: {topics})")
+        for t in matching:
+            if t.msgtype != JOINT_STATE_TYPE:
+                raise BagError(f"bag {p}: topic {topic} has type {t.msgtype}, expected {JOINT_STATE_TYPE}")
+        # Raw records first: a corrupt storage fails here, a corrupt
+        # message fails below with its index.
+        raw = [(t.msgtype, data) for t, _, data in bag.messages([topic])]
     if not raw:
         raise BagError(f"bag {p}: no joint sets on {topic}")
 
@@ -188,7 +131,7 @@ def read_joint_sets(
     for index, (msgtype, data) in enumerate(raw, start=1):
         where = f"bag {p}: joint set {index} of {len(raw)} on {topic}"
         try:
-            msg = typestore().deserialize_cdr(data, msgtype)
+            msg = decode_cdr(data, msgtype)
             names = [str(n) for n in msg.name]
             position = np.asarray(msg.position, dtype=np.float64)
             label = str(msg.header.frame_id)
@@ -426,6 +369,7 @@ class BagSummary:
     joint_sets_per_placement: dict[str, int]
     spots: tuple[SpotSummary, ...]
     custom_data: dict[str, str]
+    recovered: str = ""               # how an interrupted recording was read ("" if it was closed)
 
     @property
     def duration_s(self) -> float:
@@ -440,6 +384,7 @@ class BagSummary:
             "placements": dict(self.joint_sets_per_placement),
             "spots": [vars(s) for s in self.spots],
             "custom_data": dict(self.custom_data),
+            "recovered": self.recovered,
         }
 
 
@@ -453,24 +398,22 @@ def summarize(path: str | Path) -> BagSummary:
     p = Path(path)
     _check_bag_path(p)
     spot_xy: dict[str, list[tuple[float, float]]] = {t: [] for t in SPOT_TOPICS}
-    try:
-        with Reader(p) as reader:
-            conns = list(reader.connections)
-            counts = {(c.topic, c.msgtype): 0 for c in conns}
-            start = end = None
-            spot_conns = [c for c in conns if c.topic in SPOT_TOPICS and c.msgtype == POINT_TYPE]
-            for conn, t, data in reader.messages():
-                counts[(conn.topic, conn.msgtype)] += 1
-                start = t if start is None or t < start else start
-                end = t if end is None or t > end else end
-                if conn in spot_conns:
-                    m = typestore().deserialize_cdr(data, conn.msgtype)
-                    spot_xy[conn.topic].append((float(m.point.x), float(m.point.y)))
-            storage = "mcap" if p.suffix == ".mcap" or any(p.glob("*.mcap")) else "sqlite3"
-    except _READ_ERRORS + (SerdeError, struct.error) as exc:
-        raise BagError(f"bag {p}: cannot read: {_one_line(exc)}") from exc
+    with open_bag(p) as bag:
+        counts = {(t.name, t.msgtype): 0 for t in bag.topics}
+        start = end = None
+        for t, stamp, data in bag.messages():
+            counts[(t.name, t.msgtype)] += 1
+            start = stamp if start is None or stamp < start else start
+            end = stamp if end is None or stamp > end else end
+            if t.name in SPOT_TOPICS and t.msgtype == POINT_TYPE:
+                try:
+                    m = decode_cdr(data, t.msgtype)
+                except (SerdeError, struct.error, ValueError, IndexError) as exc:
+                    raise BagError(f"bag {p}: a message on {t.name} cannot be decoded: {one_line(exc)}") from exc
+                spot_xy[t.name].append((float(m.point.x), float(m.point.y)))
+        storage, recovered = bag.storage, bag.recovered
     per_placement: dict[str, int] = {}
-    if any(c.topic == JOINT_SETS_TOPIC for c in conns) and counts.get((JOINT_SETS_TOPIC, JOINT_STATE_TYPE)):
+    if counts.get((JOINT_SETS_TOPIC, JOINT_STATE_TYPE)):
         for label in read_joint_sets(p).placements:
             per_placement[label] = per_placement.get(label, 0) + 1
     spots = []
@@ -485,4 +428,5 @@ def summarize(path: str | Path) -> BagSummary:
     return BagSummary(
         path=str(p), storage=storage, start_ns=start, end_ns=end,
         topics=tuple(TopicSummary(t, m, n) for (t, m), n in sorted(counts.items())),
-        joint_sets_per_placement=per_placement, spots=tuple(spots), custom_data=read_custom_data(p))
+        joint_sets_per_placement=per_placement, spots=tuple(spots), custom_data=read_custom_data(p),
+        recovered=recovered)

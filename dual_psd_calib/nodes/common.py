@@ -100,8 +100,14 @@ def _spin_quietly(executor) -> None:
         pass
 
 
-def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 1) -> int:
-    """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2."""
+def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 1,
+        events: bool = False) -> int:
+    """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2.
+
+    ``events``: spin with rclpy's C++ EventsExecutor, which takes several
+    times more messages per second than the SingleThreadedExecutor (the
+    recorder, which subscribes to every stream).
+    """
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     code = 0
@@ -110,7 +116,13 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         node = node_cls()
         # rclpy's multi-threaded executor costs several times more CPU per
         # message: only nodes that block in a callback (the aimer) use it.
-        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        if events:
+            from rclpy.experimental import EventsExecutor
+            executor = EventsExecutor()
+        elif threads > 1:
+            executor = MultiThreadedExecutor(num_threads=threads)
+        else:
+            executor = SingleThreadedExecutor()
         executor.add_node(node)
         # SIGTERM (from a supervisor or the demo) shuts down like Ctrl-C.
         signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start())

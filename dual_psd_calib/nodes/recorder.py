@@ -1,7 +1,12 @@
 """``recorder``: records one aimed joint set on request, when the arm is still and both spots are centred.
 
-Every joint set is written to a crash-safe log on disk (a new run directory
-per run) before it is published, latched, on ``calibration/joint_sets``.
+Every run is a new rosbag2 bag in ``output_dir``: the joint sets on
+``/calibration/joint_sets`` and, with ``record_streams``, the raw
+``/joint_states``, spot and command streams as they arrive, with the robot
+model, the campaign and the software version in the bag's custom data. A
+joint set is committed to disk (fsync'd) before ``record`` answers success
+and before it is published, latched; the streams are committed every
+``flush_period_s``. ``clear`` closes the bag and starts a new one.
 """
 
 from __future__ import annotations
@@ -13,16 +18,27 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 from geometry_msgs.msg import PointStamped
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
 
 from ..core.model import load_model
-from ..core.recording import JointSet, JointSetLog, PlacementLabels, SpotMonitor, StillnessDetector
+from ..core.recording import JointSet, PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
-from .common import (ERROR, JOINT_SETS, JOINT_STATES, LATCHED, OK, PSD1_SPOT, PSD2_SPOT, STREAM, WARN,
-                     Diagnostics, declare, run)
+from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
+from .common import (ERROR, JOINT_SETS, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
+                     STREAM, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
 
-DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/runs"
+DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/bags"
+# The raw streams recorded with record_streams: (topic, type, type name in the bag).
+STREAMS = ((JOINT_STATES, JointState, "sensor_msgs/msg/JointState"),
+           (PSD1_SPOT, PointStamped, "geometry_msgs/msg/PointStamped"),
+           (PSD2_SPOT, PointStamped, "geometry_msgs/msg/PointStamped"),
+           (POSITION_COMMANDS, Float64MultiArray, "std_msgs/msg/Float64MultiArray"),
+           (TRAJECTORY_COMMANDS, JointTrajectory, "trajectory_msgs/msg/JointTrajectory"))
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 CALIBRATION_CLEAR = "calibration/clear"
 # A header.stamp within this much before our clock is taken as the sample time.
 STAMP_WINDOW_S = 2.0
@@ -41,7 +57,19 @@ class Recorder(Node):
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
         out = declare(self, "output_dir", DEFAULT_OUTPUT_DIR,
-                      "directory for the joint-set logs, one new run directory per run (~ expanded; created if missing)")
+                      "directory for the bags, one new bag per run, never overwritten (~ expanded; created if "
+                      "missing)")
+        storage = declare(self, "storage", "sqlite3", "rosbag2 storage of the bags", choices=tuple(STORAGES))
+        self.record_streams = declare(self, "record_streams", True,
+                                      "also record the raw joint_states, spot and command streams (for replay)")
+        flush = declare(self, "flush_period_s", 0.5,
+                        "the raw streams are committed to disk this often: at most this much of them is lost "
+                        "if the recorder is killed [s] (joint sets are committed at once)", lo=0.05, hi=1.0)
+        self.bag_prefix = declare(self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n]")
+        model_file = declare(self, "model_file", "",
+                             "robot model YAML stored in the bag's custom data ('' = the packaged IRB120)")
+        cell_file = declare(self, "cell_file", "",
+                            "cell / campaign design YAML stored in the bag's custom data ('' = none)")
         self.prefix = declare(self, "placement_prefix", "placement",
                               "placement labels are <prefix>_1, <prefix>_2, ... (header.frame_id of each joint set)")
         tol = declare(self, "spot_tolerance_m", 5e-6,
@@ -73,23 +101,41 @@ class Recorder(Node):
             raise InputError(f"parameter output_dir: cannot create {self.output_dir}: {exc.strerror or exc}") from None
         if not os.access(self.output_dir, os.W_OK | os.X_OK):
             raise InputError(f"parameter output_dir: {self.output_dir} is not writable")
+        if storage not in STORAGES:
+            raise InputError(f"parameter storage: {storage!r} is not one of {', '.join(STORAGES)}")
+        self.storage = storage
+        self.custom_data = experiment_metadata(
+            model_file=model_file or None, cell_file=cell_file or None, joint_names=names,
+            parameters={"settle_window_s": window, "still_tolerance_rad": still_tol, "spot_tolerance_m": tol,
+                        "storage": storage, "record_streams": self.record_streams})
 
         self.labels = PlacementLabels(self.prefix)
         self.still = StillnessDetector(window, still_tol, max_age_s=joint_age, velocity_tol_rad_s=vel_tol,
                                        joint_names=self.joint_names)
         self.spots = SpotMonitor(tol, spot_age, window_s=window)
-        self.log: JointSetLog | None = None          # created at the first record (and after a clear)
-        self.logs: list[Path] = []
+        self.bag: LiveBag | None = None
+        self.bags: list[Path] = []
         self.sets: list[JointSet] = []
         self.name_problem = ""                       # why the last joint_states could not be used
-        self.log_error = ""
+        self.bag_error = ""
         self._index: list[int] | None = None
         self._index_key: tuple | None = None
 
         self.pub = self.create_publisher(JointState, JOINT_SETS, LATCHED)
-        self.create_subscription(JointState, JOINT_STATES, self._on_joint_states, STREAM)
-        self.create_subscription(PointStamped, PSD1_SPOT, lambda m: self._on_spot(1, m), STREAM)
-        self.create_subscription(PointStamped, PSD2_SPOT, lambda m: self._on_spot(2, m), STREAM)
+        self.joint_sets_topic = self.pub.topic_name
+        # Raw subscriptions: the bytes go into the bag as they came; the monitors decode what they need.
+        handlers = {JOINT_STATES: self._on_joint_states, PSD1_SPOT: lambda m: self._on_spot(1, m),
+                    PSD2_SPOT: lambda m: self._on_spot(2, m)}
+        self._stream_topics: dict[str, str] = {}
+        for topic, cls, typename in STREAMS:
+            if topic not in handlers and not self.record_streams:
+                continue
+            resolved = self.resolve_topic_name(topic)
+            self._stream_topics[resolved] = typename
+            self.create_subscription(cls, topic, self._raw_handler(resolved, cls, handlers.get(topic)), STREAM,
+                                     raw=True)
+        self._open_bag()
+        self.create_timer(flush, self._commit_streams)
         self.create_service(Trigger, "~/record", self._record)
         self.create_service(Trigger, "~/clear", self._clear)
         self.create_service(Trigger, "~/next_placement", self._next_placement)
@@ -115,6 +161,62 @@ class Recorder(Node):
         now = self._now()
         t = header.stamp.sec + header.stamp.nanosec * 1e-9
         return t if now - STAMP_WINDOW_S <= t <= now + 0.05 else now
+
+    def _raw_handler(self, topic: str, cls, handler):
+        record = self.record_streams
+
+        def on_raw(data: bytes) -> None:
+            if record and self.bag is not None:
+                try:
+                    self.bag.write(topic, self.get_clock().now().nanoseconds, data)
+                except CalibError as exc:
+                    self._bag_failed(exc)
+            if handler is not None:
+                handler(deserialize_message(data, cls))
+        return on_raw
+
+    # ---------------------------------------------------------------- the bag
+
+    def _open_bag(self) -> bool:
+        try:
+            bag = LiveBag(self.output_dir, storage=self.storage, custom_data=self.custom_data,
+                          prefix=self.bag_prefix)
+            bag.add_topic(self.joint_sets_topic, JOINT_STATE_TYPE, latched=True, depth=LATCHED.depth)
+            if self.record_streams:
+                for topic, typename in self._stream_topics.items():
+                    bag.add_topic(topic, typename, depth=STREAM.depth)
+            bag.commit()
+        except CalibError as exc:
+            self._bag_failed(exc)
+            return False
+        self.bag = bag
+        self.bags.append(bag.path)
+        self.bag_error = ""
+        self.get_logger().info(f"recording into bag {bag.path} ({self.storage})")
+        return True
+
+    def _bag_failed(self, exc: Exception) -> None:
+        self.bag_error = str(exc)
+        self.get_logger().error(f"bag: {exc}", throttle_duration_sec=5.0)
+
+    def _commit_streams(self) -> None:
+        if self.bag is not None:
+            try:
+                self.bag.commit()
+            except CalibError as exc:
+                self._bag_failed(exc)
+
+    def _close_bag(self) -> Path | None:
+        bag, self.bag = self.bag, None
+        if bag is None:
+            return None
+        try:
+            bag.close()
+        except CalibError as exc:
+            self._bag_failed(exc)
+        return bag.path
+
+    # ------------------------------------------------------------ monitors
 
     def _on_joint_states(self, msg: JointState) -> None:
         names = tuple(msg.name)
@@ -172,25 +274,25 @@ class Recorder(Node):
         js = JointSet(names=self.joint_names, positions=tuple(float(v) for v in q), stamp_ns=stamp.nanoseconds,
                       placement=label, spot1_m=(float(s1[0]), float(s1[1])), spot2_m=(float(s2[0]), float(s2[1])),
                       extra={"samples": self.still.samples(now)})
-        try:
-            if self.log is None:
-                self.log = JointSetLog(self.output_dir)
-                self.logs.append(self.log.path)
-                self.get_logger().info(f"joint-set log: {self.log.path}")
-            self.log.append(js)
-        except CalibError as exc:
-            self.log_error = str(exc)
-            response.success = False
-            response.message = f"not recorded: {exc}"
-            self.get_logger().error(response.message)
-            return response
-        self.log_error = ""
-        self.sets.append(js)
         msg = JointState()
         msg.header.stamp = stamp.to_msg()
         msg.header.frame_id = label
         msg.name = list(self.joint_names)
         msg.position = [float(v) for v in q]
+        # Durable first: success means the joint set is on disk.
+        try:
+            if self.bag is None and not self._open_bag():
+                raise CalibError(self.bag_error)
+            self.bag.write(self.joint_sets_topic, stamp.nanoseconds, serialize_message(msg))
+            self.bag.commit()
+        except CalibError as exc:
+            self._bag_failed(exc)
+            response.success = False
+            response.message = f"not recorded: {exc}"
+            self.get_logger().error(response.message)
+            return response
+        self.bag_error = ""
+        self.sets.append(js)
         self.pub.publish(msg)
         r1, r2 = (float(np.hypot(*s)) * 1e6 for s in (s1, s2))
         response.success = True
@@ -210,10 +312,8 @@ class Recorder(Node):
     def _clear(self, request, response):
         n = len(self.sets)
         self.sets.clear()
-        kept = self.log.path if self.log is not None else None
-        if self.log is not None:
-            self.log.close()
-            self.log = None          # the next record starts a new run directory
+        kept = self._close_bag()
+        self._open_bag()             # a new run: a new bag
         # A new publisher: late subscribers must not get the forgotten sets from the latched history.
         self.destroy_publisher(self.pub)
         self.pub = self.create_publisher(JointState, JOINT_SETS, LATCHED)
@@ -223,7 +323,7 @@ class Recorder(Node):
             told = f"; asked {self._calib_clear.srv_name} to forget them too"
         response.success = True
         response.message = (f"cleared {n} joint set{'s' if n != 1 else ''}"
-                            + (f" (log kept: {kept})" if kept else "") + told)
+                            + (f" (bag kept: {kept})" if kept else "") + told)
         self.get_logger().info(response.message)
         return response
 
@@ -241,10 +341,13 @@ class Recorder(Node):
             "still": "yes" if still else f"no: {still.reason}",
             "centred": "yes" if centred else f"no: {centred.reason}",
             "spot offsets [um]": f"{r1 * 1e6:.1f}/{r2 * 1e6:.1f}",
-            "log path": str(self.log.path) if self.log is not None else "(a new run directory at the next record)",
+            "bag": str(self.bag.path) if self.bag is not None else "(none open)",
+            "storage": self.storage,
         }
-        if self.log_error:
-            return ERROR, self.log_error, values
+        if self.bag is not None:
+            values["messages in bag"] = sum(self.bag.counts.values())
+        if self.bag_error:
+            return ERROR, self.bag_error, values
         if not still and self.name_problem:
             return WARN, f"{self.name_problem}; {still.reason}", values
         if "stale" in still.reason or "no joint_states" in still.reason:
@@ -257,13 +360,13 @@ class Recorder(Node):
         return OK, text, values
 
     def shutdown(self) -> None:
-        if self.log is not None:
-            self.log.close()
-            self.log = None
+        path = self._close_bag()
+        if path is not None:
+            self.get_logger().info(f"bag closed: {path} ({len(self.sets)} joint sets)")
 
 
 def main(args: list[str] | None = None) -> int:
-    return run(Recorder, args)
+    return run(Recorder, args, events=True)
 
 
 if __name__ == "__main__":

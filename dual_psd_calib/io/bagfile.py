@@ -1,0 +1,353 @@
+"""Opening a rosbag2 bag for reading, including one a crashed recorder left behind.
+
+:func:`open_bag` yields a :class:`BagFile`: the topics (name, type, offered
+QoS, count) and an iterator over the raw records ``(topic, time_ns, data)``
+in time order. It reads through rosbags, with two recovery paths:
+
+- a sqlite3 bag with a ``-journal`` or ``-wal`` file beside its database
+  (the writer was killed inside a transaction): the storage files are copied
+  to a temporary directory and opened there with sqlite3, which rolls the
+  journal back (or applies the WAL) to the last commit; the bag itself is
+  never modified;
+- an MCAP file without its summary section (the writer was killed before
+  close): its records are read sequentially up to the last complete one.
+
+:func:`decode_cdr` decodes a message with rosbags, but accepts up to
+``_MAX_PADDING`` bytes left over, where rosbags' own deserializer rejects
+more than 3. rmw_fastrtps (Fast CDR 2, ROS 2 Jazzy) aligns before a primitive
+sequence even when it is empty and pads the end; rosbags aligns only before
+non-empty ones. A JointState with empty velocity and effort, as the recorder
+publishes, comes out 8 bytes longer than rosbags expects. The fields up to
+the first empty sequence (header, name, position) decode the same either way;
+they are all a joint set is read for.
+
+Every failure is a one-line :class:`BagError` naming the bag.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import shutil
+import sqlite3
+import struct
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+from rosbags.interfaces import QosDurability
+from rosbags.rosbag2 import Reader, ReaderError
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
+
+from ..errors import BagError
+
+try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
+    import apsw
+
+    SQLITE_ERRORS: tuple[type[BaseException], ...] = (sqlite3.Error, apsw.Error)
+except ImportError:  # pragma: no cover
+    SQLITE_ERRORS = (sqlite3.Error,)
+
+__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "check_bag_path", "decode_cdr", "one_line", "open_bag",
+           "typestore"]
+
+# What reading a broken bag can raise inside rosbags. TypeError: rosbags'
+# mcap reader calls ord() on an empty read at end of file. MemoryError and
+# OverflowError: it allocates whatever a corrupt record length field says.
+# KeyError/IndexError/ValueError: malformed metadata and records
+# (UnicodeDecodeError is a ValueError).
+READ_ERRORS: tuple[type[BaseException], ...] = (
+    ReaderError, SerdeError, *SQLITE_ERRORS, OSError, EOFError, yaml.YAMLError, KeyError, IndexError,
+    ValueError, TypeError, MemoryError, OverflowError, AttributeError, struct.error,
+)
+STORAGE_SUFFIXES = (".mcap", ".db3")
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+# Alignment before two empty float64 sequences (4 + 4) and the final padding to 8 (7).
+_MAX_PADDING = 15
+
+
+@functools.cache
+def typestore() -> Typestore:
+    """The rosbags typestore for ROS 2 Jazzy (built once, shared)."""
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's text on one line (YAML and sqlite errors span several)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def decode_cdr(data: bytes | memoryview, msgtype: str) -> object:
+    """Deserialize CDR ``data`` of ``msgtype`` (a rosbags message object).
+
+    Raises SerdeError (or struct.error/ValueError) on malformed data, also
+    when more than ``_MAX_PADDING`` bytes are left over.
+    """
+    if len(data) < 4 or bytes(data[:2]) not in (b"\x00\x00", b"\x00\x01"):
+        raise SerdeError("invalid or unsupported CDR encapsulation")
+    store = typestore()
+    msgdef = store.get_msgdef(msgtype)
+    func = msgdef.deserialize_cdr_le if data[1] else msgdef.deserialize_cdr_be
+    message, pos = func(memoryview(data)[4:], 0, msgdef.cls, store)
+    if len(data) - 4 - pos > _MAX_PADDING:
+        raise SerdeError(f"CDR message size mismatch for {msgtype!r}: {len(data) - 4 - pos} bytes left over")
+    return message
+
+
+def check_bag_path(p: Path) -> None:
+    """Reject what rosbags' Reader would fail on with a less helpful message."""
+    if not p.exists():
+        raise BagError(f"bag {p}: no such file or directory")
+    if p.is_dir():
+        if not (p / "metadata.yaml").is_file():
+            raise BagError(f"bag {p}: not a rosbag2 directory: no metadata.yaml")
+    elif p.suffix not in STORAGE_SUFFIXES:
+        raise BagError(
+            f"bag {p}: not a rosbag2 bag (expected a directory with metadata.yaml, a .mcap or a .db3 file)")
+
+
+@dataclass(frozen=True)
+class BagTopic:
+    """One topic of a bag, as recorded."""
+
+    name: str
+    msgtype: str
+    count: int                   # messages on it (as far as the storage tells before reading)
+    latched: bool                # offered transient-local: a replay must latch it too
+    depth: int                   # offered history depth (0: not recorded)
+
+
+@dataclass
+class BagFile:
+    """An open bag: its topics and its records."""
+
+    path: Path
+    storage: str                             # "sqlite3" or "mcap"
+    topics: tuple[BagTopic, ...]
+    recovered: str                           # "" or how it was recovered (for a note to the user)
+    _messages: object                        # callable(topic names or None) -> iterator
+
+    def topic(self, name: str) -> BagTopic | None:
+        return next((t for t in self.topics if t.name == name), None)
+
+    def messages(self, topics: Sequence[str] | None = None) -> Iterator[tuple[BagTopic, int, bytes]]:
+        """``(topic, record time [ns], CDR data)`` in time order, of ``topics`` (default: all)."""
+        try:
+            yield from self._messages(None if topics is None else set(topics))
+        except BagError:
+            raise
+        except READ_ERRORS as exc:
+            raise BagError(f"bag {self.path}: cannot read: {one_line(exc)}") from exc
+
+
+def _storage_of(p: Path) -> str:
+    if p.is_file():
+        return "mcap" if p.suffix == ".mcap" else "sqlite3"
+    return "mcap" if any(p.glob("*.mcap")) else "sqlite3"
+
+
+def _qos_of_rosbags(profiles) -> tuple[bool, int]:
+    latched = any(q.durability == QosDurability.TRANSIENT_LOCAL for q in profiles)
+    depth = max((int(q.depth) for q in profiles), default=0)
+    return latched, depth
+
+
+def _qos_of_yaml(text: str) -> tuple[bool, int]:
+    """Offered QoS from the YAML text rosbag2 stores with a topic (v8 and v9 forms)."""
+    try:
+        profiles = yaml.safe_load(text) if text else []
+    except yaml.YAMLError:
+        return False, 0
+    if not isinstance(profiles, list):
+        return False, 0
+    latched = False
+    depth = 0
+    for q in profiles:
+        if not isinstance(q, dict):
+            continue
+        durability = q.get("durability")
+        latched |= durability in ("transient_local", 1)
+        with contextlib.suppress(TypeError, ValueError):
+            depth = max(depth, int(q.get("depth", 0)))
+    return latched, depth
+
+
+@contextlib.contextmanager
+def open_bag(path: str | Path) -> Iterator[BagFile]:
+    """Open the bag at ``path`` for reading (see the module docstring for recovery)."""
+    p = Path(path)
+    check_bag_path(p)
+    storage = _storage_of(p)
+    with contextlib.ExitStack() as stack:
+        if storage == "sqlite3" and p.is_dir() and _has_journal(p):
+            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dual_psd_calib_recover_")))
+            source = _recover_sqlite(p, tmp / p.name)
+            recovered = "a write was interrupted; read the last committed state"
+        else:
+            source = p
+            recovered = ""
+        try:
+            reader = stack.enter_context(Reader(source))
+        except READ_ERRORS as exc:
+            if storage == "mcap" and _mcap_file(p) is not None and not _mcap_complete(_mcap_file(p)):
+                yield _recovered_mcap(p, _mcap_file(p), exc)
+                return
+            raise BagError(f"bag {p}: cannot read: {one_line(exc)}") from exc
+        topics = []
+        by_conn = {}
+        for c in reader.connections:
+            latched, depth = _qos_of_rosbags(getattr(c.ext, "offered_qos_profiles", []) or [])
+            t = BagTopic(c.topic, c.msgtype, int(c.msgcount), latched, depth)
+            by_conn[c.id] = t
+            topics.append(t)
+
+        def messages(names):
+            conns = [c for c in reader.connections if names is None or c.topic in names]
+            if not conns:
+                return
+            for conn, t, data in reader.messages(conns):
+                yield by_conn[conn.id], t, data
+
+        yield BagFile(p, storage, tuple(topics), recovered, messages)
+
+
+# ---------------------------------------------------------------- sqlite3
+
+def _has_journal(p: Path) -> bool:
+    return any(f.stat().st_size > 0 for pat in ("*.db3-journal", "*.db3-wal") for f in p.glob(pat))
+
+
+def _recover_sqlite(p: Path, dst: Path) -> Path:
+    """Copy the bag to ``dst`` and let sqlite3 roll back / apply its journal there."""
+    try:
+        shutil.copytree(p, dst)
+        for db in dst.glob("*.db3"):
+            con = sqlite3.connect(str(db))
+            try:
+                con.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            finally:
+                con.close()
+    except (OSError, sqlite3.Error) as exc:
+        raise BagError(f"bag {p}: cannot recover an interrupted write: {one_line(exc)}") from exc
+    return dst
+
+
+# ------------------------------------------------------------------- mcap
+
+def _mcap_file(p: Path) -> Path | None:
+    if p.is_file():
+        return p
+    files = sorted(p.glob("*.mcap"))
+    return files[0] if len(files) == 1 else None
+
+
+def _mcap_complete(f: Path) -> bool:
+    """Does the file end in the footer magic (i.e. was it closed)?"""
+    try:
+        with f.open("rb") as fh:
+            fh.seek(0, 2)
+            if fh.tell() < 2 * len(_MCAP_MAGIC):
+                return False
+            fh.seek(-len(_MCAP_MAGIC), 2)
+            return fh.read() == _MCAP_MAGIC
+    except OSError:
+        return True          # let the normal path report it
+
+
+def _string(buf: memoryview, pos: int) -> tuple[str, int]:
+    (size,) = struct.unpack_from("<I", buf, pos)
+    end = pos + 4 + size
+    if end > len(buf):
+        raise ValueError("mcap string runs past its record")
+    return bytes(buf[pos + 4:end]).decode("utf-8"), end
+
+
+def mcap_records(f: Path) -> Iterator[tuple[int, memoryview]]:
+    """The top-level records ``(opcode, body)`` of an mcap file, up to the last complete one.
+
+    Records inside uncompressed chunks are yielded in place of the chunk.
+    """
+    data = memoryview(f.read_bytes())
+    if bytes(data[:8]) != _MCAP_MAGIC:
+        raise ValueError("not an mcap file (bad magic)")
+    pos = 8
+    while pos + 9 <= len(data):
+        op, size = struct.unpack_from("<BQ", data, pos)
+        body_start = pos + 9
+        if body_start + size > len(data):
+            return          # a record cut off by the crash: stop at the last complete one
+        body = data[body_start:body_start + size]
+        pos = body_start + size
+        if op == 0x02:  # footer
+            return
+        if op == 0x06:  # chunk: start, end, uncompressed size, crc, compression, records
+            compression, at = _string(body, 28)
+            (rec_size,) = struct.unpack_from("<Q", body, at)
+            records = body[at + 8:at + 8 + rec_size]
+            if compression:
+                raise ValueError(f"compressed ({compression}) mcap chunks cannot be recovered")
+            cpos = 0
+            while cpos + 9 <= len(records):
+                cop, csize = struct.unpack_from("<BQ", records, cpos)
+                if cpos + 9 + csize > len(records):
+                    raise ValueError("mcap chunk record runs past its chunk")
+                yield cop, records[cpos + 9:cpos + 9 + csize]
+                cpos += 9 + csize
+        else:
+            yield op, body
+
+
+def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:
+    """Read an mcap file that lacks its summary (the writer did not close it)."""
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str, bool, int]] = {}
+    rows: list[tuple[int, int, bytes]] = []
+    counts: dict[int, int] = {}
+    try:
+        for op, body in mcap_records(f):
+            if op == 0x03:  # schema: id, name, encoding, data
+                (sid,) = struct.unpack_from("<H", body, 0)
+                name, _ = _string(body, 2)
+                schemas[sid] = name
+            elif op == 0x04:  # channel: id, schema id, topic, message encoding, metadata
+                cid, sid = struct.unpack_from("<HH", body, 0)
+                topic, at = _string(body, 4)
+                _, at = _string(body, at)
+                (map_size,) = struct.unpack_from("<I", body, at)
+                at += 4
+                end = at + map_size
+                qos = ""
+                while at < end:
+                    key, at = _string(body, at)
+                    value, at = _string(body, at)
+                    if key == "offered_qos_profiles":
+                        qos = value
+                latched, depth = _qos_of_yaml(qos)
+                channels[cid] = (topic, schemas.get(sid, ""), latched, depth)
+                counts.setdefault(cid, 0)
+            elif op == 0x05:  # message: channel, sequence, log time, publish time, data
+                cid, _, log_time = struct.unpack_from("<HIQ", body, 0)
+                if cid in channels:
+                    rows.append((log_time, cid, bytes(body[22:])))
+                    counts[cid] += 1
+    except (ValueError, struct.error, UnicodeDecodeError, OSError, MemoryError) as exc:
+        raise BagError(f"bag {p}: cannot read: {one_line(exc)}") from exc
+    if not channels:
+        raise BagError(f"bag {p}: cannot read: {one_line(cause)} (and an incomplete mcap file with no "
+                       "channels)") from cause
+    rows.sort(key=lambda r: r[0])
+    topics = {cid: BagTopic(topic, msgtype, counts[cid], latched, depth)
+              for cid, (topic, msgtype, latched, depth) in channels.items()}
+
+    def messages(names):
+        for t, cid, data in rows:
+            if names is None or topics[cid].name in names:
+                yield topics[cid], t, data
+
+    return BagFile(p, "mcap", tuple(topics.values()), "the recording was interrupted; read up to the last "
+                   "complete record", messages)
