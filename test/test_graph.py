@@ -1,6 +1,8 @@
 """The node graph as a whole: ros2-run resolution, the launch file, the aimer over topics, end to end."""
 
 import ast
+import contextlib
+import io
 import json
 import os
 import signal
@@ -15,7 +17,7 @@ import yaml
 
 
 ROOT = Path(__file__).resolve().parent.parent
-EXECUTABLES = ("psd_driver", "sim_robot", "aimer", "recorder", "calibration_service")
+EXECUTABLES = ("psd_driver", "sim_robot", "aimer", "recorder", "calibration_service", "bag_replay")
 
 
 def _setup_nodes():
@@ -36,8 +38,9 @@ def test_every_node_has_an_entry_point_and_a_params_file():
         assert list(params) == [key] and key in (n, f"/**/{n}") and "ros__parameters" in params[key]
 
 
-def test_launch_file_names_real_executables_and_files():
-    src = (ROOT / "launch" / "calibration_cell.launch.py").read_text()
+@pytest.mark.parametrize("launch_file", ["calibration_cell.launch.py", "replay.launch.py"])
+def test_launch_file_names_real_executables_and_files(launch_file):
+    src = (ROOT / "launch" / launch_file).read_text()
     tree = ast.parse(src)                                  # syntax
     names = None
     for node in ast.walk(tree):
@@ -76,7 +79,7 @@ def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
             os.environ["AMENT_PREFIX_PATH"] = old
     assert prefix == colcon_install / "dual_psd_calib"
     assert (share / "package.xml").is_file() and (share / "config" / "irb120.yaml").is_file()
-    assert (share / "launch" / "calibration_cell.launch.py").is_file()
+    assert (share / "launch" / "calibration_cell.launch.py").is_file() and (share / "launch" / "replay.launch.py").is_file()
     site = next((prefix / "lib").glob("python3*/site-packages"))
     env = dict(os.environ, ROS_DOMAIN_ID=str(np.random.default_rng().integers(101, 200)),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_LOG_DIR=str(tmp_path / "log"),
@@ -85,16 +88,29 @@ def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
         path = prefix / "lib" / "dual_psd_calib" / exe
         assert path.is_file() and os.access(path, os.X_OK), exe
     # Every node starts with --ros-args and shuts down cleanly on SIGINT.
+    from dual_psd_calib.core.jointsets import JointSets
+    from dual_psd_calib.io.bag import write_joint_sets
+    bag = write_joint_sets(tmp_path / "bag", JointSets(q_rad=np.zeros((3, 6)), placements=("p1",) * 3,
+                                                       joint_names=tuple(f"joint_{i}" for i in range(1, 7))))
     procs = {}
     try:
         for exe in EXECUTABLES:
             args = ["--ros-args", "-p", f"output_dir:={tmp_path / exe}"] if exe in ("recorder", "calibration_service") \
                 else ["--ros-args", "-r", "__node:=" + exe]
-            procs[exe] = subprocess.Popen([str(prefix / "lib" / "dual_psd_calib" / exe), *args], env=env,
-                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-        time.sleep(4.0)
+            if exe == "bag_replay":
+                args = [str(bag), "--rate", "2"] + args
+            with open(tmp_path / f"{exe}.log", "w") as log:
+                procs[exe] = subprocess.Popen([str(prefix / "lib" / "dual_psd_calib" / exe), *args], env=env,
+                                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        # Up when it has logged its start line (SIGINT before rclpy.init would be a KeyboardInterrupt).
+        deadline = time.monotonic() + 60
         for exe, p in procs.items():
-            assert p.poll() is None, f"{exe} exited: {p.stdout.read().decode()[-500:]}"
+            while "[INFO]" not in (tmp_path / f"{exe}.log").read_text() and p.poll() is None \
+                    and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert p.poll() is None, f"{exe} exited: {(tmp_path / f'{exe}.log').read_text()[-500:]}"
+            assert "[INFO]" in (tmp_path / f"{exe}.log").read_text(), f"{exe} did not start within 60 s"
+        time.sleep(1.0)
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -106,7 +122,8 @@ def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 codes[exe] = p.wait(5)
-    assert codes == {e: 0 for e in EXECUTABLES}
+    assert codes == {e: 0 for e in EXECUTABLES}, {
+        e: (c, (tmp_path / f"{e}.log").read_text()[-800:]) for e, c in codes.items() if c != 0}
     out = subprocess.run([str(prefix / "lib" / "dual_psd_calib" / "dual-psd-calib"), "--version"], env=env,
                          capture_output=True, text=True)
     assert out.returncode == 0 and "dual-psd-calib" in out.stdout
@@ -164,3 +181,29 @@ def test_end_to_end_small_cell(tmp_path, cell):
         assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
     assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
     json.dumps(doc, allow_nan=False)
+    live = doc["result"]
+
+    # The recorder's bag holds the experiment: identify offline gives the live result ...
+    from dual_psd_calib.cli.main import main
+    from dual_psd_calib.cli.replay import replay_identify
+    from dual_psd_calib.io.bag import read_custom_data, summarize
+    bag = Path(doc["bag"])
+    info = summarize(bag)
+    counts = {t.topic: t.count for t in info.topics}
+    assert counts["/calibration/joint_sets"] == 6 and counts["/joint_states"] > 1000, counts
+    assert counts["/psd1/spot"] > 1000 and counts["/forward_position_controller/commands"] > 10, counts
+    assert info.recovered == "" and "design" in read_custom_data(bag)["dual_psd_calib.cell"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["identify", str(bag), "--json"]) == 0
+    offline = json.loads(buf.getvalue())
+    for j, v in live["offsets_rad"].items():
+        assert abs(offline["offsets_rad"][j] - v) <= 1e-12, (j, offline["offsets_rad"][j], v)
+    assert offline["std_deg"] == pytest.approx(live["std_deg"], rel=1e-9)
+
+    # ... and so does the live calibration_service, fresh, fed by bag_replay (at 4x).
+    rep = replay_identify(bag, rate=4.0, workdir=tmp_path / "replay", say=lambda _m: None)
+    assert rep["result"]["n_joint_sets"] == 6
+    for j, v in live["offsets_rad"].items():
+        assert abs(rep["result"]["offsets_rad"][j] - v) <= 1e-12, (j, rep["result"]["offsets_rad"][j], v)
+    assert all(code == 0 for code in rep["exit_codes"].values()), rep["exit_codes"]

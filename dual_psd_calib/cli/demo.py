@@ -58,8 +58,9 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                               "rate_hz": 250.0,
                               "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
     graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
-    graph.start("recorder", {"output_dir": str(graph.workdir / "runs"), "still_tolerance_rad": 4e-5,
-                             "settle_window_s": 0.2})
+    graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
+                             "settle_window_s": 0.2, "cell_file": cell_file,
+                             "model_file": str(cell.model_path) if cell.model_path else ""})
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
                           "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3})
@@ -135,7 +136,9 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     design_sets = JointSets(np.vstack([e.q_rad for e in exact]),
                             tuple(p.label for p, e in zip(cell.placements, exact) for _ in e.q_rad))
     pred = predicted_std(cell.model, design_sets, cell.offsets_rad, cell.mount, IdentificationConfig())
+    bags = sorted((graph.workdir / "bags").glob("calib_*"))
     return {
+        "bag": str(bags[-1]) if bags else None,
         "truth_offsets_deg": {names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
         "result": result,
         "errors_deg": {names[i]: float(result["offsets_deg"][names[i]] - np.degrees(cell.offsets_rad[i]))
@@ -164,4 +167,7 @@ def cmd_demo(args) -> int:
     print(f"{r['n_joint_sets']} joint sets, {r['n_placements']} placements, condition number "
           f"{r['condition_number']:.1f}, residual rms {r['residual_rms_m'] * 1e6:.2f} um; "
           f"max |error| {max(abs(v) for v in doc['errors_deg'].values()):.5f} deg; wall {doc['wall_s']:.1f} s")
+    if doc["bag"]:
+        print(f"recorded: {doc['bag']}\n  re-identify offline: dual-psd-calib identify {doc['bag']}\n"
+              f"  replay into the graph: dual-psd-calib replay {doc['bag']}")
     return 0

@@ -103,8 +103,19 @@ def cmd_bag_info(args) -> int:
             f"|spot| mean {sp.mean_radius_m * 1e6:.1f} um, max {sp.max_radius_m * 1e6:.1f} um"
         print(f"spots {sp.topic}: {sp.count} samples, {100 * sp.valid_fraction:.1f} % valid, {radius}")
     for k, v in info.custom_data.items():
-        print(f"custom data {k}: {v}")
+        lines = v.splitlines() or [""]
+        shown = lines[0] if len(lines[0]) <= 100 else lines[0][:97] + "..."
+        print(f"custom data {k}: {shown}" + (f" ... ({len(lines)} lines)" if len(lines) > 1 else ""))
+    if info.recovered:
+        print(f"note: {info.recovered} (the recorder was not shut down cleanly)")
     return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import cmd_replay as run
+    if not (np.isfinite(args.rate) and args.rate > 0):
+        raise InputError(f"--rate must be a positive number, got {args.rate}")
+    return run(args)
 
 
 def cmd_paper(args) -> int:
@@ -191,6 +202,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
     p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("replay", help="replay a bag into a fresh calibration_service (private ROS domain) and "
+                                      "identify, as the live graph did")
+    p.add_argument("bag", help="the bag (a rosbag2 directory or a .mcap / .db3 file)")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed, x real time (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("simulate", help="offline simulation + identification of a sim cell")
     p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")

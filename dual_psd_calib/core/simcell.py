@@ -49,6 +49,7 @@ class SimCell:
     psd_noise_m: float
     seed: int = 1
     path: Path | None = field(default=None, compare=False)
+    model_path: Path | None = field(default=None, compare=False)
     _designs: dict = field(default_factory=dict, compare=False, repr=False, init=False)
 
     def placed_device(self, placement: Placement) -> DualPSD:
@@ -161,6 +162,7 @@ def load_cell(path: str | Path | None = None) -> SimCell:
         psd_noise_m=_num(noise, "psd_noise_m", 2e-6, where),
         seed=int(raw.get("seed", 1)),
         path=path,
+        model_path=Path(model_path),
     )
 
 

@@ -129,6 +129,8 @@ class AimerNode(Node):
         self.extra_nodes = [self.service_node]
         self.diag = common.Diagnostics(self)
         self.diag.add("servo", self._check)
+        self.get_logger().info(f"{self.model.name}: {p['command_interface']} commands; services {base}/aim, "
+                               f"{base}/run_campaign")
 
     # -- inputs ---------------------------------------------------------------------------
 

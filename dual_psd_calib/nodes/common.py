@@ -147,6 +147,7 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         print(f"[{name}] fatal: {exc}", file=sys.stderr)
         code = exc.exit_code
     finally:
+        code = code or int(getattr(node, "exit_code", 0) or 0)      # a node that failed while running
         for side, thread in sides:
             side.shutdown(timeout_sec=1.0)
             thread.join(timeout=2.0)

@@ -1,0 +1,104 @@
+"""``dual-psd-calib replay BAG``: re-identify a recorded experiment through the live graph.
+
+Starts ``bag_replay`` and a fresh ``calibration_service`` on a private ROS
+domain, waits until the service has every joint set of the bag, calls
+``/calibration/identify`` as a client would and returns the result JSON the
+service published. On a ROS install this is
+``ros2 launch dual_psd_calib replay.launch.py bag:=BAG`` plus
+``ros2 service call /calibration/identify std_srvs/srv/Trigger``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+from ..io.bag import read_joint_sets
+from .demo import DemoError, ros_client
+from .graph import Graph
+
+
+def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=print,
+                    timeout_s: float = 300.0) -> dict:
+    """Replay ``bag`` into a fresh calibration_service and identify; returns ``{result, message, ...}``.
+
+    Raises BagError for a bad bag (before anything is started), DemoError
+    if a node dies, times out or identification fails.
+    """
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    bag = Path(bag).resolve()
+    n_sets = len(read_joint_sets(bag))      # what the service must receive
+    t0 = time.monotonic()
+    graph = Graph.create(workdir)
+    say(f"replaying {bag} at {rate:g}x into a fresh calibration_service on ROS domain {graph.domain_id}")
+    graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
+    graph.start("bag_replay", {"bag": str(bag), "rate": float(rate), "start_delay_s": 0.5})
+    rclpy, ctx, node, ex = ros_client(graph)
+    deadline = t0 + timeout_s
+    try:
+        latched = QoSProfile(depth=max(n_sets, 1), reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        state = {"sets": set(), "result": None}
+        node.create_subscription(
+            JointState, "/calibration/joint_sets",
+            lambda m: state["sets"].add((m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id)), latched)
+        node.create_subscription(String, "/calibration/result", lambda m: state.update(result=m.data),
+                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+
+        def spin_until(pred, what: str):
+            while not pred():
+                dead = graph.dead()
+                if dead:
+                    raise DemoError(f"node {dead[0]} exited: {graph.log_tail(dead[0], 3)}")
+                if time.monotonic() > deadline:
+                    raise DemoError(f"timed out waiting for {what}")
+                ex.spin_once(timeout_sec=0.05)
+
+        spin_until(lambda: len(state["sets"]) >= n_sets, f"the {n_sets} joint sets of the bag")
+        cli = node.create_client(Trigger, "/calibration/identify")
+        spin_until(cli.service_is_ready, "the calibration_service")
+        # The service may still be taking the last joint sets: ask again until it used them all.
+        while True:
+            state["result"] = None
+            fut = cli.call_async(Trigger.Request())
+            spin_until(fut.done, "the answer of /calibration/identify")
+            res = fut.result()
+            used = re.match(r"identified (\d+) joint sets", res.message)
+            if not res.success or (used and int(used.group(1)) >= n_sets):
+                break
+            if time.monotonic() > deadline:
+                raise DemoError(f"timed out: the service has {used.group(1) if used else '?'} of {n_sets} joint sets")
+            time.sleep(0.3)
+        if not res.success:
+            raise DemoError(f"identify failed: {res.message}")
+        spin_until(lambda: state["result"] is not None and json.loads(state["result"])["n_joint_sets"] == n_sets,
+                   "the result on /calibration/result")
+        result = json.loads(state["result"])
+        say(f"identify: {res.message}")
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        codes = graph.stop()
+    return {"bag": str(bag), "result": result, "message": res.message, "wall_s": time.monotonic() - t0,
+            "workdir": str(graph.workdir), "exit_codes": codes}
+
+
+def cmd_replay(args) -> int:
+    quiet = args.json
+    doc = replay_identify(args.bag, rate=args.rate, say=(lambda _m: None) if quiet else print)
+    if args.json:
+        print(json.dumps(doc, indent=2, allow_nan=False))
+    else:
+        r = doc["result"]
+        for j, v in r["offsets_deg"].items():
+            print(f"{j:<9}{v:>+12.5f} deg  (1-sigma {r['std_deg'][j]:.5f})")
+        print(f"{r['n_joint_sets']} joint sets; wall {doc['wall_s']:.1f} s")
+    return 0 if doc["result"]["converged"] else 3
