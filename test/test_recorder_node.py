@@ -1,9 +1,11 @@
 """The recorder node over real rclpy: refuses while moving / off-centre, records latched + to disk."""
 
+import os
 import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 
@@ -217,3 +219,64 @@ def test_bad_parameter_exits_2(ros, tmp_path):
     p = ros.procs.start("recorder", "-p", f"output_dir:={tmp_path}", "-p", "joint_names:=[a, b]")
     assert p.wait(15) == 2
     assert "joint_names" in ros.procs.log("recorder")
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_joint_sets_survive_sigkill_of_the_recorder(ros, tmp_path, cell, storage):
+    """Kill -9 mid-campaign: every joint set the recorder said it recorded is in the bag, and identify works."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    out = tmp_path / "bags"
+    rec = ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", f"storage:={storage}",
+                          "-p", "spot_max_age_s:=0.6", "-p", "joint_states_max_age_s:=0.6",
+                          "-p", "settle_window_s:=0.15")
+    feeder = Feeder(ros.node, np.random.default_rng(5))
+    feeder.noise = 0.0
+    client = ros.node.create_client(Trigger, "/recorder/record")
+    assert client.wait_for_service(timeout_sec=10)
+    # The exact aimed poses of two placements (true readings; the feeder's spots are centred).
+    poses = [(pl.label, q) for pl in cell.placements[:2] for q in cell.designed_poses(pl).q_rad[:4]]
+    recorded = []
+    nxt = ros.node.create_client(Trigger, "/recorder/next_placement")
+    label = poses[0][0]
+    for pl_label, q in poses:
+        if pl_label != label:
+            assert ros.call(nxt, Trigger.Request()).success
+            label = pl_label
+        feeder.q, feeder.t0 = q.copy(), time.monotonic()
+        for _ in range(6):
+            settle(ros, 0.3)
+            r = ros.call(client, Trigger.Request())
+            if r.success:
+                recorded.append(q)
+                break
+        assert r.success, r.message
+    settle(ros, 1.5)                                       # raw streams keep coming after the last set
+    killed_ns = time.time_ns()
+    os.kill(rec.pid, signal.SIGKILL)
+    rec.wait(10)
+    assert rec.returncode == -signal.SIGKILL
+
+    bags = list(out.glob("calib_*"))
+    assert len(bags) == 1
+    data = read_joint_sets(bags[0])
+    assert len(data) == len(recorded) == 8
+    assert np.abs(data.q_rad - np.array(recorded)).max() < 1e-12            # noise-free feeder: exact readings
+    assert data.placements == ("placement_1",) * 4 + ("placement_2",) * 4
+    info = summarize(bags[0])
+    counts = {t.topic: t.count for t in info.topics}
+    assert counts["/joint_states"] > 100 and counts["/psd1/spot"] > 100, counts
+    # The raw streams lose at most their last second (flush_period_s 0.5 s by default).
+    from dual_psd_calib.io.bagfile import open_bag
+    with open_bag(bags[0]) as b:
+        last = max(t for _, t, _ in b.messages(["/joint_states"]))
+    assert killed_ns - last < 1_000_000_000, (killed_ns - last) / 1e9
+    p = subprocess.run([sys.executable, "-m", "dual_psd_calib.cli.main", "identify", str(bags[0]), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert res["converged"] and res["n_joint_sets"] == 8 and res["n_placements"] == 2
+    for i in range(1, 6):
+        assert abs(res["offsets_rad"][f"joint_{i + 1}"] - cell.offsets_rad[i]) < 1e-6, res["offsets_deg"]

@@ -104,8 +104,8 @@ def replay(
             if stop.is_set():
                 stats.stopped = True
                 break
-            publish(topic, data)
             stats.max_lag_s = max(stats.max_lag_s, clock() - due)
+            publish(topic, data)
             stats.messages += 1
             stats.per_topic[topic] = stats.per_topic.get(topic, 0) + 1
             n_pass += 1
