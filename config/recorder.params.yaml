@@ -12,6 +12,9 @@
     # The raw streams are committed to disk this often; a killed recorder loses at most this much
     # of them. Joint sets are committed before record answers [s] (0.05 .. 1).
     flush_period_s: 0.5
+    # Subscription queue of each stream: messages that may arrive while the recorder is busy
+    # committing to disk (2000: 100 ms at 20 kHz) (10 .. 1000000).
+    queue_depth: 2000
     # Bag directory names are <bag_prefix>_<UTC time>[_n].
     bag_prefix: "calib"
     # Robot model YAML stored in the bag's custom data ("" = the packaged IRB120).

@@ -1,6 +1,5 @@
 """io.live_bag + io.bagfile: a bag durable at every commit, read back after a SIGKILL, in the form ros2 bag expects."""
 
-import os
 import signal
 import sqlite3
 import subprocess

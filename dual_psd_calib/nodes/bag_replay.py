@@ -129,7 +129,7 @@ class BagReplay(Node):
             s = self.stats
             if not s.stopped:
                 self.get_logger().info(
-                    f"replayed {s.messages} messages ({s.bag_span_s:.2f} s of bag) in {s.wall_s:.2f} s; "
+                    f"replayed {s.messages} messages ({s.bag_span_s:.3f} s of bag) in {s.wall_s:.3f} s; "
                     f"max lag {s.max_lag_s * 1e3:.1f} ms"
                     + ("" if self.exit_at_end else "; latched topics stay up until stopped"))
         if self.exit_at_end and not self._stop.is_set():

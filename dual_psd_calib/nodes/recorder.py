@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from geometry_msgs.msg import PointStamped
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
@@ -27,6 +29,7 @@ from trajectory_msgs.msg import JointTrajectory
 from ..core.model import load_model
 from ..core.recording import JointSet, PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
+from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
 from .common import (ERROR, JOINT_SETS, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
                      STREAM, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
@@ -65,6 +68,9 @@ class Recorder(Node):
         flush = declare(self, "flush_period_s", 0.5,
                         "the raw streams are committed to disk this often: at most this much of them is lost "
                         "if the recorder is killed [s] (joint sets are committed at once)", lo=0.05, hi=1.0)
+        depth = declare(self, "queue_depth", 2000,
+                        "subscription queue of each stream: messages that may arrive while the recorder is busy "
+                        "committing to disk (2000: 100 ms at 20 kHz)", lo=10, hi=1_000_000)
         self.bag_prefix = declare(self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n]")
         model_file = declare(self, "model_file", "",
                              "robot model YAML stored in the bag's custom data ('' = the packaged IRB120)")
@@ -113,6 +119,7 @@ class Recorder(Node):
         self.still = StillnessDetector(window, still_tol, max_age_s=joint_age, velocity_tol_rad_s=vel_tol,
                                        joint_names=self.joint_names)
         self.spots = SpotMonitor(tol, spot_age, window_s=window)
+        self._now_ns = self._make_now_ns()
         self.bag: LiveBag | None = None
         self.bags: list[Path] = []
         self.sets: list[JointSet] = []
@@ -124,16 +131,18 @@ class Recorder(Node):
         self.pub = self.create_publisher(JointState, JOINT_SETS, LATCHED)
         self.joint_sets_topic = self.pub.topic_name
         # Raw subscriptions: the bytes go into the bag as they came; the monitors decode what they need.
-        handlers = {JOINT_STATES: self._on_joint_states, PSD1_SPOT: lambda m: self._on_spot(1, m),
-                    PSD2_SPOT: lambda m: self._on_spot(2, m)}
+        handlers = {JOINT_STATES: self._on_joint_states_raw, PSD1_SPOT: lambda t, d: self._on_spot_raw(1, t, d),
+                    PSD2_SPOT: lambda t, d: self._on_spot_raw(2, t, d)}
         self._stream_topics: dict[str, str] = {}
+        self._pending: dict[str, list[tuple[int, bytes]]] = {}
         for topic, cls, typename in STREAMS:
             if topic not in handlers and not self.record_streams:
                 continue
             resolved = self.resolve_topic_name(topic)
             self._stream_topics[resolved] = typename
-            self.create_subscription(cls, topic, self._raw_handler(resolved, cls, handlers.get(topic)), STREAM,
-                                     raw=True)
+            self.create_subscription(cls, topic, self._raw_handler(resolved, cls, handlers.get(topic)),
+                                     QoSProfile(depth=depth, history=STREAM.history, reliability=STREAM.reliability,
+                                                durability=STREAM.durability), raw=True)
         self._open_bag()
         self.create_timer(flush, self._commit_streams)
         self.create_service(Trigger, "~/record", self._record)
@@ -149,30 +158,39 @@ class Recorder(Node):
     # ------------------------------------------------------------ streams
 
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        return self._now_ns() * 1e-9
 
-    def _time_of(self, header) -> float:
-        """When a sample was taken: its header.stamp if that is on our clock, else its arrival.
+    def _make_now_ns(self):
+        """The node clock in ns. Without sim time that is the system clock: read it directly, 30x
+        cheaper than Clock.now() (a cost paid for every message of every stream)."""
+        if self.get_parameter("use_sim_time").value:
+            clock = self.get_clock()
+            return lambda: clock.now().nanoseconds
+        return time.time_ns
+
+    @staticmethod
+    def _time_of(stamp_ns: int, arrival_ns: int) -> float:
+        """When a sample was taken [s]: its header.stamp if that is on our clock, else its arrival.
 
         A node that falls behind (a loaded machine) must not take queued old
         samples for fresh ones; a driver stamping with another clock (or
         zero) falls back to the arrival time.
         """
-        now = self._now()
-        t = header.stamp.sec + header.stamp.nanosec * 1e-9
+        now = arrival_ns * 1e-9
+        t = stamp_ns * 1e-9
         return t if now - STAMP_WINDOW_S <= t <= now + 0.05 else now
 
     def _raw_handler(self, topic: str, cls, handler):
         record = self.record_streams
+        pending = self._pending.setdefault(topic, [])
+        now_ns = self._now_ns
 
         def on_raw(data: bytes) -> None:
-            if record and self.bag is not None:
-                try:
-                    self.bag.write(topic, self.get_clock().now().nanoseconds, data)
-                except CalibError as exc:
-                    self._bag_failed(exc)
+            t_ns = now_ns()
+            if record:
+                pending.append((t_ns, data))          # into the bag at the next commit (or record)
             if handler is not None:
-                handler(deserialize_message(data, cls))
+                handler(t_ns, data)
         return on_raw
 
     # ---------------------------------------------------------------- the bag
@@ -199,14 +217,28 @@ class Recorder(Node):
         self.bag_error = str(exc)
         self.get_logger().error(f"bag: {exc}", throttle_duration_sec=5.0)
 
+    def _write_pending(self) -> None:
+        """The streams received since the last commit, into the bag (raises BagError)."""
+        for topic, rows in self._pending.items():
+            if rows:
+                batch = rows[:]
+                rows.clear()
+                if self.bag is not None:
+                    self.bag.write_many(topic, batch)
+
     def _commit_streams(self) -> None:
-        if self.bag is not None:
-            try:
+        try:
+            self._write_pending()
+            if self.bag is not None:
                 self.bag.commit()
-            except CalibError as exc:
-                self._bag_failed(exc)
+        except CalibError as exc:
+            self._bag_failed(exc)
 
     def _close_bag(self) -> Path | None:
+        try:
+            self._write_pending()
+        except CalibError as exc:
+            self._bag_failed(exc)
         bag, self.bag = self.bag, None
         if bag is None:
             return None
@@ -218,7 +250,18 @@ class Recorder(Node):
 
     # ------------------------------------------------------------ monitors
 
-    def _on_joint_states(self, msg: JointState) -> None:
+    def _on_joint_states_raw(self, t_ns: int, data: bytes) -> None:
+        self._on_joint_states(deserialize_message(data, JointState), t_ns)
+
+    def _on_spot_raw(self, psd: int, t_ns: int, data: bytes) -> None:
+        try:
+            stamp_ns, x, y = point_stamped(data)
+        except CdrError:
+            self.get_logger().warning(f"PSD{psd} spot: undecodable message dropped", throttle_duration_sec=5.0)
+            return
+        self.spots.add_one(psd, self._time_of(stamp_ns, t_ns), (x, y))
+
+    def _on_joint_states(self, msg: JointState, t_ns: int) -> None:
         names = tuple(msg.name)
         key = (names, len(msg.position))
         if key != self._index_key:
@@ -241,10 +284,8 @@ class Recorder(Node):
             return
         q = [msg.position[i] for i in self._index]
         v = [msg.velocity[i] for i in self._index] if len(msg.velocity) == len(names) else None
-        self.still.add(self._time_of(msg.header), q, v)
-
-    def _on_spot(self, psd: int, msg: PointStamped) -> None:
-        self.spots.add_one(psd, self._time_of(msg.header), (msg.point.x, msg.point.y))
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self.still.add(self._time_of(stamp_ns, t_ns), q, v)
 
     # ----------------------------------------------------------- services
 
@@ -283,6 +324,7 @@ class Recorder(Node):
         try:
             if self.bag is None and not self._open_bag():
                 raise CalibError(self.bag_error)
+            self._write_pending()
             self.bag.write(self.joint_sets_topic, stamp.nanoseconds, serialize_message(msg))
             self.bag.commit()
         except CalibError as exc:
