@@ -82,11 +82,16 @@ def main() -> int:
     aim_core = graph_bench.aim_offline()
     aim_ros = graph_bench.aim_over_ros()
     psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
+    import bag_bench
+    bag_core = bag_bench.write_core()
+    recording = [bag_bench.record_over_ros(r) for r in (10_000.0, 20_000.0, 30_000.0)]
+    recording.append(bag_bench.record_over_ros(20_000.0, storage="mcap"))
+    replay = bag_bench.replay_speed()
     demo = graph_bench.demo_wall()
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
                        "platform": platform.platform()},
            "solver": solver, "scaling": scaling, "aim_offline": aim_core, "aim_ros": aim_ros,
-           "psd_driver": psd, "demo": demo}
+           "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay, "demo": demo}
     path = Path(__file__).resolve().parent / "results.json"
     path.write_text(json.dumps(out, indent=2))
     s = solver
@@ -110,6 +115,18 @@ def main() -> int:
     for p in psd:
         print(f"  {p['requested_hz']:6.0f} Hz requested: {p['achieved_hz']:7.1f} Hz received (ratio {p['ratio']:.3f}), "
               f"latency median {p['latency_ms_median']:.2f} ms, p99 {p['latency_ms_p99']:.2f} ms")
+    print("bag writing in the core, 200 000 PointStamped (LiveBag commits every 10 000)")
+    for storage, r in bag_core.items():
+        print(f"  {storage:<8} LiveBag {r['live_msg_s']:9.0f} msg/s, rosbags Writer alone {r['plain_rosbags_msg_s']:9.0f} "
+              f"msg/s (ratio {r['ratio']:.2f})")
+    print("recording over ROS: a publisher process -> recorder process (spots on /psd1/spot + /psd2/spot, 5 s)")
+    for r in recording:
+        print(f"  {r['requested_msg_s']:7.0f} msg/s requested, {r['published_msg_s']:7.0f} published ({r['storage']}): "
+              f"{r['recorded']} of {r['published']} recorded, {r['dropped']} dropped")
+    print("bag_replay (5 s bag, 1 kHz x 3 topics = 15 000 messages)")
+    for r in replay:
+        print(f"  rate {r['rate']:6g}: {r['wall_s']:.3f} s wall, {r['speed']:6.1f}x real time "
+              f"({r['speed_over_rate']:.3f} of the rate), {r['msg_s']:8.0f} msg/s, max lag {r['max_lag_ms']:.1f} ms")
     print(f"demo (3 placements x 9 poses, 5 processes): wall {demo['wall_s']:.1f} s, max |error| "
           f"{demo['max_abs_error_deg']:.5f} deg, reported std / CRLB "
           f"{min(demo['std_over_crlb'].values()):.2f}..{max(demo['std_over_crlb'].values()):.2f}")
