@@ -125,7 +125,12 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
             executor = SingleThreadedExecutor()
         executor.add_node(node)
         # SIGTERM (from a supervisor or the demo) shuts down like Ctrl-C.
-        signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start())
+        stop = lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start()  # noqa: E731
+        signal.signal(signal.SIGTERM, stop)
+        if events:
+            # A KeyboardInterrupt raised inside a Python callback run by the C++ EventsExecutor comes
+            # out as a pybind11 conversion error with a traceback: SIGINT shuts down instead.
+            signal.signal(signal.SIGINT, stop)
         # Nodes whose callbacks block (the aimer's services) get their own executor thread.
         for extra in getattr(node, "extra_nodes", ()):
             side = SingleThreadedExecutor()
