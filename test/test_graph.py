@@ -192,7 +192,10 @@ def test_end_to_end_small_cell(tmp_path, cell):
     counts = {t.topic: t.count for t in info.topics}
     assert counts["/calibration/joint_sets"] == 6 and counts["/joint_states"] > 1000, counts
     assert counts["/psd1/spot"] > 1000 and counts["/forward_position_controller/commands"] > 10, counts
-    assert info.recovered == "" and "design" in read_custom_data(bag)["dual_psd_calib.cell"]
+    custom = read_custom_data(bag)
+    assert info.recovered == "" and "design" in custom["dual_psd_calib.cell"]
+    campaign = json.loads(custom["dual_psd_calib.campaign"])                 # from the aimer, over /aimer/campaign
+    assert campaign["design"]["s_m"] == [-0.12, 0.0, 0.12] and campaign["aimer_parameters"]["spot_samples"] == 5
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(["identify", str(bag), "--json"]) == 0

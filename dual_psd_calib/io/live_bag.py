@@ -164,6 +164,13 @@ class LiveBag:
         w.max_timestamp = max(w.max_timestamp, max(t for t, _ in rows))
         self._dirty = True
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Add or replace one custom data entry (in metadata.yaml from the next commit)."""
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise DataError(f"custom_data {key!r}: keys and values must be strings")
+        self._writer.set_custom_data(key, value)
+        self._dirty = True
+
     @property
     def counts(self) -> dict[str, int]:
         w = self._writer

@@ -10,6 +10,7 @@ converge within its budget.
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -129,6 +130,13 @@ class AimerNode(Node):
         self.extra_nodes = [self.service_node]
         self.diag = common.Diagnostics(self)
         self.diag.add("servo", self._check)
+        # What this campaign is, for the record (the recorder puts it in the bag's custom data).
+        self._campaign = self.create_publisher(String, common.CAMPAIGN, common.LATEST)
+        self._campaign.publish(String(data=json.dumps({
+            "robot_model": self.model.name,
+            "design": {"s_m": list(self.design.s_m), "phi_rad": list(self.design.phi_rad)},
+            "aimer_parameters": {k: np.asarray(v).tolist() if not isinstance(v, str) else v for k, v in p.items()},
+        })))
         self.get_logger().info(f"{self.model.name}: {p['command_interface']} commands; services {base}/aim, "
                                f"{base}/run_campaign")
 

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -28,13 +27,11 @@ from ..core.jointsets import JointSets
 from ..core.model import load_model
 from ..errors import CalibError, InputError
 from ..io.results import dumps, result_dict, result_yaml, write_new
-from .common import IDENTIFY, JOINT_SETS, LATCHED, OFFSETS, OK, WARN, Diagnostics, declare, run
+from .common import IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, declare, run
 
 RESULT = "calibration/result"
 CLEAR = "calibration/clear"
 DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/results"
-# The current offsets / result: latched, but only the newest one.
-LATEST = QoSProfile(depth=1, history=LATCHED.history, reliability=LATCHED.reliability, durability=LATCHED.durability)
 
 
 def identification_config(*, estimate_mount: bool, method: str, sigma_q_rad: float, sigma_psd_m: float,

@@ -28,6 +28,8 @@ JOINT_SETS = "calibration/joint_sets"
 OFFSETS = "calibration/offsets"
 IDENTIFY = "calibration/identify"
 DIAGNOSTICS = "/diagnostics"
+# The aimer's campaign (design and servo settings, JSON), latched: the recorder stores it in the bag.
+CAMPAIGN = "aimer/campaign"
 # Simulation only: the noise-free joint positions, so the virtual PSD sees
 # where the simulated arm really is (the readings on /joint_states are noisy).
 SIM_TRUE_JOINT_STATES = "sim/true_joint_states"
@@ -35,6 +37,9 @@ SIM_TRUE_JOINT_STATES = "sim/true_joint_states"
 # Joint sets and offsets are latched: a late subscriber gets all of them.
 LATCHED = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The newest value only, latched (campaign, result, offsets).
+LATEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STREAM = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                     durability=DurabilityPolicy.VOLATILE)
 

@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile
 from geometry_msgs.msg import PointStamped
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
@@ -31,7 +31,7 @@ from ..core.recording import JointSet, PlacementLabels, SpotMonitor, StillnessDe
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
-from .common import (ERROR, JOINT_SETS, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
+from .common import (CAMPAIGN, ERROR, JOINT_SETS, LATEST, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
                      STREAM, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
 
 DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/bags"
@@ -42,6 +42,7 @@ STREAMS = ((JOINT_STATES, JointState, "sensor_msgs/msg/JointState"),
            (POSITION_COMMANDS, Float64MultiArray, "std_msgs/msg/Float64MultiArray"),
            (TRAJECTORY_COMMANDS, JointTrajectory, "trajectory_msgs/msg/JointTrajectory"))
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+CAMPAIGN_KEY = "dual_psd_calib.campaign"
 CALIBRATION_CLEAR = "calibration/clear"
 # A header.stamp within this much before our clock is taken as the sample time.
 STAMP_WINDOW_S = 2.0
@@ -144,6 +145,7 @@ class Recorder(Node):
                                      QoSProfile(depth=depth, history=STREAM.history, reliability=STREAM.reliability,
                                                 durability=STREAM.durability), raw=True)
         self._open_bag()
+        self.create_subscription(String, CAMPAIGN, self._on_campaign, LATEST)
         self.create_timer(flush, self._commit_streams)
         self.create_service(Trigger, "~/record", self._record)
         self.create_service(Trigger, "~/clear", self._clear)
@@ -212,6 +214,12 @@ class Recorder(Node):
         self.bag_error = ""
         self.get_logger().info(f"recording into bag {bag.path} ({self.storage})")
         return True
+
+    def _on_campaign(self, msg: String) -> None:
+        """The aimer's campaign (design, settings): into this bag's custom data and every next one's."""
+        self.custom_data[CAMPAIGN_KEY] = msg.data
+        if self.bag is not None:
+            self.bag.set_custom_data(CAMPAIGN_KEY, msg.data)
 
     def _bag_failed(self, exc: Exception) -> None:
         self.bag_error = str(exc)
