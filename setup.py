@@ -8,7 +8,7 @@ PACKAGE = "dual_psd_calib"
 
 # ROS executables; setup.cfg installs them to lib/dual_psd_calib so that
 # `ros2 run dual_psd_calib <name>` finds them after `colcon build`.
-NODES = ("sim_robot", "psd_driver", "aimer", "recorder", "calibration_service", "bag_replay")
+NODES = ("sim_robot", "psd_driver", "aimer", "recorder", "calibration_service", "bag_replay", "fake_psd_device")
 
 setup(
     name=PACKAGE,

@@ -165,9 +165,8 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     assert not res.success and "spots" in res.message
 
 
-def test_end_to_end_small_cell(tmp_path, cell):
-    """The graph in separate processes calibrates a one-placement cell and recovers its offsets."""
-    from dual_psd_calib.cli.demo import run_demo
+def _small_cell(tmp_path, cell):
+    """One placement, a 3 x 2 design: the default cell cut down for the end-to-end tests."""
     from dual_psd_calib.core.simcell import load_cell
     raw = yaml.safe_load(cell.path.read_text())
     raw["placements"] = raw["placements"][:1]
@@ -175,7 +174,24 @@ def test_end_to_end_small_cell(tmp_path, cell):
     raw["robot_model"] = str(cell.path.parent / "irb120.yaml")
     small = tmp_path / "small_cell.yaml"
     small.write_text(yaml.safe_dump(raw))
-    doc = run_demo(load_cell(small), say=lambda _m: None, workdir=tmp_path / "run")
+    return load_cell(small)
+
+
+def test_end_to_end_small_cell_through_the_serial_driver(tmp_path, cell):
+    """demo --psd serial: fake_psd_device writes frames to a pty, psd_driver reads them in mode serial."""
+    from dual_psd_calib.cli.demo import run_demo
+    doc = run_demo(_small_cell(tmp_path, cell), say=lambda _m: None, workdir=tmp_path / "run", psd="serial")
+    assert doc["psd"] == "serial" and doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
+    for j, err in doc["errors_deg"].items():
+        assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
+    assert set(doc["exit_codes"]) >= {"fake_psd_device", "psd_driver"}
+    assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
+
+
+def test_end_to_end_small_cell(tmp_path, cell):
+    """The graph in separate processes calibrates a one-placement cell and recovers its offsets."""
+    from dual_psd_calib.cli.demo import run_demo
+    doc = run_demo(_small_cell(tmp_path, cell), say=lambda _m: None, workdir=tmp_path / "run")
     assert doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
     for j, err in doc["errors_deg"].items():
         assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)

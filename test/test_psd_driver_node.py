@@ -196,12 +196,14 @@ def test_placement_change_through_set_parameters(ros, cell):
     assert _set(ros, rate_hz=0.0).successful is False    # out of range
 
 
-def test_mode_serial_fails_with_one_line(ros):
-    p = ros.procs.start("psd_driver", "-p", "mode:=serial")
-    assert p.wait(timeout=8.0) != 0
+@pytest.mark.parametrize("arg, text", [("frame_format:=nmea", "not one of"), ("port:=''", "parameter port: empty"),
+                                       ("psd1_gains:=[1.0,1.0,1.0]", "gains must be 4 numbers"),
+                                       ("psd2_gains:=[1.0,-1.0,1.0,1.0]", "gain B")])
+def test_bad_serial_parameters_fail_with_one_line(ros, arg, text):
+    p = ros.procs.start("psd_driver", "-p", "mode:=serial", "-p", arg)
+    assert p.wait(timeout=8.0) == 2
     lines = [ln for ln in ros.procs.log("psd_driver").splitlines() if ln.strip()]
-    assert len(lines) == 1, lines
-    assert "mode serial is not implemented yet" in lines[0]
+    assert len(lines) == 1 and text in lines[0], lines
 
 
 def test_sigint_exits_zero(ros):

@@ -38,8 +38,12 @@ def ros_client(graph: Graph):
     return rclpy, ctx, node, ex
 
 
-def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0) -> dict:
-    """Run the graph on ``cell`` and return the demo document (see the CLI's --json)."""
+def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0, psd: str = "sim") -> dict:
+    """Run the graph on ``cell`` and return the demo document (see the CLI's --json).
+
+    ``psd``: ``sim`` (psd_driver's virtual device) or ``serial`` (fake_psd_device writing frames to a
+    pty, psd_driver reading them in mode serial: the real driver in the loop).
+    """
     from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -57,7 +61,15 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     graph.start("sim_robot", {"cell_file": cell_file, "initial_placement": first, "max_acceleration_rad_s2": 60.0,
                               "rate_hz": 250.0,
                               "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
-    graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
+    if psd == "serial":
+        port = graph.workdir / "psd_port"
+        graph.start("fake_psd_device", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0,
+                                        "link": str(port)})
+        graph.start("psd_driver", {"mode": "serial", "port": str(port), "reconnect_period_s": 0.2})
+        placement_node = "/fake_psd_device"
+    else:
+        graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
+        placement_node = "/psd_driver"
     graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
                              "settle_window_s": 0.2, "cell_file": cell_file,
                              "model_file": str(cell.model_path) if cell.model_path else ""})
@@ -106,9 +118,9 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
             if k > 0:
                 req = SetParameters.Request(parameters=[ParamMsg(name="placement", value=ParameterValue(
                     type=ParameterType.PARAMETER_STRING, string_value=pl.label))])
-                res = call(SetParameters, "/psd_driver/set_parameters", req, 10.0)
+                res = call(SetParameters, f"{placement_node}/set_parameters", req, 10.0)
                 if not res.results[0].successful:
-                    raise DemoError(f"psd_driver refused placement {pl.label}: {res.results[0].reason}")
+                    raise DemoError(f"{placement_node[1:]} refused placement {pl.label}: {res.results[0].reason}")
                 q_start = cell.start_pose(pl)
                 cmd.publish(Float64MultiArray(data=[float(v) for v in q_start]))
                 spin_until(lambda: state["q"] is not None and np.max(np.abs(state["q"] - q_start)) < 2e-4
@@ -145,6 +157,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                        for i in range(1, 6)},
         "predicted_std_deg": {names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
         "wall_s": time.monotonic() - t0,
+        "psd": psd,
         "workdir": str(graph.workdir),
         "exit_codes": codes,
     }
@@ -154,7 +167,7 @@ def cmd_demo(args) -> int:
     cell = load_cell(args.cell)
     quiet = args.json
     say = (lambda _m: None) if quiet else (lambda m: print(m, flush=True))
-    doc = run_demo(cell, say=say)
+    doc = run_demo(cell, say=say, psd=args.psd)
     if args.json:
         print(json.dumps(doc, indent=2, allow_nan=False))
         return 0

@@ -111,6 +111,17 @@ def cmd_bag_info(args) -> int:
     return 0
 
 
+def cmd_fake_device(args) -> int:
+    from ..nodes.fake_psd_device import main as node_main
+    ros = ["--ros-args", "-p", f"frame_format:={args.format}", "-p", f"rate_hz:={float(args.rate)!r}",
+           "-p", f"corrupt_fraction:={float(args.corrupt_fraction)!r}"]
+    for name in ("cell", "placement", "link"):
+        value = getattr(args, name)
+        if value:
+            ros += ["-p", f"{'cell_file' if name == 'cell' else name}:={value}"]
+    return node_main(["fake_psd_device", *ros, *args.ros_args[1:]])
+
+
 def cmd_replay(args) -> int:
     from .replay import cmd_replay as run
     if not (np.isfinite(args.rate) and args.rate > 0):
@@ -201,7 +212,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the simulated cell end to end: every node its own process, on a private ROS domain")
     p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
     p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
+    p.add_argument("--psd", choices=("sim", "serial"), default="sim",
+                   help="psd_driver's source: its virtual device (sim), or the fake device on a pty read "
+                        "by the serial driver (serial)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("fake-device", help="the dual-PSD device simulated on a pseudo-terminal (prints its "
+                                           "path), driven by the sim cell; for psd_driver mode serial")
+    p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
+    p.add_argument("--placement", help="device placement label (default: the cell's first)")
+    p.add_argument("--rate", type=float, default=500.0, help="frames per second (default 500)")
+    p.add_argument("--format", choices=("psd2", "quadrant"), default="psd2", help="frame format (default psd2)")
+    p.add_argument("--corrupt-fraction", type=float, default=0.0, dest="corrupt_fraction",
+                   help="fraction of lines damaged on purpose (default 0)")
+    p.add_argument("--link", help="also make this symlink point at the pty")
+    p.set_defaults(func=cmd_fake_device)
 
     p = sub.add_parser("replay", help="replay a bag into a fresh calibration_service (private ROS domain) and "
                                       "identify, as the live graph did")
@@ -221,7 +246,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # fake-device runs a node: everything from --ros-args on is for rclpy (argparse would refuse it).
+    ros_args = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    parser = build_parser()
+    args = parser.parse_args(argv[:len(argv) - len(ros_args)])
+    if ros_args and args.command != "fake-device":
+        parser.error(f"--ros-args: only for fake-device, not {args.command}")
+    args.ros_args = ros_args
     try:
         return args.func(args)
     except CalibError as exc:

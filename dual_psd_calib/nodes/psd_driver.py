@@ -9,7 +9,9 @@ Spot sources (parameter ``mode``):
   tick. With no joint state yet, or one older than ``stale_timeout_s``, it
   publishes NaN spots (never stale ones).
 * ``serial`` -- the real device over a serial line (contract: ``$PSD2`` /
-  ``$PSQ`` frames). Not implemented yet: the node refuses to start.
+  ``$PSQ`` frames): a reader thread (:class:`~dual_psd_calib.device.serial_link.SerialLink`)
+  that reconnects by itself, one sample per valid line stamped at reception,
+  every dropped line counted by cause in ``/diagnostics``.
 
 A source is a small class that calls ``emit(spot1, spot2, stamp_ns)`` once per sample
 (from a timer or a reader thread), reports its own health through
@@ -36,7 +38,11 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
+from ..core.sensors import QuadrantPSD
 from ..core.simcell import SimCell, load_cell
+from ..device.protocol import CAUSES, FrameError, SequenceTracker, parse_line
+from ..device.serial_link import SerialLink
+from ..device.spots import DeviceConfig, frame_spots
 from ..core.virtual_psd import VirtualPSD
 from ..errors import InputError
 from .common import ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, WARN, Diagnostics, declare, run
@@ -326,12 +332,126 @@ class SimSource(SpotSource):
             self._timer.stop()
 
 
-def _serial_source(node: "PSDDriver", emit: Emit) -> SpotSource:
-    raise InputError("mode serial is not implemented yet")
+class SerialSource(SpotSource):
+    """The real device on a serial port: one sample per valid line, stamped at reception.
+
+    Parsing, spot decoding and the port's life are the plain modules of
+    ``dual_psd_calib.device``; this class counts, reports and emits.
+    """
+
+    mode = "serial"
+    runtime_parameters = frozenset({"min_intensity", "silence_timeout_s"})
+    WARN_PERIOD_S = 5.0
+
+    def __init__(self, node: "PSDDriver", emit: Emit):
+        self._node = node
+        self._emit = emit
+        get = lambda name: node.get_parameter(name).value  # noqa: E731
+        try:
+            quads = [QuadrantPSD(spot_radius_m=get(f"psd{k}_spot_radius_m"), gap_m=get(f"psd{k}_gap_m"),
+                                 gains=tuple(get(f"psd{k}_gains")), half_width_m=get(f"psd{k}_half_width_m"))
+                     for k in (1, 2)]
+            self.config = DeviceConfig(frame_format=get("frame_format"), min_intensity=get("min_intensity"),
+                                       quadrant1=quads[0], quadrant2=quads[1])
+        except InputError as exc:
+            raise InputError(f"psd_driver serial parameters: {exc}") from None
+        self.port = str(get("port"))
+        if not self.port:
+            raise InputError("parameter port: empty (the serial device path, e.g. /dev/ttyUSB0)")
+        self.silence_timeout_s = float(get("silence_timeout_s"))
+        self.drops: dict[str, int] = {c: 0 for c in CAUSES}
+        self.frames = 0
+        self.seq = SequenceTracker()
+        self._last_stamp_ns = 0
+        self._last_frame = None                    # monotonic time of the last valid frame
+        self._reported = (0, 0)                     # (drops, frames) at the last warning
+        self._last_warning = 0.0
+        clock = node.get_clock()
+        self.link = SerialLink(self.port, int(get("baudrate")), self._on_line, on_state=self._on_state,
+                               retry_s=float(get("reconnect_period_s")),
+                               clock_ns=lambda: clock.now().nanoseconds)
+
+    def _on_line(self, line: bytes, t_ns: int) -> None:
+        try:
+            frame = parse_line(line)
+            s1, s2 = frame_spots(frame, self.config)
+        except FrameError as exc:
+            self.drops[exc.cause] += 1
+            return
+        self.seq.update(frame.seq)
+        stamp = max(t_ns, self._last_stamp_ns + 1)          # strictly increasing: one stamp per sample
+        self._last_stamp_ns = stamp
+        self._emit(s1, s2, stamp)
+        self.frames += 1
+        self._last_frame = time.monotonic()
+
+    def _on_state(self, state: str, message: str) -> None:
+        log = self._node.get_logger()
+        if state == "open":
+            self.seq.reset()
+            log.info(f"serial port {self.port} open ({self.config.frame_format} frames)")
+        else:
+            log.error(f"{message}; retrying every {self.link.retry_s:g} s")
+
+    def start(self) -> None:
+        self.link.start()
+
+    def status(self) -> tuple[int, str, dict]:
+        st = self.link.status()
+        dropped = sum(self.drops.values()) + st.too_long
+        values = {"port": self.port, "port_state": st.state, "frame_format": self.config.frame_format,
+                  "frames_ok": self.frames, "lines_dropped": dropped, "sequence_gaps": self.seq.gaps,
+                  "samples_missing": self.seq.missing, "device_restarts": self.seq.restarts,
+                  "reconnects": max(0, st.opens - 1), "port_failures": st.failures, "bytes_read": st.bytes_read}
+        values.update({f"dropped_{c}": n for c, n in self.drops.items() if n})
+        if st.too_long:
+            values["dropped_too_long"] = values.get("dropped_too_long", 0) + st.too_long
+        self._warn_drops(dropped)
+        if st.state != "open":
+            return ERROR, st.message, values
+        age = None if self._last_frame is None else time.monotonic() - self._last_frame
+        if age is None or age > self.silence_timeout_s:
+            text = "port open, no valid frame yet" if age is None else f"port open, no valid frame for {age:.1f} s"
+            if dropped:
+                text += f" ({dropped} lines dropped: {self._causes()})"
+            return ERROR, text, values
+        return OK, "", values
+
+    def _causes(self) -> str:
+        return ", ".join(f"{c} {n}" for c, n in sorted(self.drops.items(), key=lambda kv: -kv[1]) if n)
+
+    def _warn_drops(self, dropped: int) -> None:
+        """One warning per WARN_PERIOD_S at most, summing up what was dropped since the last one."""
+        now = time.monotonic()
+        if now - self._last_warning < self.WARN_PERIOD_S:
+            return
+        d0, f0 = self._reported
+        if dropped > d0:
+            self._node.get_logger().warning(
+                f"dropped {dropped - d0} bad lines ({self.frames - f0} good) in the last "
+                f"{now - self._last_warning if self._last_warning else self.WARN_PERIOD_S:.0f} s; in total: "
+                f"{self._causes()}")
+            self._last_warning = now
+            self._reported = (dropped, self.frames)
+
+    def validate(self, name: str, value) -> str | None:
+        if name == "min_intensity" and not (math.isfinite(value) and value >= 0):
+            return "min_intensity must be >= 0"
+        return None
+
+    def apply(self, name: str, value) -> None:
+        if name == "min_intensity":
+            self.config = DeviceConfig(frame_format=self.config.frame_format, min_intensity=float(value),
+                                       quadrant1=self.config.quadrant1, quadrant2=self.config.quadrant2)
+        elif name == "silence_timeout_s":
+            self.silence_timeout_s = float(value)
+
+    def close(self) -> None:
+        self.link.stop()
 
 
 #: mode -> factory(node, emit) of its spot source
-SOURCES: dict[str, Callable[["PSDDriver", Emit], SpotSource]] = {"sim": SimSource, "serial": _serial_source}
+SOURCES: dict[str, Callable[["PSDDriver", Emit], SpotSource]] = {"sim": SimSource, "serial": SerialSource}
 
 
 class PSDDriver(Node):
@@ -353,8 +473,21 @@ class PSDDriver(Node):
                  read_only=True)
         declare(self, "frame_format", "psd2", "serial frame format (mode serial)",
                  choices=("psd2", "quadrant"), read_only=True)
-        declare(self, "min_intensity", 1.0, "a spot whose sum signal is below this is invalid (mode serial)",
-                 lo=0.0, hi=1e12)
+        declare(self, "min_intensity", 1.0, "a spot whose sum signal (or sum of quadrant currents) is below "
+                "this is invalid: NaN (mode serial)", lo=0.0, hi=1e12)
+        declare(self, "reconnect_period_s", 0.5, "retry opening a lost or missing port this often [s] "
+                "(mode serial)", lo=0.05, hi=1.0, read_only=True)
+        declare(self, "silence_timeout_s", 0.5, "port open but no valid frame for this long: ERROR [s] "
+                "(mode serial)", lo=0.01, hi=60.0)
+        for k in (1, 2):
+            declare(self, f"psd{k}_spot_radius_m", 1e-3, f"quadrant model of PSD{k}: 1/e^2 spot radius [m] "
+                    "(frame_format quadrant)", lo=1e-6, hi=0.05, read_only=True)
+            declare(self, f"psd{k}_gap_m", 0.0, f"quadrant model of PSD{k}: gap between quadrants [m]",
+                    lo=0.0, hi=0.01, read_only=True)
+            declare(self, f"psd{k}_gains", [1.0, 1.0, 1.0, 1.0], f"quadrant model of PSD{k}: relative gains "
+                    "of quadrants A, B, C, D", read_only=True)
+            declare(self, f"psd{k}_half_width_m", 5e-3, f"quadrant model of PSD{k}: half side of the active "
+                    "area [m]", lo=1e-5, hi=0.1, read_only=True)
         self._pub1 = self.create_publisher(PointStamped, PSD1_SPOT, STREAM)
         self._pub2 = self.create_publisher(PointStamped, PSD2_SPOT, STREAM)
         self._msgs = tuple(PointStamped() for _ in FRAME_IDS)

@@ -1,0 +1,115 @@
+"""``fake_psd_device``: the dual-PSD device, simulated, on a pseudo-terminal.
+
+For tests and for users without the hardware. It creates a pty, prints the
+port path (and points ``link`` at it), and writes the contract's frames to
+it at ``rate_hz``: the spots of the same virtual device as psd_driver's
+``mode`` = ``sim`` (the sim cell, looking at sim_robot's true joint
+positions), as ``$PSD2`` positions or ``$PSQ`` quadrant currents, with a
+fraction ``corrupt_fraction`` of the lines damaged on purpose. Run
+psd_driver with ``mode:=serial port:=<that path>`` and the aimer cannot tell
+the difference. Also ``dual-psd-calib fake-device``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+
+from ..core.sensors import QuadrantPSD
+from ..device.fake import PtyDevice, corrupt, sample_line
+from ..device.spots import FORMATS
+from ..errors import InputError
+from .common import OK, WARN, Diagnostics, declare, run
+from .psd_driver import SimSource
+
+
+class FakePSDDevice(Node):
+    NODE_NAME = "fake_psd_device"
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
+        self.frame_format = declare(self, "frame_format", "psd2", "frames to write", choices=FORMATS,
+                                    read_only=True)
+        self.corrupt_fraction = declare(self, "corrupt_fraction", 0.0,
+                                        "fraction of the lines damaged on purpose (run-time changeable)",
+                                        lo=0.0, hi=1.0)
+        self.intensity = declare(self, "intensity", 1000.0, "sum signal of a lit PSD (0 when the spot is off it)",
+                                 lo=0.0, hi=1e9, read_only=True)
+        link = declare(self, "link", "", "also make this symlink point at the pty ('' = none)", read_only=True)
+        self.quadrants = []
+        for k in (1, 2):
+            r = declare(self, f"psd{k}_spot_radius_m", 1e-3, f"quadrant model of PSD{k}: 1/e^2 spot radius [m]",
+                        lo=1e-6, hi=0.05, read_only=True)
+            g = declare(self, f"psd{k}_gap_m", 0.0, f"quadrant model of PSD{k}: gap [m]", lo=0.0, hi=0.01,
+                        read_only=True)
+            gains = declare(self, f"psd{k}_gains", [1.0, 1.0, 1.0, 1.0], f"quadrant model of PSD{k}: gains A-D",
+                            read_only=True)
+            hw = declare(self, f"psd{k}_half_width_m", 5e-3, f"quadrant model of PSD{k}: half side [m]",
+                         lo=1e-5, hi=0.1, read_only=True)
+            self.quadrants.append(QuadrantPSD(spot_radius_m=r, gap_m=g, gains=tuple(gains), half_width_m=hw))
+        self._rng = np.random.default_rng(declare(self, "corruption_seed", 7, "seed of the damage", lo=0,
+                                                  hi=2**31 - 1, read_only=True))
+        try:
+            self.device = PtyDevice(link or None)
+        except OSError as exc:
+            raise InputError(f"cannot create the pseudo-terminal{f' / link {link}' if link else ''}: {exc}") from None
+        self.seq = 0
+        self.corrupted = 0
+        # The virtual device of psd_driver's sim mode, emitting into the pty instead of onto topics.
+        self.source = SimSource(self, self._write)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._post_set_parameters)
+        self.diagnostics = Diagnostics(self, 1.0, hardware_id="fake_dual_psd_device")
+        self.diagnostics.add("device", self._check)
+        print(f"fake PSD device on {self.device.slave_path}" +
+              (f" (link {self.device.link})" if self.device.link else ""), flush=True)
+        self.get_logger().info(f"writing {self.frame_format} frames at {self.source.rate_hz:g} Hz to "
+                               f"{self.device.path}; corrupt fraction {self.corrupt_fraction:g}")
+        self.source.start()
+
+    def _write(self, s1, s2, stamp_ns=None) -> None:
+        line = sample_line(self.frame_format, self.seq, s1, s2, intensity=self.intensity,
+                           quadrant1=self.quadrants[0], quadrant2=self.quadrants[1])
+        self.seq += 1
+        if self.corrupt_fraction > 0 and self._rng.random() < self.corrupt_fraction:
+            line = corrupt(line, self._rng)
+            self.corrupted += 1
+        self.device.write(line)
+
+    def _check(self):
+        level, msg, values = self.source.status()
+        values.update(port=self.device.slave_path, lines=self.device.written, dropped=self.device.dropped,
+                      corrupted=self.corrupted)
+        if level == OK and self.device.dropped:
+            return WARN, f"{self.device.dropped} lines not written (nobody reading the port?)", values
+        return level, msg or "writing frames", values
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name in self.source.runtime_parameters:
+                reason = self.source.validate(p.name, p.value)
+                if reason:
+                    return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _post_set_parameters(self, params) -> None:
+        for p in params:
+            if p.name in self.source.runtime_parameters:
+                self.source.apply(p.name, p.value)
+            elif p.name == "corrupt_fraction":
+                self.corrupt_fraction = float(p.value)
+
+    def shutdown(self) -> None:
+        self.source.close()
+        self.device.close()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(FakePSDDevice, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
