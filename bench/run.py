@@ -87,11 +87,15 @@ def main() -> int:
     recording = [bag_bench.record_over_ros(r) for r in (10_000.0, 20_000.0, 30_000.0)]
     recording.append(bag_bench.record_over_ros(20_000.0, storage="mcap"))
     replay = bag_bench.replay_speed()
+    import serial_bench
+    serial_parser = serial_bench.parser()
+    serial_driver = [serial_bench.driver_rate(r) for r in (2000.0, 5000.0, 10000.0)]
     demo = graph_bench.demo_wall()
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
                        "platform": platform.platform()},
            "solver": solver, "scaling": scaling, "aim_offline": aim_core, "aim_ros": aim_ros,
-           "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay, "demo": demo}
+           "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay,
+           "serial_parser": serial_parser, "serial_driver": serial_driver, "demo": demo}
     path = Path(__file__).resolve().parent / "results.json"
     path.write_text(json.dumps(out, indent=2))
     s = solver
@@ -127,6 +131,14 @@ def main() -> int:
     for r in replay:
         print(f"  rate {r['rate']:6g}: {r['wall_s']:.3f} s wall, {r['speed']:6.1f}x real time "
               f"({r['speed_over_rate']:.3f} of the rate), {r['msg_s']:8.0f} msg/s, max lag {r['max_lag_ms']:.1f} ms")
+    print("serial protocol parser, one core (straightforward parser without the checks, same run)")
+    for name, r in serial_parser.items():
+        extra = f", straightforward {r['naive_lines_s']:8.0f} lines/s (ratio {r['ratio']:.2f})" if "ratio" in r else ""
+        print(f"  {name:<20} {r['lines_s']:8.0f} lines/s{extra}")
+    print("psd_driver mode serial reading a pty, 5 s per rate")
+    for r in serial_driver:
+        print(f"  {r['rate_hz']:6.0f} Hz: {r['published']} of {r['written']} frames published ({r['lost']} lost), "
+              f"driver CPU {r['driver_cpu_us_per_frame']:.0f} us per frame")
     print(f"demo (3 placements x 9 poses, 5 processes): wall {demo['wall_s']:.1f} s, max |error| "
           f"{demo['max_abs_error_deg']:.5f} deg, reported std / CRLB "
           f"{min(demo['std_over_crlb'].values()):.2f}..{max(demo['std_over_crlb'].values()):.2f}")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from typing import NamedTuple
 
 __all__ = [
     "CAUSES", "MAX_LINE_BYTES", "FrameError", "LineSplitter", "PositionFrame", "QuadrantFrame",
@@ -52,8 +52,7 @@ class FrameError(ValueError):
         self.cause = cause
 
 
-@dataclass(frozen=True, slots=True)
-class PositionFrame:
+class PositionFrame(NamedTuple):
     """A ``$PSD2`` sample: spot positions [m] in each PSD's frame and their sum signals."""
 
     seq: int
@@ -65,8 +64,7 @@ class PositionFrame:
     sum2: float
 
 
-@dataclass(frozen=True, slots=True)
-class QuadrantFrame:
+class QuadrantFrame(NamedTuple):
     """A ``$PSQ`` sample: photocurrents (A, B, C, D) of each PSD."""
 
     seq: int
@@ -81,30 +79,50 @@ _PRINTABLE = bytes(range(0x20, 0x7F))
 
 def checksum(body: bytes) -> int:
     """XOR of the bytes of ``body`` (what is between '$' and '*')."""
-    # Fold the bytes as one integer (halving its width each step): ~10x faster than a byte loop.
+    # Fold the bytes as one integer, halving its width each step: 3x faster than a byte loop.
     n = int.from_bytes(body, "little")
     width = len(body)
     while width > 1:
-        half = (width + 1) // 2
-        n = (n & ((1 << (8 * half)) - 1)) ^ (n >> (8 * half))
+        half = (width + 1) >> 1
+        n = (n & _MASKS[half]) ^ (n >> _SHIFTS[half]) if half < _N_MASKS else \
+            (n & ((1 << (8 * half)) - 1)) ^ (n >> (8 * half))
         width = half
     return n
 
 
-# A decimal number as a device writes it; Python's float() would also take " 1", "1_0", "nan".
-_NUMBER = re.compile(rb"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+_N_MASKS = MAX_LINE_BYTES // 2 + 2
+_MASKS = tuple((1 << (8 * h)) - 1 for h in range(_N_MASKS))
+_SHIFTS = tuple(8 * h for h in range(_N_MASKS))
+
+
+# A number field may only hold these characters, so float() cannot take " 1", "1_0" or "nan".
+_NUMERIC_CHARS = b"0123456789.+-eE,"
 _NON_FINITE = re.compile(rb"[-+]?(?:nan|inf|infinity)", re.IGNORECASE)
 
 
-def _number(field: bytes) -> float:
-    if _NUMBER.fullmatch(field) is None:
-        if _NON_FINITE.fullmatch(field):
-            raise FrameError("not_finite", field.decode("ascii"))
-        raise FrameError("not_numeric", field[:20].decode("ascii", "replace"))
-    v = float(field)
-    if not math.isfinite(v):                       # 1e999
-        raise FrameError("not_finite", field[:20].decode("ascii"))
-    return v
+def _numbers(fields: list[bytes], rest: bytes) -> list[float]:
+    """The fields as finite floats; ``rest`` is the text they were split from (for a one-pass check)."""
+    if rest.translate(None, _NUMERIC_CHARS):
+        for f in fields:                               # the rare bad line: say which field and why
+            if f.translate(None, _NUMERIC_CHARS[:-1]):
+                cause = "not_finite" if _NON_FINITE.fullmatch(f) else "not_numeric"
+                raise FrameError(cause, f[:20].decode("ascii", "replace"))
+    try:
+        values = [float(f) for f in fields]
+    except ValueError:
+        bad = next(f for f in fields if not _is_float(f))
+        raise FrameError("not_numeric", bad[:20].decode("ascii", "replace")) from None
+    if not all(map(math.isfinite, values)):            # 1e999
+        raise FrameError("not_finite", "overflow")
+    return values
+
+
+def _is_float(f: bytes) -> bool:
+    try:
+        float(f)
+    except ValueError:
+        return False
+    return True
 
 
 def _seq(field: bytes) -> int:
@@ -139,7 +157,7 @@ def parse_line(line: bytes) -> PositionFrame | QuadrantFrame:
     if len(fields) != n + 1:
         raise FrameError("field_count", f"{len(fields) - 1} fields after {fields[0].decode()}, expected {n}")
     seq = _seq(fields[1])
-    v = [_number(f) for f in fields[2:]]
+    v = _numbers(fields[2:], body[len(fields[0]) + len(fields[1]) + 2:])
     if n == 7:
         if v[2] < 0 or v[5] < 0:
             raise FrameError("out_of_range", "negative sum")
