@@ -84,8 +84,9 @@ def main() -> int:
     psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
     import bag_bench
     bag_core = bag_bench.write_core()
-    recording = [bag_bench.record_over_ros(r) for r in (10_000.0, 20_000.0, 30_000.0)]
-    recording.append(bag_bench.record_over_ros(20_000.0, storage="mcap"))
+    recording = [bag_bench.record_over_ros(r, storage=st) for r, st in (
+        (10_000.0, "sqlite3"), (20_000.0, "sqlite3"), (20_000.0, "sqlite3"), (20_000.0, "sqlite3"),
+        (20_000.0, "mcap"), (20_000.0, "mcap"), (30_000.0, "sqlite3"))]
     replay = bag_bench.replay_speed()
     import serial_bench
     serial_parser = serial_bench.parser()

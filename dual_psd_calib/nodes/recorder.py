@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,7 @@ STREAMS = ((JOINT_STATES, JointState, "sensor_msgs/msg/JointState"),
            (TRAJECTORY_COMMANDS, JointTrajectory, "trajectory_msgs/msg/JointTrajectory"))
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 CAMPAIGN_KEY = "dual_psd_calib.campaign"
+RAW_SPOTS_KEPT = 200_000        # per PSD, between two looks (record / diagnostics at 1 Hz): 10 s at 20 kHz
 CALIBRATION_CLEAR = "calibration/clear"
 # A header.stamp within this much before our clock is taken as the sample time.
 STAMP_WINDOW_S = 2.0
@@ -132,8 +134,12 @@ class Recorder(Node):
         self.pub = self.create_publisher(JointState, JOINT_SETS, LATCHED)
         self.joint_sets_topic = self.pub.topic_name
         # Raw subscriptions: the bytes go into the bag as they came; the monitors decode what they need.
-        handlers = {JOINT_STATES: self._on_joint_states_raw, PSD1_SPOT: lambda t, d: self._on_spot_raw(1, t, d),
-                    PSD2_SPOT: lambda t, d: self._on_spot_raw(2, t, d)}
+        # Spots arrive at up to tens of kHz but are looked at only by record and diagnostics: keep the
+        # raw ones, decode just the last window when asked (_sync_spots).
+        self._raw_spots = (deque(maxlen=RAW_SPOTS_KEPT), deque(maxlen=RAW_SPOTS_KEPT))
+        self._spot_horizon_ns = int((max(window, spot_age) + 0.1) * 1e9)
+        handlers = {JOINT_STATES: self._on_joint_states_raw, PSD1_SPOT: self._raw_spots[0].append,
+                    PSD2_SPOT: self._raw_spots[1].append}
         self._stream_topics: dict[str, str] = {}
         self._pending: dict[str, list[tuple[int, bytes]]] = {}
         for topic, cls, typename in STREAMS:
@@ -192,7 +198,7 @@ class Recorder(Node):
             if record:
                 pending.append((t_ns, data))          # into the bag at the next commit (or record)
             if handler is not None:
-                handler(t_ns, data)
+                handler((t_ns, data))
         return on_raw
 
     # ---------------------------------------------------------------- the bag
@@ -258,16 +264,27 @@ class Recorder(Node):
 
     # ------------------------------------------------------------ monitors
 
-    def _on_joint_states_raw(self, t_ns: int, data: bytes) -> None:
+    def _on_joint_states_raw(self, item: tuple[int, bytes]) -> None:
+        t_ns, data = item
         self._on_joint_states(deserialize_message(data, JointState), t_ns)
 
-    def _on_spot_raw(self, psd: int, t_ns: int, data: bytes) -> None:
-        try:
-            stamp_ns, x, y = point_stamped(data)
-        except CdrError:
-            self.get_logger().warning(f"PSD{psd} spot: undecodable message dropped", throttle_duration_sec=5.0)
-            return
-        self.spots.add_one(psd, self._time_of(stamp_ns, t_ns), (x, y))
+    def _sync_spots(self) -> None:
+        """Decode the raw spots that arrived since the last call, within the monitor's horizon."""
+        oldest = self._now_ns() - self._spot_horizon_ns
+        for psd, raw in ((1, self._raw_spots[0]), (2, self._raw_spots[1])):
+            items = []
+            while raw:
+                items.append(raw.popleft())
+            for t_ns, data in items:
+                if t_ns < oldest:
+                    continue
+                try:
+                    stamp_ns, x, y = point_stamped(data)
+                except CdrError:
+                    self.get_logger().warning(f"PSD{psd} spot: undecodable message dropped",
+                                              throttle_duration_sec=5.0)
+                    continue
+                self.spots.add_one(psd, self._time_of(stamp_ns, t_ns), (x, y))
 
     def _on_joint_states(self, msg: JointState, t_ns: int) -> None:
         names = tuple(msg.name)
@@ -309,6 +326,7 @@ class Recorder(Node):
             # A message with other joints (a second publisher, e.g. a gripper) does no harm while
             # ours keep coming; when they don't, it is probably why.
             reasons.append(f"{self.name_problem}; {still.reason}" if self.name_problem else still.reason)
+        self._sync_spots()
         centred = self.spots.centred(now)
         if not centred:
             reasons.append(centred.reason)
@@ -380,6 +398,7 @@ class Recorder(Node):
     # -------------------------------------------------------- diagnostics
 
     def _diagnose(self):
+        self._sync_spots()
         now = self._now()
         still = self.still.still(now)
         centred = self.spots.centred(now)
