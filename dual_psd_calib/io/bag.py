@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSets
 from ..errors import BagError, DataError
 from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, one_line, open_bag, typestore
+from .live_bag import qos
 
 __all__ = [
     "JOINT_SETS_TOPIC",
@@ -60,24 +60,7 @@ _READ_ERRORS = READ_ERRORS
 _one_line = one_line
 _check_bag_path = check_bag_path
 _STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
-# rmw's "infinite" duration, as ROS 2 Jazzy writes it into bag metadata.
-_INFINITE = QosTime(sec=9223372036, nsec=854775807)
 _NS = 1_000_000_000
-
-
-def _latched_qos(depth: int) -> Qos:
-    """Reliable, transient-local: a replayed joint-set topic stays latched."""
-    return Qos(
-        history=QosHistory.KEEP_LAST,
-        depth=depth,
-        reliability=QosReliability.RELIABLE,
-        durability=QosDurability.TRANSIENT_LOCAL,
-        deadline=_INFINITE,
-        lifespan=_INFINITE,
-        liveliness=QosLiveliness.AUTOMATIC,
-        liveliness_lease_duration=_INFINITE,
-        avoid_ros_namespace_conventions=False,
-    )
 
 
 def _check_joint_names(joint_names: Sequence[str]) -> tuple[str, ...]:
@@ -229,7 +212,7 @@ def write_joint_sets(
             writer.set_custom_data(key, value)
         conn = writer.add_connection(
             topic, JOINT_STATE_TYPE, typestore=store,
-            offered_qos_profiles=[_latched_qos(max(n, 1))])
+            offered_qos_profiles=[qos(latched=True, depth=max(n, 1))])
         for j in range(n):
             sec, nanosec = divmod(stamps[j], _NS)
             msg = joint_state(
