@@ -21,3 +21,8 @@
     output_dir: "~/.ros/dual_psd_calib/results"
     # identify refuses with fewer joint sets than this (>= 3).
     min_joint_sets: 3
+    # Robust loss of each joint set's whitened residual: linear (least squares), huber or cauchy
+    # (one bad aim cannot spoil the fit; the joint sets that do not fit are named either way).
+    loss: "linear"
+    # Where the robust loss leaves the quadratic, in whitened units (noise sigmas) (0.1 .. 100).
+    loss_scale: 3.0

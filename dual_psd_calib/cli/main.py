@@ -30,6 +30,7 @@ def _config(args, model):
         sigma_q_rad=None if args.sigma_q_deg is None else np.radians(args.sigma_q_deg),
         sigma_psd_m=2e-6 if args.sigma_psd_um is None else args.sigma_psd_um * 1e-6,
         station_offsets_m=(args.psd1_clearance_m or 0.18, (args.psd1_clearance_m or 0.18) + (args.separation_m or 0.06)),
+        loss=args.loss, loss_scale=args.loss_scale,
     )
 
 
@@ -79,7 +80,7 @@ def cmd_identify(args) -> int:
     if args.output:
         write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve())))
     if args.json:
-        print(dumps(result_dict(res)))
+        print(dumps(result_dict(res, data)))
     else:
         _print_result_table(res)
     return 0 if res.ok else 3
@@ -162,7 +163,7 @@ def cmd_simulate(args) -> int:
     if args.json:
         doc = {
             "truth_offsets_deg": {cell.model.joint_names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
-            "result": result_dict(res),
+            "result": result_dict(res, campaign.joint_sets),
             "errors_deg": errors,
             "predicted_std_deg": {cell.model.joint_names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
             "skipped_design_points": {k: len(v) for k, v in campaign.skipped.items()},
@@ -196,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
     p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
     p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
+    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
+                   help="robust loss of each joint set's whitened residual (default linear: least squares)")
+    p.add_argument("--loss-scale", type=float, default=3.0,
+                   help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
     p.set_defaults(func=cmd_identify)
 
     p = sub.add_parser("bag", help="look into a bag")

@@ -32,6 +32,10 @@ OFFSET_PARAMETERS = ALL_PARAMETERS[1:6]
 # so the mount adds b2, oy, oz only.
 MOUNT_PARAMETERS = OFFSET_PARAMETERS + ("b2", "oy", "oz")
 METHODS = ("symmetric", "paper")
+LOSSES = ("linear", "huber", "cauchy")
+# A joint set whose whitened residual (4 numbers, unit variance each under the noise model) has a
+# norm above this does not fit: sqrt of the 99.9 % quantile of chi-square with 4 degrees of freedom.
+OUTLIER_THRESHOLD = float(np.sqrt(18.4668))
 _INDEX = {n: i for i, n in enumerate(ALL_PARAMETERS)}
 # Above this condition number of the whitened Jacobian we warn: a good
 # design (several placements, s and roll spread) stays below 10.
@@ -62,6 +66,12 @@ class IdentificationConfig:
     station_offsets_m: tuple[float, float] = (0.18, 0.24)
     rank_tolerance: float = 1e-7              # relative singular value of the scaled Jacobian
     initial: Mapping[str, float] = field(default_factory=dict)
+    # Robust fitting (symmetric method): the loss of each joint set's whitened residual norm z,
+    # applied by iteratively reweighted least squares. linear: z^2; huber: quadratic up to
+    # loss_scale, linear beyond; cauchy: log(1 + (z / loss_scale)^2), which all but ignores gross outliers.
+    loss: str = "linear"
+    loss_scale: float = 3.0
+    outlier_threshold: float = OUTLIER_THRESHOLD
 
     def __post_init__(self) -> None:
         unknown = [p for p in self.parameters if p not in _INDEX]
@@ -79,6 +89,13 @@ class IdentificationConfig:
         bad = [k for k in self.initial if k not in _INDEX]
         if bad:
             raise DataError(f"unknown initial value(s) for {', '.join(bad)}")
+        if self.loss not in LOSSES:
+            raise DataError(f"unknown loss '{self.loss}'; choose from {', '.join(LOSSES)}")
+        if self.loss != "linear" and self.method != "symmetric":
+            raise DataError(f"the {self.loss} loss needs the symmetric method (the paper's ratios are not whitened)")
+        if not (np.isfinite(self.loss_scale) and self.loss_scale > 0 and np.isfinite(self.outlier_threshold)
+                and self.outlier_threshold > 0):
+            raise DataError("loss_scale and outlier_threshold must be positive")
 
 
 @dataclass
@@ -109,6 +126,18 @@ class IdentificationResult:
     n_placements: int
     joint_names: tuple[str, ...]
     warnings: list[str]
+    loss: str = "linear"
+    whitened_norms: np.ndarray | None = None   # (N,) per joint set, with the noise model's weights
+    robust_weights: np.ndarray | None = None   # (N,) the loss's final weights (1: full weight)
+    outliers: list[int] = field(default_factory=list)   # indices of the joint sets that do not fit
+
+    def outlier_report(self, data: JointSets | None = None) -> list[dict]:
+        """The joint sets that do not fit: number (1-based), placement and stamp (with ``data``),
+        whitened residual norm, and the weight the loss gave them."""
+        return [{"joint_set": j + 1, "placement": data.placements[j] if data is not None else None,
+                 "stamp_ns": int(data.stamps_ns[j]) if data is not None and data.stamps_ns else None,
+                 "whitened_residual": float(self.whitened_norms[j]),
+                 "weight": float(self.robust_weights[j])} for j in self.outliers]
 
     @property
     def identifiable(self) -> bool:
@@ -133,6 +162,7 @@ class _Problem:
 
     def __init__(self, model: RobotModel, data: JointSets, config: IdentificationConfig):
         self.model = model
+        self.data = data
         self.q = data.q_rad
         self.config = config
         self.est = np.array([_INDEX[p] for p in config.parameters])
@@ -374,6 +404,8 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         # one the covariance and the report are computed from.
         frames = problem.frame(x)
         weights = problem.weights(x, frames)
+        if config.loss != "linear":
+            weights = _reweighted(problem, x, frames, weights, config)
         r, J, e, ells = problem.evaluate(x, frames, weights)
         cost = float(r @ r)
         history.append(cost)
@@ -403,6 +435,29 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             progress(it, cost)
         converged = bool(np.max(np.abs(step)) < config.step_tolerance)
     return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells), lm_steps)
+
+
+def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
+    """IRLS weights w(z) = rho'(z) / z of the per-joint-set residual norms ``z`` (1 for the linear loss)."""
+    z = np.asarray(z, dtype=float)
+    if loss == "huber":
+        return np.where(z <= scale, 1.0, scale / np.maximum(z, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (z / scale) ** 2)
+    return np.ones_like(z)
+
+
+def _reweighted(problem: _Problem, x, frames, weights, config):
+    """The noise model's weights times the loss's IRLS weights at x (symmetric method)."""
+    Lam, W = weights
+    w = np.ones(len(Lam))
+    # A few fixed-point passes: the eliminated lines move with the weights.
+    for _ in range(3):
+        r = problem.evaluate(x, frames, (Lam * w[:, None, None], W * np.sqrt(w)[:, None, None]),
+                             want_jac=False)[0].reshape(-1, 4)
+        z = np.linalg.norm(r, axis=1) / np.sqrt(np.maximum(w, 1e-300))   # whitened by the noise model alone
+        w = robust_weights(z, config.loss, config.loss_scale)
+    return Lam * w[:, None, None], W * np.sqrt(w)[:, None, None]
 
 
 def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps) -> IdentificationResult:
@@ -460,6 +515,22 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
         rms = float(np.sqrt(np.mean(r ** 2)))
         lines = {}
     vf = float(r @ r) / dof
+    norms = rweights = None
+    outliers: list[int] = []
+    if config.method == "symmetric" and e is not None:
+        # Whitened by the noise model alone (not the loss's weights): comparable across losses.
+        Lam, W = problem.weights(x, frames)
+        norms = np.linalg.norm(np.einsum("nij,nj->ni", W, e), axis=1)
+        rweights = robust_weights(norms, config.loss, config.loss_scale)
+        outliers = [int(j) for j in np.flatnonzero(norms > config.outlier_threshold)]
+        if outliers and config.weighted:
+            data = problem.data
+            shown = ", ".join(f"{j + 1} ({data.placements[j]}, {norms[j]:.1f})" for j in outliers[:8])
+            more = f" and {len(outliers) - 8} more" if len(outliers) > 8 else ""
+            warnings.append(f"joint set{'s' if len(outliers) > 1 else ''} {shown}{more} "
+                            f"{'do' if len(outliers) > 1 else 'does'} not fit (whitened residual above "
+                            f"{config.outlier_threshold:.1f}): a bad aim or a bad reading?"
+                            + ("" if config.loss != "linear" else " try --loss huber or cauchy"))
     if config.method == "symmetric" and config.weighted and vf > 25:
         warnings.append(f"fit residual {rms * 1e6:.1f} um is {np.sqrt(vf):.0f}x the expected noise: "
                         "an unmodelled error (laser mount? wrong robot model?) or a bad joint set")
@@ -470,7 +541,8 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
         singular_values=sv, condition_number=cond, observability=observability, rank=rank,
         unobservable=unobservable, residuals_m=(e if e is not None else r.reshape(-1, 4)), residual_rms_m=rms,
         variance_factor=vf, cost_history=history, lm_steps=lm_steps, lines=lines, n_joint_sets=len(problem.q),
-        n_placements=len(problem.groups), joint_names=problem.model.joint_names, warnings=warnings)
+        n_placements=len(problem.groups), joint_names=problem.model.joint_names, warnings=warnings,
+        loss=config.loss, whitened_norms=norms, robust_weights=rweights, outliers=outliers)
 
 
 def predicted_covariance(model: RobotModel, data: JointSets, truth: np.ndarray,

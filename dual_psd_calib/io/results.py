@@ -21,8 +21,11 @@ def _num(v: float) -> float | None:
     return v if math.isfinite(v) else None      # JSON has no NaN/inf: null means "not determined"
 
 
-def result_dict(res: IdentificationResult) -> dict:
-    """The ``identify --json`` object of the contract (plus a few extra keys)."""
+def result_dict(res: IdentificationResult, data=None) -> dict:
+    """The ``identify --json`` object of the contract (plus a few extra keys).
+
+    With ``data`` (the joint sets identified from), the outliers are named by placement and stamp.
+    """
     names = res.joint_names
     offsets = {names[i]: float(res.offsets_rad[i]) for i in range(1, 6)}
     std = {}
@@ -55,6 +58,8 @@ def result_dict(res: IdentificationResult) -> dict:
         "observability": {k: _num(v) for k, v in res.observability.items()},
         "values": {p: float(v) for p, v in zip(res.parameters, res.values)},
         "std": {p: _num(v) for p, v in zip(res.parameters, res.std)},
+        "loss": res.loss,
+        "outliers": res.outlier_report(data),
     }
 
 

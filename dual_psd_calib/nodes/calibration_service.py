@@ -35,7 +35,8 @@ DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/results"
 
 
 def identification_config(*, estimate_mount: bool, method: str, sigma_q_rad: float, sigma_psd_m: float,
-                          psd1_clearance_m: float, separation_m: float) -> IdentificationConfig:
+                          psd1_clearance_m: float, separation_m: float, loss: str = "linear",
+                          loss_scale: float = 3.0) -> IdentificationConfig:
     """The IdentificationConfig of these parameters: the same options as ``dual-psd-calib identify``."""
     for name, v in (("sigma_psd_m", sigma_psd_m), ("psd1_clearance_m", psd1_clearance_m),
                     ("separation_m", separation_m)):
@@ -49,6 +50,7 @@ def identification_config(*, estimate_mount: bool, method: str, sigma_q_rad: flo
         sigma_q_rad=None if sigma_q_rad < 0 else float(sigma_q_rad),
         sigma_psd_m=float(sigma_psd_m),
         station_offsets_m=(float(psd1_clearance_m), float(psd1_clearance_m) + float(separation_m)),
+        loss=loss, loss_scale=float(loss_scale),
     )
 
 
@@ -92,13 +94,17 @@ class CalibrationService(Node):
         out = declare(self, "output_dir", DEFAULT_OUTPUT_DIR,
                       "directory for the result YAML files, one new file per identification (~ expanded; "
                       "created if missing)")
+        loss = declare(self, "loss", "linear", "robust loss of each joint set's whitened residual "
+                       "(huber/cauchy: one bad aim cannot spoil the fit)", choices=("linear", "huber", "cauchy"))
+        loss_scale = declare(self, "loss_scale", 3.0, "where the robust loss leaves the quadratic, in whitened "
+                             "units (1 = one noise sigma)", lo=0.1, hi=100.0)
         self.min_sets = declare(self, "min_joint_sets", 3, "identify refuses with fewer joint sets than this",
                                 lo=3, hi=1_000_000)
 
         self.model = load_model(model_file or None)
         self.config = identification_config(estimate_mount=estimate_mount, method=method, sigma_q_rad=sigma_q,
                                             sigma_psd_m=sigma_psd, psd1_clearance_m=clearance,
-                                            separation_m=separation)
+                                            separation_m=separation, loss=loss, loss_scale=loss_scale)
         self.output_dir = Path(os.path.expanduser(out))
         try:
             self.output_dir.mkdir(parents=True, exist_ok=True)
@@ -201,7 +207,7 @@ class CalibrationService(Node):
             res = identify(self.model, data, self.config)
         except CalibError as exc:
             return self._fail(response, str(exc))
-        doc = result_dict(res)
+        doc = result_dict(res, data)
         self.result_pub.publish(String(data=dumps(doc)))
         if not res.ok:
             return self._fail(response, "not usable: " + "; ".join(res.warnings) + " (" + summary(res) + ")")
