@@ -86,6 +86,65 @@ def cmd_identify(args) -> int:
     return 0 if res.ok else 3
 
 
+def cmd_validate(args) -> int:
+    from ..core.identification import identify
+    from ..core.model import load_model
+    from ..core.validation import cross_validate, per_configuration, validate
+    from ..io.bag import read_joint_sets
+    from ..io.results import dumps, result_dict
+    from .progress import Progress
+
+    model = load_model(args.model)
+    config = _config(args, model)
+    data = read_joint_sets(args.bag, joint_names=model.joint_names)
+    res = identify(model, data, config)
+    rep = validate(model, data, res)
+    with Progress("cross-validation", args.folds) as bar:
+        cv = cross_validate(model, data, config, args.folds, rng=np.random.default_rng(args.seed),
+                            progress=lambda done, _k: bar.update(done))
+    names = [model.joint_names[int(p.split("_")[1]) - 1] if p.startswith("delta_") else p for p in cv.parameters]
+    deg = [p.startswith("delta_") for p in cv.parameters]
+
+    def per_param(v):
+        return {n: float(np.degrees(x) if d else x) for n, x, d in zip(names, v, deg)}
+    doc = {
+        "result": result_dict(res, data),
+        "spread_um": {label: {"before": rep.before[label].std_radius_m * 1e6,
+                              "after": rep.after[label].std_radius_m * 1e6,
+                              "max_after": rep.after[label].max_radius_m * 1e6} for label in rep.after},
+        "per_configuration": per_configuration(res, data),
+        "cross_validation": {
+            "folds": cv.k,
+            "held_out_spread_um": {"before": (cv.held_out_before_m * 1e6).tolist(),
+                                   "after": (cv.held_out_after_m * 1e6).tolist()},
+            "values": [per_param(v) for v in cv.fold_values],
+            "spread_across_folds": per_param(cv.spread_of_values),
+            "reported_std": per_param(cv.fold_std.mean(axis=0)),
+            "units": "deg for joint offsets, SI for the mount",
+        },
+    }
+    if args.json:
+        print(dumps(doc))
+        return 0 if res.ok else 3
+    _print_result_table(res)
+    print("\nprojected beam spread (std of the radius around each placement's line) [um]")
+    print(f"{'placement':<16}{'before':>12}{'after':>10}{'max after':>11}")
+    for label, s in doc["spread_um"].items():
+        print(f"{label:<16}{s['before']:>12.1f}{s['after']:>10.2f}{s['max_after']:>11.2f}")
+    print(f"\n{cv.k}-fold cross-validation (held-out joint sets, mean over placements) [um]")
+    for i in range(cv.k):
+        print(f"  fold {i + 1}: {len(cv.folds[i])} held out, spread {cv.held_out_before_m[i] * 1e6:.1f} before, "
+              f"{cv.held_out_after_m[i] * 1e6:.2f} after")
+    print(f"{'':<9}{'spread of the folds':>22}{'reported 1-sigma':>18}")
+    for n in names:
+        print(f"{n:<9}{doc['cross_validation']['spread_across_folds'][n]:>22.5f}"
+              f"{doc['cross_validation']['reported_std'][n]:>18.5f}")
+    worst = sorted(doc["per_configuration"], key=lambda r: -(r["whitened_residual"] or 0))[:3]
+    print("largest residuals: " + ", ".join(f"joint set {r['joint_set']} ({r['placement']}) "
+                                            f"{r['residual_m'] * 1e6:.1f} um" for r in worst))
+    return 0 if res.ok else 3
+
+
 def cmd_bag_info(args) -> int:
     from ..io.bag import summarize
     from ..io.results import dumps
@@ -202,6 +261,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss-scale", type=float, default=3.0,
                    help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
     p.set_defaults(func=cmd_identify)
+
+    p = sub.add_parser("validate", help="identify, then the projected beam spread before/after, per-configuration "
+                                        "residuals and k-fold cross-validation")
+    p.add_argument("bag", help="the bag (a rosbag2 directory or a .mcap / .db3 file)")
+    p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fold assignment (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
+    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
+    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount")
+    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric", help="residual")
+    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
+    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
+    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 clearance [m] (default 0.18)")
+    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance [m] (default 0.06)")
+    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss")
+    p.add_argument("--loss-scale", type=float, default=3.0, help="robust loss scale, in noise sigmas (default 3)")
+    p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("bag", help="look into a bag")
     bag_sub = p.add_subparsers(dest="bag_command", required=True)
