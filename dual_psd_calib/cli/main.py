@@ -71,8 +71,10 @@ def cmd_identify(args) -> int:
     from ..io.bag import read_joint_sets
     from ..io.results import dumps, result_dict, result_yaml, write_new
 
-    if args.output and Path(args.output).exists():     # refuse before any work is done
-        raise InputError(f"{args.output} exists already; not overwriting (choose another --output)")
+    for opt in ("output", "urdf", "corrections"):      # refuse before any work is done
+        path = getattr(args, opt)
+        if path and Path(path).exists():
+            raise InputError(f"{path} exists already; not overwriting (choose another --{opt})")
     model = load_model(args.model)
     config = _config(args, model)
     data = read_joint_sets(args.bag, joint_names=model.joint_names)
@@ -83,6 +85,16 @@ def cmd_identify(args) -> int:
         print(dumps(result_dict(res, data)))
     else:
         _print_result_table(res)
+    if args.urdf or args.corrections:
+        from ..io.outputs import correction_table, urdf_fragment
+        if not res.ok:       # a result that is not usable is not written where a controller would take it
+            print("dual-psd-calib identify: not writing --urdf / --corrections: the result is not usable",
+                  file=sys.stderr)
+        else:
+            if args.urdf:
+                write_new(args.urdf, urdf_fragment(model, res))
+            if args.corrections:
+                write_new(args.corrections, correction_table(res))
     return 0 if res.ok else 3
 
 
@@ -256,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
     p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
     p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
+    p.add_argument("--urdf", help="write a URDF fragment with the calibrated joint origins to this new file")
+    p.add_argument("--corrections", help="write the per-joint correction table (CSV) to this new file")
     p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
                    help="robust loss of each joint set's whitened residual (default linear: least squares)")
     p.add_argument("--loss-scale", type=float, default=3.0,

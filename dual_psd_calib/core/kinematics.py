@@ -173,3 +173,31 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
         first = np.argmax(same, axis=1)           # index of the first copy of each row
         q = q[first == np.arange(len(q))]
     return q
+
+
+def urdf_origins(model: RobotModel, delta: np.ndarray | None = None,
+                 mount: LaserMount | None = None) -> np.ndarray:
+    """The fixed transforms of a URDF chain equal to the DH model with offsets ``delta``: (8, 4, 4).
+
+    URDF joint i turns its child by ``Rz(q_i)`` (q: the controller reading)
+    after its fixed ``<origin>`` O_i. With theta_i = q_i + theta_home_i +
+    delta_i, Rz(theta_i) = Rz(q_i) Rz(theta_home_i + delta_i), so O_1 = I
+    (the base), O_(i+1) = Rz(theta_home_i + delta_i) Tz(d_i) Tx(a_i) Rx(alpha_i),
+    O_7 the flange's fixed joint, and O_8 the laser's (origin at the mount
+    origin, x along the beam). ``fk(q) = O_1 Rz(q_1) O_2 ... Rz(q_6) O_7``.
+    """
+    delta = np.zeros(6) if delta is None else np.asarray(delta, dtype=float)
+    mount = model.laser if mount is None else mount
+    fixed = dh_transforms(model, model.theta_home_rad + delta)        # Rz(home + delta) F_i, i = 1..6
+    O = np.empty((8, 4, 4))
+    O[0] = np.eye(4)
+    O[1:7] = fixed
+    L = np.eye(4)
+    x = mount.direction / np.linalg.norm(mount.direction)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    y = np.cross(helper, x)
+    y /= np.linalg.norm(y)
+    L[:3, :3] = np.column_stack([x, y, np.cross(x, y)])
+    L[:3, 3] = mount.origin_m
+    O[7] = L
+    return O
