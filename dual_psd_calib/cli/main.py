@@ -157,6 +157,19 @@ def cmd_validate(args) -> int:
     return 0 if res.ok else 3
 
 
+def cmd_report(args) -> int:
+    from ..core.model import load_model
+    from ..report.html import STEPS, build_report
+    from .progress import Progress
+    model = load_model(args.model)
+    config = _config(args, model)
+    with Progress("report", STEPS) as bar:
+        index = build_report(args.bag, args.output, model, config, folds=args.folds,
+                             progress=lambda done, _n: bar.update(done))
+    print(f"report written: {index}")
+    return 0
+
+
 def cmd_bag_info(args) -> int:
     from ..io.bag import summarize
     from ..io.results import dumps
@@ -292,6 +305,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss")
     p.add_argument("--loss-scale", type=float, default=3.0, help="robust loss scale, in noise sigmas (default 3)")
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("report", help="a self-contained HTML report (PNG figures) of a bag's calibration")
+    p.add_argument("bag", help="the bag (a rosbag2 directory or a .mcap / .db3 file)")
+    p.add_argument("--output", required=True, help="the report directory (must not exist)")
+    p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
+    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
+    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount")
+    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric", help="residual")
+    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
+    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
+    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 clearance [m] (default 0.18)")
+    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance [m] (default 0.06)")
+    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss")
+    p.add_argument("--loss-scale", type=float, default=3.0, help="robust loss scale, in noise sigmas (default 3)")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("bag", help="look into a bag")
     bag_sub = p.add_subparsers(dest="bag_command", required=True)

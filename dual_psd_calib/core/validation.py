@@ -157,3 +157,30 @@ def cross_validate(model: RobotModel, data: JointSets, config: IdentificationCon
             progress(i + 1, k)
     return CrossValidation(k, config.parameters, np.array(values), np.array(stds), np.array(before),
                            np.array(after), folds)
+
+
+def design_coverage(model: RobotModel, data: JointSets, result: IdentificationResult) -> dict[str, np.ndarray]:
+    """Where each joint set sits in its placement's (s, phi) design, with the identified parameters.
+
+    s: the beam origin's position along the placement's line [m], phi: the
+    flange's roll about the beam [rad], both relative to the placement's
+    first joint set. Returns {"s_m", "phi_rad", "placement_index"} (N,).
+    """
+    from .kinematics import fk
+    s_out = np.zeros(len(data))
+    phi_out = np.zeros(len(data))
+    idx = data.placement_index()
+    for k in range(len(data.placement_labels)):
+        rows = np.flatnonzero(idx == k)
+        o, d = beam(model, data.q_rad[rows], result.offsets_rad, result.mount)
+        u = d.mean(axis=0)
+        u /= np.linalg.norm(u)
+        s = (o - o[0]) @ u
+        # Roll: the flange's axis most normal to the beam, in the plane normal to the line.
+        R = fk(model, data.q_rad[rows], result.offsets_rad)[:, :3, :3]
+        E = perpendicular_basis(u)
+        axis = R[:, :, 2] if abs(R[0, :, 2] @ u) < 0.9 else R[:, :, 1]
+        ang = np.arctan2(axis @ E[:, 1], axis @ E[:, 0])
+        phi = (ang - ang[0] + np.pi) % (2 * np.pi) - np.pi
+        s_out[rows], phi_out[rows] = s, phi
+    return {"s_m": s_out, "phi_rad": phi_out, "placement_index": idx}

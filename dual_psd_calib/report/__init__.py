@@ -1,0 +1,1 @@
+"""The calibration report: figures (matplotlib, Agg) and the HTML page around them."""

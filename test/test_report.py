@@ -1,0 +1,76 @@
+"""dual-psd-calib report: the HTML report and its figures, opened in a real headless browser."""
+
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.errors import InputError
+from dual_psd_calib.io.bag import write_joint_sets
+from dual_psd_calib.report.html import STEPS, build_report
+
+FIGURES = {"spread.png", "residuals.png", "parameters.png", "coverage.png", "cv.png"}
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+# As the machine notes say: headless, no sandbox (root), and no background networking (a closed network).
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory, cell):
+    tmp = tmp_path_factory.mktemp("report")
+    bag = write_joint_sets(tmp / "bag", simulate_campaign(cell, np.random.default_rng(2)).joint_sets)
+    steps = []
+    index = build_report(bag, tmp / "out", cell.model, progress=lambda d, n: steps.append((d, n)))
+    return bag, index, steps
+
+
+def test_report_files(report, cell):
+    bag, index, steps = report
+    assert steps[-1] == (STEPS, STEPS) and len(steps) == STEPS
+    assert {p.name for p in (index.parent / "figures").iterdir()} == FIGURES
+    text = index.read_text()
+    for f in FIGURES:
+        assert f'src="figures/{f}"' in text
+    for name in cell.model.joint_names[1:]:
+        assert name in text
+    assert "95 % interval" in text and "converged and identifiable" in text
+    import matplotlib.image as mpimg
+    for f in FIGURES:
+        img = mpimg.imread(index.parent / "figures" / f)
+        assert img.shape[0] > 300 and img.shape[1] > 600 and img.std() > 0.05, f
+    with pytest.raises(InputError, match="exists already"):
+        build_report(bag, index.parent, cell.model)
+    assert not any(p.name.startswith(".") for p in index.parent.parent.iterdir())   # no partial report left
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)")
+def test_report_renders_in_headless_chromium_with_every_figure(report, tmp_path):
+    _, index, _ = report
+    args = [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000"]
+    dom = subprocess.run(args + ["--dump-dom", index.as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-1000:]
+    m = re.search(r'<body data-figures="(\d+)/(\d+)"', dom.stdout)
+    assert m, dom.stdout[:500]
+    assert m.group(1) == m.group(2) == str(len(FIGURES)), m.group(0)      # every figure decoded in the browser
+    shot = tmp_path / "page.png"
+    run = subprocess.run(args + [f"--screenshot={shot}", "--window-size=1200,2400", index.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and shot.is_file(), run.stderr[-1000:]
+    import matplotlib.image as mpimg
+    img = mpimg.imread(shot)
+    assert img.shape[:2] == (2400, 1200) and img.std() > 0.05              # a rendered page, not a blank one
+
+
+def test_cli_report(tmp_path, report, capsys):
+    from dual_psd_calib.cli.main import main
+    bag, _, _ = report
+    assert main(["report", str(bag), "--output", str(tmp_path / "r"), "--loss", "huber"]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip() == f"report written: {tmp_path / 'r' / 'index.html'}"
+    assert "huber" in (tmp_path / "r" / "index.html").read_text()
+    assert main(["report", str(bag), "--output", str(tmp_path / "r")]) == 2
+    assert "exists already" in capsys.readouterr().err
