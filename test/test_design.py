@@ -10,6 +10,7 @@ from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.core.optics import spots
 from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.errors import InputError
 
 
 def test_designed_poses_are_aimed(cell):
@@ -62,3 +63,52 @@ def test_crlb_matches_monte_carlo(cell):
     assert np.all(np.abs(ratio - 1) < 0.15), ratio
     # Unbiased: the mean error is within 3 standard errors of zero.
     assert np.all(np.abs(np.mean(errs, axis=0)) < 3 * mc / np.sqrt(len(errs)))
+
+
+def test_optimised_design_is_reachable_and_beats_or_equals_the_default(cell):
+    from dual_psd_calib.core.design import optimise_design, trace_design
+    from dual_psd_calib.core.jointsets import JointSets
+    pl = cell.placement("right")
+    q1 = cell.first_aimed_pose(pl)
+    s_ext, phi_ext = (0.04, 0.12), tuple(np.radians([60.0, 90.0, 150.0]))
+    choice = optimise_design(cell.model, q1, s_extents_m=s_ext, phi_extents_rad=phi_ext)
+    o, d = beam(cell.model, q1)
+
+    def a_value(design):
+        poses = trace_design(cell.model, o, d, q1, design)
+        if poses.skipped:
+            return None
+        std = predicted_std(cell.model, JointSets(poses.q_rad, ("p",) * len(poses.q_rad)), np.zeros(6),
+                            cell.model.laser)
+        return sum(v ** 2 for v in std.values())
+    # Every candidate, recomputed independently through predicted_std: the choice is the smallest.
+    values = {}
+    for a in s_ext:
+        for b in phi_ext:
+            values[(a, b)] = a_value(PoseDesign(s_m=(-a, 0.0, a), phi_rad=(-b, 0.0, b)))
+    reachable = {k: v for k, v in values.items() if v is not None}
+    assert reachable and len(reachable) < len(values)              # some extents are out of reach
+    best = min(reachable, key=reachable.get)
+    assert choice.design.s_m[-1] == pytest.approx(best[0]) and choice.design.phi_rad[-1] == pytest.approx(best[1])
+    assert choice.value == pytest.approx(reachable[best], rel=1e-9)
+    assert [c[2] is None for c in choice.candidates] == [values[k] is None for k in values]
+    default = a_value(PoseDesign(s_m=(-0.12, 0.0, 0.12), phi_rad=(-np.pi / 2, 0.0, np.pi / 2)))
+    assert choice.value <= default * (1 + 1e-9)
+    d_choice = optimise_design(cell.model, q1, s_extents_m=s_ext, phi_extents_rad=phi_ext, criterion="D")
+    assert d_choice.criterion == "D" and np.isfinite(d_choice.value)
+    with pytest.raises(InputError):
+        optimise_design(cell.model, q1, criterion="E")
+
+
+def test_cli_design_json(capsys):
+    import json
+    from dual_psd_calib.cli.main import main
+    from dual_psd_calib.resources import config_path
+    assert main(["design", "--cell", str(config_path("sim_cell.yaml")), "--placement", "front", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["design_s_m"]) == 3 and doc["design_s_m"][1] == 0.0
+    assert doc["aimer_parameters"].startswith("-p design_s_m:=[")
+    a = sum(v ** 2 for v in doc["predicted_std_deg"].values())
+    assert a <= sum(v ** 2 for v in doc["default_design_predicted_std_deg"].values()) * (1 + 1e-9)
+    assert main(["design"]) == 2
+    assert "--first-pose" in capsys.readouterr().err

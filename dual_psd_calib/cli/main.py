@@ -170,6 +170,67 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_design(args) -> int:
+    from ..core.design import optimise_design, predicted_std, trace_design
+    from ..core.jointsets import JointSets
+    from ..core.kinematics import beam
+    from ..core.model import load_model
+    from ..io.results import dumps
+    from .progress import Progress
+    if args.cell:
+        from ..core.simcell import load_cell
+        cell = load_cell(args.cell)
+        model = cell.model
+        labels = [p.label for p in cell.placements]
+        if args.placement and args.placement not in labels:
+            raise InputError(f"--placement {args.placement}: not in the cell (has {', '.join(labels)})")
+        pl = cell.placement(args.placement) if args.placement else cell.placements[0]
+        q_first = cell.first_aimed_pose(pl)
+        default = cell.design
+    else:
+        if args.first_pose is None:
+            raise InputError("give --first-pose Q1 .. Q6 [rad] (the readings at the placement's first aimed pose) "
+                             "or --cell")
+        model = load_model(args.model)
+        q_first = np.asarray(args.first_pose, dtype=float)
+        if not np.isfinite(q_first).all():
+            raise InputError("--first-pose: the six readings must be finite numbers [rad]")
+        from ..core.design import PoseDesign
+        default = PoseDesign(s_m=(-0.12, 0.0, 0.12), phi_rad=(-np.pi / 2, 0.0, np.pi / 2))    # the aimer's
+    if not model.within_limits(q_first, 0.0):
+        raise InputError("--first-pose is outside the model's joint limits")
+    with Progress("designs", 30) as bar:
+        choice = optimise_design(model, q_first, levels=(args.levels[0], args.levels[1]), criterion=args.criterion,
+                                 progress=lambda done, _n: bar.update(done))
+    o, d = beam(model, q_first)
+    base = trace_design(model, o, d, q_first, default)
+    base_std = predicted_std(model, JointSets(base.q_rad, ("p",) * len(base.q_rad)), np.zeros(6), model.laser) \
+        if not base.skipped and len(base.q_rad) >= 3 else None
+    s_list = [round(float(v), 6) for v in choice.design.s_m]
+    phi_list = [round(float(v), 6) for v in choice.design.phi_rad]
+    doc = {"criterion": choice.criterion, "design_s_m": s_list, "design_phi_rad": phi_list,
+           "predicted_std_deg": {k: float(np.degrees(v)) for k, v in choice.predicted_std.items()},
+           "default_design_predicted_std_deg": None if base_std is None else
+           {k: float(np.degrees(v)) for k, v in base_std.items()},
+           "reachable_candidates": sum(1 for c in choice.candidates if c[2] is not None),
+           "candidates": len(choice.candidates),
+           "aimer_parameters": f"-p design_s_m:=[{','.join(map(str, s_list))}] "
+                               f"-p design_phi_rad:=[{','.join(map(str, phi_list))}]"}
+    if args.json:
+        print(dumps(doc))
+        return 0
+    print(f"best {choice.criterion}-optimal grid of {len(choice.candidates)} candidates "
+          f"({doc['reachable_candidates']} reachable within the joint limits):")
+    print(f"  s   = {', '.join(f'{v * 1e3:+.0f}' for v in s_list)} mm")
+    print(f"  phi = {', '.join(f'{np.degrees(v):+.0f}' for v in phi_list)} deg")
+    print(f"{'':<9}{'predicted 1-sigma [deg]':>25}{'default design':>16}")
+    for k, v in doc["predicted_std_deg"].items():
+        other = "unreachable" if base_std is None else f"{np.degrees(base_std[k]):.5f}"
+        print(f"{k:<9}{v:>25.5f}{other:>16}")
+    print(f"for the aimer: ros2 run dual_psd_calib aimer --ros-args {doc['aimer_parameters']}")
+    return 0
+
+
 def cmd_bag_info(args) -> int:
     from ..io.bag import summarize
     from ..io.results import dumps
@@ -320,6 +381,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss")
     p.add_argument("--loss-scale", type=float, default=3.0, help="robust loss scale, in noise sigmas (default 3)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("design", help="suggest the (s, phi) pose design with the smallest predicted std, from a "
+                                      "placement's first aimed pose (for the aimer's design parameters)")
+    p.add_argument("--first-pose", type=float, nargs=6, metavar="Q", help="readings at the first aimed pose [rad]")
+    p.add_argument("--cell", help="or: a sim cell YAML, and its placement's first aimed pose")
+    p.add_argument("--placement", help="with --cell: the placement label (default: the first)")
+    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
+    p.add_argument("--levels", type=int, nargs=2, default=(3, 3), metavar=("N_S", "N_PHI"),
+                   help="grid points along s and phi (default 3 3)")
+    p.add_argument("--criterion", choices=("A", "D"), default="A",
+                   help="A: smallest sum of variances (default); D: smallest determinant")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("bag", help="look into a bag")
     bag_sub = p.add_subparsers(dest="bag_command", required=True)

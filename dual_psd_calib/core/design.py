@@ -213,3 +213,65 @@ def predicted_std(model: RobotModel, data: JointSets, offsets_rad: np.ndarray, m
     cov = predicted_covariance(model, data, truth_vector(offsets_rad, mount), config)
     return {n: float(np.sqrt(cov[i, i])) for i, n in enumerate(config.parameters)}
 
+
+
+@dataclass
+class DesignChoice:
+    """The best grid design found for one placement, and what it was chosen over."""
+
+    design: PoseDesign
+    criterion: str                           # "A": sum of the variances; "D": log det of the covariance
+    value: float
+    predicted_std: dict[str, float]          # CRLB 1-sigma of each parameter with this design
+    candidates: list[tuple[float, float, float | None]]   # (s extent, phi extent, criterion or None: unreachable)
+
+
+def optimise_design(model: RobotModel, q_first: np.ndarray, *, levels: tuple[int, int] = (3, 3),
+                    s_extents_m: tuple[float, ...] = (0.04, 0.08, 0.12, 0.16, 0.2, 0.24),
+                    phi_extents_rad: tuple[float, ...] = tuple(np.radians([30, 60, 90, 120, 150])),
+                    criterion: str = "A", config: IdentificationConfig | None = None,
+                    progress=None) -> DesignChoice:
+    """The (s, phi) grid, symmetric about the first aimed pose, that minimises the predicted uncertainty.
+
+    Everything is predicted with the nominal model (the offsets are what the
+    campaign will find out): the beam at ``q_first`` is the line; for each
+    candidate extent pair the grid ``levels`` points per axis wide is walked
+    as the aimer walks it (:func:`trace_design`, joint limits and the wrist
+    singularity respected); a grid with any point out of reach is rejected.
+    A-optimal: the smallest sum of the parameters' CRLB variances; D-optimal:
+    the smallest log-determinant of their covariance.
+    """
+    if criterion not in ("A", "D"):
+        raise InputError(f"design criterion must be A or D, got {criterion!r}")
+    n_s, n_phi = (int(v) for v in levels)
+    if n_s < 2 or n_phi < 2:
+        raise InputError("a design needs at least 2 levels of s and of phi")
+    config = config or IdentificationConfig()
+    q_first = np.asarray(q_first, dtype=float)
+    o, d = beam(model, q_first)
+    best = None
+    candidates = []
+    total = len(s_extents_m) * len(phi_extents_rad)
+    for i, a in enumerate(s_extents_m):
+        for j, b in enumerate(phi_extents_rad):
+            design = PoseDesign(s_m=tuple(np.linspace(-a, a, n_s)), phi_rad=tuple(np.linspace(-b, b, n_phi)))
+            poses = trace_design(model, o, d, q_first, design)
+            value = None
+            if not poses.skipped and len(poses.q_rad) == n_s * n_phi:
+                sets = JointSets(poses.q_rad, ("p",) * len(poses.q_rad))
+                cov = predicted_covariance(model, sets, truth_vector(np.zeros(6), model.laser), config)
+                if criterion == "A":
+                    value = float(np.trace(cov))
+                else:
+                    sign, logdet = np.linalg.slogdet(cov)
+                    value = float(logdet) if sign > 0 else None
+                if value is not None and (best is None or value < best[0]):
+                    std = {n: float(np.sqrt(cov[k, k])) for k, n in enumerate(config.parameters)}
+                    best = (value, design, std)
+            candidates.append((float(a), float(b), value))
+            if progress is not None:
+                progress(i * len(phi_extents_rad) + j + 1, total)
+    if best is None:
+        raise InputError("no candidate design is reachable from this first pose within the joint limits; "
+                         "aim from a pose further from the limits, or allow smaller extents")
+    return DesignChoice(best[1], criterion, best[0], best[2], candidates)
