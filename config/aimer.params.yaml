@@ -15,6 +15,8 @@ aimer:
     limit_margin_rad: 0.017453292519943295 # keep 1 deg from every joint limit
     design_s_m: [-0.12, 0.0, 0.12]  # campaign: slides along the beam [m]
     design_phi_rad: [-1.5707963267948966, 0.0, 1.5707963267948966]   # campaign: rolls about the beam [rad]
+    design_optimise: false    # campaign: choose the (s, phi) extents from the first aimed pose (min predicted std, reachable)
+    design_criterion: A       # design_optimise: A (sum of variances) or D (determinant)
     spot_samples: 10                # spot pairs per measurement block
     stable_tolerance_m: 4.0e-06     # two consecutive blocks agree within this: settled [m]
     arrive_tolerance_rad: 0.0001    # the arm has arrived when every reading is this close [rad]

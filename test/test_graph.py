@@ -180,8 +180,15 @@ def _small_cell(tmp_path, cell):
 def test_end_to_end_small_cell_through_the_serial_driver(tmp_path, cell):
     """demo --psd serial: fake_psd_device writes frames to a pty, psd_driver reads them in mode serial."""
     from dual_psd_calib.cli.demo import run_demo
-    doc = run_demo(_small_cell(tmp_path, cell), say=lambda _m: None, workdir=tmp_path / "run", psd="serial")
+    said = []
+    doc = run_demo(_small_cell(tmp_path, cell), say=said.append, workdir=tmp_path / "run", psd="serial",
+                   optimise_design=True)
     assert doc["psd"] == "serial" and doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
+    # The aimer chose the design from the first aimed pose, said so, and the bag records it.
+    assert any("optimised design (A)" in m for m in said), said
+    from dual_psd_calib.io.bag import read_custom_data
+    campaign = json.loads(read_custom_data(doc["bag"])["dual_psd_calib.campaign"])
+    assert campaign["design"]["optimised"] is True and len(campaign["design"]["s_m"]) == 3
     for j, err in doc["errors_deg"].items():
         assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
     assert set(doc["exit_codes"]) >= {"fake_psd_device", "psd_driver"}

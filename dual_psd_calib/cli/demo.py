@@ -38,7 +38,8 @@ def ros_client(graph: Graph):
     return rclpy, ctx, node, ex
 
 
-def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0, psd: str = "sim") -> dict:
+def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0, psd: str = "sim",
+             optimise_design: bool = False) -> dict:
     """Run the graph on ``cell`` and return the demo document (see the CLI's --json).
 
     ``psd``: ``sim`` (psd_driver's virtual device) or ``serial`` (fake_psd_device writing frames to a
@@ -75,7 +76,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                              "model_file": str(cell.model_path) if cell.model_path else ""})
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
-                          "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3})
+                          "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3,
+                          "design_optimise": bool(optimise_design)})
     rclpy, ctx, node, ex = ros_client(graph)
     deadline = t0 + timeout_s
     try:
@@ -167,7 +169,7 @@ def cmd_demo(args) -> int:
     cell = load_cell(args.cell)
     quiet = args.json
     say = (lambda _m: None) if quiet else (lambda m: print(m, flush=True))
-    doc = run_demo(cell, say=say, psd=args.psd)
+    doc = run_demo(cell, say=say, psd=args.psd, optimise_design=args.optimise_design)
     if args.json:
         print(json.dumps(doc, indent=2, allow_nan=False))
         return 0

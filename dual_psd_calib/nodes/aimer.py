@@ -27,7 +27,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.aiming import AimConfig, Aimer
-from ..core.design import PoseDesign
+from ..core.design import PoseDesign, optimise_design
 from ..core.model import load_model
 from ..errors import AimingError, CalibError, InputError
 from . import common
@@ -66,6 +66,12 @@ class AimerNode(Node):
                                   "campaign: slides along the beam from the first aimed pose [m]"),
             "design_phi_rad": declare(self, "design_phi_rad", [-np.pi / 2, 0.0, np.pi / 2],
                                       "campaign: rolls about the beam from the first aimed pose [rad]"),
+            "design_optimise": declare(self, "design_optimise", False,
+                                       "campaign: choose the (s, phi) extents from the first aimed pose that minimise "
+                                       "the predicted std (reachable within the limits; as many levels as "
+                                       "design_s_m / design_phi_rad have)"),
+            "design_criterion": declare(self, "design_criterion", "A", "design_optimise: A (sum of variances) or "
+                                        "D (determinant)", choices=("A", "D")),
             "spot_samples": declare(self, "spot_samples", 10, "spot pairs averaged per measurement", lo=1, hi=1000),
             "stable_tolerance_m": declare(self, "stable_tolerance_m", 4e-6,
                                           "two consecutive spot averages agree within this: settled [m]",
@@ -132,11 +138,7 @@ class AimerNode(Node):
         self.diag.add("servo", self._check)
         # What this campaign is, for the record (the recorder puts it in the bag's custom data).
         self._campaign = self.create_publisher(String, common.CAMPAIGN, common.LATEST)
-        self._campaign.publish(String(data=json.dumps({
-            "robot_model": self.model.name,
-            "design": {"s_m": list(self.design.s_m), "phi_rad": list(self.design.phi_rad)},
-            "aimer_parameters": {k: np.asarray(v).tolist() if not isinstance(v, str) else v for k, v in p.items()},
-        })))
+        self._publish_campaign(self.design)
         self.get_logger().info(f"{self.model.name}: {p['command_interface']} commands; services {base}/aim, "
                                f"{base}/run_campaign")
 
@@ -292,6 +294,15 @@ class AimerNode(Node):
         self.aimer = Aimer(self.model, self.cfg, self.move, self.measure, q, log=self.get_logger().info)
         return self.aimer
 
+    def _publish_campaign(self, design: PoseDesign, optimised: bool = False) -> None:
+        self._campaign.publish(String(data=json.dumps({
+            "robot_model": self.model.name,
+            "design": {"s_m": [float(v) for v in design.s_m], "phi_rad": [float(v) for v in design.phi_rad],
+                       "optimised": optimised},
+            "aimer_parameters": {k: np.asarray(v).tolist() if not isinstance(v, str) else v
+                                 for k, v in self.p.items()},
+        })))
+
     def _say(self, text: str) -> None:
         self._progress.publish(String(data=text))
         self.get_logger().info(text)
@@ -330,7 +341,21 @@ class AimerNode(Node):
         def go():
             aimer = self._core()
             t0 = time.monotonic()
-            n = aimer.run_campaign(self.design, self._record_now,
+            design = self.design
+            if self.p["design_optimise"]:
+                # Aim first: the design is chosen from this placement's first aimed pose.
+                aimer.aim()
+                try:
+                    choice = optimise_design(self.model, aimer.q, levels=(len(design.s_m), len(design.phi_rad)),
+                                             criterion=self.p["design_criterion"])
+                except CalibError as exc:
+                    raise AimingError(f"design optimisation: {exc}") from None
+                design = choice.design
+                self._publish_campaign(design, optimised=True)
+                self._say(f"optimised design ({choice.criterion}): s = "
+                          f"{', '.join(f'{v * 1e3:+.0f}' for v in design.s_m)} mm, phi = "
+                          f"{', '.join(f'{np.degrees(v):+.0f}' for v in design.phi_rad)} deg")
+            n = aimer.run_campaign(design, self._record_now,
                                    progress=lambda k, total, sp: self._say(
                                        f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg)"))
             return (f"campaign done: {n} joint sets recorded in {time.monotonic() - t0:.1f} s "
