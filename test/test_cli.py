@@ -98,6 +98,13 @@ def test_identify_estimate_mount_and_output(tmp_path, good_bag, capsys):
     import yaml
     y = yaml.safe_load(out.read_text())
     assert y["offsets_rad"] == doc["offsets_rad"] and y["robot_model"] == "ABB IRB120"
+    # Radians and degrees, std, the model, and where the data came from.
+    assert y["offsets_deg"] == doc["offsets_deg"] and y["std_deg"] == doc["std_deg"]
+    assert y["model"]["name"] == "ABB IRB120" and len(y["model"]["dh"]["a_m"]) == 6
+    prov = y["provenance"]
+    assert prov["source"] == str(good_bag.resolve()) and sum(prov["joint_sets_per_placement"].values()) == \
+        doc["n_joint_sets"]
+    assert "correction_i = delta_i" in y["sign_convention"]
     before = out.read_bytes()
     assert main(["identify", str(good_bag), "--output", str(out)]) == 2     # never overwritten
     assert "exists" in capsys.readouterr().err

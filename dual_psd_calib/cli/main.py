@@ -80,7 +80,9 @@ def cmd_identify(args) -> int:
     data = read_joint_sets(args.bag, joint_names=model.joint_names)
     res = identify(model, data, config)
     if args.output:
-        write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve())))
+        from ..io.bag import read_custom_data
+        write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve()),
+                                           model=model, data=data, custom_data=read_custom_data(args.bag)))
     if args.json:
         print(dumps(result_dict(res, data)))
     else:

@@ -90,15 +90,40 @@ def write_new(path: str | Path, text: str) -> Path:
     return p
 
 
-def result_yaml(res: IdentificationResult, *, model_name: str, source: str) -> str:
-    doc = result_dict(res)
-    doc = {
+def result_yaml(res: IdentificationResult, *, model_name: str, source: str, model=None, data=None,
+                custom_data: dict | None = None) -> str:
+    """The result file: the JSON's numbers (rad and deg, std, ...), the model, and where the data came from.
+
+    ``model`` (RobotModel): its DH table and laser mount are included; ``data`` (JointSets): joint
+    sets per placement and their time span; ``custom_data``: the bag's recorder metadata (the model
+    and cell texts are left out, they are in the bag).
+    """
+    doc = result_dict(res, data)
+    provenance: dict = {"source": source}
+    if data is not None:
+        per = {}
+        for label in data.placements:
+            per[label] = per.get(label, 0) + 1
+        provenance["joint_sets_per_placement"] = per
+        if data.stamps_ns:
+            provenance["first_stamp_ns"], provenance["last_stamp_ns"] = int(min(data.stamps_ns)), int(max(data.stamps_ns))
+    if custom_data:
+        provenance["recording"] = {k: v for k, v in custom_data.items()
+                                   if not k.endswith((".robot_model", ".cell", ".campaign", "parameters"))}
+    head = {
         "dual_psd_calib_result": 1,
         "software_version": __version__,
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "robot_model": model_name,
         "source": source,
-        "sign_convention": "theta_i = q_i + theta_home_i + delta_i (q_i: controller reading)",
-        **doc,
+        "sign_convention": "theta_i = q_i + theta_home_i + delta_i (q_i: controller reading); correction_i = "
+                           "delta_i, a corrected reading is q_i + correction_i",
+        "provenance": provenance,
     }
-    return yaml.safe_dump(doc, sort_keys=False)
+    if model is not None:
+        head["model"] = {"name": model.name, "joint_names": list(model.joint_names),
+                         "dh": {"a_m": model.a_m.tolist(), "alpha_rad": model.alpha_rad.tolist(),
+                                "d_m": model.d_m.tolist(), "theta_home_rad": model.theta_home_rad.tolist()},
+                         "laser_mount_nominal": {"direction": model.laser.direction.tolist(),
+                                                 "origin_m": model.laser.origin_m.tolist()}}
+    return yaml.safe_dump({**head, **doc}, sort_keys=False)

@@ -213,7 +213,8 @@ class CalibrationService(Node):
             return self._fail(response, "not usable: " + "; ".join(res.warnings) + " (" + summary(res) + ")")
         try:
             path = self._write(result_yaml(res, model_name=self.model.name,
-                                           source=f"topic {self.sub.topic_name} ({n} joint sets)"))
+                                           source=f"topic {self.sub.topic_name} ({n} joint sets)",
+                                           model=self.model, data=data))
         except CalibError as exc:
             return self._fail(response, f"{summary(res)}; but the result was not saved: {exc}")
         msg = JointState()
