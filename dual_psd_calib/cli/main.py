@@ -327,6 +327,22 @@ def cmd_simulate(args) -> int:
     return 0 if res.ok else 3
 
 
+def _identification_options(p: argparse.ArgumentParser) -> None:
+    """The options of an identification, shared by identify, validate and report."""
+    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
+    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount (b2, oy, oz)")
+    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric",
+                   help="residual: symmetric line deviations (default) or the paper's ratios")
+    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
+    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
+    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
+    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
+    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
+                   help="robust loss of each joint set's whitened residual (default linear: least squares)")
+    p.add_argument("--loss-scale", type=float, default=3.0,
+                   help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dual-psd-calib", description=__doc__.splitlines()[0])
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -335,21 +351,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("identify", help="identify joint offsets from a bag of aimed joint sets")
     p.add_argument("bag", help="rosbag2 directory (sqlite3 or mcap) or a single .mcap file")
     p.add_argument("--json", action="store_true", help="print the result as JSON (nothing else on stdout)")
-    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
-    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount (b2, oy, oz)")
     p.add_argument("--output", help="write the result YAML to this new file")
-    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric",
-                   help="residual: symmetric line deviations (default) or the paper's ratios")
-    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
-    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
-    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
-    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
     p.add_argument("--urdf", help="write a URDF fragment with the calibrated joint origins to this new file")
     p.add_argument("--corrections", help="write the per-joint correction table (CSV) to this new file")
-    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
-                   help="robust loss of each joint set's whitened residual (default linear: least squares)")
-    p.add_argument("--loss-scale", type=float, default=3.0,
-                   help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
+    _identification_options(p)
     p.set_defaults(func=cmd_identify)
 
     p = sub.add_parser("validate", help="identify, then the projected beam spread before/after, per-configuration "
@@ -358,30 +363,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fold assignment (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
-    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
-    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount")
-    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric", help="residual")
-    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
-    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
-    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 clearance [m] (default 0.18)")
-    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance [m] (default 0.06)")
-    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss")
-    p.add_argument("--loss-scale", type=float, default=3.0, help="robust loss scale, in noise sigmas (default 3)")
+    _identification_options(p)
     p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("report", help="a self-contained HTML report (PNG figures) of a bag's calibration")
     p.add_argument("bag", help="the bag (a rosbag2 directory or a .mcap / .db3 file)")
     p.add_argument("--output", required=True, help="the report directory (must not exist)")
     p.add_argument("--folds", type=int, default=3, help="cross-validation folds (default 3)")
-    p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
-    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount")
-    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric", help="residual")
-    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
-    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
-    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 clearance [m] (default 0.18)")
-    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance [m] (default 0.06)")
-    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear", help="robust loss")
-    p.add_argument("--loss-scale", type=float, default=3.0, help="robust loss scale, in noise sigmas (default 3)")
+    _identification_options(p)
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("design", help="suggest the (s, phi) pose design with the smallest predicted std, from a "
