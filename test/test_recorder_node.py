@@ -277,6 +277,8 @@ def test_joint_sets_survive_sigkill_of_the_recorder(ros, tmp_path, cell, storage
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
+    if storage == "mcap":       # an MCAP file without its summary: read up to the kill, and said so
+        assert "not closed" in " ".join(res["warnings"]) and "note:" in p.stderr
     assert res["converged"] and res["n_joint_sets"] == 8 and res["n_placements"] == 2
     for i in range(1, 6):
         assert abs(res["offsets_rad"][f"joint_{i + 1}"] - cell.offsets_rad[i]) < 1e-6, res["offsets_deg"]

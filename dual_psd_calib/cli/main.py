@@ -79,6 +79,7 @@ def cmd_identify(args) -> int:
     config = _config(args, model)
     data = read_joint_sets(args.bag, joint_names=model.joint_names)
     res = identify(model, data, config)
+    _note_recovery(args.bag, res)
     if args.output:
         from ..io.bag import read_custom_data
         write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve()),
@@ -100,6 +101,16 @@ def cmd_identify(args) -> int:
     return 0 if res.ok else 3
 
 
+def _note_recovery(bag, res) -> None:
+    """A bag whose recording was interrupted gives a result from what was committed: say so."""
+    from ..io.bag import recovery_note
+    note = recovery_note(bag)
+    if note:
+        res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
+                            "before the interruption")
+        print(f"dual-psd-calib: note: bag {bag}: {note}", file=sys.stderr)
+
+
 def cmd_validate(args) -> int:
     from ..core.identification import identify
     from ..core.model import load_model
@@ -112,6 +123,7 @@ def cmd_validate(args) -> int:
     config = _config(args, model)
     data = read_joint_sets(args.bag, joint_names=model.joint_names)
     res = identify(model, data, config)
+    _note_recovery(args.bag, res)
     rep = validate(model, data, res)
     with Progress("cross-validation", args.folds) as bar:
         cv = cross_validate(model, data, config, args.folds, rng=np.random.default_rng(args.seed),

@@ -37,6 +37,7 @@ __all__ = [
     "N_JOINTS",
     "BagSummary",
     "read_custom_data",
+    "recovery_note",
     "read_joint_sets",
     "summarize",
     "typestore",
@@ -233,6 +234,12 @@ def write_joint_sets(
             shutil.rmtree(p, ignore_errors=True)
         raise BagError(f"bag {p}: cannot write: {_one_line(exc)}") from exc
     return p
+
+
+def recovery_note(path: str | Path) -> str:
+    """'' for a bag that was closed; else how an interrupted recording was read (see open_bag)."""
+    with open_bag(path) as bag:
+        return bag.recovered
 
 
 def read_custom_data(path: str | Path) -> dict[str, str]:
