@@ -93,6 +93,12 @@ def test_identify_from_latched_sets(ros, tmp_path, cell):
     assert len(files) == 1 and str(files[0]) in r.message
     y = yaml.safe_load(files[0].read_text())
     assert abs(y["offsets_rad"]["joint_2"] - truth[1]) < 1e-9 and y["n_joint_sets"] == 9
+    # ... with the URDF fragment and the correction table beside it.
+    urdf = files[0].with_suffix(".urdf")
+    corrections = files[0].with_name(files[0].stem + "_corrections.csv")
+    assert urdf.read_text().startswith("<?xml") and "joint_6" in urdf.read_text()
+    row = next(ln.split(",") for ln in corrections.read_text().splitlines() if ln.startswith("joint_2,"))
+    assert abs(float(row[1]) - truth[1]) < 1e-9
     first = files[0].read_text()
     r2 = ros.call(client, Trigger.Request())
     assert r2.success, r2.message

@@ -26,6 +26,7 @@ from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, Identific
 from ..core.jointsets import JointSets
 from ..core.model import load_model
 from ..errors import CalibError, InputError
+from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
 from .common import IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, declare, run
 
@@ -215,6 +216,9 @@ class CalibrationService(Node):
             path = self._write(result_yaml(res, model_name=self.model.name,
                                            source=f"topic {self.sub.topic_name} ({n} joint sets)",
                                            model=self.model, data=data))
+            # What a controller takes, beside it: the calibrated URDF origins and the correction table.
+            write_new(path.with_suffix(".urdf"), urdf_fragment(self.model, res))
+            write_new(path.with_name(path.stem + "_corrections.csv"), correction_table(res))
         except CalibError as exc:
             return self._fail(response, f"{summary(res)}; but the result was not saved: {exc}")
         msg = JointState()
