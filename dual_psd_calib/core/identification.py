@@ -45,6 +45,8 @@ COND_WARNING = 30.0
 _MAX_PLAUSIBLE_OFFSET = np.radians(20.0)
 # Steps below this (rad or m) are taken without a line search.
 _TRUST_STEP = 1e-8
+# The noise weights are recomputed when the parameters moved more than this since (rad or m).
+_WEIGHT_REFRESH = 1e-7
 
 
 @dataclass(frozen=True)
@@ -177,11 +179,19 @@ class _Problem:
         self.labels = data.placement_labels
         self.sigma_q = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
         self._cache = None
+        self._mount_cache = None
 
     def full(self, x: np.ndarray) -> np.ndarray:
         p = self.base.copy()
         p[self.est] = x
         return p
+
+    def _mount(self, b1, b2, oy, oz) -> LaserMount:
+        """The mount of these parameters; the last one is kept (with offsets only it never changes)."""
+        key = (float(b1), float(b2), float(oy), float(oz))
+        if self._mount_cache is None or self._mount_cache[0] != key:
+            self._mount_cache = (key, LaserMount.from_params(*key))
+        return self._mount_cache[1]
 
     def beams(self, x: np.ndarray, jac: bool = True):
         """Beam o, d and (if jac) their derivatives w.r.t. joints and w.r.t. x.
@@ -194,7 +204,7 @@ class _Problem:
             return self._cache[1]
         p = self.full(x)
         b1, b2, oy, oz = p[6:]
-        mount = LaserMount.from_params(b1, b2, oy, oz)
+        mount = self._mount(b1, b2, oy, oz)
         if not jac:
             o, d = beam(self.model, self.q, p[:6], mount)
             out = (o, d, None, None, None)
@@ -399,11 +409,16 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
     mu = 0.0
     it = 0
     lm_steps = 0
+    w_at = noise_weights = None
     while True:
         # Linearise at x. The last linearisation (at the solution) is also the
         # one the covariance and the report are computed from.
         frames = problem.frame(x)
-        weights = problem.weights(x, frames)
+        # The noise weights depend on x only through the joint Jacobians: re-use them once the
+        # steps are below _WEIGHT_REFRESH (they then change by ~1e-7 relative; the estimate by far less).
+        if w_at is None or np.max(np.abs(x - w_at)) > _WEIGHT_REFRESH:
+            noise_weights, w_at = problem.weights(x, frames), x.copy()
+        weights = noise_weights
         if config.loss != "linear":
             weights = _reweighted(problem, x, frames, weights, config)
         r, J, e, ells = problem.evaluate(x, frames, weights)
@@ -519,7 +534,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     outliers: list[int] = []
     if config.method == "symmetric" and e is not None:
         # Whitened by the noise model alone (not the loss's weights): comparable across losses.
-        Lam, W = problem.weights(x, frames)
+        Lam, W = weights if config.loss == "linear" else problem.weights(x, frames)
         norms = np.linalg.norm(np.einsum("nij,nj->ni", W, e), axis=1)
         rweights = robust_weights(norms, config.loss, config.loss_scale)
         outliers = [int(j) for j in np.flatnonzero(norms > config.outlier_threshold)]
