@@ -66,6 +66,8 @@ def test_cross_validation_folds_and_held_out_spread(cell, campaign):
     assert np.all(np.abs(cv.fold_values - cell.offsets_rad[1:]) < 5 * cv.fold_std)
     with pytest.raises(DataError, match="too few"):
         folds_of(campaign.subset(np.arange(4)), 3, np.random.default_rng(0))
+    with pytest.raises(DataError, match="use at most 4 folds"):               # 9 per placement
+        folds_of(campaign, 20, np.random.default_rng(0))
 
 
 def test_cli_validate_json_and_progress(tmp_path, cell, campaign, capsys):

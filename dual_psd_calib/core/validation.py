@@ -128,9 +128,14 @@ def folds_of(data: JointSets, k: int, rng: np.random.Generator) -> list[np.ndarr
     offset = 0
     for p in range(len(data.placement_labels)):
         rows = rng.permutation(np.flatnonzero(idx == p))
-        if len(rows) < k + 3 and len(rows) - int(np.ceil(len(rows) / k)) < 3:
+        # Each fold must hold out 2 of every placement (a spread needs 2 beams) and leave 3 to fit.
+        if len(rows) < 2 * k or len(rows) - int(np.ceil(len(rows) / k)) < 3:
+            most = max(2, min(len(rows) // 2, len(rows) - 3))
             raise DataError(f"placement {data.placement_labels[p]!r} has {len(rows)} joint sets: too few for "
-                            f"{k} folds (each fit needs 3 per placement)")
+                            f"{k} folds (each fold holds out 2 of every placement and leaves 3 to fit; "
+                            f"use at most {most} folds)" if len(rows) >= 5 else
+                            f"placement {data.placement_labels[p]!r} has {len(rows)} joint sets: too few for "
+                            "cross-validation (it needs 5)")
         for i, row in enumerate(rows):
             folds[(i + offset) % k].append(int(row))
         offset += len(rows)

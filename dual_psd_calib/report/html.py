@@ -106,8 +106,10 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
 
 
 def _cv_possible(data, k: int) -> bool:
+    """The conditions of validation.folds_of; without them the report leaves cross-validation out."""
     idx = data.placement_index()
-    return all((idx == p).sum() - math.ceil((idx == p).sum() / k) >= 3 for p in range(len(data.placement_labels)))
+    counts = [int((idx == p).sum()) for p in range(len(data.placement_labels))]
+    return k >= 2 and all(n >= 2 * k and n - math.ceil(n / k) >= 3 for n in counts)
 
 
 def _page(bag, model, data, res, rep, rows, cv, figs, custom, config) -> str:
@@ -129,7 +131,8 @@ def _page(bag, model, data, res, rep, rows, cv, figs, custom, config) -> str:
     outl = [[str(o["joint_set"]), html.escape(o["placement"]), f"{o['whitened_residual']:.1f}",
              f"{o['weight']:.3f}"] for o in res.outlier_report(data)]
     warn = "".join(f"<li>{html.escape(w)}</li>" for w in res.warnings) or "<li>none</li>"
-    cv_html = ""
+    cv_html = ("<h2>Cross-validation</h2><p>left out: too few joint sets per placement for the folds asked for "
+               "(each fold holds out 2 of every placement and leaves 3 to fit)</p>")
     if cv is not None:
         cv_rows = [[str(i + 1), str(len(cv.folds[i])), f"{cv.held_out_before_m[i] * 1e6:.1f}",
                     f"{cv.held_out_after_m[i] * 1e6:.2f}"] for i in range(cv.k)]
