@@ -100,13 +100,11 @@ def test_bad_lines_are_counted_by_cause_and_never_become_spots(ros, tmp_path, rn
         if rng.random() < 0.3:
             damaged = corrupt(line, rng)
             if damaged.rstrip(b"\r\n") != line.rstrip(b"\r\n"):
-                drv.dev.write(damaged)
-                bad += 1
+                bad += drv.dev.write(damaged)               # counted only if the pty took it
                 continue
-        drv.dev.write(line)
-        good += 1
-        if i % 200 == 0:
-            time.sleep(0.01)                                # pace the writes so the pty never fills
+        good += drv.dev.write(line)
+        if i % 50 == 0:
+            time.sleep(0.005)                               # pace the writes so the pty does not fill
     assert ros.spin_until(lambda: int(drv.diag.get("frames_ok", 0)) >= good
                           and int(drv.diag.get("lines_dropped", 0)) > 0.8 * bad, 10), (drv.diag, good, bad)
     ros.spin_until(lambda: False, 1.2)                      # one more diagnostics round

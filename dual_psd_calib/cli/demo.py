@@ -77,6 +77,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
                           "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3,
+                          # Six processes on two cores: a slow moment can cost an iteration or two.
+                          "max_iterations": 20,
                           "design_optimise": bool(optimise_design)})
     rclpy, ctx, node, ex = ros_client(graph)
     deadline = t0 + timeout_s

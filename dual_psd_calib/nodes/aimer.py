@@ -33,6 +33,9 @@ from ..errors import AimingError, CalibError, InputError
 from . import common
 from .common import ERROR, OK, WARN, declare, run
 
+# Spots NaN for this long (not just a blanked sample or two) mean the beam is off a sensor.
+NAN_CONFIRM_S = 0.3
+
 
 class AimerNode(Node):
     NODE_NAME = "aimer"
@@ -223,6 +226,7 @@ class AimerNode(Node):
         fresh: list[np.ndarray] = []
         seen = 0.0                                      # receive time of the last pair taken
         blocks: list[np.ndarray] = []
+        nan_since = None
         while True:
             with self._cond:
                 new = []
@@ -240,7 +244,12 @@ class AimerNode(Node):
             for k in range(1, len(blocks)):
                 a, b = blocks[k - 1], blocks[k]
                 if not (np.isfinite(a).all() or np.isfinite(b).all()):
-                    return b                           # NaN twice running: lost; the core refuses it
+                    # NaN twice running. Lost (the core refuses it) once that lasts NAN_CONFIRM_S: a loaded
+                    # machine can stall the joint states long enough for the driver to blank a few samples.
+                    nan_since = nan_since if nan_since is not None else time.monotonic()
+                    if time.monotonic() - nan_since >= NAN_CONFIRM_S:
+                        return b
+                    continue
                 if np.isfinite(a).all() and np.isfinite(b).all() and \
                         np.max(np.abs(b - a)) <= max(tol, 0.02 * np.max(np.abs(b))):
                     if np.max(np.abs(b)) > self.fine_below_m:
