@@ -103,8 +103,8 @@ def test_bad_lines_are_counted_by_cause_and_never_become_spots(ros, tmp_path, rn
                 bad += drv.dev.write(damaged)               # counted only if the pty took it
                 continue
         good += drv.dev.write(line)
-        if i % 50 == 0:
-            time.sleep(0.005)                               # pace the writes so the pty does not fill
+        if i % 10 == 0:
+            time.sleep(0.005)       # ~2000 lines/s, as a device streams (a burst can outrun the spot topics' queues)
     assert ros.spin_until(lambda: int(drv.diag.get("frames_ok", 0)) >= good
                           and int(drv.diag.get("lines_dropped", 0)) > 0.8 * bad, 10), (drv.diag, good, bad)
     ros.spin_until(lambda: False, 1.2)                      # one more diagnostics round
@@ -188,10 +188,11 @@ def test_2khz_for_10_s_loses_no_valid_frame(ros, tmp_path):
             due = t0 + i / 2000.0
             while time.monotonic() < due:
                 time.sleep(0.0002)
-            drv.dev.write(line)
+            drv.dev.write(line, wait_s=1.0)            # flow control: a full pty waits, never drops
     writer = threading.Thread(target=stream, daemon=True)
     writer.start()
-    assert ros.spin_until(lambda: len(drv.s1) >= n and len(drv.s2) >= n, 30), (len(drv.s1), drv.diag)
+    assert ros.spin_until(lambda: len(drv.s1) >= n and len(drv.s2) >= n, 30), \
+        (len(drv.s1), len(drv.s2), drv.dev.dropped, drv.dev.waits, drv.diag)
     writer.join(5)
     wall = time.monotonic() - t0
     assert drv.dev.dropped == 0

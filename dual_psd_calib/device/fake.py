@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import math
 import os
+import time
 import tty
 from pathlib import Path
 
@@ -79,6 +80,7 @@ class PtyDevice:
         self.link = Path(link) if link else None
         self.dropped = 0
         self.written = 0
+        self.waits = 0                            # times write(wait_s > 0) found the buffer full
         self._open()
 
     def _open(self) -> None:
@@ -99,19 +101,30 @@ class PtyDevice:
         """What the driver should open: the link if there is one, else the slave device."""
         return str(self.link) if self.link is not None else self.slave_path
 
-    def write(self, data: bytes) -> bool:
-        """Write one line; False (and counted) if the pty buffer is full or nobody has the port open."""
+    def write(self, data: bytes, wait_s: float = 0.0) -> bool:
+        """Write one line; False (and counted) if the pty buffer is full or nobody has the port open.
+
+        ``wait_s`` > 0: while the buffer is full, wait up to that long for the reader to drain it
+        (a device with hardware flow control) instead of dropping the line.
+        """
         master = self.master
         if master < 0:                            # unplugged
             self.dropped += 1
             return False
-        try:
-            n = os.write(master, data)
-        except OSError as exc:
-            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EIO, errno.EBADF):
-                self.dropped += 1
-                return False
-            raise
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                n = os.write(master, data)
+                break
+            except OSError as exc:
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK) and time.monotonic() < deadline:
+                    self.waits += 1
+                    time.sleep(0.0005)
+                    continue
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EIO, errno.EBADF):
+                    self.dropped += 1
+                    return False
+                raise
         if n < len(data):                         # a partial line would join the next: finish it
             rest = data[n:]
             while rest:
