@@ -77,9 +77,10 @@ def cmd_identify(args) -> int:
             raise InputError(f"{path} exists already; not overwriting (choose another --{opt})")
     model = load_model(args.model)
     config = _config(args, model)
-    data = read_joint_sets(args.bag, joint_names=model.joint_names)
+    notes: list[str] = []
+    data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
     res = identify(model, data, config)
-    _note_recovery(args.bag, res)
+    _note_recovery(args.bag, notes, res)
     if args.output:
         from ..io.bag import read_custom_data
         write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve()),
@@ -101,11 +102,9 @@ def cmd_identify(args) -> int:
     return 0 if res.ok else 3
 
 
-def _note_recovery(bag, res) -> None:
+def _note_recovery(bag, notes: list[str], res) -> None:
     """A bag whose recording was interrupted gives a result from what was committed: say so."""
-    from ..io.bag import recovery_note
-    note = recovery_note(bag)
-    if note:
+    for note in notes:
         res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
                             "before the interruption")
         print(f"dual-psd-calib: note: bag {bag}: {note}", file=sys.stderr)
@@ -121,9 +120,10 @@ def cmd_validate(args) -> int:
 
     model = load_model(args.model)
     config = _config(args, model)
-    data = read_joint_sets(args.bag, joint_names=model.joint_names)
+    notes: list[str] = []
+    data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
     res = identify(model, data, config)
-    _note_recovery(args.bag, res)
+    _note_recovery(args.bag, notes, res)
     rep = validate(model, data, res)
     with Progress("cross-validation", args.folds) as bar:
         cv = cross_validate(model, data, config, args.folds, rng=np.random.default_rng(args.seed),

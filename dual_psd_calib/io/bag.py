@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSets
 from ..errors import BagError, DataError
 from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, one_line, open_bag, typestore
-from .live_bag import qos
+from .cdr import CdrError, point_stamped
+from .live_bag import STORAGES, qos
 
 __all__ = [
     "JOINT_SETS_TOPIC",
@@ -37,7 +38,6 @@ __all__ = [
     "N_JOINTS",
     "BagSummary",
     "read_custom_data",
-    "recovery_note",
     "read_joint_sets",
     "summarize",
     "typestore",
@@ -57,10 +57,6 @@ _WRITE_ERRORS: tuple[type[BaseException], ...] = (
     TypeError,
     struct.error,
 )
-_READ_ERRORS = READ_ERRORS
-_one_line = one_line
-_check_bag_path = check_bag_path
-_STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 _NS = 1_000_000_000
 
 
@@ -78,13 +74,15 @@ def read_joint_sets(
     *,
     topic: str = JOINT_SETS_TOPIC,
     joint_names: Sequence[str] | None = None,
+    notes: list[str] | None = None,
 ) -> JointSets:
     """Read the joint sets recorded on ``topic`` in the bag at ``path``.
 
     Positions are ordered as ``joint_names``; by default, the order of the
     names in the first message. Every message must name the same six
     joints (in any order), one position each, all finite, and carry a
-    non-empty placement label in ``header.frame_id``.
+    non-empty placement label in ``header.frame_id``. ``notes``: if given,
+    how an interrupted recording was read is appended to it (see open_bag).
 
     Raises:
         BagError: the bag is missing, unreadable or corrupt, the topic is
@@ -94,7 +92,6 @@ def read_joint_sets(
     """
     p = Path(path)
     expected = _check_joint_names(joint_names) if joint_names is not None else None
-    _check_bag_path(p)
     with open_bag(p) as bag:
         matching = [t for t in bag.topics if t.name == topic]
         if not matching:
@@ -105,23 +102,29 @@ def read_joint_sets(
                 raise BagError(f"bag {p}: topic {topic} has type {t.msgtype}, expected {JOINT_STATE_TYPE}")
         # Raw records first: a corrupt storage fails here, a corrupt
         # message fails below with its index.
-        raw = [(t.msgtype, data) for t, _, data in bag.messages([topic])]
+        raw = [data for _, _, data in bag.messages([topic])]
+        if notes is not None and bag.recovered:
+            notes.append(bag.recovered)
+    return _joint_sets(p, raw, topic, expected)
+
+
+def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None) -> JointSets:
+    """The joint sets of the CDR JointState records ``raw``, checked against the contract."""
     if not raw:
         raise BagError(f"bag {p}: no joint sets on {topic}")
-
     rows: list[np.ndarray] = []
     labels: list[str] = []
     stamps: list[int] = []
-    for index, (msgtype, data) in enumerate(raw, start=1):
+    for index, data in enumerate(raw, start=1):
         where = f"bag {p}: joint set {index} of {len(raw)} on {topic}"
         try:
-            msg = decode_cdr(data, msgtype)
+            msg = decode_cdr(data, JOINT_STATE_TYPE)
             names = [str(n) for n in msg.name]
             position = np.asarray(msg.position, dtype=np.float64)
             label = str(msg.header.frame_id)
             stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
         except (SerdeError, struct.error, IndexError, ValueError, TypeError, AttributeError) as exc:
-            raise BagError(f"{where}: cannot decode: {_one_line(exc)}") from exc
+            raise BagError(f"{where}: cannot decode: {one_line(exc)}") from exc
         if len(names) != len(set(names)):
             raise BagError(f"{where}: duplicate joint names {names}")
         if position.shape != (len(names),):
@@ -175,7 +178,7 @@ def write_joint_sets(
     p = Path(path)
     if p.exists() or p.is_symlink():
         raise BagError(f"bag {p}: exists already; not overwriting")
-    plugin = _STORAGES.get(storage)
+    plugin = STORAGES.get(storage)
     if plugin is None:
         raise BagError(f"bag {p}: unknown storage {storage!r} (use sqlite3 or mcap)")
     names = _check_joint_names(joint_sets.joint_names)
@@ -232,14 +235,8 @@ def write_joint_sets(
             with contextlib.suppress(*_WRITE_ERRORS):
                 writer.abort()
             shutil.rmtree(p, ignore_errors=True)
-        raise BagError(f"bag {p}: cannot write: {_one_line(exc)}") from exc
+        raise BagError(f"bag {p}: cannot write: {one_line(exc)}") from exc
     return p
-
-
-def recovery_note(path: str | Path) -> str:
-    """'' for a bag that was closed; else how an interrupted recording was read (see open_bag)."""
-    with open_bag(path) as bag:
-        return bag.recovered
 
 
 def read_custom_data(path: str | Path) -> dict[str, str]:
@@ -253,7 +250,7 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
         BagError: the bag is missing or its metadata is unreadable.
     """
     p = Path(path)
-    _check_bag_path(p)
+    check_bag_path(p)
     try:
         if p.is_dir():
             info = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))
@@ -261,8 +258,8 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
             info = _mcap_metadata(p)
         else:
             info = _db3_metadata(p)
-    except _READ_ERRORS as exc:
-        raise BagError(f"bag {p}: cannot read metadata: {_one_line(exc)}") from exc
+    except READ_ERRORS as exc:
+        raise BagError(f"bag {p}: cannot read metadata: {one_line(exc)}") from exc
     if info is None:
         return {}
     if isinstance(info, dict) and "rosbag2_bagfile_information" in info:
@@ -386,25 +383,27 @@ def summarize(path: str | Path) -> BagSummary:
     :func:`read_joint_sets`); a bag without it is summarised all the same.
     """
     p = Path(path)
-    _check_bag_path(p)
     spot_xy: dict[str, list[tuple[float, float]]] = {t: [] for t in SPOT_TOPICS}
+    joint_set_records: list[bytes] = []
     with open_bag(p) as bag:
         counts = {(t.name, t.msgtype): 0 for t in bag.topics}
         start = end = None
-        for t, stamp, data in bag.messages():
+        for t, stamp, data in bag.messages():          # one pass over the bag
             counts[(t.name, t.msgtype)] += 1
             start = stamp if start is None or stamp < start else start
             end = stamp if end is None or stamp > end else end
             if t.name in SPOT_TOPICS and t.msgtype == POINT_TYPE:
                 try:
-                    m = decode_cdr(data, t.msgtype)
-                except (SerdeError, struct.error, ValueError, IndexError) as exc:
+                    _, x, y = point_stamped(data)
+                except CdrError as exc:
                     raise BagError(f"bag {p}: a message on {t.name} cannot be decoded: {one_line(exc)}") from exc
-                spot_xy[t.name].append((float(m.point.x), float(m.point.y)))
+                spot_xy[t.name].append((x, y))
+            elif t.name == JOINT_SETS_TOPIC and t.msgtype == JOINT_STATE_TYPE:
+                joint_set_records.append(data)
         storage, recovered = bag.storage, bag.recovered
     per_placement: dict[str, int] = {}
-    if counts.get((JOINT_SETS_TOPIC, JOINT_STATE_TYPE)):
-        for label in read_joint_sets(p).placements:
+    if joint_set_records:
+        for label in _joint_sets(p, joint_set_records, JOINT_SETS_TOPIC, None).placements:
             per_placement[label] = per_placement.get(label, 0) + 1
     spots = []
     for topic, xy in spot_xy.items():
