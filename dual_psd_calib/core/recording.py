@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -149,9 +149,6 @@ class StillnessDetector:
             raise DataError("no joint_states in the settle window")
         return np.mean([self._q[i] for i in idx], axis=0)
 
-    def samples(self, now: float) -> int:
-        return len(self._window(now))
-
 
 # ---------------------------------------------------------------------- spots
 
@@ -239,22 +236,6 @@ class SpotMonitor:
             if not r <= self.tol_m:
                 reasons.append(f"PSD{psd} spot {r * 1e6:.1f} um off centre (tolerance {self.tol_m * 1e6:.1f} um)")
         return Verdict(not reasons, "; ".join(reasons))
-
-
-# ---------------------------------------------------------------- joint sets
-
-
-@dataclass(frozen=True)
-class JointSet:
-    """One recorded aimed configuration (what goes on /calibration/joint_sets and into the bag)."""
-
-    names: tuple[str, ...]
-    positions: tuple[float, ...]
-    stamp_ns: int
-    placement: str
-    spot1_m: tuple[float, float] | None = None
-    spot2_m: tuple[float, float] | None = None
-    extra: dict = field(default_factory=dict)
 
 
 class PlacementLabels:

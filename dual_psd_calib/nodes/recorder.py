@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core.model import load_model
-from ..core.recording import JointSet, PlacementLabels, SpotMonitor, StillnessDetector
+from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
@@ -110,8 +110,6 @@ class Recorder(Node):
             raise InputError(f"parameter output_dir: cannot create {self.output_dir}: {exc.strerror or exc}") from None
         if not os.access(self.output_dir, os.W_OK | os.X_OK):
             raise InputError(f"parameter output_dir: {self.output_dir} is not writable")
-        if storage not in STORAGES:
-            raise InputError(f"parameter storage: {storage!r} is not one of {', '.join(STORAGES)}")
         self.storage = storage
         self.custom_data = experiment_metadata(
             model_file=model_file or None, cell_file=cell_file or None, joint_names=names,
@@ -125,7 +123,7 @@ class Recorder(Node):
         self._now_ns = self._make_now_ns()
         self.bag: LiveBag | None = None
         self.bags: list[Path] = []
-        self.sets: list[JointSet] = []
+        self.recorded: list[str] = []                # placement label of each joint set recorded
         self.name_problem = ""                       # why the last joint_states could not be used
         self.bag_error = ""
         self._index: list[int] | None = None
@@ -147,7 +145,7 @@ class Recorder(Node):
                 continue
             resolved = self.resolve_topic_name(topic)
             self._stream_topics[resolved] = typename
-            self.create_subscription(cls, topic, self._raw_handler(resolved, cls, handlers.get(topic)),
+            self.create_subscription(cls, topic, self._raw_handler(resolved, handlers.get(topic)),
                                      QoSProfile(depth=depth, history=STREAM.history, reliability=STREAM.reliability,
                                                 durability=STREAM.durability), raw=True)
         self._open_bag()
@@ -188,7 +186,7 @@ class Recorder(Node):
         t = stamp_ns * 1e-9
         return t if now - STAMP_WINDOW_S <= t <= now + 0.05 else now
 
-    def _raw_handler(self, topic: str, cls, handler):
+    def _raw_handler(self, topic: str, handler):
         record = self.record_streams
         pending = self._pending.setdefault(topic, [])
         now_ns = self._now_ns
@@ -272,10 +270,8 @@ class Recorder(Node):
         """Decode the raw spots that arrived since the last call, within the monitor's horizon."""
         oldest = self._now_ns() - self._spot_horizon_ns
         for psd, raw in ((1, self._raw_spots[0]), (2, self._raw_spots[1])):
-            items = []
             while raw:
-                items.append(raw.popleft())
-            for t_ns, data in items:
+                t_ns, data = raw.popleft()
                 if t_ns < oldest:
                     continue
                 try:
@@ -315,7 +311,7 @@ class Recorder(Node):
     # ----------------------------------------------------------- services
 
     def _in_placement(self, label: str) -> int:
-        return sum(1 for s in self.sets if s.placement == label)
+        return self.recorded.count(label)
 
     def _record(self, request, response):
         now = self._now()
@@ -338,9 +334,6 @@ class Recorder(Node):
         q = self.still.mean(now)
         s1, s2 = self.spots.mean(now)
         label = self.labels.current
-        js = JointSet(names=self.joint_names, positions=tuple(float(v) for v in q), stamp_ns=stamp.nanoseconds,
-                      placement=label, spot1_m=(float(s1[0]), float(s1[1])), spot2_m=(float(s2[0]), float(s2[1])),
-                      extra={"samples": self.still.samples(now)})
         msg = JointState()
         msg.header.stamp = stamp.to_msg()
         msg.header.frame_id = label
@@ -360,11 +353,11 @@ class Recorder(Node):
             self.get_logger().error(response.message)
             return response
         self.bag_error = ""
-        self.sets.append(js)
+        self.recorded.append(label)
         self.pub.publish(msg)
         r1, r2 = (float(np.hypot(*s)) * 1e6 for s in (s1, s2))
         response.success = True
-        response.message = (f"joint set {len(self.sets)} ({label}, {self._in_placement(label)} in this placement) "
+        response.message = (f"joint set {len(self.recorded)} ({label}, {self._in_placement(label)} in this placement) "
                             f"recorded; spots {r1:.1f}/{r2:.1f} um")
         self.get_logger().info(response.message)
         return response
@@ -378,8 +371,8 @@ class Recorder(Node):
         return response
 
     def _clear(self, request, response):
-        n = len(self.sets)
-        self.sets.clear()
+        n = len(self.recorded)
+        self.recorded.clear()
         kept = self._close_bag()
         self._open_bag()             # a new run: a new bag
         # A new publisher: late subscribers must not get the forgotten sets from the latched history.
@@ -404,7 +397,7 @@ class Recorder(Node):
         centred = self.spots.centred(now)
         r1, r2 = self.spots.offsets(now)
         values = {
-            "sets recorded": len(self.sets),
+            "sets recorded": len(self.recorded),
             "current placement": self.labels.current,
             "sets in placement": self._in_placement(self.labels.current),
             "still": "yes" if still else f"no: {still.reason}",
@@ -423,7 +416,7 @@ class Recorder(Node):
             return WARN, still.reason, values
         if "stale" in centred.reason or "no spots" in centred.reason or "no PSD" in centred.reason:
             return WARN, centred.reason, values
-        text = f"{len(self.sets)} joint sets; {self.labels.current}; " + \
+        text = f"{len(self.recorded)} joint sets; {self.labels.current}; " + \
             ("ready to record" if still and centred else "not ready: " + "; ".join(
                 r for r in (still.reason, centred.reason) if r))
         return OK, text, values
@@ -431,7 +424,7 @@ class Recorder(Node):
     def shutdown(self) -> None:
         path = self._close_bag()
         if path is not None:
-            self.get_logger().info(f"bag closed: {path} ({len(self.sets)} joint sets)")
+            self.get_logger().info(f"bag closed: {path} ({len(self.recorded)} joint sets)")
 
 
 def main(args: list[str] | None = None) -> int:
