@@ -22,10 +22,11 @@ from ..errors import DataError
 from .geometry import closest_line_to_rays, perpendicular_basis
 from .identification import IdentificationConfig, IdentificationResult, identify
 from .jointsets import JointSets
-from .kinematics import beam
+from .kinematics import beam, fk
 from .model import LaserMount, RobotModel
 
-__all__ = ["CrossValidation", "Spread", "ValidationReport", "cross_validate", "per_configuration",
+__all__ = ["CrossValidation", "Spread", "ValidationReport", "cross_validate", "cross_validation_problem",
+           "per_configuration",
            "projected_spread", "spreads", "validate"]
 
 
@@ -119,23 +120,36 @@ class CrossValidation:
         return self.fold_values.std(axis=0, ddof=1) if self.k > 1 else np.zeros(len(self.parameters))
 
 
+def cross_validation_problem(data: JointSets, k: int) -> str:
+    """Why ``data`` cannot be cross-validated with ``k`` folds ('' if it can).
+
+    Each fold must hold out 2 joint sets of every placement (a spread needs 2
+    beams) and leave 3 of it to fit.
+    """
+    if k < 2:
+        return f"cross-validation needs at least 2 folds, got {k}"
+    idx = data.placement_index()
+    for p, label in enumerate(data.placement_labels):
+        n = int((idx == p).sum())
+        if n < 2 * k or n - int(np.ceil(n / k)) < 3:
+            if n < 5:
+                return f"placement {label!r} has {n} joint sets: too few for cross-validation (it needs 5)"
+            most = max(2, min(n // 2, n - 3))
+            return (f"placement {label!r} has {n} joint sets: too few for {k} folds (each fold holds out 2 of "
+                    f"every placement and leaves 3 to fit; use at most {most} folds)")
+    return ""
+
+
 def folds_of(data: JointSets, k: int, rng: np.random.Generator) -> list[np.ndarray]:
     """Each placement's joint sets shuffled and dealt into k folds (so every fold holds out every placement)."""
-    if k < 2:
-        raise DataError(f"cross-validation needs at least 2 folds, got {k}")
+    problem = cross_validation_problem(data, k)
+    if problem:
+        raise DataError(problem)
     idx = data.placement_index()
     folds: list[list[int]] = [[] for _ in range(k)]
     offset = 0
     for p in range(len(data.placement_labels)):
         rows = rng.permutation(np.flatnonzero(idx == p))
-        # Each fold must hold out 2 of every placement (a spread needs 2 beams) and leave 3 to fit.
-        if len(rows) < 2 * k or len(rows) - int(np.ceil(len(rows) / k)) < 3:
-            most = max(2, min(len(rows) // 2, len(rows) - 3))
-            raise DataError(f"placement {data.placement_labels[p]!r} has {len(rows)} joint sets: too few for "
-                            f"{k} folds (each fold holds out 2 of every placement and leaves 3 to fit; "
-                            f"use at most {most} folds)" if len(rows) >= 5 else
-                            f"placement {data.placement_labels[p]!r} has {len(rows)} joint sets: too few for "
-                            "cross-validation (it needs 5)")
         for i, row in enumerate(rows):
             folds[(i + offset) % k].append(int(row))
         offset += len(rows)
@@ -171,7 +185,6 @@ def design_coverage(model: RobotModel, data: JointSets, result: IdentificationRe
     flange's roll about the beam [rad], both relative to the placement's
     first joint set. Returns {"s_m", "phi_rad", "placement_index"} (N,).
     """
-    from .kinematics import fk
     s_out = np.zeros(len(data))
     phi_out = np.zeros(len(data))
     idx = data.placement_index()

@@ -21,7 +21,8 @@ import numpy as np
 from .. import __version__
 from ..core.identification import IdentificationConfig, identify
 from ..core.model import RobotModel
-from ..core.validation import cross_validate, design_coverage, per_configuration, validate
+from ..core.validation import (cross_validate, cross_validation_problem, design_coverage, per_configuration,
+                               validate)
 from ..errors import InputError
 from ..io.bag import read_custom_data, read_joint_sets
 from ..io.outputs import Z95
@@ -61,8 +62,8 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     rep = validate(model, data, res)
     rows = per_configuration(res, data)
     tick()
-    cv = cross_validate(model, data, config, folds, rng=np.random.default_rng(0)) if _cv_possible(data, folds) \
-        else None
+    cv_problem = cross_validation_problem(data, folds)
+    cv = None if cv_problem else cross_validate(model, data, config, folds, rng=np.random.default_rng(0))
     tick()
     cov = design_coverage(model, data, res)
     span = model.upper_rad - model.lower_rad
@@ -95,7 +96,7 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
             figures.cross_validation(cv.held_out_before_m, cv.held_out_after_m, tmp / "figures" / "cv.png")
             figs.append(("cv.png", f"{cv.k}-fold cross-validation: spread of the held-out joint sets"))
         tick()
-        page = _page(bag, model, data, res, rep, rows, cv, figs, custom, config)
+        page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom)
         (tmp / "index.html").write_text(page, encoding="utf-8")
         tmp.rename(out)                       # the report appears whole, or not at all
     except BaseException:
@@ -105,14 +106,7 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     return out / "index.html"
 
 
-def _cv_possible(data, k: int) -> bool:
-    """The conditions of validation.folds_of; without them the report leaves cross-validation out."""
-    idx = data.placement_index()
-    counts = [int((idx == p).sum()) for p in range(len(data.placement_labels))]
-    return k >= 2 and all(n >= 2 * k and n - math.ceil(n / k) >= 3 for n in counts)
-
-
-def _page(bag, model, data, res, rep, rows, cv, figs, custom, config) -> str:
+def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom) -> str:
     names = model.joint_names
     offsets = []
     for i in range(6):
@@ -131,8 +125,7 @@ def _page(bag, model, data, res, rep, rows, cv, figs, custom, config) -> str:
     outl = [[str(o["joint_set"]), html.escape(o["placement"]), f"{o['whitened_residual']:.1f}",
              f"{o['weight']:.3f}"] for o in res.outlier_report(data)]
     warn = "".join(f"<li>{html.escape(w)}</li>" for w in res.warnings) or "<li>none</li>"
-    cv_html = ("<h2>Cross-validation</h2><p>left out: too few joint sets per placement for the folds asked for "
-               "(each fold holds out 2 of every placement and leaves 3 to fit)</p>")
+    cv_html = f"<h2>Cross-validation</h2><p>left out: {html.escape(cv_problem)}</p>"
     if cv is not None:
         cv_rows = [[str(i + 1), str(len(cv.folds[i])), f"{cv.held_out_before_m[i] * 1e6:.1f}",
                     f"{cv.held_out_after_m[i] * 1e6:.2f}"] for i in range(cv.k)]
