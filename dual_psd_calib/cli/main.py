@@ -185,7 +185,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_design(args) -> int:
-    from ..core.design import optimise_design, predicted_std, trace_design
+    from ..core.design import AIMER_DESIGN, optimise_design, predicted_std, trace_design
     from ..core.jointsets import JointSets
     from ..core.kinematics import beam
     from ..core.model import load_model
@@ -209,8 +209,7 @@ def cmd_design(args) -> int:
         q_first = np.asarray(args.first_pose, dtype=float)
         if not np.isfinite(q_first).all():
             raise InputError("--first-pose: the six readings must be finite numbers [rad]")
-        from ..core.design import PoseDesign
-        default = PoseDesign(s_m=(-0.12, 0.0, 0.12), phi_rad=(-np.pi / 2, 0.0, np.pi / 2))    # the aimer's
+        default = AIMER_DESIGN
     if not model.within_limits(q_first, 0.0):
         raise InputError("--first-pose is outside the model's joint limits")
     with Progress("designs", 30) as bar:

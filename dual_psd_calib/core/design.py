@@ -73,6 +73,10 @@ def _line_frame(model, line_point, line_direction, q_first, delta, mount):
     return mount, u, p + ((o0 - p) @ u) * u, _align(T0[:3, :3], mount, u)
 
 
+# The aimer's default campaign: s +-120 mm x roll +-90 deg about the beam.
+AIMER_DESIGN = PoseDesign(s_m=(-0.12, 0.0, 0.12), phi_rad=(-np.pi / 2, 0.0, np.pi / 2))
+
+
 @dataclass
 class DesignedPoses:
     q_rad: np.ndarray                    # (M, 6) readings

@@ -27,7 +27,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.aiming import AimConfig, Aimer
-from ..core.design import PoseDesign, optimise_design
+from ..core.design import AIMER_DESIGN, PoseDesign, optimise_design
 from ..core.model import load_model
 from ..errors import AimingError, CalibError, InputError
 from . import common
@@ -65,9 +65,9 @@ class AimerNode(Node):
                                      "moves shorten their steps when the spots drift further [m]", lo=1e-5, hi=4e-3),
             "limit_margin_rad": declare(self, "limit_margin_rad", d.limit_margin_rad,
                                         "keep this far from every joint limit [rad]", lo=0.0, hi=0.5),
-            "design_s_m": declare(self, "design_s_m", [-0.12, 0.0, 0.12],
+            "design_s_m": declare(self, "design_s_m", list(AIMER_DESIGN.s_m),
                                   "campaign: slides along the beam from the first aimed pose [m]"),
-            "design_phi_rad": declare(self, "design_phi_rad", [-np.pi / 2, 0.0, np.pi / 2],
+            "design_phi_rad": declare(self, "design_phi_rad", list(AIMER_DESIGN.phi_rad),
                                       "campaign: rolls about the beam from the first aimed pose [rad]"),
             "design_optimise": declare(self, "design_optimise", False,
                                        "campaign: choose the (s, phi) extents from the first aimed pose that minimise "
