@@ -30,7 +30,7 @@ from ..core.jointsets import JointSets
 from ..errors import BagError, DataError
 from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, one_line, open_bag, typestore
 from .cdr import CdrError, point_stamped
-from .live_bag import STORAGES, qos
+from .live_bag import STORAGES, checked_custom_data, qos
 
 __all__ = [
     "JOINT_SETS_TOPIC",
@@ -185,10 +185,7 @@ def write_joint_sets(
     # The reader rejects blank labels; refuse to write a bag it cannot read.
     if blank := [j + 1 for j, label in enumerate(joint_sets.placements) if not label.strip()]:
         raise DataError(f"joint set {blank[0]} of {len(joint_sets)} has a blank placement label")
-    custom = dict(custom_data or {})
-    for key, value in custom.items():
-        if not isinstance(key, str) or not isinstance(value, str):
-            raise DataError(f"custom_data {key!r}: keys and values must be strings")
+    custom = checked_custom_data(custom_data)
 
     n = len(joint_sets)
     if joint_sets.stamps_ns:

@@ -31,7 +31,7 @@ from ruamel.yaml import YAML
 from ..errors import BagError, DataError
 from .bagfile import SQLITE_ERRORS, one_line, typestore
 
-__all__ = ["LiveBag", "STORAGES", "qos"]
+__all__ = ["LiveBag", "STORAGES", "checked_custom_data", "qos"]
 
 STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 VERSION = 9                         # rosbag2 format of ROS 2 Jazzy
@@ -46,6 +46,15 @@ def qos(*, latched: bool, depth: int) -> Qos:
         durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
         deadline=_INFINITE, lifespan=_INFINITE, liveliness=QosLiveliness.AUTOMATIC,
         liveliness_lease_duration=_INFINITE, avoid_ros_namespace_conventions=False)
+
+
+def checked_custom_data(custom_data: Mapping[str, str] | None) -> dict[str, str]:
+    """A copy of ``custom_data``; DataError unless every key and value is a string (rosbag2 metadata)."""
+    custom = dict(custom_data or {})
+    for key, value in custom.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise DataError(f"custom_data {key!r}: keys and values must be strings")
+    return custom
 
 
 def _fsync_dir(path: Path) -> None:
@@ -77,9 +86,7 @@ class LiveBag:
         plugin = STORAGES.get(storage)
         if plugin is None:
             raise BagError(f"bag storage {storage!r}: unknown (use sqlite3 or mcap)")
-        for key, value in (custom_data or {}).items():
-            if not isinstance(key, str) or not isinstance(value, str):
-                raise DataError(f"custom_data {key!r}: keys and values must be strings")
+        custom = checked_custom_data(custom_data)
         self.storage = storage
         base = Path(directory)
         stamp = (now or datetime.now(timezone.utc)).strftime("%Y%m%dT%H%M%SZ")
@@ -100,7 +107,7 @@ class LiveBag:
         if self._writer is None:
             raise BagError(f"bag {base}/{prefix}_{stamp}: 999 bags of that name exist already")
         self.path: Path = self._writer.path
-        for key, value in (custom_data or {}).items():
+        for key, value in custom.items():
             self._writer.set_custom_data(key, value)
         self._topics: dict[str, object] = {}
         self._dirty = False
@@ -166,8 +173,7 @@ class LiveBag:
 
     def set_custom_data(self, key: str, value: str) -> None:
         """Add or replace one custom data entry (in metadata.yaml from the next commit)."""
-        if not isinstance(key, str) or not isinstance(value, str):
-            raise DataError(f"custom_data {key!r}: keys and values must be strings")
+        checked_custom_data({key: value})
         self._writer.set_custom_data(key, value)
         self._dirty = True
 
