@@ -398,30 +398,37 @@ class SerialSource(SpotSource):
 
     def status(self) -> tuple[int, str, dict]:
         st = self.link.status()
-        dropped = sum(self.drops.values()) + st.too_long
+        drops = self._drop_counts(st)
+        dropped = sum(drops.values())
         values = {"port": self.port, "port_state": st.state, "frame_format": self.config.frame_format,
                   "frames_ok": self.frames, "lines_dropped": dropped, "sequence_gaps": self.seq.gaps,
                   "samples_missing": self.seq.missing, "device_restarts": self.seq.restarts,
                   "reconnects": max(0, st.opens - 1), "port_failures": st.failures, "bytes_read": st.bytes_read}
-        values.update({f"dropped_{c}": n for c, n in self.drops.items() if n})
-        if st.too_long:
-            values["dropped_too_long"] = values.get("dropped_too_long", 0) + st.too_long
-        self._warn_drops(dropped)
+        values.update({f"dropped_{c}": n for c, n in drops.items() if n})
+        self._warn_drops(drops)
         if st.state != "open":
             return ERROR, st.message, values
         age = None if self._last_frame is None else time.monotonic() - self._last_frame
         if age is None or age > self.silence_timeout_s:
             text = "port open, no valid frame yet" if age is None else f"port open, no valid frame for {age:.1f} s"
             if dropped:
-                text += f" ({dropped} lines dropped: {self._causes()})"
+                text += f" ({dropped} lines dropped: {self._causes(drops)})"
             return ERROR, text, values
         return OK, "", values
 
-    def _causes(self) -> str:
-        return ", ".join(f"{c} {n}" for c, n in sorted(self.drops.items(), key=lambda kv: -kv[1]) if n)
+    def _drop_counts(self, st) -> dict[str, int]:
+        """Dropped lines by cause: the parser's, and the splitter's over-long ones (too_long too)."""
+        drops = dict(self.drops)
+        drops["too_long"] += st.too_long
+        return drops
 
-    def _warn_drops(self, dropped: int) -> None:
+    @staticmethod
+    def _causes(drops: dict[str, int]) -> str:
+        return ", ".join(f"{c} {n}" for c, n in sorted(drops.items(), key=lambda kv: -kv[1]) if n)
+
+    def _warn_drops(self, drops: dict[str, int]) -> None:
         """One warning per WARN_PERIOD_S at most, summing up what was dropped since the last one."""
+        dropped = sum(drops.values())
         now = time.monotonic()
         if now - self._last_warning < self.WARN_PERIOD_S:
             return
@@ -430,7 +437,7 @@ class SerialSource(SpotSource):
             self._node.get_logger().warning(
                 f"dropped {dropped - d0} bad lines ({self.frames - f0} good) in the last "
                 f"{now - self._last_warning if self._last_warning else self.WARN_PERIOD_S:.0f} s; in total: "
-                f"{self._causes()}")
+                f"{self._causes(drops)}")
             self._last_warning = now
             self._reported = (dropped, self.frames)
 
