@@ -42,3 +42,9 @@ class KinematicsError(CalibError):
 
 class AimingError(CalibError):
     """The visual servo refused or failed: spots lost, a joint limit ahead, no convergence."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's text on one line (YAML, sqlite and serial errors can span several), at most 300 chars."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 300 else text[:297] + "..."

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from ..errors import one_line
 from .protocol import LineSplitter
 
 __all__ = ["LinkStatus", "SerialLink"]
@@ -117,7 +118,7 @@ class SerialLink:
                     port = self._opener(self.port, self.baudrate)
                 except self._errors as exc:
                     self.failures += 1
-                    self._set("error", f"cannot open {self.port}: {_text(exc)}")
+                    self._set("error", f"cannot open {self.port}: {one_line(exc)}")
                     self._stop.wait(self.retry_s)
                     continue
                 self.opens += 1
@@ -127,10 +128,9 @@ class SerialLink:
                 data = port.read(max(1, port.in_waiting))
             except self._errors as exc:
                 self.failures += 1
-                self._set("error", f"{self.port} lost: {_text(exc)}")
+                self._set("error", f"{self.port} lost: {one_line(exc)}")
                 _close(port)
-                port = None
-                self._splitter.reset()
+                port = None                            # the reopen resets the splitter
                 self._stop.wait(self.retry_s)
                 continue
             if not data:
@@ -148,7 +148,3 @@ def _close(port) -> None:
         port.close()
     except Exception:  # noqa: BLE001 - closing a port that is already gone
         pass
-
-
-def _text(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__

@@ -27,8 +27,8 @@ from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSets
-from ..errors import BagError, DataError
-from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, one_line, open_bag, typestore
+from ..errors import BagError, DataError, one_line
+from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, open_bag, typestore
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 

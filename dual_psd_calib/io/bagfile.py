@@ -43,7 +43,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from ..errors import BagError
+from ..errors import BagError, one_line
 
 try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
     import apsw
@@ -52,7 +52,7 @@ try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through s
 except ImportError:  # pragma: no cover
     SQLITE_ERRORS = (sqlite3.Error,)
 
-__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "check_bag_path", "decode_cdr", "one_line", "open_bag",
+__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "check_bag_path", "decode_cdr", "open_bag",
            "typestore"]
 
 # What reading a broken bag can raise inside rosbags. TypeError: rosbags'
@@ -74,12 +74,6 @@ _MAX_PADDING = 15
 def typestore() -> Typestore:
     """The rosbags typestore for ROS 2 Jazzy (built once, shared)."""
     return get_typestore(Stores.ROS2_JAZZY)
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception's text on one line (YAML and sqlite errors span several)."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def decode_cdr(data: bytes | memoryview, msgtype: str) -> object:

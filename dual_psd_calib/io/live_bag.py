@@ -28,8 +28,8 @@ from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.serde import SerdeError
 from ruamel.yaml import YAML
 
-from ..errors import BagError, DataError
-from .bagfile import SQLITE_ERRORS, one_line, typestore
+from ..errors import BagError, DataError, InputError, one_line
+from .bagfile import SQLITE_ERRORS, typestore
 
 __all__ = ["LiveBag", "STORAGES", "checked_custom_data", "qos"]
 
@@ -297,7 +297,6 @@ def experiment_metadata(*, model_file: str | Path | None, cell_file: str | Path 
     import platform
 
     from .. import __version__
-    from ..errors import InputError
     from ..resources import config_path
 
     def text(path, what):
