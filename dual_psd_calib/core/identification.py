@@ -449,7 +449,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         if progress is not None:
             progress(it, cost)
         converged = bool(np.max(np.abs(step)) < config.step_tolerance)
-    return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells), lm_steps)
+    return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells, noise_weights), lm_steps)
 
 
 def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
@@ -481,7 +481,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     x = x.copy()
     is_delta = np.array([p.startswith("delta_") for p in config.parameters])
     x[is_delta] = (x[is_delta] + np.pi) % (2 * np.pi) - np.pi
-    frames, weights, r, J, e, ells = lin
+    frames, weights, r, J, e, ells, noise_weights = lin
     names = config.parameters
     U, s, Vt, scale = _scaled_svd(J)
     rank = int((s > config.rank_tolerance * s[0]).sum()) if s[0] > 0 else 0
@@ -534,7 +534,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     outliers: list[int] = []
     if config.method == "symmetric" and e is not None:
         # Whitened by the noise model alone (not the loss's weights): comparable across losses.
-        Lam, W = weights if config.loss == "linear" else problem.weights(x, frames)
+        W = noise_weights[1]
         norms = np.linalg.norm(np.einsum("nij,nj->ni", W, e), axis=1)
         rweights = robust_weights(norms, config.loss, config.loss_scale)
         outliers = [int(j) for j in np.flatnonzero(norms > config.outlier_threshold)]
