@@ -38,6 +38,38 @@ def ros_client(graph: Graph):
     return rclpy, ctx, node, ex
 
 
+class GraphClient:
+    """A client node on a graph's domain whose every wait checks that no node died and the deadline holds."""
+
+    def __init__(self, graph: Graph, deadline: float):
+        self.graph = graph
+        self.deadline = deadline
+        self.rclpy, self.ctx, self.node, self.ex = ros_client(graph)
+
+    def spin_until(self, pred, what: str, limit: float = float("inf")) -> None:
+        end = min(self.deadline, time.monotonic() + limit)
+        while not pred():
+            dead = self.graph.dead()
+            if dead:
+                raise DemoError(f"node {dead[0]} exited: {self.graph.log_tail(dead[0], 3)}")
+            if time.monotonic() > end:
+                raise DemoError(f"timed out waiting for {what}")
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def call(self, srv_type, name: str, request, limit: float):
+        """Call a service (waiting up to 30 s for it) and return its answer."""
+        cli = self.node.create_client(srv_type, name)
+        self.spin_until(cli.service_is_ready, f"service {name}", 30.0)
+        fut = cli.call_async(request)
+        self.spin_until(fut.done, f"the answer of {name}", limit)
+        return fut.result()
+
+    def close(self) -> None:
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.ctx)
+
+
 def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0, psd: str = "sim",
              optimise_design: bool = False) -> dict:
     """Run the graph on ``cell`` and return the demo document (see the CLI's --json).
@@ -80,8 +112,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                           # Six processes on two cores: a slow moment can cost an iteration or two.
                           "max_iterations": 20,
                           "design_optimise": bool(optimise_design)})
-    rclpy, ctx, node, ex = ros_client(graph)
-    deadline = t0 + timeout_s
+    client = GraphClient(graph, t0 + timeout_s)
+    node, spin_until, call = client.node, client.spin_until, client.call
     try:
         latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -91,26 +123,6 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         node.create_subscription(String, "/calibration/result", lambda m: state.update(result=m.data), latched)
         node.create_subscription(String, "/aimer/progress", lambda m: say(f"  {m.data}"), 10)
         cmd = node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
-
-        def check_alive():
-            dead = graph.dead()
-            if dead:
-                raise DemoError(f"node {dead[0]} exited: {graph.log_tail(dead[0], 3)}")
-
-        def spin_until(pred, what: str, limit: float):
-            end = min(deadline, time.monotonic() + limit)
-            while not pred():
-                check_alive()
-                if time.monotonic() > end:
-                    raise DemoError(f"timed out waiting for {what}")
-                ex.spin_once(timeout_sec=0.05)
-
-        def call(srv_type, name: str, request, limit: float):
-            cli = node.create_client(srv_type, name)
-            spin_until(cli.service_is_ready, f"service {name}", 30.0)
-            fut = cli.call_async(request)
-            spin_until(fut.done, f"the answer of {name}", limit)
-            return fut.result()
 
         # Discovery takes a few seconds: start once valid spots and joint states flow.
         spot = {"valid": False}
@@ -143,9 +155,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         spin_until(lambda: state["result"] is not None, "the result on /calibration/result", 10.0)
         result = json.loads(state["result"])
     finally:
-        ex.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        client.close()
         codes = graph.stop()
     names = cell.model.joint_names
     exact = [cell.designed_poses(p) for p in cell.placements]

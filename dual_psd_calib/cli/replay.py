@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from ..io.bag import read_joint_sets
-from .demo import DemoError, ros_client
+from .demo import DemoError, GraphClient
 from .graph import Graph
 
 
@@ -39,8 +39,9 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
     say(f"replaying {bag} at {rate:g}x into a fresh calibration_service on ROS domain {graph.domain_id}")
     graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
     graph.start("bag_replay", {"bag": str(bag), "rate": float(rate), "start_delay_s": 0.5})
-    rclpy, ctx, node, ex = ros_client(graph)
     deadline = t0 + timeout_s
+    client = GraphClient(graph, deadline)
+    node, spin_until = client.node, client.spin_until
     try:
         latched = QoSProfile(depth=max(n_sets, 1), reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -51,15 +52,6 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
         node.create_subscription(String, "/calibration/result", lambda m: state.update(result=m.data),
                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
-
-        def spin_until(pred, what: str):
-            while not pred():
-                dead = graph.dead()
-                if dead:
-                    raise DemoError(f"node {dead[0]} exited: {graph.log_tail(dead[0], 3)}")
-                if time.monotonic() > deadline:
-                    raise DemoError(f"timed out waiting for {what}")
-                ex.spin_once(timeout_sec=0.05)
 
         spin_until(lambda: len(state["sets"]) >= n_sets, f"the {n_sets} joint sets of the bag")
         cli = node.create_client(Trigger, "/calibration/identify")
@@ -83,9 +75,7 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
         result = json.loads(state["result"])
         say(f"identify: {res.message}")
     finally:
-        ex.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        client.close()
         codes = graph.stop()
     return {"bag": str(bag), "result": result, "message": res.message, "wall_s": time.monotonic() - t0,
             "workdir": str(graph.workdir), "exit_codes": codes}
