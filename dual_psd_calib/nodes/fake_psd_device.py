@@ -15,7 +15,6 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 
 from ..core.sensors import QuadrantPSD
@@ -60,7 +59,8 @@ class FakePSDDevice(Node):
         self.corrupted = 0
         # The virtual device of psd_driver's sim mode, emitting into the pty instead of onto topics.
         self.source = SimSource(self, self._write)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_on_set_parameters_callback(self.source.check_parameters)
+        self.add_post_set_parameters_callback(self.source.apply_parameters)
         self.add_post_set_parameters_callback(self._post_set_parameters)
         self.diagnostics = Diagnostics(self, 1.0, hardware_id="fake_dual_psd_device")
         self.diagnostics.add("device", self._check)
@@ -87,19 +87,9 @@ class FakePSDDevice(Node):
             return WARN, f"{self.device.dropped} lines not written (nobody reading the port?)", values
         return level, msg or "writing frames", values
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        for p in params:
-            if p.name in self.source.runtime_parameters:
-                reason = self.source.validate(p.name, p.value)
-                if reason:
-                    return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
-
     def _post_set_parameters(self, params) -> None:
         for p in params:
-            if p.name in self.source.runtime_parameters:
-                self.source.apply(p.name, p.value)
-            elif p.name == "corrupt_fraction":
+            if p.name == "corrupt_fraction":
                 self.corrupt_fraction = float(p.value)
 
     def shutdown(self) -> None:

@@ -124,6 +124,21 @@ class SpotSource:
     def apply(self, name: str, value) -> None:
         """Apply an accepted run-time change."""
 
+    def check_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """The node's on-set-parameters callback for this source's run-time parameters."""
+        for p in params:
+            if p.name in self.runtime_parameters:
+                reason = self.validate(p.name, p.value)
+                if reason:
+                    return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def apply_parameters(self, params: list[Parameter]) -> None:
+        """The node's post-set-parameters callback: apply this source's accepted changes."""
+        for p in params:
+            if p.name in self.runtime_parameters:
+                self.apply(p.name, p.value)
+
     def close(self) -> None:
         """Stop producing samples (timers, threads, ports)."""
 
@@ -502,8 +517,8 @@ class PSDDriver(Node):
             m.header.frame_id = frame
             m.point.z = 0.0
         self.source = SOURCES[self.mode](self, self._emit)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(self._post_set_parameters)
+        self.add_on_set_parameters_callback(self.source.check_parameters)
+        self.add_post_set_parameters_callback(self.source.apply_parameters)
         self._diag = Diagnostics(self, 1.0, hardware_id="dual_psd_device")
         self._diag.add("spots", self._check)
         self.source.start()
@@ -556,20 +571,6 @@ class PSDDriver(Node):
         return level, "; ".join(msgs) if msgs else "spots valid", values
 
     # -- parameters ------------------------------------------------------
-
-    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        for p in params:
-            if p.name not in self.source.runtime_parameters:
-                continue
-            reason = self.source.validate(p.name, p.value)
-            if reason:
-                return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
-
-    def _post_set_parameters(self, params: list[Parameter]) -> None:
-        for p in params:
-            if p.name in self.source.runtime_parameters:
-                self.source.apply(p.name, p.value)
 
     def shutdown(self) -> None:
         if self.source is not None:
