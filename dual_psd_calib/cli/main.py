@@ -66,21 +66,13 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
 
 
 def cmd_identify(args) -> int:
-    from ..core.identification import identify
-    from ..core.model import load_model
-    from ..io.bag import read_joint_sets
     from ..io.results import dumps, result_dict, result_yaml, write_new
 
     for opt in ("output", "urdf", "corrections"):      # refuse before any work is done
         path = getattr(args, opt)
         if path and Path(path).exists():
             raise InputError(f"{path} exists already; not overwriting (choose another --{opt})")
-    model = load_model(args.model)
-    config = _config(args, model)
-    notes: list[str] = []
-    data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
-    res = identify(model, data, config)
-    _note_recovery(args.bag, notes, res)
+    model, config, data, res = _identify_bag(args)
     if args.output:
         from ..io.bag import read_custom_data
         write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve()),
@@ -102,28 +94,33 @@ def cmd_identify(args) -> int:
     return 0 if res.ok else 3
 
 
-def _note_recovery(bag, notes: list[str], res) -> None:
-    """A bag whose recording was interrupted gives a result from what was committed: say so."""
-    for note in notes:
-        res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
-                            "before the interruption")
-        print(f"dual-psd-calib: note: bag {bag}: {note}", file=sys.stderr)
+def _identify_bag(args):
+    """The model, config, joint sets of ``args.bag`` and their identification (identify, validate).
 
-
-def cmd_validate(args) -> int:
+    A bag whose recording was interrupted gives a result from what was committed: that is said in
+    the result's warnings and on stderr.
+    """
     from ..core.identification import identify
     from ..core.model import load_model
-    from ..core.validation import cross_validate, per_configuration, validate
     from ..io.bag import read_joint_sets
-    from ..io.results import dumps, result_dict
-    from .progress import Progress
-
     model = load_model(args.model)
     config = _config(args, model)
     notes: list[str] = []
     data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
     res = identify(model, data, config)
-    _note_recovery(args.bag, notes, res)
+    for note in notes:
+        res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
+                            "before the interruption")
+        print(f"dual-psd-calib: note: bag {args.bag}: {note}", file=sys.stderr)
+    return model, config, data, res
+
+
+def cmd_validate(args) -> int:
+    from ..core.validation import cross_validate, per_configuration, validate
+    from ..io.results import dumps, result_dict
+    from .progress import Progress
+
+    model, config, data, res = _identify_bag(args)
     rep = validate(model, data, res)
     with Progress("cross-validation", args.folds) as bar:
         cv = cross_validate(model, data, config, args.folds, rng=np.random.default_rng(args.seed),
