@@ -112,3 +112,36 @@ def test_cli_design_json(capsys):
     assert a <= sum(v ** 2 for v in doc["default_design_predicted_std_deg"].values()) * (1 + 1e-9)
     assert main(["design"]) == 2
     assert "--first-pose" in capsys.readouterr().err
+
+
+def test_beam_motion_across_joint_6_half_turn():
+    """The issue's case: from joint 6 at -179.1 deg a 30 mm slide needs joint 6 beyond -180, not another branch."""
+    from dual_psd_calib.core.design import beam_motion
+    from dual_psd_calib.core.model import load_model
+    model = load_model()
+    q = np.radians([22.7, -3.1, 47.1, 153.4, 38.7, -179.1])
+    q1 = beam_motion(model, q, 0.03, 0.0)
+    assert np.abs(q1 - q).max() < np.radians(10.0)
+    assert np.degrees(q1[5]) < -180.0
+    o0, d0 = beam(model, q)
+    o1, d1 = beam(model, q1)
+    assert np.allclose(d1, d0, atol=1e-9) and np.linalg.norm(np.cross(o1 - o0, d0)) < 1e-9
+    assert (o1 - o0) @ d0 == pytest.approx(0.03, abs=1e-9)
+
+
+@pytest.mark.parametrize("q6_deg", [175.0, -175.0])
+def test_trace_design_walks_joint_6_across_half_turn_both_ways(q6_deg):
+    """A roll design from joint 6 near +-180 deg: the walk crosses the half turn and comes back, all reached."""
+    from dual_psd_calib.core.design import trace_design
+    from dual_psd_calib.core.model import load_model
+    model = load_model()
+    q_first = np.radians([10.0, 5.0, 20.0, 0.0, 60.0, q6_deg])
+    o, d = beam(model, q_first)
+    poses = trace_design(model, o, d, q_first, PoseDesign(s_m=(-0.05, 0.0, 0.05), phi_rad=(-0.6, 0.0, 0.6)))
+    assert not poses.skipped and len(poses.q_rad) == 9
+    q6 = np.degrees(poses.q_rad[:, 5])
+    sign = np.sign(q6_deg)
+    assert (sign * q6).max() > 180.0 and (sign * q6).min() < 180.0     # both sides of the half turn
+    assert np.abs(np.diff(poses.q_rad, axis=0)).max() < np.radians(60.0)  # no turn-sized jumps
+    ob, db = beam(model, poses.q_rad)
+    assert np.abs(np.cross(ob - o, d)).max() < 1e-9 and np.allclose(db, d, atol=1e-9)

@@ -439,3 +439,28 @@ def test_laser_mount_params_move_origin_along_beam():
         np.testing.assert_allclose(r - (r @ m.direction) * m.direction, 0.0, atol=1e-15)
     with pytest.raises(ModelError):
         LaserMount(direction=np.array([0.0, 1.0, 0.0])).params
+
+
+def test_nearest_equivalent_joint_6_across_a_turn():
+    """Joint 6 (+-400 deg) takes the reading a whole turn away when that is nearer; joints 1-5 cannot."""
+    from dual_psd_calib.core.kinematics import nearest_equivalent
+    q = np.radians([10.0, 0.0, 0.0, 0.0, 30.0, 178.0])
+    ref = np.radians([10.0, 0.0, 0.0, 0.0, 30.0, -179.0])
+    out = nearest_equivalent(MODEL, q, ref)
+    assert np.degrees(out[5]) == pytest.approx(178.0 - 360.0)
+    assert np.allclose(out[:5], q[:5])
+    # Near the +400 deg limit the nearer equivalent (402 deg) is out of range: the one inside is taken.
+    out = nearest_equivalent(MODEL, np.radians([0, 0, 0, 0, 0, 42.0]), np.radians([0, 0, 0, 0, 0, 399.0]))
+    assert np.degrees(out[5]) == pytest.approx(402.0 - 360.0)
+    # Joint 4 (+-160 deg) has one equivalent only: 170 deg stays 170 (out of range), not -190.
+    out = nearest_equivalent(MODEL, np.radians([0, 0, 0, 170.0, 0, 0]), np.radians([0, 0, 0, 150.0, 0, 0]))
+    assert np.degrees(out[3]) == pytest.approx(170.0)
+
+
+def test_ik_near_returns_the_unwrapped_branch():
+    q_true = np.radians([22.7, -3.1, 47.1, 153.4, 38.7, -185.0])
+    sols = ik(MODEL, fk(MODEL, q_true), near=q_true)
+    assert np.min(np.abs(sols - q_true).max(axis=1)) < 1e-9
+    plain = ik(MODEL, fk(MODEL, q_true))                          # wrapped: joint 6 a turn away
+    assert np.min(np.abs(plain - q_true).max(axis=1)) > 1.0
+    assert np.min(np.abs(plain - (q_true + [0, 0, 0, 0, 0, 2 * np.pi])).max(axis=1)) < 1e-9

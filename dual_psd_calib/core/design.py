@@ -102,7 +102,7 @@ def aimed_configurations(model: RobotModel, line_point: np.ndarray, line_directi
     rows, used, skipped = [], [], []
     prev = np.asarray(q_first, dtype=float)
     for s, phi in design.grid():
-        sols = ik(model, aim_pose(start, u, s, phi, R_ref, mount), delta)
+        sols = ik(model, aim_pose(start, u, s, phi, R_ref, mount), delta, near=prev)
         sols = sols[model.within_limits(sols, design.limit_margin_rad)] if len(sols) else sols
         if len(sols):
             theta5 = sols[:, 4] + model.theta_home_rad[4] + (0.0 if delta is None else delta[4])
@@ -154,8 +154,9 @@ def beam_motion(model: RobotModel, q: np.ndarray, ds_m: float, dphi_rad: float, 
     M = np.eye(4)
     M[:3, :3] = rotation(d, dphi_rad)
     M[:3, 3] = o + ds_m * d - M[:3, :3] @ o
-    sols = ik(model, M @ T, delta)
     guess = q + beam_twist_step(model, q, ds_m, dphi_rad, delta=delta, mount=mount)
+    # Branches compared in unwrapped readings: joint 6 may have to cross +-180 deg.
+    sols = ik(model, M @ T, delta, near=guess)
     if not len(sols):
         raise KinematicsError("the move along the beam leaves the robot's workspace")
     return sols[np.argmin(np.abs(sols - guess).max(axis=1))]
@@ -184,11 +185,11 @@ def trace_design(model: RobotModel, line_point: np.ndarray, line_direction: np.n
             frac = min(1.0, step_rad / max(np.max(np.abs(full)), 1e-15))
             s0, phi0 = s0 + frac * (s - s0), phi0 + frac * (phi - phi0)
             # Snap onto the exact pose of (s0, phi0) on the branch we are on.
-            sols = ik(model, aim_pose(start, u, s0, phi0, R_ref, mount), delta)
+            guess = q + full * frac
+            sols = ik(model, aim_pose(start, u, s0, phi0, R_ref, mount), delta, near=guess)
             if not len(sols):
                 ok = False
                 break
-            guess = q + full * frac
             q = sols[np.argmin(np.abs(sols - guess).max(axis=1))]
             ok = (np.abs(q - guess).max() < np.radians(5.0)
                   and bool(model.within_limits(q, design.limit_margin_rad))

@@ -106,14 +106,35 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def nearest_equivalent(model: RobotModel, q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Each joint value of q (..., 6) moved by a whole number of turns to the one nearest q_ref, within limits.
+
+    A joint whose range spans more than a turn (the IRB120's joint 6 turns
+    +-400 deg) reaches the same DH angle at several readings: motion must use
+    the one the arm is nearest to, or it winds a whole turn (or is refused at
+    a limit it need not go near). Where no equivalent is within the limits,
+    the nearest one is returned (and fails ``within_limits``).
+    """
+    q = np.asarray(q, dtype=float)
+    ref = np.broadcast_to(np.asarray(q_ref, dtype=float), q.shape)
+    turn = 2 * np.pi
+    c = q + turn * np.round((ref - q) / turn)
+    lo, hi = model.lower_rad, model.upper_rad
+    # The nearest may lie beyond a limit while the next one (a turn the other way) is inside.
+    c = np.where((c > hi) & (c - turn >= lo), c - turn, c)
+    return np.where((c < lo) & (c + turn <= hi), c + turn, c)
+
+
 def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
-       *, within_limits: bool = False, tol: float = 1e-9) -> np.ndarray:
+       *, within_limits: bool = False, tol: float = 1e-9, near: np.ndarray | None = None) -> np.ndarray:
     """All analytic IK branches (up to 8) of one flange pose T (4, 4).
 
     Valid for arms with a spherical wrist in the IRB120 arrangement
     (a1 = 0 shoulder, a2, a3/d4 elbow, intersecting wrist axes, d6 flange).
     Returns readings q (K, 6) with q = theta - theta_home - delta, each
-    wrapped to [-pi, pi); every branch is verified by FK to ``tol``.
+    wrapped to [-pi, pi), or, given ``near`` (the current readings), each
+    joint the equivalent nearest to it within the limits (multi-turn joints);
+    every branch is verified by FK to ``tol``.
     """
     T = np.asarray(T, dtype=float)
     if not (abs(model.a_m[0]) < 1e-12 and abs(model.a_m[3]) < 1e-12 and abs(model.a_m[4]) < 1e-12
@@ -165,6 +186,8 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     q = _wrap(theta - model.theta_home_rad - delta)
     ok = np.linalg.norm((fk(model, q, delta) - T).reshape(len(q), -1), axis=1) < tol
     q = q[ok]
+    if near is not None:
+        q = nearest_equivalent(model, q, near)
     if within_limits:
         q = q[model.within_limits(q)]
     # Drop duplicates (singular cases produce the same branch twice).
