@@ -145,3 +145,26 @@ def test_trace_design_walks_joint_6_across_half_turn_both_ways(q6_deg):
     assert np.abs(np.diff(poses.q_rad, axis=0)).max() < np.radians(60.0)  # no turn-sized jumps
     ob, db = beam(model, poses.q_rad)
     assert np.abs(np.cross(ob - o, d)).max() < 1e-9 and np.allclose(db, d, atol=1e-9)
+
+
+@pytest.mark.parametrize("q6_deg", [175.0, -175.0])
+def test_offline_campaign_across_joint_6_half_turn(tmp_path, cell, q6_deg):
+    """simulate on an operator's placement at joint 6 = +-175 deg: every point walked, the offsets recovered."""
+    from cells import cell_around_pose
+    c = cell_around_pose(tmp_path, cell, np.radians([10.0, 5.0, 20.0, 0.0, 60.0, q6_deg]),
+                         design=((-0.05, 0.0, 0.05), (-0.6, 0.0, 0.6)))
+    first = c.first_aimed_pose(c.placements[0])
+    assert abs(np.degrees(first[5]) - q6_deg) < 10.0
+    camp = simulate_campaign(c)
+    assert camp.skipped["operator"] == [] and len(camp.joint_sets.q_rad) == 9
+    q6 = np.degrees(camp.exact_joint_sets.q_rad[:, 5])
+    assert (np.sign(q6_deg) * q6).max() > 180.0 > (np.sign(q6_deg) * q6).min()
+    # The readings beyond 180 deg are the real ones: the true beams are on the placement's line.
+    dev = c.placed_device(c.placements[0])
+    o, d = beam(c.model, camp.exact_joint_sets.q_rad, c.offsets_rad, c.mount)
+    assert np.abs(spots(dev, o, d).vector).max() < 1e-9
+    res = identify(c.model, camp.joint_sets)
+    assert res.ok
+    pred = predicted_std(c.model, camp.exact_joint_sets, c.offsets_rad)
+    for i in range(1, 6):
+        assert abs(res.offsets_rad[i] - c.offsets_rad[i]) < 5 * pred[f"delta_{i + 1}"] + 1e-6

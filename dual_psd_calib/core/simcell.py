@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import InputError, ModelError
 from .design import PoseDesign, _align, aim_pose, trace_design
 from .jointsets import JointSets
-from .kinematics import beam_jacobians, ik
+from .kinematics import beam_jacobians, ik, nearest_equivalent
 from .model import LaserMount, RobotModel, load_model, load_yaml, read_vector
 from .optics import DualPSD, image_jacobian, pose_from_incident_line, spots
 from .geometry import perpendicular_basis
@@ -34,6 +34,9 @@ class Placement:
     # Where the operator leaves the robot before aiming: the first aimed pose
     # plus this error (readings, rad): a few millimetres off both PSDs.
     start_error_rad: tuple[float, ...] = (0.0015, -0.001, 0.001, 0.002, -0.002, 0.0)
+    # Roughly where the operator wants the arm (readings, rad; None: the aimed pose with the smallest
+    # joint values). The first aimed pose is the one nearest to it, joint 6 unwrapped past +-180 deg if so.
+    near_rad: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -70,12 +73,13 @@ class SimCell:
         best = None
         for phi in np.radians(np.arange(0, 360, 15)) + placement.start_roll_rad:
             T = aim_pose(c1, d, -placement.standoff_m, phi, R_ref, self.mount)
-            sols = ik(self.model, T, self.offsets_rad, within_limits=True)
+            near = None if placement.near_rad is None else np.asarray(placement.near_rad)
+            sols = ik(self.model, T, self.offsets_rad, within_limits=True, near=near)
             if len(sols):
                 theta5 = sols[:, 4] + self.model.theta_home_rad[4] + self.offsets_rad[4]
                 sols = sols[np.abs(np.sin(theta5)) > 0.2]
             for s in sols:
-                score = np.abs(s).max()
+                score = np.abs(s if near is None else s - near).max()
                 if best is None or score < best[0]:
                     best = (score, s)
         if best is None:
@@ -91,9 +95,13 @@ class SimCell:
                                                           self.design, delta=self.offsets_rad, mount=self.mount)
         return self._designs[placement.label]
 
-    def start_pose(self, placement: Placement) -> np.ndarray:
-        """The pose an operator jogs to for this placement: near, not on, the line."""
-        return self.first_aimed_pose(placement) + np.asarray(placement.start_error_rad)
+    def start_pose(self, placement: Placement, near: np.ndarray | None = None) -> np.ndarray:
+        """The pose an operator jogs to for this placement: near, not on, the line.
+
+        ``near``: the arm's readings now; multi-turn joints then take the equivalent nearest to them.
+        """
+        q = self.first_aimed_pose(placement) + np.asarray(placement.start_error_rad)
+        return q if near is None else nearest_equivalent(self.model, q, near)
 
     def placement(self, label: str) -> Placement:
         for p in self.placements:
@@ -145,6 +153,7 @@ def load_cell(path: str | Path | None = None) -> SimCell:
             standoff_m=_num(p, "standoff_m", 0.35, w),
             start_roll_rad=_num(p, "start_roll_rad", 0.0, w, minimum=-np.inf),
             **({"start_error_rad": tuple(read_vector(p, "start_error_rad", 6, w))} if "start_error_rad" in p else {}),
+            **({"near_rad": tuple(read_vector(p, "near_rad", 6, w))} if "near_rad" in p else {}),
         ))
     if not placements:
         raise ModelError(f"{where}: needs at least one entry under 'placements'")
