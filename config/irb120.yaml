@@ -18,3 +18,6 @@ encoder_noise_rad: 1.7453292519943295e-05
 laser:
   origin_m: [0.0, 0.0, 0.0]
   direction: [1.0, 0.0, 0.0]
+# Joint acceleration limits [rad/s^2]. ABB's product specification gives none: an assumed,
+# conservative figure; the aimer commands acceleration_scale times these.
+max_acceleration_rad_s2: [30.0, 30.0, 30.0, 30.0, 30.0, 30.0]

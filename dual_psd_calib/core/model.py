@@ -11,6 +11,8 @@ import yaml
 from ..errors import ModelError
 
 N_JOINTS = 6
+# Joint acceleration limit [rad/s^2] of a model that gives none (sim_robot's default, too).
+DEFAULT_ACCELERATION_RAD_S2 = 30.0
 
 
 def read_vector(raw, key: str, n: int, where: str) -> np.ndarray:
@@ -25,6 +27,12 @@ def read_vector(raw, key: str, n: int, where: str) -> np.ndarray:
         raise ModelError(f"{where}: '{key}' must have {n} values, has {v.size}")
     if not np.isfinite(v).all():
         raise ModelError(f"{where}: '{key}' has a non-finite value")
+    return v
+
+
+def _positive(v: np.ndarray, key: str, where: str) -> np.ndarray:
+    if not (v > 0).all():
+        raise ModelError(f"{where}: every value of '{key}' must be > 0")
     return v
 
 
@@ -83,9 +91,12 @@ class RobotModel:
     max_velocity_rad_s: np.ndarray
     encoder_noise_rad: float = 1.7453292519943295e-05
     laser: LaserMount = field(default_factory=LaserMount)
+    # The drive's acceleration limits; what the aimer's acceleration_scale scales.
+    max_acceleration_rad_s2: np.ndarray = field(default_factory=lambda: np.full(N_JOINTS, DEFAULT_ACCELERATION_RAD_S2))
 
     def __post_init__(self) -> None:
-        for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s"):
+        for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s",
+                  "max_acceleration_rad_s2"):
             object.__setattr__(self, k, _frozen(getattr(self, k)))
         if len(self.joint_names) != N_JOINTS or len(set(self.joint_names)) != N_JOINTS:
             raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
@@ -124,10 +135,14 @@ class RobotModel:
             theta_home_rad=read_vector(dh, "theta_home_rad", N_JOINTS, where),
             lower_rad=read_vector(raw, "lower_rad", N_JOINTS, where),
             upper_rad=read_vector(raw, "upper_rad", N_JOINTS, where),
-            max_velocity_rad_s=read_vector(raw, "max_velocity_rad_s", N_JOINTS, where)
+            max_velocity_rad_s=_positive(read_vector(raw, "max_velocity_rad_s", N_JOINTS, where),
+                                         "max_velocity_rad_s", where)
             if "max_velocity_rad_s" in raw else np.full(N_JOINTS, np.pi),
             encoder_noise_rad=float(noise),
             laser=laser,
+            max_acceleration_rad_s2=_positive(read_vector(raw, "max_acceleration_rad_s2", N_JOINTS, where),
+                                              "max_acceleration_rad_s2", where)
+            if "max_acceleration_rad_s2" in raw else np.full(N_JOINTS, DEFAULT_ACCELERATION_RAD_S2),
         )
 
 

@@ -91,6 +91,8 @@ class JointFollower:
         self.qd = np.zeros(n)
         self.target = q0.copy()
         self.last_clamped = np.zeros(n, dtype=bool)
+        self.target_velocity = np.zeros(n)              # feed-forward of a streamed set point
+        self._ff_until = 0.0                            # follower time up to which it applies
         self._traj_t: np.ndarray | None = None       # absolute follower times (K,)
         self._traj_q: np.ndarray | None = None       # points (K, n)
         self._was_still = True
@@ -145,12 +147,22 @@ class JointFollower:
         self.n_clamped += clamped
         return clamped
 
-    def set_target(self, q) -> bool:
-        """Track the set point ``q`` (cancels a trajectory); True if it had to be clamped into the limits."""
+    def set_target(self, q, velocity=None, hold_s: float = 0.0) -> bool:
+        """Track the set point ``q`` (cancels a trajectory); True if it had to be clamped into the limits.
+
+        ``velocity``: how fast the set point itself moves (a streamed trajectory), fed forward for the
+        next ``hold_s`` seconds, so the arm follows the stream instead of stopping at every set point.
+        """
         q = vector("joint target", q, self.n_joints)
         q, mask = self._clamp(q)
         self._traj_t = self._traj_q = None
         self.target = q
+        if velocity is None or hold_s <= 0:
+            self.target_velocity = np.zeros(self.n_joints)
+        else:
+            v = vector("set point velocity", velocity, self.n_joints)
+            self.target_velocity = np.clip(v, -self.max_velocity_rad_s, self.max_velocity_rad_s)
+            self._ff_until = self.time_s + float(hold_s)
         return self._report(mask)
 
     def set_trajectory(self, times_s, points) -> bool:
@@ -184,6 +196,7 @@ class JointFollower:
         """Cancel any command and brake to rest as fast as the limits allow."""
         brake = np.sign(self.qd) * self.qd ** 2 / (2.0 * self.max_acceleration_rad_s2)
         self._traj_t = self._traj_q = None
+        self.target_velocity = np.zeros(self.n_joints)
         self.target, _ = self._clamp(self.q + brake)
 
     def _sample(self, t: float) -> np.ndarray:
@@ -208,6 +221,7 @@ class JointFollower:
             if self.time_s >= self._traj_t[-1]:
                 self._traj_t = self._traj_q = None
         a, vmax = self.max_acceleration_rad_s2, self.max_velocity_rad_s
+        vt = self.target_velocity if self.time_s <= self._ff_until else 0.0
         e = self.target - self.q
         ae = np.abs(e)
         adt = a * dt
@@ -216,7 +230,7 @@ class JointFollower:
         # is piecewise linear in v; invert it (m = 0: land on the target in this step).
         m = np.floor(np.sqrt(0.25 + 2.0 * ae / (adt * dt)) - 0.5)
         v_brake = np.minimum(ae / (dt * (m + 1.0)) + 0.5 * adt * m, vmax)
-        qd = np.clip(np.sign(e) * v_brake, self.qd - adt, self.qd + adt)
+        qd = np.clip(np.clip(vt + np.sign(e) * v_brake, -vmax, vmax), self.qd - adt, self.qd + adt)
         q = self.q + qd * dt
         # Snap when on the target and slow enough to stop within this step's acceleration.
         snap = (np.abs(self.target - q) <= self.tolerance_rad) & (np.abs(self.qd) <= adt) & (np.abs(qd) <= adt)
