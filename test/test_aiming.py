@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dual_psd_calib.core.aiming import AimConfig, Aimer, broyden_update, cap, dls_step
+from dual_psd_calib.core.aiming import AimConfig, Aimer, CampaignCancelled, broyden_update, cap, dls_step
 from dual_psd_calib.core.design import PoseDesign
 from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.jointsets import JointSets
@@ -119,7 +119,7 @@ def test_campaign_records_the_design_and_calibrates(cell):
             qs.append(fake.q + rng.normal(0, cell.encoder_noise_rad, 6))
             labels.append(label)
 
-        assert aimer.run_campaign(cell.design, record) == 9
+        assert aimer.run_campaign(cell.design, record).n_recorded == 9
         assert aimer.probes == 1                   # one probe per placement; the rest is the model
     assert max(iterations) <= 10
     res = identify(cell.model, JointSets(np.array(qs), tuple(labels)))
@@ -195,3 +195,59 @@ def test_aims_from_a_few_millimetres(cell, k):
     rep = aimer.aim()
     assert rep.iterations <= 10
     assert np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6
+
+
+def test_campaign_skips_unreachable_points_and_carries_on(cell):
+    """s = -0.4 m runs into a joint limit: those three points are skipped, the nine others recorded."""
+    pl = cell.placements[1]
+    fake, aimer = make(cell, pl)
+    recorded, skips = [], []
+
+    def record(sp):
+        assert np.max(np.abs(fake.true_spots())) < 4e-6       # only ever records an aimed pose
+        recorded.append((sp, fake.q.copy()))
+
+    design = PoseDesign(s_m=(-0.12, 0.0, 0.12, -0.4), phi_rad=(-np.pi / 2, 0.0, np.pi / 2))
+    rep = aimer.run_campaign(design, record, on_skip=skips.append)
+    assert rep.n_recorded == 9 and len(rep.skipped) == 3 and rep.total == 12 and not rep.cancelled
+    assert sorted(p.s_m for p in rep.skipped) == [-0.4] * 3 and skips == rep.skipped
+    assert all("limit" in p.reason or "workspace" in p.reason or "spots lost" in p.reason for p in rep.skipped)
+    assert [sp for sp, _ in recorded] == rep.recorded
+    assert "9 of 12 poses recorded, 3 skipped" in rep.summary()
+    # The recorded poses are the design's: the beam on one line for all of them.
+    o, d = beam(cell.model, np.array([q for _, q in recorded]), cell.offsets_rad, cell.mount)
+    assert np.abs(np.cross(o - o[0], d[0])).max() < 1e-4
+
+
+def test_campaign_fails_below_min_poses_and_when_the_first_pose_fails(cell):
+    pl = cell.placements[1]
+    fake, aimer = make(cell, pl)
+    design = PoseDesign(s_m=(0.0, -0.4, -0.5), phi_rad=(0.0,))
+    with pytest.raises(AimingError, match="1 of 3 poses recorded, 2 skipped.*at least 2"):
+        aimer.run_campaign(design, lambda _sp: None, min_poses=2)
+
+    def refuse(_sp):
+        raise AimingError("the recorder refused")
+
+    fake, aimer = make(cell, pl)
+    with pytest.raises(AimingError, match="the first of the campaign: the recorder refused"):
+        aimer.run_campaign(PoseDesign(), refuse)
+
+
+def test_cancel_stops_between_moves_and_keeps_what_was_recorded(cell):
+    fake, _ = make(cell)
+    stop = {"now": False}
+    aimer = Aimer(cell.model, AimConfig(), fake.move, fake.measure, fake.q, cancelled=lambda: stop["now"])
+    recorded = []
+
+    def record(sp):
+        recorded.append(sp)
+        if len(recorded) == 3:
+            stop["now"] = True
+            stop["moves"] = fake.moves
+
+    rep = aimer.run_campaign(cell.design, record)
+    assert rep.cancelled and rep.n_recorded == 3 and rep.recorded == recorded and not rep.skipped
+    assert fake.moves == stop["moves"]                 # not one move after the cancel
+    with pytest.raises(CampaignCancelled):
+        aimer.aim()

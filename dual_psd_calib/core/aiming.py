@@ -81,6 +81,51 @@ def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray) -> np.ndarray:
     return J + np.outer(de - J @ dq, dq) / n
 
 
+class CampaignCancelled(AimingError):
+    """A cancel request stopped the aim or campaign between two moves; the arm holds where it is."""
+
+
+@dataclass(frozen=True)
+class SkippedPoint:
+    s_m: float
+    phi_rad: float
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"s_m": self.s_m, "phi_rad": self.phi_rad, "reason": self.reason}
+
+
+@dataclass
+class CampaignReport:
+    """What a campaign did: the design points recorded, those skipped and why, and how it ended."""
+
+    total: int
+    recorded: list[tuple[float, float]] = field(default_factory=list)
+    skipped: list[SkippedPoint] = field(default_factory=list)
+    cancelled: bool = False
+    stopped: str = ""                     # why it ended before the last point (other than a cancel)
+
+    @property
+    def n_recorded(self) -> int:
+        return len(self.recorded)
+
+    def summary(self) -> str:
+        text = f"{self.n_recorded} of {self.total} poses recorded"
+        if self.skipped:
+            text += f", {len(self.skipped)} skipped (" + "; ".join(
+                f"s = {p.s_m:+.3f} m, phi = {np.degrees(p.phi_rad):+.0f} deg: {p.reason}" for p in self.skipped) + ")"
+        if self.cancelled:
+            text += ", cancelled"
+        if self.stopped:
+            text += f", stopped: {self.stopped}"
+        return text
+
+    def to_dict(self) -> dict:
+        return {"total": self.total, "recorded": [{"s_m": s, "phi_rad": p} for s, p in self.recorded],
+                "skipped": [p.to_dict() for p in self.skipped], "cancelled": self.cancelled,
+                "stopped": self.stopped}
+
+
 @dataclass
 class AimReport:
     iterations: int
@@ -126,8 +171,9 @@ class Aimer:
 
     def __init__(self, model: RobotModel, config: AimConfig, move: Callable[[np.ndarray], None],
                  measure: Callable[[], np.ndarray], q0: np.ndarray,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, cancelled: Callable[[], bool] | None = None):
         self.model = model
+        self._cancelled = cancelled or (lambda: False)
         self.cfg = config
         self._move = move
         self._measure = measure
@@ -146,7 +192,12 @@ class Aimer:
                               "so the beam hits both sensors, then aim again")
         return e
 
+    def _check_cancel(self) -> None:
+        if self._cancelled():
+            raise CampaignCancelled("cancelled; the arm holds where it is")
+
     def _go(self, q: np.ndarray) -> None:
+        self._check_cancel()
         lo = self.model.lower_rad + self.cfg.limit_margin_rad
         hi = self.model.upper_rad - self.cfg.limit_margin_rad
         if np.any(q < lo) or np.any(q > hi):
@@ -186,10 +237,6 @@ class Aimer:
             self.probe()
         return self.sensitivity.image_jacobian(self.q)
 
-    def forget(self) -> None:
-        """The device moved (a new placement): the next aim measures its sensitivity again."""
-        self.sensitivity = None
-
     # -- aiming ---------------------------------------------------------------------------
 
     def limit_avoidance(self) -> np.ndarray:
@@ -217,6 +264,7 @@ class Aimer:
         """Servo until every spot coordinate is within tolerance; probe first if needed."""
         tol = self.cfg.tolerance_m if tolerance_m is None else tolerance_m
         budget = self.cfg.max_iterations if max_iterations is None else max_iterations
+        self._check_cancel()
         if self.sensitivity is None:
             self.probe()
         e = self._spots()
@@ -291,22 +339,55 @@ class Aimer:
         return steps
 
     def run_campaign(self, design: PoseDesign, record: Callable[[tuple[float, float]], None],
-                     progress: Callable[[int, int, tuple[float, float]], None] | None = None) -> int:
-        """Aim, record, and walk the (s, phi) design from the current pose; returns sets recorded."""
+                     progress: Callable[[int, int, tuple[float, float]], None] | None = None, *,
+                     min_poses: int = 5, on_skip: Callable[[SkippedPoint], None] | None = None) -> CampaignReport:
+        """Aim, record, and walk the (s, phi) design from the current pose.
+
+        A point that cannot be done (a limit ahead, out of reach, aiming not
+        converging, spots lost, the recorder refusing) is skipped: the arm goes
+        back to the last recorded pose, re-aims there, and the walk goes on with
+        the next point. It fails (AimingError) when the first pose cannot be
+        aimed, or when fewer than ``min_poses`` were recorded; a cancel ends it
+        between two moves with what was recorded.
+        """
         points = design.grid()
-        s0, phi0 = 0.0, 0.0
-        n = 0
+        rep = CampaignReport(total=len(points))
+        s0, phi0 = 0.0, 0.0                     # where the arm is, in design coordinates: the last good pose
+        q_good = None
         for k, (s, phi) in enumerate(points):
             try:
                 if (s, phi) != (s0, phi0):
                     self.move_along_beam(s - s0, phi - phi0)
-                    s0, phi0 = s, phi
                 self.aim()
                 record((s, phi))
+            except CampaignCancelled:
+                rep.cancelled = True
+                break
             except AimingError as exc:
-                raise AimingError(f"pose {k + 1}/{len(points)} (s = {s:+.3f} m, phi = {np.degrees(phi):+.0f} deg), "
-                                  f"{n} joint sets recorded before: {exc}") from None
-            n += 1
+                if q_good is None:
+                    raise AimingError(f"pose {k + 1}/{len(points)} (s = {s:+.3f} m, phi = {np.degrees(phi):+.0f} deg),"
+                                      f" the first of the campaign: {exc}") from None
+                skip = SkippedPoint(s, phi, str(exc))
+                rep.skipped.append(skip)
+                self.log(f"skipped pose {k + 1}/{len(points)} (s = {s:+.3f} m, phi = {np.degrees(phi):+.0f} deg): "
+                         f"{exc}")
+                if on_skip is not None:
+                    on_skip(skip)
+                try:
+                    self._go(q_good)             # back to the last good pose, and on the line again
+                    self.aim()
+                except CampaignCancelled:
+                    rep.cancelled = True
+                    break
+                except AimingError as back:
+                    rep.stopped = f"could not return to the last recorded pose: {back}"
+                    break
+                continue
+            s0, phi0, q_good = s, phi, self.q.copy()
+            rep.recorded.append((s, phi))
             if progress is not None:
                 progress(k + 1, len(points), (s, phi))
-        return n
+        if not rep.cancelled and rep.n_recorded < min_poses:
+            raise AimingError(f"campaign failed: {rep.summary()}; at least {min_poses} are needed "
+                              "(min_poses_per_placement)")
+        return rep

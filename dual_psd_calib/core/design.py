@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError, KinematicsError
+from ..errors import CalibError, InputError, KinematicsError
 from .geometry import rotation, unit
 from .identification import IdentificationConfig, predicted_covariance
 from .jointsets import JointSets
@@ -280,3 +280,63 @@ def optimise_design(model: RobotModel, q_first: np.ndarray, *, levels: tuple[int
         raise InputError("no candidate design is reachable from this first pose within the joint limits; "
                          "aim from a pose further from the limits, or allow smaller extents")
     return DesignChoice(best[1], criterion, best[0], best[2], candidates)
+
+
+@dataclass
+class DesignCheck:
+    """A design walked on the nominal model from an aimed pose, before anything moves."""
+
+    reachable: list[tuple[float, float]]
+    unreachable: list[tuple[float, float]]
+    q_rad: np.ndarray                              # (M, 6) the predicted readings of the reachable points
+    predicted_std: dict[str, float] | None         # CRLB 1-sigma of each parameter; None when not identifiable
+    note: str = ""                                 # why there is no prediction
+
+    def summary(self) -> str:
+        text = f"{len(self.reachable)} of {len(self.reachable) + len(self.unreachable)} design points reachable"
+        if self.unreachable:
+            text += " (unreachable: " + ", ".join(
+                f"s = {s:+.3f} m, phi = {np.degrees(p):+.0f} deg" for s, p in self.unreachable) + ")"
+        if self.predicted_std is None:
+            return text + f"; no prediction: {self.note}"
+        return text + "; predicted 1-sigma " + ", ".join(
+            f"{k} {np.degrees(v):.4f}" for k, v in self.predicted_std.items()) + " deg"
+
+    def to_dict(self) -> dict:
+        return {"reachable": [{"s_m": s, "phi_rad": p} for s, p in self.reachable],
+                "unreachable": [{"s_m": s, "phi_rad": p} for s, p in self.unreachable],
+                "q_rad": self.q_rad.tolist(),
+                "predicted_std_deg": None if self.predicted_std is None else
+                {k: float(np.degrees(v)) for k, v in self.predicted_std.items()},
+                "note": self.note}
+
+
+def check_design(model: RobotModel, q_aimed: np.ndarray, design: PoseDesign,
+                 config: IdentificationConfig | None = None) -> DesignCheck:
+    """Which points of ``design`` the arm can walk from the aimed pose ``q_aimed``, and what they predict.
+
+    The line is the nominal beam at ``q_aimed`` and the walk is
+    :func:`trace_design`'s (as the aimer walks it: joint limits, the wrist
+    singularity, multi-turn joints); the prediction is the Cramer-Rao bound of
+    one placement with the reachable points.
+    """
+    q_aimed = np.asarray(q_aimed, dtype=float)
+    if q_aimed.shape != (6,) or not np.isfinite(q_aimed).all():
+        raise InputError("check design: the aimed pose needs six finite readings [rad]")
+    if not model.within_limits(q_aimed):
+        raise InputError("check design: the aimed pose is outside the model's joint limits")
+    o, d = beam(model, q_aimed)
+    poses = trace_design(model, o, d, q_aimed, design)
+    std, note = None, ""
+    if len(poses.q_rad) < 3:
+        note = f"{len(poses.q_rad)} reachable points; an offsets fit needs at least 3"
+    else:
+        try:
+            std = predicted_std(model, JointSets(poses.q_rad, ("p",) * len(poses.q_rad)), np.zeros(6), model.laser,
+                                config)
+        except CalibError as exc:
+            note = str(exc)
+        else:
+            if not all(np.isfinite(v) for v in std.values()):
+                std, note = None, "the reachable points do not identify every offset"
+    return DesignCheck(list(poses.s_phi), list(poses.skipped), poses.q_rad, std, note)
