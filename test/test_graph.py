@@ -200,6 +200,10 @@ def test_end_to_end_small_cell(tmp_path, cell):
     from dual_psd_calib.cli.demo import run_demo
     doc = run_demo(_small_cell(tmp_path, cell), say=lambda _m: None, workdir=tmp_path / "run")
     assert doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
+    # sim_robot ran strict (a real driver's check): the aimer's and the jog's streams never tripped it,
+    # and no two consecutive set points were more than one period's motion apart.
+    assert doc["rejected_commands"] == 0
+    assert 0 < doc["largest_command_step_rad"] <= doc["command_step_limit_rad"] * (1 + 1e-6)
     for j, err in doc["errors_deg"].items():
         assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
     assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]

@@ -17,6 +17,7 @@ import numpy as np
 from ..core.design import predicted_std
 from ..core.identification import IdentificationConfig
 from ..core.jointsets import JointSets
+from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..core.simcell import SimCell, load_cell
 from ..errors import CalibError
 from .graph import Graph
@@ -24,6 +25,14 @@ from .graph import Graph
 
 class DemoError(CalibError):
     exit_code = 1
+
+
+# The simulated arm moves at half its rated speeds (a real cell starts at the aimer's default, 0.1),
+# and sim_robot runs strict, like a real driver: a set point farther than this from the arm is
+# rejected. The aimer's stream leads the arm by at most 4 periods at the scaled speed (0.06 rad here).
+DEMO_VELOCITY_SCALE = 0.5
+DEMO_ACCELERATION_SCALE = 1.0
+DEMO_MAX_COMMAND_STEP_RAD = 0.1
 
 
 def ros_client(graph: Graph):
@@ -80,6 +89,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PointStamped
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
@@ -90,9 +100,9 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     cell_file = str(cell.path)
     first = cell.placements[0].label
     say(f"starting the graph on ROS domain {graph.domain_id} (logs in {graph.workdir})")
-    # 125 Hz joint states and spots keep five Python processes well within two cores.
+    # 250 Hz joint states and spots keep five Python processes well within two cores.
     graph.start("sim_robot", {"cell_file": cell_file, "initial_placement": first, "max_acceleration_rad_s2": 60.0,
-                              "rate_hz": 250.0,
+                              "rate_hz": 250.0, "max_command_step_rad": DEMO_MAX_COMMAND_STEP_RAD,
                               "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
     if psd == "serial":
         port = graph.workdir / "psd_port"
@@ -110,7 +120,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
                           "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3,
                           # Six processes on two cores: a slow moment can cost an iteration or two.
-                          "max_iterations": 20,
+                          "max_iterations": 20, "velocity_scale": DEMO_VELOCITY_SCALE,
+                          "acceleration_scale": DEMO_ACCELERATION_SCALE,
                           "design_optimise": bool(optimise_design)})
     client = GraphClient(graph, t0 + timeout_s)
     node, spin_until, call = client.node, client.spin_until, client.call
@@ -122,7 +133,30 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                                  lambda m: state.update(q=np.array(m.position), qd=np.array(m.velocity)), 10)
         node.create_subscription(String, "/calibration/result", lambda m: state.update(result=m.data), latched)
         node.create_subscription(String, "/aimer/progress", lambda m: say(f"  {m.data}"), 10)
+        # What the driver and the aimer say of the motion: rejected set points, the largest step sent.
+        motion = {"rejected": None, "largest_step": None}
+
+        def on_diag(msg):
+            for st in msg.status:
+                kv = {v.key: v.value for v in st.values}
+                if "commands too far from the arm" in kv:
+                    motion["rejected"] = int(kv["commands too far from the arm"])
+                if "largest_command_step_rad" in kv:
+                    motion["largest_step"] = float(kv["largest_command_step_rad"])
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
         cmd = node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
+        limits = MotionLimits.from_model(cell.model, DEMO_VELOCITY_SCALE, DEMO_ACCELERATION_SCALE)
+
+        def jog(q_goal, period=1.0 / 250):
+            """The operator jogs to the start pose: a limited stream of set points, as the aimer moves."""
+            streamer = CommandStreamer(JointMove.plan(state["q"], q_goal, limits), limits, period)
+            tick = time.monotonic()
+            hold = 2                           # and the goal twice more: the stream ends at rest
+            while not streamer.done or hold:
+                hold -= streamer.done
+                cmd.publish(Float64MultiArray(data=[float(v) for v in streamer.next(state["q"])]))
+                tick += period
+                spin_until(lambda: time.monotonic() >= tick, "the jog's next period", 5.0)
 
         # Discovery takes a few seconds: start once valid spots and joint states flow.
         spot = {"valid": False}
@@ -137,8 +171,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                 res = call(SetParameters, f"{placement_node}/set_parameters", req, 10.0)
                 if not res.results[0].successful:
                     raise DemoError(f"{placement_node[1:]} refused placement {pl.label}: {res.results[0].reason}")
-                q_start = cell.start_pose(pl)
-                cmd.publish(Float64MultiArray(data=[float(v) for v in q_start]))
+                q_start = cell.start_pose(pl, near=state["q"])
+                jog(q_start)
                 spin_until(lambda: state["q"] is not None and np.max(np.abs(state["q"] - q_start)) < 2e-4
                            and np.max(np.abs(state["qd"])) < 1e-3, "the robot to reach the start pose", 30.0)
                 res = call(Trigger, "/recorder/next_placement", Trigger.Request(), 10.0)
@@ -154,6 +188,10 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         say(f"identify: {res.message}")
         spin_until(lambda: state["result"] is not None, "the result on /calibration/result", 10.0)
         result = json.loads(state["result"])
+        # One more round of diagnostics (1 Hz), so the figures cover the whole run.
+        seen = time.monotonic()
+        spin_until(lambda: time.monotonic() - seen > 1.2 and motion["rejected"] is not None
+                   and motion["largest_step"] is not None, "the nodes' diagnostics", 10.0)
     finally:
         client.close()
         codes = graph.stop()
@@ -171,6 +209,9 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                        for i in range(1, 6)},
         "predicted_std_deg": {names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
         "wall_s": time.monotonic() - t0,
+        "rejected_commands": motion["rejected"],
+        "largest_command_step_rad": motion["largest_step"],
+        "command_step_limit_rad": float(np.max(limits.velocity_rad_s)) / 250.0,
         "psd": psd,
         "workdir": str(graph.workdir),
         "exit_codes": codes,
@@ -194,6 +235,9 @@ def cmd_demo(args) -> int:
     print(f"{r['n_joint_sets']} joint sets, {r['n_placements']} placements, condition number "
           f"{r['condition_number']:.1f}, residual rms {r['residual_rms_m'] * 1e6:.2f} um; "
           f"max |error| {max(abs(v) for v in doc['errors_deg'].values()):.5f} deg; wall {doc['wall_s']:.1f} s")
+    print(f"motion: largest step between consecutive position commands {doc['largest_command_step_rad']:.5f} rad "
+          f"(one period at the scaled speed: {doc['command_step_limit_rad']:.5f}); "
+          f"{doc['rejected_commands']} set point(s) rejected by the strict driver")
     if doc["bag"]:
         print(f"recorded: {doc['bag']}\n  re-identify offline: dual-psd-calib identify {doc['bag']}\n"
               f"  replay into the graph: dual-psd-calib replay {doc['bag']}")

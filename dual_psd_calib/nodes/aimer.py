@@ -1,11 +1,14 @@
 """``aimer``: the visual servo that aims the beam at both PSD centres, and walks the pose design.
 
 A thin shell around :mod:`dual_psd_calib.core.aiming`: it turns "move to q"
-into position (or trajectory) commands and waits until the arm is still
-there, and "measure" into an average of fresh spot pairs. It never knows
-the device pose; it refuses (``success=false``) when the spots are lost, a
-joint limit is ahead, the robot does not follow, or aiming does not
-converge within its budget.
+into a velocity- and acceleration-limited stream of position set points (or
+a timed joint trajectory, :mod:`dual_psd_calib.core.motion`) and waits until
+the arm is still there, and "measure" into an average of fresh spot pairs.
+It never knows the device pose. Aims and campaigns run on their own
+executor thread, so ``cancel``, ``check_campaign`` and the diagnostics
+answer while the arm moves. Refusals start with a stable code in brackets
+(``[busy]``, ``[no_joint_states]``, ``[no_spots]``, ``[failed]``,
+``[cancelled]``, ``[idle]``).
 """
 
 from __future__ import annotations
@@ -17,18 +20,21 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from ..core.aiming import AimConfig, Aimer
-from ..core.design import AIMER_DESIGN, PoseDesign, optimise_design
+from ..core.aiming import AimConfig, Aimer, CampaignCancelled
+from ..core.design import AIMER_DESIGN, PoseDesign, check_design, optimise_design
+from ..core.joint_state import JointStateError, JointStateMap
 from ..core.model import load_model
+from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..errors import AimingError, CalibError, InputError
 from . import common
 from .common import ERROR, OK, WARN, declare, run
@@ -92,18 +98,22 @@ class AimerNode(Node):
                                       "service that records a joint set (std_srvs/Trigger)", read_only=True),
             "record_settle_s": declare(self, "record_settle_s", 0.4,
                                        "wait this long still before asking to record [s]", lo=0.0, hi=10.0),
+            "velocity_scale": declare(self, "velocity_scale", 0.1,
+                                      "fraction of the model's rated joint speeds the moves use", lo=0.001, hi=1.0),
+            "acceleration_scale": declare(self, "acceleration_scale", 0.5,
+                                          "fraction of the model's joint acceleration limits the moves use",
+                                          lo=0.001, hi=1.0),
+            "command_rate_hz": declare(self, "command_rate_hz", 250.0,
+                                       "position set points per second while moving (EGM's rate); trajectory "
+                                       "points are 10 times sparser", lo=10.0, hi=1000.0, read_only=True),
+            "min_poses_per_placement": declare(self, "min_poses_per_placement", 5,
+                                               "a campaign fails when it records fewer poses than this", lo=1,
+                                               hi=1000),
         }
         self.model = load_model(p["model_file"] or None)
         self.fine_below_m = 10 * p["tolerance_m"]
-        try:
-            self.cfg = AimConfig(gain=p["gain"], damping_m_per_rad=p["damping_m_per_rad"],
-                                 tolerance_m=p["tolerance_m"], max_iterations=p["max_iterations"],
-                                 max_step_rad=p["max_step_rad"], probe_step_rad=p["probe_step_rad"],
-                                 move_step_rad=p["move_step_rad"], drift_limit_m=p["drift_limit_m"],
-                                 limit_margin_rad=p["limit_margin_rad"])
-            self.design = PoseDesign(s_m=tuple(p["design_s_m"]), phi_rad=tuple(p["design_phi_rad"]))
-        except CalibError as exc:
-            raise InputError(f"aimer parameters: {exc}") from None
+        self.cfg, self.design, self.limits = self._configure(p)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._cond = threading.Condition()
         self._q: np.ndarray | None = None
@@ -113,49 +123,94 @@ class AimerNode(Node):
         self._arrived_stamp = 0
         self._pending: dict[tuple[int, int], np.ndarray] = {}
         self._spots: deque[tuple[float, np.ndarray]] = deque(maxlen=1000)
-        self._index = {n: i for i, n in enumerate(self.model.joint_names)}
+        self._joints = JointStateMap(self.model.joint_names)
+        self.n_bad_joint_states = 0
         self.state = "idle"
         self.last = "no aim yet"
         self.last_level = OK
         self.aimer: Aimer | None = None
+        self._cancel = threading.Event()
+        self._last_command: np.ndarray | None = None
+        self.n_commands = 0
+        self.max_command_step_rad = 0.0                    # largest step between consecutive position set points
+        self._runs: list[dict] = []                        # campaign reports, for the bag's custom data
+        self._design_used = (self.design, False)
 
-        self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM)
-        self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM)
-        self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM)
+        self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM_IN)
+        self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM_IN)
+        self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM_IN)
         if p["command_interface"] == "position":
             self._cmd = self.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, 10)
         else:
             self._cmd = self.create_publisher(JointTrajectory, common.TRAJECTORY_COMMANDS, 10)
         self._progress = self.create_publisher(String, "~/progress", 10)
-        self._record = self.create_client(Trigger, p["record_service"])
+        # Aims and campaigns block for seconds to minutes: they run in their own callback group, on
+        # another thread of the multi-threaded executor, while the streams, the recorder's answers,
+        # cancel and check_campaign are served meanwhile.
+        work, quick = ReentrantCallbackGroup(), MutuallyExclusiveCallbackGroup()
+        self._record = self.create_client(Trigger, p["record_service"], callback_group=quick)
         self._busy = threading.Lock()                      # one aim or campaign at a time
-        # The services block for seconds: they live on a second node that common.run()
-        # spins on its own thread, under this node's name (/aimer/aim, /aimer/run_campaign).
-        self.service_node = rclpy.create_node(f"{self.get_name()}_services", context=self.context,
-                                              namespace=self.get_namespace())
-        base = self.get_fully_qualified_name()
-        self.service_node.create_service(Trigger, f"{base}/aim", self._srv_aim)
-        self.service_node.create_service(Trigger, f"{base}/run_campaign", self._srv_campaign)
-        self.extra_nodes = [self.service_node]
+        self.create_service(Trigger, "~/aim", self._srv_aim, callback_group=work)
+        self.create_service(Trigger, "~/run_campaign", self._srv_campaign, callback_group=work)
+        self.create_service(Trigger, "~/cancel", self._srv_cancel, callback_group=quick)
+        self.create_service(Trigger, "~/check_campaign", self._srv_check, callback_group=work)
         self.diag = common.Diagnostics(self)
         self.diag.add("servo", self._check)
         # What this campaign is, for the record (the recorder puts it in the bag's custom data).
         self._campaign = self.create_publisher(String, common.CAMPAIGN, common.LATEST)
-        self._publish_campaign(self.design)
-        self.get_logger().info(f"{self.model.name}: {p['command_interface']} commands; services {base}/aim, "
-                               f"{base}/run_campaign")
+        self._publish_campaign()
+        base = self.get_fully_qualified_name()
+        self.get_logger().info(f"{self.model.name}: {p['command_interface']} commands at "
+                               f"{p['velocity_scale']:g} of the rated speeds; services {base}/aim, "
+                               f"{base}/run_campaign, {base}/cancel, {base}/check_campaign")
+
+    # -- parameters -------------------------------------------------------------------------
+
+    def _configure(self, p: dict):
+        """The core objects of a parameter set; InputError (one line) when they do not make sense."""
+        try:
+            cfg = AimConfig(gain=p["gain"], damping_m_per_rad=p["damping_m_per_rad"],
+                            tolerance_m=p["tolerance_m"], max_iterations=p["max_iterations"],
+                            max_step_rad=p["max_step_rad"], probe_step_rad=p["probe_step_rad"],
+                            move_step_rad=p["move_step_rad"], drift_limit_m=p["drift_limit_m"],
+                            limit_margin_rad=p["limit_margin_rad"])
+            design = PoseDesign(s_m=tuple(p["design_s_m"]), phi_rad=tuple(p["design_phi_rad"]))
+            limits = MotionLimits.from_model(self.model, p["velocity_scale"], p["acceleration_scale"])
+        except CalibError as exc:
+            raise InputError(f"aimer parameters: {exc}") from None
+        return cfg, design, limits
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """Run-time changes are checked as a whole and used from the next aim or campaign on."""
+        new = dict(self.p)
+        for prm in params:
+            if prm.name in new:
+                new[prm.name] = prm.value
+        if new.get("design_criterion") not in ("A", "D"):
+            return SetParametersResult(successful=False, reason="design_criterion: one of A, D")
+        try:
+            built = self._configure(new)
+        except InputError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.p = new
+        self.fine_below_m = 10 * new["tolerance_m"]
+        self.cfg, self.design, self.limits = built
+        if not self._busy.locked():
+            self._design_used = (self.design, False)
+            self._publish_campaign()
+        return SetParametersResult(successful=True)
 
     # -- inputs ---------------------------------------------------------------------------
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            idx = [msg.name.index(n) for n in self.model.joint_names]
-        except ValueError:
-            self.get_logger().warning("joint_states without the model's joint names; ignored",
-                                      throttle_duration_sec=5.0)
+            q = self._joints.positions(msg.name, msg.position)
+            qd = self._joints.velocities(msg.name, msg.velocity)
+        except JointStateError as exc:
+            self.n_bad_joint_states += 1
+            self.get_logger().warning(f"{exc}; dropped", throttle_duration_sec=5.0)
             return
-        q = np.array([msg.position[i] for i in idx])
-        qd = np.array([msg.velocity[i] for i in idx]) if len(msg.velocity) == len(msg.name) else np.zeros(6)
+        qd = np.zeros(6) if qd is None else qd
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with self._cond:
             self._q, self._qd, self._joint_t, self._joint_stamp = q, qd, time.monotonic(), stamp
@@ -176,26 +231,69 @@ class AimerNode(Node):
 
     # -- what the core aimer drives -------------------------------------------------------
 
+    def _reading(self) -> np.ndarray | None:
+        with self._cond:
+            return None if self._q is None else self._q.copy()
+
+    def _publish_position(self, q: np.ndarray) -> None:
+        if self._last_command is not None:
+            self.max_command_step_rad = max(self.max_command_step_rad,
+                                            float(np.max(np.abs(q - self._last_command))))
+        self._last_command = q.copy()
+        self.n_commands += 1
+        self._cmd.publish(Float64MultiArray(data=[float(v) for v in q]))
+
+    def _start_of_move(self) -> np.ndarray:
+        """Where a move starts: the last set point if the arm is there, else where the arm is."""
+        cur = self._reading()
+        if cur is None:
+            raise AimingError("no joint_states from the robot: not moving it blindly")
+        last = self._last_command
+        if last is not None and np.max(np.abs(last - cur)) <= 4 * self.p["arrive_tolerance_rad"]:
+            return last
+        return cur
+
     def _command(self, q: np.ndarray) -> None:
-        if self.p["command_interface"] == "position":
-            self._cmd.publish(Float64MultiArray(data=[float(v) for v in q]))
-        else:
-            with self._cond:
-                cur = self._q if self._q is not None else q
-            # Time for the largest joint move at 80 % of its rated speed.
-            t = float(max(0.02, np.max(np.abs(q - cur) / (0.8 * self.model.max_velocity_rad_s))))
-            pt = JointTrajectoryPoint(positions=[float(v) for v in q],
-                                      time_from_start=Duration(sec=int(t), nanosec=int((t % 1) * 1e9)))
-            self._cmd.publish(JointTrajectory(joint_names=list(self.model.joint_names), points=[pt]))
+        """Drive to q under the speed and acceleration limits; returns once the last set point is out."""
+        move = JointMove.plan(self._start_of_move(), q, self.limits)
+        period = 1.0 / self.p["command_rate_hz"]
+        if self.p["command_interface"] == "trajectory":
+            times, points = move.timed_points(10 * period)
+            self._cmd.publish(JointTrajectory(joint_names=list(self.model.joint_names), points=[
+                JointTrajectoryPoint(positions=[float(v) for v in pt],
+                                     time_from_start=Duration(sec=int(t), nanosec=int(round((t % 1) * 1e9))))
+                for t, pt in zip(times, points)]))
+            self._last_command = np.asarray(q, dtype=float).copy()
+            time.sleep(move.duration_s)
+            return
+        streamer = CommandStreamer(move, self.limits, period)
+        tick = time.monotonic()
+        while not streamer.done:
+            self._publish_position(streamer.next(self._reading()))
+            tick += period
+            time.sleep(max(0.0, tick - time.monotonic()))
+            if time.monotonic() - tick > 5 * period:          # fell behind (a stalled process): re-phase
+                tick = time.monotonic()
 
     def move(self, q: np.ndarray) -> None:
         """Command q and return once the arm is still there."""
+        q = np.asarray(q, dtype=float)
         self._command(q)
         tol, vtol = self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"]
         deadline = time.monotonic() + self.p["move_timeout_s"]
         still, last = 0, None
+        period = 1.0 / self.p["command_rate_hz"]
+        next_hold = time.monotonic() + period
         with self._cond:
             while True:
+                if self.p["command_interface"] == "position" and time.monotonic() >= next_hold:
+                    # Keep streaming the goal, as EGM wants a set point every period.
+                    self._cond.release()
+                    try:
+                        self._publish_position(q)
+                    finally:
+                        self._cond.acquire()
+                    next_hold += period
                 if self._joint_stamp != last:              # judge each joint_states message once
                     last = self._joint_stamp
                     if self._q is not None and np.max(np.abs(self._q - q)) < tol and np.max(np.abs(self._qd)) < vtol:
@@ -206,10 +304,12 @@ class AimerNode(Node):
                     else:
                         still = 0
                 left = deadline - time.monotonic()
+                if self._cancel.is_set() and not self.context.ok():
+                    raise CampaignCancelled("the node is shutting down")
                 if left <= 0:
                     raise AimingError(f"the robot did not reach the commanded pose within {self.p['move_timeout_s']} s;"
                                       " is the driver running, and on the same command interface?")
-                self._cond.wait(min(left, 0.004))       # poll at ~the joint_states rate
+                self._cond.wait(min(left, 0.004, max(0.0, next_hold - time.monotonic())))
 
     def measure(self) -> np.ndarray:
         """The spots where the arm now is: a mean of spot pairs, once it stops changing.
@@ -257,6 +357,8 @@ class AimerNode(Node):
                     if len(blocks) >= k + 3:
                         return np.mean(blocks[k:k + 3], axis=0)
                     break                              # settled near the centre: wait for more samples
+            if self._cancel.is_set() and not self.context.ok():
+                raise CampaignCancelled("the node is shutting down")
             if time.monotonic() > deadline:
                 raise AimingError(f"no settled spots from the PSD driver within {self.p['spot_timeout_s']} s")
             time.sleep(0.004)
@@ -296,20 +398,24 @@ class AimerNode(Node):
                     break
                 self._cond.wait(0.1)
         if q is None or time.monotonic() - self._joint_t > 1.0:
-            raise AimingError("no joint_states from the robot: not moving it blindly")
+            raise Refused("no_joint_states", "no joint_states from the robot: not moving it blindly")
         if not fresh:
-            raise AimingError("no spots from the PSD driver: not moving the robot blindly")
+            raise Refused("no_spots", "no spots from the PSD driver: not moving the robot blindly")
         # A new call may follow a new device placement: measure the sensitivity again.
-        self.aimer = Aimer(self.model, self.cfg, self.move, self.measure, q, log=self.get_logger().info)
+        self.aimer = Aimer(self.model, self.cfg, self.move, self.measure, q, log=self.get_logger().info,
+                           cancelled=self._cancel.is_set)
         return self.aimer
 
-    def _publish_campaign(self, design: PoseDesign, optimised: bool = False) -> None:
+    def _publish_campaign(self) -> None:
+        design, optimised = self._design_used
         self._campaign.publish(String(data=json.dumps({
             "robot_model": self.model.name,
             "design": {"s_m": [float(v) for v in design.s_m], "phi_rad": [float(v) for v in design.phi_rad],
                        "optimised": optimised},
             "aimer_parameters": {k: np.asarray(v).tolist() if not isinstance(v, str) else v
                                  for k, v in self.p.items()},
+            # One entry per campaign run: what was recorded, what was skipped and why.
+            "runs": self._runs,
         })))
 
     def _say(self, text: str) -> None:
@@ -317,16 +423,20 @@ class AimerNode(Node):
         self.get_logger().info(text)
 
     def _run(self, what: str, fn, response):
-        """Run a blocking aim/campaign. It runs on the service node's own executor thread, so the
-        main executor keeps delivering joint states and spots meanwhile."""
+        """Run a blocking aim/campaign (on a worker thread of the executor); one at a time."""
         if not self._busy.acquire(blocking=False):
-            response.success, response.message = False, f"{what} refused: the aimer is busy ({self.state})"
+            response.success, response.message = False, f"[busy] {what} refused: the aimer is busy ({self.state})"
             return response
         self.state = what
+        self._cancel.clear()
         try:
             response.success, response.message = True, fn()
+        except Refused as exc:
+            response.success, response.message = False, f"[{exc.code}] {what} refused: {exc}"
+        except CampaignCancelled as exc:
+            response.success, response.message = False, f"[cancelled] {what}: {exc}"
         except CalibError as exc:
-            response.success, response.message = False, f"{what} failed: {exc}"
+            response.success, response.message = False, f"[failed] {what} failed: {exc}"
         finally:
             self.state = "idle"
             self._busy.release()
@@ -360,16 +470,69 @@ class AimerNode(Node):
                 except CalibError as exc:
                     raise AimingError(f"design optimisation: {exc}") from None
                 design = choice.design
-                self._publish_campaign(design, optimised=True)
+                self._design_used = (design, True)
+                self._publish_campaign()
                 self._say(f"optimised design ({choice.criterion}): s = "
                           f"{', '.join(f'{v * 1e3:+.0f}' for v in design.s_m)} mm, phi = "
                           f"{', '.join(f'{np.degrees(v):+.0f}' for v in design.phi_rad)} deg")
-            n = aimer.run_campaign(design, self._record_now,
-                                   progress=lambda k, total, sp: self._say(
-                                       f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg)"))
-            return (f"campaign done: {n} joint sets recorded in {time.monotonic() - t0:.1f} s "
+            run = {"design": {"s_m": list(design.s_m), "phi_rad": list(design.phi_rad)}, "recorded": [],
+                   "skipped": [], "cancelled": False, "stopped": ""}
+            self._runs.append(run)
+
+            def skipped(p):
+                run["skipped"].append(p.to_dict())
+                self._say(f"skipped s = {p.s_m:+.3f} m, phi = {np.degrees(p.phi_rad):+.0f} deg: {p.reason}")
+                self._publish_campaign()
+
+            def progress(k, total, sp):
+                run["recorded"].append({"s_m": sp[0], "phi_rad": sp[1]})
+                self._say(f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg)")
+
+            try:
+                rep = aimer.run_campaign(design, self._record_now, progress=progress, on_skip=skipped,
+                                         min_poses=self.p["min_poses_per_placement"])
+            except AimingError as exc:
+                run["stopped"] = str(exc)
+                raise
+            finally:
+                self._publish_campaign()
+            run.update(rep.to_dict())
+            self._publish_campaign()
+            if rep.cancelled:
+                raise CampaignCancelled(f"{rep.summary()}; what was recorded stays")
+            return (f"campaign done: {rep.summary()} in {time.monotonic() - t0:.1f} s "
                     f"({aimer.moves} moves, {aimer.probes} probe)")
         return self._run("campaign", go, response)
+
+    def _srv_cancel(self, _req, response):
+        if not self._busy.locked():
+            response.success, response.message = False, "[idle] nothing to cancel"
+            return response
+        self._cancel.set()
+        response.success, response.message = True, f"cancelling the {self.state}: the arm stops after this move"
+        self.get_logger().warning(response.message)
+        return response
+
+    def _srv_check(self, _req, response):
+        """Walk the configured design from where the arm is (aimed) on the nominal model, without moving."""
+        q = self._reading()
+        if q is None:
+            response.success, response.message = False, "[no_joint_states] no joint_states from the robot"
+            return response
+        try:
+            check = check_design(self.model, q, self.design)
+        except CalibError as exc:
+            response.success, response.message = False, f"[failed] check_campaign: {exc}"
+            return response
+        ok = check.predicted_std is not None and len(check.reachable) >= self.p["min_poses_per_placement"]
+        response.success = ok
+        response.message = ("" if ok else "[unreachable] ") + "check_campaign from the current pose: " + check.summary()
+        self._say(response.message)
+        return response
+
+    def shutdown(self) -> None:
+        """At node shutdown: a running aim or campaign stops at its next move."""
+        self._cancel.set()
 
     def _check(self):
         with self._cond:
@@ -380,11 +543,22 @@ class AimerNode(Node):
             level = ERROR if self.state != "idle" else WARN
         return level, f"{self.state}; last: {self.last}", {
             "state": self.state, "joint_states_age_s": f"{age:.3f}", "spots_age_s": f"{spot_age:.3f}",
-            "command_interface": self.p["command_interface"]}
+            "command_interface": self.p["command_interface"], "velocity_scale": f"{self.p['velocity_scale']:g}",
+            "position_commands_sent": self.n_commands,
+            "largest_command_step_rad": f"{self.max_command_step_rad:.6f}",
+            "joint_states_dropped": self.n_bad_joint_states}
+
+
+class Refused(AimingError):
+    """The aimer will not start: a stable code for callers, and the reason."""
+
+    def __init__(self, code: str, text: str):
+        super().__init__(text)
+        self.code = code
 
 
 def main(args: list[str] | None = None) -> None:
-    sys.exit(run(AimerNode, args))
+    sys.exit(run(AimerNode, args, threads=3))
 
 
 if __name__ == "__main__":

@@ -42,6 +42,11 @@ LATEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Reliab
                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STREAM = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                     durability=DurabilityPolicy.VOLATILE)
+# What stream subscriptions (joint states, spots) ask for: best effort matches best-effort publishers
+# (SensorDataQoS, what most sensor drivers use) and reliable ones alike; a RELIABLE subscription hears
+# only reliable publishers.
+STREAM_IN = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                       durability=DurabilityPolicy.VOLATILE)
 
 OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR, DiagnosticStatus.STALE)
 
@@ -98,13 +103,6 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
-def _spin_quietly(executor) -> None:
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-
-
 def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 1,
         events: bool = False) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2.
@@ -115,12 +113,12 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
     """
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
+    executor = None
     code = 0
-    sides: list = []
     try:
         node = node_cls()
         # rclpy's multi-threaded executor costs several times more CPU per
-        # message: only nodes that block in a callback (the aimer) use it.
+        # message: only the node whose services block for minutes (the aimer) uses it.
         if events:
             from rclpy.experimental import EventsExecutor
             executor = EventsExecutor()
@@ -136,13 +134,6 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
             # A KeyboardInterrupt raised inside a Python callback run by the C++ EventsExecutor comes
             # out as a pybind11 conversion error with a traceback: SIGINT shuts down instead.
             signal.signal(signal.SIGINT, stop)
-        # Nodes whose callbacks block (the aimer's services) get their own executor thread.
-        for extra in getattr(node, "extra_nodes", ()):
-            side = SingleThreadedExecutor()
-            side.add_node(extra)
-            thread = threading.Thread(target=_spin_quietly, args=(side,), name=f"spin-{extra.get_name()}", daemon=True)
-            thread.start()
-            sides.append((side, thread))
         while rclpy.ok():
             try:
                 executor.spin_once(timeout_sec=0.5)
@@ -158,14 +149,11 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         code = exc.exit_code
     finally:
         code = code or int(getattr(node, "exit_code", 0) or 0)      # a node that failed while running
-        for side, thread in sides:
-            side.shutdown(timeout_sec=1.0)
-            thread.join(timeout=2.0)
         if node is not None:
             if hasattr(node, "shutdown"):
                 node.shutdown()
-            for extra in getattr(node, "extra_nodes", ()):
-                extra.destroy_node()
+            if executor is not None:
+                executor.shutdown(timeout_sec=2.0)
             node.destroy_node()
         rclpy.try_shutdown()
     return code

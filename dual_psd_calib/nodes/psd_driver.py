@@ -45,7 +45,8 @@ from ..device.serial_link import SerialLink
 from ..device.spots import DeviceConfig, frame_spots
 from ..core.virtual_psd import VirtualPSD
 from ..errors import InputError
-from .common import ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, WARN, Diagnostics, declare, run
+from .common import (ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, STREAM_IN, WARN, Diagnostics,
+                     declare, run)
 
 NODE_NAME = "psd_driver"
 FRAME_IDS = ("psd1", "psd2")
@@ -188,7 +189,7 @@ class SimSource(SpotSource):
         self.reject_reason = ""
         self._state = "none"          # none | fresh | stale: for one log line per change
         self._group_sub = MutuallyExclusiveCallbackGroup()
-        self._sub = node.create_subscription(JointState, self.topic, self._on_joint_state, STREAM,
+        self._sub = node.create_subscription(JointState, self.topic, self._on_joint_state, STREAM_IN,
                                              callback_group=self._group_sub)
         self._next: float | None = None   # monotonic time of the next sample due
         self._last_stamp_ns = 0

@@ -33,7 +33,7 @@ from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
 from .common import (CAMPAIGN, ERROR, JOINT_SETS, LATEST, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
-                     STREAM, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
+                     STREAM, STREAM_IN, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
 
 DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/bags"
 # The raw streams recorded with record_streams: (topic, type, type name in the bag).
@@ -146,8 +146,9 @@ class Recorder(Node):
             resolved = self.resolve_topic_name(topic)
             self._stream_topics[resolved] = typename
             self.create_subscription(cls, topic, self._raw_handler(resolved, handlers.get(topic)),
-                                     QoSProfile(depth=depth, history=STREAM.history, reliability=STREAM.reliability,
-                                                durability=STREAM.durability), raw=True)
+                                     QoSProfile(depth=depth, history=STREAM_IN.history,
+                                                reliability=STREAM_IN.reliability,
+                                                durability=STREAM_IN.durability), raw=True)
         self._open_bag()
         self.create_subscription(String, CAMPAIGN, self._on_campaign, LATEST)
         self.create_timer(flush, self._commit_streams)

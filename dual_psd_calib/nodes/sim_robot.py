@@ -25,7 +25,7 @@ from ..core.robot_sim import EncoderModel, JointFollower
 from ..core.simcell import load_cell
 from ..errors import InputError
 from . import common
-from .common import OK, WARN, declare, run
+from .common import ERROR, OK, WARN, declare, run
 
 # At most this many integration steps per timer callback: if the process
 # stalls for longer, the simulation drops the backlog instead of racing.
@@ -51,9 +51,12 @@ class SimRobot(Node):
                                     seed=p["seed"])
 
         self.dt = 1.0 / p["rate_hz"]
-        self.n_received = self.n_rejected = self.n_clamped = 0
+        self.n_received = self.n_rejected = self.n_clamped = self.n_too_far = 0
+        self.largest_step_rad = 0.0              # largest distance of a position command from the arm
+        self._last_command: tuple[float, np.ndarray] | None = None    # (monotonic time, set point)
         self._n_published = 0
         self._last_diag = (time.monotonic(), 0, 0, 0)       # time, published, rejected, clamped
+        self._too_far_seen = 0
 
         self.pub_states = self.create_publisher(JointState, common.JOINT_STATES, common.STREAM)
         self.pub_true = self.create_publisher(JointState, common.SIM_TRUE_JOINT_STATES, common.STREAM)
@@ -103,6 +106,11 @@ class SimRobot(Node):
                                          "six start joint readings [rad] (empty = the placement's start pose)",
                                          read_only=True)
         d["seed"] = declare(self, "seed", 0, "seed of the encoder noise generator", read_only=True)
+        d["max_command_step_rad"] = declare(self, "max_command_step_rad", 0.0,
+                                            "strict mode, like a real driver: a position command farther than "
+                                            "this from where the arm is is rejected (ERROR in /diagnostics) "
+                                            "[rad]; 0 = off, every set point is ramped to", lo=0.0, hi=10.0,
+                                            read_only=True)
         if d["initial_positions"] is None:
             d["initial_positions"] = []
         self.params = d
@@ -139,7 +147,23 @@ class SimRobot(Node):
             return self._reject(f"{q.size} values, expected {len(self.joint_names)}")
         if not np.isfinite(q).all():
             return self._reject("non-finite value")
-        if self.follower.set_target(q):
+        f = self.follower
+        step = float(np.max(np.abs(q - f.q)))
+        self.largest_step_rad = max(self.largest_step_rad, step)
+        limit = self.params["max_command_step_rad"]
+        if limit > 0 and step > limit:
+            self.n_too_far += 1
+            self._last_command = None
+            return self._reject(f"set point {step:.4f} rad from the arm, over max_command_step_rad {limit:g}")
+        # A stream of set points moves: feed its velocity forward (for about one command period), so the
+        # arm follows the stream rather than stopping at each set point.
+        velocity, hold, now = None, 0.0, time.monotonic()
+        if self._last_command is not None:
+            gap = now - self._last_command[0]
+            if 1e-4 < gap <= 0.1:
+                velocity, hold = (q - self._last_command[1]) / gap, 1.5 * gap
+        self._last_command = (now, q)
+        if f.set_target(q, velocity, hold):
             self._clamped()
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
@@ -214,16 +238,26 @@ class SimRobot(Node):
         rate = (self._n_published - published) / max(now - t, 1e-9)
         new_rejected, new_clamped = self.n_rejected - rejected, self.n_clamped - clamped
         problems = []
+        too_far = self.n_too_far - self._too_far_seen
+        self._too_far_seen = self.n_too_far
+        if too_far:
+            problems.append(f"{too_far} position command(s) farther than max_command_step_rad from the arm")
         if new_rejected:
             problems.append(f"{new_rejected} command(s) rejected")
         if new_clamped:
             problems.append(f"{new_clamped} command(s) clamped to the joint limits")
         level, text = (WARN, "; ".join(problems)) if problems else (OK, "moving" if self.follower.moving else "at rest")
+        if too_far:
+            level = ERROR
+        if self.n_too_far:
+            text += f" ({self.n_too_far} too-far command(s) rejected since start)"
         return level, text, {
             "moving": self.follower.moving,
             "commands received": self.n_received,
             "commands rejected": self.n_rejected,
             "commands clamped": self.n_clamped,
+            "commands too far from the arm": self.n_too_far,
+            "largest command step [rad]": f"{self.largest_step_rad:.6f}",
             "publish rate achieved [Hz]": f"{rate:.1f}",
             "publish rate requested [Hz]": f"{self.params['rate_hz']:g}",
             "command interface": self.params["command_interface"],
