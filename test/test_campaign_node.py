@@ -1,0 +1,148 @@
+"""The aimer's campaign over ROS on a cell it did not come with: an operator's placement at joint 6 = -175 deg,
+best-effort sensor publishers, bad joint states on the wire, an unreachable design point, a cancel."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cells import cell_around_pose
+
+STRICT = "0.05"          # sim_robot's max_command_step_rad: the aimer at velocity_scale 0.2 leads by <= 0.025 rad
+
+
+def _graph(ros, cell_path, tmp_path, *, relay: bool, design=None, extra_aimer=()):
+    """sim_robot (strict) + psd_driver + recorder + aimer on the cell; optionally behind a best-effort relay."""
+    sim_remap = ["-r", "joint_states:=raw/joint_states"] if relay else []
+    psd_remap = ["-r", "psd1/spot:=raw/psd1/spot", "-r", "psd2/spot:=raw/psd2/spot"] if relay else []
+    ros.procs.start("sim_robot", "-p", f"cell_file:={cell_path}", "-p", "max_acceleration_rad_s2:=60.0",
+                    "-p", f"max_command_step_rad:={STRICT}", *sim_remap)
+    ros.procs.start("psd_driver", "-p", f"cell_file:={cell_path}", "-p", "rate_hz:=250.0", *psd_remap)
+    ros.procs.start("recorder", "-p", f"output_dir:={tmp_path / 'bags'}", "-p", "still_tolerance_rad:=4e-5",
+                    "-p", "settle_window_s:=0.2")
+    args = ["-p", "spot_samples:=5", "-p", "record_settle_s:=0.22", "-p", "drift_limit_m:=0.002",
+            "-p", "max_iterations:=20", "-p", "velocity_scale:=0.2", "-p", "acceleration_scale:=1.0",
+            *extra_aimer]
+    if design is not None:
+        args += ["-p", f"design_s_m:={list(design[0])}", "-p", f"design_phi_rad:={list(design[1])}"]
+    ros.procs.start("aimer", *args)
+
+
+def _best_effort_relay(ros):
+    """Republish the drivers' raw topics with SensorDataQoS (best effort), as most sensor drivers publish."""
+    from geometry_msgs.msg import PointStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+    n = ros.node
+    pubs = {t: n.create_publisher(c, t, qos_profile_sensor_data)
+            for t, c in (("/joint_states", JointState), ("/psd1/spot", PointStamped), ("/psd2/spot", PointStamped))}
+    for t, c in (("/joint_states", JointState), ("/psd1/spot", PointStamped), ("/psd2/spot", PointStamped)):
+        n.create_subscription(c, "/raw" + t, pubs[t].publish, 50)
+    return pubs
+
+
+def _listen(ros):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    seen = {"progress": [], "diag": {}, "sets": [], "campaign": None}
+    latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node.create_subscription(String, "/aimer/progress", lambda m: seen["progress"].append(m.data), 50)
+    ros.node.create_subscription(String, "/aimer/campaign", lambda m: seen.update(campaign=json.loads(m.data)),
+                                 latched)
+    ros.node.create_subscription(JointState, "/calibration/joint_sets", lambda m: seen["sets"].append(m), latched)
+
+    from geometry_msgs.msg import PointStamped
+    seen["spot"] = False
+    from rclpy.qos import qos_profile_sensor_data          # hears best-effort and reliable publishers
+    ros.node.create_subscription(PointStamped, "/psd2/spot",
+                                 lambda m: seen.update(spot=seen["spot"] or bool(np.isfinite(m.point.x))),
+                                 qos_profile_sensor_data)
+
+    def diag(msg):
+        for st in msg.status:
+            seen["diag"][st.name] = (st.level, st.message, {v.key: v.value for v in st.values})
+    ros.node.create_subscription(DiagnosticArray, "/diagnostics", diag, 50)
+    return seen
+
+
+def test_campaign_across_joint_6_half_turn_with_best_effort_sensors_and_an_unreachable_point(ros, cell, tmp_path):
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import Trigger
+    q_near = np.radians([10.0, 5.0, 20.0, 0.0, 60.0, -175.0])
+    design = ((-0.05, 0.0, 0.05, -0.4), (-0.6, 0.0, 0.6))        # s = -0.4 m runs into a joint limit
+    c = cell_around_pose(tmp_path, cell, q_near, design=design)
+    _graph(ros, c.path, tmp_path, relay=True, design=design)
+    _best_effort_relay(ros)
+    seen = _listen(ros)
+    # A broken publisher on /joint_states: 6 names, 5 positions. The aimer must drop these, not die.
+    bad = ros.node.create_publisher(JointState, "/joint_states", 10)
+    ros.node.create_timer(0.1, lambda: bad.publish(JointState(name=list(c.model.joint_names),
+                                                              position=[0.1] * 5)))
+    run = ros.node.create_client(Trigger, "/aimer/run_campaign")
+    assert ros.spin_until(lambda: seen["spot"], 60.0)           # discovery done, the beam on the device
+    res = ros.call(run, Trigger.Request(), 240.0)
+    assert res.success, res.message
+    assert "9 of 12 poses recorded, 3 skipped" in res.message, res.message
+    assert res.message.count("s = -0.400 m") == 3
+    assert len(seen["sets"]) == 9
+    q6 = np.degrees([m.position[5] for m in seen["sets"]])
+    assert q6.min() < -180.0 < q6.max(), q6                       # joint 6 went past -180 deg and back
+    assert sum("skipped" in m for m in seen["progress"]) == 3
+    ros.spin_until(lambda: seen["campaign"] is not None and seen["campaign"]["runs"]
+                   and seen["campaign"]["runs"][-1].get("total") == 12, 5.0)
+    run_doc = seen["campaign"]["runs"][-1]
+    assert len(run_doc["recorded"]) == 9 and [p["s_m"] for p in run_doc["skipped"]] == [-0.4] * 3
+    assert all(p["reason"] for p in run_doc["skipped"])
+    # The strict driver never saw a set point too far from the arm; the aimer's steps stayed within one period.
+    ros.spin_until(lambda: "sim_robot: robot" in seen["diag"] and "aimer: servo" in seen["diag"], 5.0)
+    time.sleep(1.1)
+    ros.spin_until(lambda: False, 1.2)
+    sim = seen["diag"]["sim_robot: robot"][2]
+    aim = seen["diag"]["aimer: servo"][2]
+    assert sim["commands too far from the arm"] == "0", sim
+    v_limit = 0.2 * float(np.max(c.model.max_velocity_rad_s)) / 250.0
+    assert 0 < float(aim["largest_command_step_rad"]) <= v_limit * (1 + 1e-6), aim
+    assert int(aim["joint_states_dropped"]) > 10
+    assert ros.procs.procs[3][1].poll() is None                   # the aimer is alive
+    assert "positions; dropped" in ros.procs.log("aimer")
+
+
+def test_cancel_mid_campaign_keeps_what_was_recorded_and_services_answer_meanwhile(ros, cell, tmp_path):
+    from std_srvs.srv import Trigger
+    c = cell_around_pose(tmp_path, cell, np.radians([10.0, 5.0, 20.0, 0.0, 60.0, 40.0]),
+                         design=((-0.05, 0.0, 0.05), (-0.6, 0.0, 0.6)))
+    _graph(ros, c.path, tmp_path, relay=False)
+    seen = _listen(ros)
+    check = ros.node.create_client(Trigger, "/aimer/check_campaign")
+    run = ros.node.create_client(Trigger, "/aimer/run_campaign")
+    cancel = ros.node.create_client(Trigger, "/aimer/cancel")
+    res = ros.call(cancel, Trigger.Request(), 30.0)
+    assert not res.success and res.message.startswith("[idle]")
+    assert ros.spin_until(lambda: seen["spot"], 60.0)
+    assert run.wait_for_service(timeout_sec=30.0)
+    fut = run.call_async(Trigger.Request())
+    assert ros.spin_until(lambda: len(seen["sets"]) >= 2, 120.0), seen["progress"]
+    # While the campaign runs: check_campaign, a second run (refused: busy) and cancel all answer.
+    t0 = time.monotonic()
+    busy = ros.call(run, Trigger.Request(), 10.0)
+    assert not busy.success and busy.message.startswith("[busy]")
+    chk = ros.call(check, Trigger.Request(), 10.0)
+    assert "design points reachable" in chk.message
+    res = ros.call(cancel, Trigger.Request(), 10.0)
+    assert res.success, res.message
+    assert time.monotonic() - t0 < 10.0
+    n_at_cancel = len(seen["sets"])
+    assert ros.spin_until(fut.done, 30.0)
+    out = fut.result()
+    assert not out.success and out.message.startswith("[cancelled]"), out.message
+    ros.spin_until(lambda: False, 1.0)
+    assert n_at_cancel <= len(seen["sets"]) <= n_at_cancel + 1 < 9          # it stopped within one pose
+    assert f"{len(seen['sets'])} of 9 poses recorded" in out.message
+    # What was recorded stays: in the bag, as acknowledged.
+    from dual_psd_calib.io.bag import read_joint_sets
+    bag = next((tmp_path / "bags").glob("calib_*"))
+    assert len(read_joint_sets(bag).q_rad) == len(seen["sets"])
