@@ -1,6 +1,6 @@
 # Parameters of the aimer node, with their defaults (SI units).
 #   ros2 run dual_psd_calib aimer --ros-args --params-file aimer.params.yaml
-aimer:
+/**/aimer:
   ros__parameters:
     model_file: ""                  # robot model YAML; "" = the packaged IRB120
     command_interface: position     # position | trajectory
@@ -25,3 +25,7 @@ aimer:
     spot_timeout_s: 2.0             # give up without settled spots [s]
     record_service: recorder/record # service that records a joint set
     record_settle_s: 0.4            # wait this long still before asking to record [s]
+    velocity_scale: 0.1             # fraction of the model's rated joint speeds the moves use, 0.001..1
+    acceleration_scale: 0.5         # fraction of the model's joint acceleration limits, 0.001..1
+    command_rate_hz: 250.0          # position set points per second while moving (EGM's rate), 10..1000
+    min_poses_per_placement: 5      # a campaign that records fewer poses than this fails

@@ -1,6 +1,6 @@
 # psd_driver: every parameter with its default.
 #   ros2 run dual_psd_calib psd_driver --ros-args --params-file config/psd_driver.params.yaml
-psd_driver:
+/**/psd_driver:
   ros__parameters:
     mode: sim                 # spot source: sim (virtual dual-PSD of the sim cell) | serial (the device)
     rate_hz: 500.0            # sim: spot publish rate [Hz], 1..5000 (run-time changeable)

@@ -1,7 +1,7 @@
 # Parameters of the sim_robot node, with their defaults (SI units).
 #   ros2 run dual_psd_calib sim_robot --ros-args --params-file sim_robot.params.yaml
 # All are read at start-up (read-only afterwards).
-sim_robot:
+/**/sim_robot:
   ros__parameters:
     cell_file: ""                    # sim cell YAML; "" = the packaged config/sim_cell.yaml
     rate_hz: 250.0                   # simulation and joint_states rate [Hz], 10..2000
@@ -15,3 +15,5 @@ sim_robot:
     initial_placement: ""            # start at this placement's start pose; "" = the cell's first placement
     initial_positions: []            # six start readings [rad]; empty = the placement's start pose
     seed: 0                          # seed of the encoder noise generator
+    max_command_step_rad: 0.0        # strict mode, like a real driver: reject a position command farther than
+                                     # this from the arm (ERROR in /diagnostics) [rad]; 0 = off

@@ -146,3 +146,23 @@ def test_cancel_mid_campaign_keeps_what_was_recorded_and_services_answer_meanwhi
     from dual_psd_calib.io.bag import read_joint_sets
     bag = next((tmp_path / "bags").glob("calib_*"))
     assert len(read_joint_sets(bag).q_rad) == len(seen["sets"])
+
+
+def test_params_file_applies_under_a_namespace_and_unknown_names_are_warned(ros, tmp_path):
+    """The packaged params files are keyed /**/<node>: they apply to a namespaced node; a misspelt name is told."""
+    from pathlib import Path
+    import yaml
+    from rcl_interfaces.srv import GetParameters
+    raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "config" / "aimer.params.yaml").read_text())
+    (key,) = raw
+    assert key == "/**/aimer"
+    raw[key]["ros__parameters"]["velocity_scale"] = 0.3
+    raw[key]["ros__parameters"]["velocity_scal"] = 0.5               # a typo
+    params = tmp_path / "aimer.yaml"
+    params.write_text(yaml.safe_dump(raw))
+    ros.procs.start("aimer", "--params-file", str(params), "-r", "__ns:=/cell1")
+    get = ros.node.create_client(GetParameters, "/cell1/aimer/get_parameters")
+    res = ros.call(get, GetParameters.Request(names=["velocity_scale", "command_rate_hz"]), 30.0)
+    assert [v.double_value for v in res.values] == [0.3, 250.0]
+    assert ros.spin_until(lambda: "velocity_scal' is not one of this node's" in ros.procs.log("aimer"), 10.0)
+    assert ros.procs.log("aimer").count("is not one of this node's") == 1

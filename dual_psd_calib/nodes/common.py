@@ -79,6 +79,19 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
     return value
 
 
+def warn_unknown_parameters(node: Node) -> list[str]:
+    """One warning line per parameter given to the node (params file, -p) that it does not declare.
+
+    rclpy keeps such overrides without a word; a misspelt name in a params file would silently leave
+    the default in force. (rclpy has no public accessor for the overrides: read its attribute if there.)
+    """
+    given = getattr(node, "_parameter_overrides", None) or {}
+    unknown = sorted(n for n in given if not node.has_parameter(n))
+    for name in unknown:
+        node.get_logger().warning(f"parameter '{name}' is not one of this node's; ignored (misspelt?)")
+    return unknown
+
+
 class Diagnostics:
     """Publishes one DiagnosticStatus per registered check on /diagnostics, at a fixed rate."""
 
@@ -117,6 +130,7 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
     code = 0
     try:
         node = node_cls()
+        warn_unknown_parameters(node)
         # rclpy's multi-threaded executor costs several times more CPU per
         # message: only the node whose services block for minutes (the aimer) uses it.
         if events:
