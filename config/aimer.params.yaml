@@ -4,6 +4,8 @@
   ros__parameters:
     model_file: ""                  # robot model YAML; "" = the packaged IRB120
     command_interface: position     # position | trajectory
+    position_command_topic: forward_position_controller/commands          # Float64MultiArray set points
+    trajectory_command_topic: joint_trajectory_controller/joint_trajectory # JointTrajectory
     gain: 1.0                       # servo gain lambda, 0.05..1.5
     damping_m_per_rad: 0.001        # damped least squares mu [m/rad]
     tolerance_m: 2.0e-06            # aimed when every spot coordinate is within this [m]

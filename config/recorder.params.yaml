@@ -39,3 +39,6 @@
     still_velocity_tolerance_rad_s: 0.0
     # The arm's six joint names in the model's order (the order of every joint set).
     joint_names: ["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"]
+    # Command topics recorded into the bag (abb_ros2: forward_command_controller_position/commands).
+    position_command_topic: forward_position_controller/commands
+    trajectory_command_topic: joint_trajectory_controller/joint_trajectory

@@ -166,3 +166,26 @@ def test_params_file_applies_under_a_namespace_and_unknown_names_are_warned(ros,
     assert [v.double_value for v in res.values] == [0.3, 250.0]
     assert ros.spin_until(lambda: "velocity_scal' is not one of this node's" in ros.procs.log("aimer"), 10.0)
     assert ros.procs.log("aimer").count("is not one of this node's") == 1
+
+
+def test_abb_ros2_params_file_is_known_to_every_node_it_names(ros, tmp_path):
+    """config/abb_ros2.params.yaml: every name in it is a parameter of its node (no 'not one of' warning)."""
+    from pathlib import Path
+    import yaml
+    path = Path(__file__).resolve().parent.parent / "config" / "abb_ros2.params.yaml"
+    raw = yaml.safe_load(path.read_text())
+    assert set(raw) == {"/**/aimer", "/**/recorder", "/**/psd_driver"}
+    assert raw["/**/aimer"]["ros__parameters"]["position_command_topic"] == \
+        "forward_command_controller_position/commands"
+    for key in raw:
+        node = key.split("/")[-1]
+        extra = ["-p", f"output_dir:={tmp_path / 'bags'}"] if node == "recorder" else []
+        ros.procs.start(node, "--params-file", str(path), *extra, "-r", "__ns:=/irb120")
+    for key in raw:
+        node = key.split("/")[-1]
+        assert ros.spin_until(lambda: "[INFO]" in ros.procs.log(node), 30.0), ros.procs.log(node)
+        assert "is not one of this node's" not in ros.procs.log(node), ros.procs.log(node)
+    # The aimer publishes where abb_ros2's forward controller listens, under the namespace.
+    assert ros.spin_until(
+        lambda: ros.node.count_publishers("/irb120/forward_command_controller_position/commands") == 1, 15.0)
+    assert ros.node.count_publishers("/irb120/forward_position_controller/commands") == 0

@@ -38,7 +38,7 @@ def test_every_node_has_an_entry_point_and_a_params_file():
         assert list(params) == [key] and key in (n, f"/**/{n}") and "ros__parameters" in params[key]
 
 
-@pytest.mark.parametrize("launch_file", ["calibration_cell.launch.py", "replay.launch.py"])
+@pytest.mark.parametrize("launch_file", ["calibration_cell.launch.py", "replay.launch.py", "real_cell.launch.py"])
 def test_launch_file_names_real_executables_and_files(launch_file):
     src = (ROOT / "launch" / launch_file).read_text()
     tree = ast.parse(src)                                  # syntax

@@ -53,6 +53,13 @@ class AimerNode(Node):
             "model_file": declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True),
             "command_interface": declare(self, "command_interface", "position", "command topic to drive",
                                          choices=("position", "trajectory"), read_only=True),
+            "position_command_topic": declare(self, "position_command_topic", common.POSITION_COMMANDS,
+                                              "std_msgs/Float64MultiArray set points, command_interface position "
+                                              "(abb_ros2: forward_command_controller_position/commands)",
+                                              read_only=True),
+            "trajectory_command_topic": declare(self, "trajectory_command_topic", common.TRAJECTORY_COMMANDS,
+                                                "trajectory_msgs/JointTrajectory, command_interface trajectory",
+                                                read_only=True),
             "gain": declare(self, "gain", d.gain, "servo gain lambda", lo=0.05, hi=1.5),
             "damping_m_per_rad": declare(self, "damping_m_per_rad", d.damping_m_per_rad,
                                          "damped least squares mu [m/rad]", lo=0.0, hi=1.0),
@@ -140,9 +147,9 @@ class AimerNode(Node):
         self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM_IN)
         self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM_IN)
         if p["command_interface"] == "position":
-            self._cmd = self.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, 10)
+            self._cmd = self.create_publisher(Float64MultiArray, p["position_command_topic"], 10)
         else:
-            self._cmd = self.create_publisher(JointTrajectory, common.TRAJECTORY_COMMANDS, 10)
+            self._cmd = self.create_publisher(JointTrajectory, p["trajectory_command_topic"], 10)
         self._progress = self.create_publisher(String, "~/progress", 10)
         # Aims and campaigns block for seconds to minutes: they run in their own callback group, on
         # another thread of the multi-threaded executor, while the streams, the recorder's answers,

@@ -97,6 +97,11 @@ class Recorder(Node):
         vel_tol = declare(self, "still_velocity_tolerance_rad_s", 0.0,
                           "if > 0 and joint_states carry velocities: the RMS velocity of every joint over the "
                           "settle window must be below this [rad/s] (0: velocities are not checked)", lo=0.0, hi=10.0)
+        commands = {POSITION_COMMANDS: declare(self, "position_command_topic", POSITION_COMMANDS,
+                                               "position command topic recorded (abb_ros2: "
+                                               "forward_command_controller_position/commands)", read_only=True),
+                    TRAJECTORY_COMMANDS: declare(self, "trajectory_command_topic", TRAJECTORY_COMMANDS,
+                                                 "joint trajectory topic recorded", read_only=True)}
         names = declare(self, "joint_names", _joint_names_default(),
                         "the six joint names of the arm, in the model's order (the order of every joint set)")
         names = [str(n) for n in names]
@@ -143,6 +148,7 @@ class Recorder(Node):
         for topic, cls, typename in STREAMS:
             if topic not in handlers and not self.record_streams:
                 continue
+            topic = commands.get(topic, topic)
             resolved = self.resolve_topic_name(topic)
             self._stream_topics[resolved] = typename
             self.create_subscription(cls, topic, self._raw_handler(resolved, handlers.get(topic)),
