@@ -168,3 +168,22 @@ def test_offline_campaign_across_joint_6_half_turn(tmp_path, cell, q6_deg):
     pred = predicted_std(c.model, camp.exact_joint_sets, c.offsets_rad)
     for i in range(1, 6):
         assert abs(res.offsets_rad[i] - c.offsets_rad[i]) < 5 * pred[f"delta_{i + 1}"] + 1e-6
+
+
+def test_design_check_offline_matches_the_walk(capsys):
+    """design --check: reachable/unreachable points and the predicted 1-sigma, without optimising; exit 3
+    when the reachable points cannot identify the offsets."""
+    import json
+    from dual_psd_calib.cli.main import main
+    q = ["0.17", "0.09", "0.35", "0", "1.05", "-3.05"]             # joint 6 at -175 deg
+    assert main(["design", "--first-pose", *q, "--check", "--s-m", "-0.05", "0", "0.05", "-0.4",
+                 "--phi-rad", "-0.6", "0", "0.6", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["reachable"]) + len(doc["unreachable"]) == 12
+    assert doc["unreachable"] and all(p["s_m"] == -0.4 for p in doc["unreachable"])
+    assert set(doc["predicted_std_deg"]) == {f"delta_{i}" for i in range(2, 7)}
+    assert all(0 < v < 0.05 for v in doc["predicted_std_deg"].values())
+    q6 = np.degrees(np.array(doc["q_rad"])[:, 5])
+    assert q6.min() < -180.0 < q6.max()                               # the walk crosses the half turn
+    assert main(["design", "--first-pose", *q, "--check", "--s-m", "0", "--phi-rad", "0", "0.1"]) == 3
+    assert "no prediction" in capsys.readouterr().out

@@ -209,6 +209,8 @@ def cmd_design(args) -> int:
         default = AIMER_DESIGN
     if not model.within_limits(q_first, 0.0):
         raise InputError("--first-pose is outside the model's joint limits")
+    if args.check:
+        return _check_design(args, model, q_first, default)
     with Progress("designs", 30) as bar:
         choice = optimise_design(model, q_first, levels=(args.levels[0], args.levels[1]), criterion=args.criterion,
                                  progress=lambda done, _n: bar.update(done))
@@ -239,6 +241,20 @@ def cmd_design(args) -> int:
         print(f"{k:<9}{v:>25.5f}{other:>16}")
     print(f"for the aimer: ros2 run dual_psd_calib aimer --ros-args {doc['aimer_parameters']}")
     return 0
+
+
+def _check_design(args, model, q_first, default) -> int:
+    """design --check: the aimer's /aimer/check_campaign, offline."""
+    from ..core.design import PoseDesign, check_design
+    from ..io.results import dumps
+    design = PoseDesign(s_m=tuple(args.s_m) if args.s_m else default.s_m,
+                        phi_rad=tuple(args.phi_rad) if args.phi_rad else default.phi_rad)
+    check = check_design(model, q_first, design)
+    if args.json:
+        print(dumps({"design_s_m": list(design.s_m), "design_phi_rad": list(design.phi_rad), **check.to_dict()}))
+    else:
+        print(check.summary())
+    return 0 if check.predicted_std is not None else 3
 
 
 def cmd_bag_info(args) -> int:
@@ -391,6 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="grid points along s and phi (default 3 3)")
     p.add_argument("--criterion", choices=("A", "D"), default="A",
                    help="A: smallest sum of variances (default); D: smallest determinant")
+    p.add_argument("--check", action="store_true",
+                   help="walk a design (--s-m/--phi-rad, default the aimer's or the cell's) from the first pose on "
+                        "the nominal model without optimising: reachable and unreachable points, predicted 1-sigma "
+                        "(exit 3 when it cannot identify the offsets), as /aimer/check_campaign does")
+    p.add_argument("--s-m", type=float, nargs="+", metavar="S", help="with --check: the design's slides [m]")
+    p.add_argument("--phi-rad", type=float, nargs="+", metavar="PHI", help="with --check: the design's rolls [rad]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_design)
 
