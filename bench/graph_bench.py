@@ -127,3 +127,61 @@ def demo_wall() -> dict:
     doc = run_demo(load_cell(), say=lambda _m: None)
     return {"wall_s": doc["wall_s"], "max_abs_error_deg": max(abs(v) for v in doc["errors_deg"].values()),
             "std_over_crlb": {j: doc["result"]["std_deg"][j] / doc["predicted_std_deg"][j] for j in doc["errors_deg"]}}
+
+
+def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
+    """One placement's default campaign over ROS: sim_robot (strict, rated speeds x velocity_scale) + psd_driver
+    + recorder + aimer at the same velocity_scale. Wall time, moves per recorded pose, largest command step."""
+    import re
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_srvs.srv import Trigger
+    from dual_psd_calib.cli.graph import Graph
+    from dual_psd_calib.core.motion import LEAD_PERIODS
+    from dual_psd_calib.core.simcell import load_cell
+    cell = load_cell()
+    pl = cell.placements[placement]
+    vmax = float(np.max(cell.model.max_velocity_rad_s)) * velocity_scale
+    graph = Graph.create()
+    graph.start("sim_robot", {"initial_placement": pl.label, "max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6,
+                              "max_command_step_rad": (LEAD_PERIODS + 2) * vmax / 250.0 + 2e-3})
+    graph.start("psd_driver", {"placement": pl.label, "rate_hz": 250.0})
+    graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
+                             "settle_window_s": 0.2})
+    graph.start("aimer", {"velocity_scale": velocity_scale, "acceleration_scale": 1.0, "spot_samples": 5,
+                          "record_settle_s": 0.22, "drift_limit_m": 2e-3, "max_iterations": 20,
+                          "move_timeout_s": 60.0})
+    rclpy, ctx, node, ex = ros_client(graph)
+    diag = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            diag[st.name] = {v.key: v.value for v in st.values}
+    try:
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
+        cli = node.create_client(Trigger, "/aimer/run_campaign")
+        t_end = time.monotonic() + 30
+        while not cli.service_is_ready() and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        _spin_for(ex, 3.0)
+        t = time.monotonic()
+        fut = cli.call_async(Trigger.Request())
+        while not fut.done() and time.monotonic() - t < 900:
+            ex.spin_once(timeout_sec=0.01)
+        wall = time.monotonic() - t
+        res = fut.result()
+        _spin_for(ex, 2.2)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        graph.stop()
+    if res is None or not res.success:
+        return {"velocity_scale": velocity_scale, "ok": False, "message": None if res is None else res.message}
+    m = re.search(r"(\d+) of (\d+) poses recorded.*\((\d+) moves, (\d+) probe\)", res.message)
+    recorded, moves = int(m.group(1)), int(m.group(3))
+    aim, sim = diag.get("aimer: servo", {}), diag.get("sim_robot: robot", {})
+    return {"velocity_scale": velocity_scale, "ok": True, "wall_s": wall, "recorded": recorded, "moves": moves,
+            "moves_per_pose": moves / recorded,
+            "largest_command_step_rad": float(aim.get("largest_command_step_rad", "nan")),
+            "one_period_at_scale_rad": vmax / 250.0,
+            "rejected_by_strict_driver": int(sim.get("commands too far from the arm", "-1"))}

@@ -81,6 +81,7 @@ def main() -> int:
     scaling = bench_scaling(cell)
     aim_core = graph_bench.aim_offline()
     aim_ros = graph_bench.aim_over_ros()
+    campaign = [graph_bench.campaign_over_ros(v) for v in (0.1, 1.0)]
     psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
     import bag_bench
     bag_core = bag_bench.write_core()
@@ -95,6 +96,7 @@ def main() -> int:
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
                        "platform": platform.platform()},
            "solver": solver, "scaling": scaling, "aim_offline": aim_core, "aim_ros": aim_ros,
+           "campaign": campaign,
            "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay,
            "serial_parser": serial_parser, "serial_driver": serial_driver, "demo": demo}
     path = Path(__file__).resolve().parent / "results.json"
@@ -116,6 +118,15 @@ def main() -> int:
           f"{aim_core['iterations_max']}), {aim_core['ms_median']:.1f} ms of computation per aim")
     print(f"  over ROS (sim_robot + psd_driver + aimer): median {aim_ros['seconds_median']:.2f} s per aim, "
           f"max {aim_ros['iterations_max']} servo iterations after the 12 probing moves")
+    print("campaign over ROS, one placement (9 poses), sim_robot strict, aimer streaming at velocity_scale:")
+    for c in campaign:
+        if not c["ok"]:
+            print(f"  {c['velocity_scale']:4g}: FAILED {c['message']}")
+            continue
+        print(f"  {c['velocity_scale']:4g}: {c['wall_s']:6.1f} s wall, {c['recorded']} poses, {c['moves']} moves "
+              f"({c['moves_per_pose']:.1f} per pose), largest step between set points "
+              f"{c['largest_command_step_rad']:.5f} rad (one period at that speed {c['one_period_at_scale_rad']:.5f}), "
+              f"{c['rejected_by_strict_driver']} rejected")
     print("psd_driver (mode sim) -> subscriber in another process")
     for p in psd:
         print(f"  {p['requested_hz']:6.0f} Hz requested: {p['achieved_hz']:7.1f} Hz received (ratio {p['ratio']:.3f}), "
