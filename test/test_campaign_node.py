@@ -189,3 +189,29 @@ def test_abb_ros2_params_file_is_known_to_every_node_it_names(ros, tmp_path):
     assert ros.spin_until(
         lambda: ros.node.count_publishers("/irb120/forward_command_controller_position/commands") == 1, 15.0)
     assert ros.node.count_publishers("/irb120/forward_position_controller/commands") == 0
+
+
+def test_trajectory_interface_times_its_points_from_the_limits(ros, cell):
+    """command_interface trajectory: /aimer/aim through sim_robot's trajectory interface; every point's
+    time_from_start keeps every joint within velocity_scale x its rated speed."""
+    from trajectory_msgs.msg import JointTrajectory
+    from std_srvs.srv import Trigger
+    ros.procs.start("sim_robot", "-p", "command_interface:=trajectory", "-p", "max_acceleration_rad_s2:=60.0")
+    ros.procs.start("psd_driver", "-p", "rate_hz:=250.0")
+    ros.procs.start("aimer", "-p", "command_interface:=trajectory", "-p", "velocity_scale:=0.2",
+                    "-p", "acceleration_scale:=1.0")
+    seen = _listen(ros)
+    trajs = []
+    ros.node.create_subscription(JointTrajectory, "/joint_trajectory_controller/joint_trajectory", trajs.append, 100)
+    assert ros.spin_until(lambda: seen["spot"], 60.0)
+    res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 120.0)
+    assert res.success, res.message
+    assert len(trajs) >= 12                                     # the probing moves, then the servo steps
+    v_lim = 0.2 * cell.model.max_velocity_rad_s
+    for tr in trajs:
+        assert list(tr.joint_names) == list(cell.model.joint_names)
+        t = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in tr.points])
+        q = np.array([p.positions for p in tr.points])
+        assert np.all(np.diff(t) > 0) and t[0] > 0
+        if len(q) > 1:
+            assert np.all(np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None] <= v_lim * (1 + 1e-3))

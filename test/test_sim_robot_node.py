@@ -167,3 +167,28 @@ def test_bad_parameter_types_one_line(ros, arg):
     assert bad.wait(10) == 2
     log = ros.procs.log("bad")
     assert "fatal" in log and "Traceback" not in log
+
+
+def test_strict_mode_rejects_a_set_point_too_far_from_the_arm(ros, cell):
+    """max_command_step_rad > 0, like a real driver: a step command is rejected (ERROR), a near one taken."""
+    p, states = start(ros, *EXACT, "-p", "max_command_step_rad:=0.01")
+    diag = Latest(ros, DiagnosticArray, "/diagnostics", 10)
+    assert ros.spin_until(lambda: states.msg is not None, 5.0)
+    q0 = states.position()
+    pub = ros.node.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, 10)
+    far = q0 + np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.05]
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0, 5.0)
+    pub.publish(Float64MultiArray(data=far.tolist()))
+
+    def robot_status():
+        if diag.msg is None:
+            return None
+        return next((s for s in diag.msg.status if s.name == "sim_robot: robot"), None)
+
+    assert ros.spin_until(lambda: robot_status() is not None and robot_status().level == DiagnosticStatus.ERROR, 5.0)
+    values = {v.key: v.value for v in robot_status().values}
+    assert values["commands too far from the arm"] == "1"
+    assert np.abs(states.position() - q0).max() < 1e-12                 # the arm did not move
+    near = q0 + np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.005]
+    assert send_until(ros, pub, Float64MultiArray(data=near.tolist()), at_rest_at(states, near))
+    assert "over max_command_step_rad" in ros.procs.log("sim_robot")
