@@ -20,8 +20,10 @@ def _graph(ros, cell_path, tmp_path, *, relay: bool, design=None, extra_aimer=()
     ros.procs.start("sim_robot", "-p", f"cell_file:={cell_path}", "-p", "max_acceleration_rad_s2:=60.0",
                     "-p", f"max_command_step_rad:={STRICT}", *sim_remap)
     ros.procs.start("psd_driver", "-p", f"cell_file:={cell_path}", "-p", "rate_hz:=250.0", *psd_remap)
+    # Behind the test process's relay the streams arrive a hop later (and later still on a loaded machine).
+    ages = ["-p", "joint_states_max_age_s:=1.0", "-p", "spot_max_age_s:=1.0"] if relay else []
     ros.procs.start("recorder", "-p", f"output_dir:={tmp_path / 'bags'}", "-p", "still_tolerance_rad:=4e-5",
-                    "-p", "settle_window_s:=0.2")
+                    "-p", "settle_window_s:=0.2", *ages)
     args = ["-p", "spot_samples:=5", "-p", "record_settle_s:=0.22", "-p", "drift_limit_m:=0.002",
             "-p", "max_iterations:=20", "-p", "velocity_scale:=0.2", "-p", "acceleration_scale:=1.0",
             *extra_aimer]
@@ -142,8 +144,9 @@ def test_cancel_mid_campaign_keeps_what_was_recorded_and_services_answer_meanwhi
     ros.spin_until(lambda: False, 1.0)
     assert n_at_cancel <= len(seen["sets"]) <= n_at_cancel + 1 < 9          # it stopped within one pose
     assert f"{len(seen['sets'])} of 9 poses recorded" in out.message
-    # What was recorded stays: in the bag, as acknowledged.
+    # What was recorded stays: in the bag, as acknowledged (read once the recorder has closed it).
     from dual_psd_calib.io.bag import read_joint_sets
+    ros.procs.stop(next(p for n, p, _ in ros.procs.procs if n == "recorder"))
     bag = next((tmp_path / "bags").glob("calib_*"))
     assert len(read_joint_sets(bag).q_rad) == len(seen["sets"])
 
