@@ -285,6 +285,14 @@ class Aimer:
             history.append(float(np.max(np.abs(e))))
         return AimReport(it, e, self.q.copy(), history)
 
+    def acquire(self, config=None):
+        """From a rough pose: search until both PSDs see the beam, then aim (see :mod:`.acquire`)."""
+        from .acquire import Acquirer
+        rep = Acquirer(self, config, log=self.log).run()
+        self.aim()
+        rep.phase = "aimed"
+        return rep
+
     def move_along_beam(self, ds_m: float, dphi_rad: float) -> int:
         """Slide/roll the beam by (ds, dphi) in capped steps, compensating the drift as it goes.
 

@@ -15,10 +15,10 @@ import numpy as np
 from ..errors import InputError, ModelError
 from .design import PoseDesign, _align, aim_pose, trace_design
 from .jointsets import JointSets
-from .kinematics import beam_jacobians, ik, nearest_equivalent
+from .kinematics import beam_jacobians, fk, ik, nearest_equivalent
 from .model import LaserMount, RobotModel, load_model, load_yaml, read_vector
 from .optics import DualPSD, image_jacobian, pose_from_incident_line, spots
-from .geometry import perpendicular_basis
+from .geometry import perpendicular_basis, rotation
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,30 @@ class SimCell:
         """
         q = self.first_aimed_pose(placement) + np.asarray(placement.start_error_rad)
         return q if near is None else nearest_equivalent(self.model, q, near)
+
+    def rough_pose(self, placement: Placement, offset_m: float, tilt_rad: float, azimuth_rad: float = 0.0,
+                   near: np.ndarray | None = None) -> np.ndarray:
+        """Where an operator might leave the arm: the beam ``offset_m`` from PSD1's centre, ``tilt_rad`` off the line.
+
+        The first aimed pose turned by ``tilt_rad`` about PSD1's centre (about an axis across the beam set by
+        ``azimuth_rad``) and then shifted sideways by ``offset_m``; true kinematics (the sim knows the device).
+        """
+        c1, d = self.placed_device(placement).incident_line()
+        q_aim = self.first_aimed_pose(placement)
+        E = perpendicular_basis(d)
+        u = E @ np.array([np.cos(azimuth_rad), np.sin(azimuth_rad)])
+        v = E @ np.array([-np.sin(azimuth_rad + 1.0), np.cos(azimuth_rad + 1.0)])
+        R = rotation(v, tilt_rad)
+        M = np.eye(4)
+        M[:3, :3] = R
+        M[:3, 3] = c1 - R @ c1 + offset_m * u
+        ref = q_aim if near is None else nearest_equivalent(self.model, q_aim, near)
+        sols = ik(self.model, M @ fk(self.model, q_aim, self.offsets_rad), self.offsets_rad, within_limits=True,
+                  near=ref)
+        if not len(sols):
+            raise InputError(f"placement '{placement.label}': no rough pose {offset_m * 1e3:.0f} mm / "
+                             f"{np.degrees(tilt_rad):.1f} deg off the line within the joint limits")
+        return sols[np.argmin(np.abs(sols - ref).max(axis=1))]
 
     def placement(self, label: str) -> Placement:
         for p in self.placements:
