@@ -1,7 +1,8 @@
 """``dual-psd-calib demo``: the simulated cell end to end, every node its own process.
 
 For each device placement of the cell: the device is (virtually) moved, the
-robot jogged to the operator's start pose, ``/aimer/run_campaign`` walks the
+robot jogged to a rough start pose (the aimer acquires the device from
+there) or the operator's start pose near the line, ``/aimer/run_campaign`` walks the
 pose design and records every aimed joint set; then ``/calibration/identify``
 is called as a client would, and the identified offsets are compared with
 the cell's hidden truth.
@@ -80,7 +81,7 @@ class GraphClient:
 
 
 def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0, psd: str = "sim",
-             optimise_design: bool = False) -> dict:
+             optimise_design: bool = False, rough_start: bool = True) -> dict:
     """Run the graph on ``cell`` and return the demo document (see the CLI's --json).
 
     ``psd``: ``sim`` (psd_driver's virtual device) or ``serial`` (fake_psd_device writing frames to a
@@ -163,21 +164,28 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         node.create_subscription(PointStamped, "/psd1/spot",
                                  lambda m: spot.update(valid=bool(np.isfinite(m.point.x))), 10)
         spin_until(lambda: spot["valid"] and state["q"] is not None, "valid spots and joint states", 60.0)
+        # The operator's rough start at each placement: the beam 9-27 mm from PSD1 and 0.6-2.4 deg off the
+        # line (inside the aimer's acquire radius, 30 mm / 3 deg); the campaign acquires from there.
+        rng = np.random.default_rng(cell.seed)
         for k, pl in enumerate(cell.placements):
-            say(f"placement {k + 1}/{len(cell.placements)} '{pl.label}': device placed, robot jogged to the start pose")
+            say(f"placement {k + 1}/{len(cell.placements)} '{pl.label}': device placed, robot jogged to "
+                + ("a rough start pose" if rough_start else "the start pose"))
             if k > 0:
                 req = SetParameters.Request(parameters=[ParamMsg(name="placement", value=ParameterValue(
                     type=ParameterType.PARAMETER_STRING, string_value=pl.label))])
                 res = call(SetParameters, f"{placement_node}/set_parameters", req, 10.0)
                 if not res.results[0].successful:
                     raise DemoError(f"{placement_node[1:]} refused placement {pl.label}: {res.results[0].reason}")
-                q_start = cell.start_pose(pl, near=state["q"])
-                jog(q_start)
-                spin_until(lambda: state["q"] is not None and np.max(np.abs(state["q"] - q_start)) < 2e-4
-                           and np.max(np.abs(state["qd"])) < 1e-3, "the robot to reach the start pose", 30.0)
                 res = call(Trigger, "/recorder/next_placement", Trigger.Request(), 10.0)
                 if not res.success:
                     raise DemoError(f"recorder: {res.message}")
+            if k > 0 or rough_start:
+                q_start = cell.rough_pose(pl, rng.uniform(0.009, 0.027), np.radians(rng.uniform(0.6, 2.4)),
+                                          rng.uniform(0, 2 * np.pi), near=state["q"]) if rough_start \
+                    else cell.start_pose(pl, near=state["q"])
+                jog(q_start)
+                spin_until(lambda: state["q"] is not None and np.max(np.abs(state["q"] - q_start)) < 2e-4
+                           and np.max(np.abs(state["qd"])) < 1e-3, "the robot to reach the start pose", 30.0)
             res = call(Trigger, "/aimer/run_campaign", Trigger.Request(), 300.0)
             if not res.success:
                 raise DemoError(res.message)
@@ -222,7 +230,7 @@ def cmd_demo(args) -> int:
     cell = load_cell(args.cell)
     quiet = args.json
     say = (lambda _m: None) if quiet else (lambda m: print(m, flush=True))
-    doc = run_demo(cell, say=say, psd=args.psd, optimise_design=args.optimise_design)
+    doc = run_demo(cell, say=say, psd=args.psd, optimise_design=args.optimise_design, rough_start=args.rough_start)
     if args.json:
         print(json.dumps(doc, indent=2, allow_nan=False))
         return 0

@@ -435,6 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "by the serial driver (serial)")
     p.add_argument("--optimise-design", action="store_true", dest="optimise_design",
                    help="the aimer chooses each placement's (s, phi) extents from its first aimed pose")
+    p.add_argument("--no-acquire", action="store_false", dest="rough_start",
+                   help="start each placement near the line (the operator's start pose) instead of from a rough "
+                        "pose the aimer acquires from")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("fake-device", help="the dual-PSD device simulated on a pseudo-terminal (prints its "

@@ -139,6 +139,8 @@ class Acquirer:
         e = np.asarray(self.aimer._measure(), dtype=float)
         if np.isfinite(e).all():
             return AcquireReport(True, 0, "aimed")
+        self.log(f"acquire: searching from [{', '.join(f'{v:.4f}' for v in self.q0)}] rad, "
+                 f"{'PSD1 sees the beam' if np.isfinite(e[:2]).all() else 'no spot'}")
         try:
             return self._search(e)
         except CampaignCancelled:

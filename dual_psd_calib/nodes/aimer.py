@@ -30,6 +30,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from ..core.acquire import AcquireConfig
 from ..core.aiming import AimConfig, Aimer, CampaignCancelled
 from ..core.design import AIMER_DESIGN, PoseDesign, check_design, optimise_design
 from ..core.joint_state import JointStateError, JointStateMap
@@ -116,10 +117,21 @@ class AimerNode(Node):
             "min_poses_per_placement": declare(self, "min_poses_per_placement", 5,
                                                "a campaign fails when it records fewer poses than this", lo=1,
                                                hi=1000),
+            "auto_acquire": declare(self, "auto_acquire", True,
+                                    "run_campaign acquires first when the spots are not valid at its start"),
+            "acquire_radius_m": declare(self, "acquire_radius_m", 0.03,
+                                        "acquire: the beam is within this of PSD1 at the start [m]", lo=0.001,
+                                        hi=0.2),
+            "acquire_angle_rad": declare(self, "acquire_angle_rad", float(np.radians(3.0)),
+                                         "acquire: and its direction within this of the line [rad]", lo=1e-3,
+                                         hi=0.35),
+            "acquire_standoff_m": declare(self, "acquire_standoff_m", 0.3,
+                                          "acquire: roughly how far PSD1 is ahead of the laser [m]", lo=0.05,
+                                          hi=2.0),
         }
         self.model = load_model(p["model_file"] or None)
         self.fine_below_m = 10 * p["tolerance_m"]
-        self.cfg, self.design, self.limits = self._configure(p)
+        self.cfg, self.design, self.limits, self.acquire_cfg = self._configure(p)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._cond = threading.Condition()
@@ -159,6 +171,7 @@ class AimerNode(Node):
         self._busy = threading.Lock()                      # one aim or campaign at a time
         self.create_service(Trigger, "~/aim", self._srv_aim, callback_group=work)
         self.create_service(Trigger, "~/run_campaign", self._srv_campaign, callback_group=work)
+        self.create_service(Trigger, "~/acquire", self._srv_acquire, callback_group=work)
         self.create_service(Trigger, "~/cancel", self._srv_cancel, callback_group=quick)
         self.create_service(Trigger, "~/check_campaign", self._srv_check, callback_group=work)
         self.diag = common.Diagnostics(self)
@@ -169,7 +182,7 @@ class AimerNode(Node):
         base = self.get_fully_qualified_name()
         self.get_logger().info(f"{self.model.name}: {p['command_interface']} commands at "
                                f"{p['velocity_scale']:g} of the rated speeds; services {base}/aim, "
-                               f"{base}/run_campaign, {base}/cancel, {base}/check_campaign")
+                               f"{base}/run_campaign, {base}/acquire, {base}/cancel, {base}/check_campaign")
 
     # -- parameters -------------------------------------------------------------------------
 
@@ -183,9 +196,11 @@ class AimerNode(Node):
                             limit_margin_rad=p["limit_margin_rad"])
             design = PoseDesign(s_m=tuple(p["design_s_m"]), phi_rad=tuple(p["design_phi_rad"]))
             limits = MotionLimits.from_model(self.model, p["velocity_scale"], p["acceleration_scale"])
+            acquire = AcquireConfig(radius_m=p["acquire_radius_m"], angle_rad=p["acquire_angle_rad"],
+                                    standoff_m=p["acquire_standoff_m"])
         except CalibError as exc:
             raise InputError(f"aimer parameters: {exc}") from None
-        return cfg, design, limits
+        return cfg, design, limits, acquire
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Run-time changes are checked as a whole and used from the next aim or campaign on."""
@@ -201,7 +216,7 @@ class AimerNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         self.p = new
         self.fine_below_m = 10 * new["tolerance_m"]
-        self.cfg, self.design, self.limits = built
+        self.cfg, self.design, self.limits, self.acquire_cfg = built
         if not self._busy.locked():
             self._design_used = (self.design, False)
             self._publish_campaign()
@@ -258,6 +273,7 @@ class AimerNode(Node):
         last = self._last_command
         if last is not None and np.max(np.abs(last - cur)) <= 4 * self.p["arrive_tolerance_rad"]:
             return last
+        self._last_command = None          # a new stream from where the arm is (someone else moved it)
         return cur
 
     def _command(self, q: np.ndarray) -> None:
@@ -408,6 +424,9 @@ class AimerNode(Node):
             raise Refused("no_joint_states", "no joint_states from the robot: not moving it blindly")
         if not fresh:
             raise Refused("no_spots", "no spots from the PSD driver: not moving the robot blindly")
+        with self._cond:
+            # Only spots of the arm as it is now count: someone may have jogged it (or moved the device).
+            self._arrived_stamp = self._joint_stamp
         # A new call may follow a new device placement: measure the sensitivity again.
         self.aimer = Aimer(self.model, self.cfg, self.move, self.measure, q, log=self.get_logger().info,
                            cancelled=self._cancel.is_set)
@@ -463,10 +482,25 @@ class AimerNode(Node):
                     f"{np.hypot(*rep.spots_m[:2]) * 1e6:.2f} / {np.hypot(*rep.spots_m[2:]) * 1e6:.2f} um")
         return self._run("aim", go, response)
 
+    def _acquire(self, aimer: Aimer) -> str:
+        rep = aimer.acquire(self.acquire_cfg)
+        text = rep.summary() if rep.moves else "both spots already valid"
+        self._say(f"acquire: {text}; aimed")
+        return text
+
+    def _srv_acquire(self, _req, response):
+        def go():
+            aimer = self._core()
+            text = self._acquire(aimer)
+            return f"acquired: {text}; aimed ({aimer.moves} moves, {aimer.probes} probe)"
+        return self._run("acquire", go, response)
+
     def _srv_campaign(self, _req, response):
         def go():
             aimer = self._core()
             t0 = time.monotonic()
+            if self.p["auto_acquire"] and not np.isfinite(self.measure()).all():
+                self._acquire(aimer)
             design = self.design
             if self.p["design_optimise"]:
                 # Aim first: the design is chosen from this placement's first aimed pose.
