@@ -26,3 +26,6 @@
     loss: "linear"
     # Where the robust loss leaves the quadratic, in whitened units (noise sigmas) (0.1 .. 100).
     loss_scale: 3.0
+    # "offsets": the joint zero offsets (default); "full": the identifiable base parameters of the
+    # geometric model (DH corrections, a Hayati angle for the parallel axes 2-3) and the laser mount.
+    model_scope: "offsets"

@@ -34,6 +34,19 @@ def _config(args, model):
     )
 
 
+def _with_reference_length(model, args):
+    """The model with a_2 (the length gauge of the full scope) set from a measurement, if given."""
+    ref = getattr(args, "reference_length_m", None)
+    if ref is None:
+        return model
+    if not (np.isfinite(ref) and 0.5 * abs(model.a_m[1]) < ref < 1.5 * abs(model.a_m[1])):
+        raise InputError(f"--reference-length-m must be a measured a_2 near the model's {model.a_m[1]:.4f} m, got {ref}")
+    import dataclasses
+    a = model.a_m.copy()
+    a[1] = ref
+    return dataclasses.replace(model, a_m=a)
+
+
 def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
     out = out or sys.stdout
     names = res.joint_names
@@ -61,6 +74,23 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
         mp = res.mount.params
         print(f"laser mount: b2 = {mp['b2']:+.6f}, origin oy = {mp['oy'] * 1e3:+.4f} mm, oz = {mp['oz'] * 1e3:+.4f} mm "
               "(b1 is absorbed by joint_6)", file=out)
+    if res.adequacy is not None:
+        a = res.adequacy
+        print(f"adequacy (chi-square, 99.9 %): {'passed' if a['passed'] else 'FAILED'}, {a['statistic']:.1f} for "
+              f"{a['dof']} degrees of freedom (threshold {a['threshold']:.1f}); variance factor "
+              f"{res.variance_factor:.2f}", file=out)
+    if res.model_scope == "full":
+        def shown(p, v, sd):
+            if p.startswith(("a_", "d_", "oy", "oz")):
+                return f"{p} {v * 1e3:+.4f}+-{sd * 1e3:.4f} mm"
+            if p.startswith(("alpha_", "beta_")):
+                return f"{p} {np.degrees(v):+.5f}+-{np.degrees(sd):.5f} deg"
+            return f"{p} {v:+.6f}+-{sd:.6f}"
+        print(f"model scope full: {len(res.parameters)} base parameters; corrections: " + ", ".join(
+            shown(p, v, sd) for p, v, sd in zip(res.parameters, res.values, res.std) if not p.startswith("delta_")),
+            file=out)
+        print("fixed: " + "; ".join(f"{f['name']} ({f['reason'].split(':')[0]})" for f in res.fixed_parameters),
+              file=out)
     for w in res.warnings:
         print(f"warning: {w}", file=out)
 
@@ -68,10 +98,10 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
 def cmd_identify(args) -> int:
     from ..io.results import dumps, result_dict, result_yaml, write_new
 
-    for opt in ("output", "urdf", "corrections"):      # refuse before any work is done
+    for opt in ("output", "urdf", "corrections", "output_model"):      # refuse before any work is done
         path = getattr(args, opt)
         if path and Path(path).exists():
-            raise InputError(f"{path} exists already; not overwriting (choose another --{opt})")
+            raise InputError(f"{path} exists already; not overwriting (choose another --{opt.replace('_', '-')})")
     model, config, data, res = _identify_bag(args)
     if args.output:
         from ..io.bag import read_custom_data
@@ -81,16 +111,26 @@ def cmd_identify(args) -> int:
         print(dumps(result_dict(res, data)))
     else:
         _print_result_table(res)
-    if args.urdf or args.corrections:
+    if args.urdf or args.corrections or args.output_model:
         from ..io.outputs import correction_table, urdf_fragment
-        if not res.ok:       # a result that is not usable is not written where a controller would take it
-            print("dual-psd-calib identify: not writing --urdf / --corrections: the result is not usable",
+        from ..io.results import model_yaml
+        # A result that is not usable is not written where a controller would take it; --force
+        # overrides the adequacy test only (never a fit that did not converge or is not identifiable).
+        usable = res.ok or (args.force and res.solved)
+        if not usable:
+            why = "the result is not usable" if not res.solved else \
+                "the model does not explain the data (adequacy test failed; --force writes anyway)"
+            print(f"dual-psd-calib identify: not writing --urdf / --corrections / --output-model: {why}",
                   file=sys.stderr)
         else:
+            if not res.ok:
+                print("dual-psd-calib identify: --force: writing although the adequacy test failed", file=sys.stderr)
             if args.urdf:
                 write_new(args.urdf, urdf_fragment(model, res))
             if args.corrections:
                 write_new(args.corrections, correction_table(res))
+            if args.output_model:
+                write_new(args.output_model, model_yaml(res.calibrated_model()))
     return 0 if res.ok else 3
 
 
@@ -100,14 +140,14 @@ def _identify_bag(args):
     A bag whose recording was interrupted gives a result from what was committed: that is said in
     the result's warnings and on stderr.
     """
-    from ..core.identification import identify
+    from ..core.identification import identify_scope
     from ..core.model import load_model
     from ..io.bag import read_joint_sets
-    model = load_model(args.model)
+    model = _with_reference_length(load_model(args.model), args)
     config = _config(args, model)
     notes: list[str] = []
     data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
-    res = identify(model, data, config)
+    res = identify_scope(model, data, config, args.model_scope)
     for note in notes:
         res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
                             "before the interruption")
@@ -297,7 +337,7 @@ def cmd_demo(args) -> int:
 
 def cmd_simulate(args) -> int:
     from ..core.design import predicted_std
-    from ..core.identification import identify
+    from ..core.identification import IdentificationConfig, identify_scope
     from ..core.simcell import load_cell, simulate_campaign
     from ..io.results import dumps, result_dict
 
@@ -306,8 +346,9 @@ def cmd_simulate(args) -> int:
     if args.bag and Path(args.bag).exists():
         raise InputError(f"{args.bag} exists already; not overwriting")
     campaign = simulate_campaign(cell, np.random.default_rng(args.seed if args.seed is not None else cell.seed))
-    res = identify(cell.model, campaign.joint_sets)
-    pred = predicted_std(cell.model, campaign.exact_joint_sets, cell.offsets_rad, cell.mount)
+    res = identify_scope(cell.model, campaign.joint_sets, None, args.model_scope)
+    pred = predicted_std(cell.model, campaign.exact_joint_sets, cell.offsets_rad, cell.mount,
+                         IdentificationConfig(parameters=res.parameters))
     if args.bag:
         from ..io.bag import write_joint_sets
         write_joint_sets(args.bag, campaign.joint_sets, storage=args.storage,
@@ -349,6 +390,11 @@ def _identification_options(p: argparse.ArgumentParser) -> None:
                    help="robust loss of each joint set's whitened residual (default linear: least squares)")
     p.add_argument("--loss-scale", type=float, default=3.0,
                    help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="offsets: the joint zero offsets (default); full: the identifiable base parameters of "
+                        "the geometric model and the laser mount")
+    p.add_argument("--reference-length-m", type=float, dest="reference_length_m",
+                   help="full scope: the measured a_2 [m], the length gauge (default: the model's)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -362,6 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", help="write the result YAML to this new file")
     p.add_argument("--urdf", help="write a URDF fragment with the calibrated joint origins to this new file")
     p.add_argument("--corrections", help="write the per-joint correction table (CSV) to this new file")
+    p.add_argument("--output-model", dest="output_model",
+                   help="write the calibrated robot model (schema of config/irb120.yaml) to this new file")
+    p.add_argument("--force", action="store_true",
+                   help="write --urdf / --corrections / --output-model even when the adequacy test fails")
     _identification_options(p)
     p.set_defaults(func=cmd_identify)
 
@@ -439,6 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="noise seed (default: the cell's)")
     p.add_argument("--bag", help="also write the simulated joint sets to this new bag")
     p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="bag storage (default sqlite3)")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="offsets (default) or full: identify the base parameters of the geometric model too")
     p.set_defaults(func=cmd_simulate)
     return ap
 

@@ -20,13 +20,18 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from ..errors import DataError, IdentificationError
+from ..errors import CalibError, DataError, IdentificationError
 from .geometry import line_deviation, perpendicular_basis, unit
 from .jointsets import JointSets
-from .kinematics import beam, beam_jacobians
+from .kinematics import beam, beam_jacobians, beam_parameter_jacobians, corrected_model
 from .model import LaserMount, RobotModel
 
-ALL_PARAMETERS = ("delta_1", "delta_2", "delta_3", "delta_4", "delta_5", "delta_6", "b1", "b2", "oy", "oz")
+# The geometry (full model scope): additive corrections to the model's a, alpha, d and Hayati beta of
+# each link, after the ten offset/mount parameters.
+GEOMETRY_PARAMETERS = tuple(f"{k}_{i}" for k in ("a", "alpha", "d", "beta") for i in range(1, 7))
+ALL_PARAMETERS = ("delta_1", "delta_2", "delta_3", "delta_4", "delta_5", "delta_6", "b1", "b2", "oy", "oz") \
+    + GEOMETRY_PARAMETERS
+_N_CORE = 10
 OFFSET_PARAMETERS = ALL_PARAMETERS[1:6]
 # delta_6 and b1 are exactly confounded (joint 6 turns about the flange Z),
 # so the mount adds b2, oy, oz only.
@@ -40,6 +45,7 @@ _INDEX = {n: i for i, n in enumerate(ALL_PARAMETERS)}
 # Above this condition number of the whitened Jacobian we warn: a good
 # design (several placements, s and roll spread) stays below 10.
 COND_WARNING = 30.0
+COND_WARNING_FULL = 1000.0
 # Zero offsets beyond this are implausible (wrong model or joint order, or a
 # far-off minimum such as delta_6 + 180 deg, which reverses the beam on its line).
 _MAX_PLAUSIBLE_OFFSET = np.radians(20.0)
@@ -132,6 +138,31 @@ class IdentificationResult:
     whitened_norms: np.ndarray | None = None   # (N,) per joint set, with the noise model's weights
     robust_weights: np.ndarray | None = None   # (N,) the loss's final weights (1: full weight)
     outliers: list[int] = field(default_factory=list)   # indices of the joint sets that do not fit
+    # The chi-square test of the fit: {passed, statistic, dof, threshold}; None where it does not apply
+    # (the paper's unweighted ratios, an unweighted fit).
+    adequacy: dict | None = None
+    model_scope: str = "offsets"
+    fixed_parameters: list[dict] = field(default_factory=list)   # {name, reason}
+    geometry: np.ndarray = field(default_factory=lambda: np.zeros(len(GEOMETRY_PARAMETERS)))  # corrections, SI
+    model: RobotModel | None = None        # the model identified against (its a_2 the length gauge)
+
+    @property
+    def adequate(self) -> bool:
+        return self.adequacy is None or bool(self.adequacy["passed"])
+
+    @property
+    def std_scaled(self) -> np.ndarray:
+        """The 1-sigma scaled by the square root of the variance factor (what the residual says)."""
+        return self.std * np.sqrt(max(self.variance_factor, 0.0))
+
+    def calibrated_model(self) -> RobotModel:
+        """The robot model with what was identified: DH corrections, zero offsets, the laser mount."""
+        import dataclasses
+        if self.model is None:
+            raise IdentificationError("this result carries no model to calibrate")
+        m = corrected_model(self.model, np.r_[self.offsets_rad, self.geometry])
+        mount = self.mount if self.mount_estimated else self.model.laser
+        return dataclasses.replace(m, laser=mount, name=f"{self.model.name} (calibrated)")
 
     def outlier_report(self, data: JointSets | None = None) -> list[dict]:
         """The joint sets that do not fit: number (1-based), placement and stamp (with ``data``),
@@ -147,6 +178,11 @@ class IdentificationResult:
 
     @property
     def ok(self) -> bool:
+        return self.converged and self.identifiable and self.adequate
+
+    @property
+    def solved(self) -> bool:
+        """Converged and identifiable, whatever the adequacy test says (what ``--force`` writes)."""
         return self.converged and self.identifiable
 
     def value(self, name: str) -> float:
@@ -178,6 +214,9 @@ class _Problem:
         self.groups = [np.flatnonzero(data.placement_index() == k) for k in range(len(data.placement_labels))]
         self.labels = data.placement_labels
         self.sigma_q = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
+        # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
+        # offsets/mount only keep the fast path.
+        self.geometric = bool((self.est >= _N_CORE).any())
         self._cache = None
         self._mount_cache = None
 
@@ -203,18 +242,25 @@ class _Problem:
         if self._cache is not None and (self._cache[0] == key or (not jac and self._cache[0] == (key[0], True))):
             return self._cache[1]
         p = self.full(x)
-        b1, b2, oy, oz = p[6:]
+        b1, b2, oy, oz = p[6:_N_CORE]
         mount = self._mount(b1, b2, oy, oz)
+        model = corrected_model(self.model, np.r_[np.zeros(6), p[_N_CORE:]]) if self.geometric else self.model
         if not jac:
-            o, d = beam(self.model, self.q, p[:6], mount)
+            o, d = beam(model, self.q, p[:6], mount)
             out = (o, d, None, None, None)
             self._cache = (key, out)
             return out
-        o, d, J_o, J_d, R = beam_jacobians(self.model, self.q, p[:6], mount)
-        # d/d(parameters): delta_i acts like q_i; b and o act through the mount.
-        n = len(o)
+        n = len(self.q)
         Jo_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
         Jd_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
+        if self.geometric:
+            o, d, Jo30, Jd30, R = beam_parameter_jacobians(model, self.q, p[:6], mount)
+            J_o, J_d = Jo30[:, :, :6], Jd30[:, :, :6]
+            Jo_x[:, :, _N_CORE:] = Jo30[:, :, 6:]
+            Jd_x[:, :, _N_CORE:] = Jd30[:, :, 6:]
+        else:
+            o, d, J_o, J_d, R = beam_jacobians(model, self.q, p[:6], mount)
+        # d/d(parameters): delta_i acts like q_i; b and o act through the mount.
         Jo_x[:, :, :6] = J_o
         Jd_x[:, :, :6] = J_d
         v = np.array([1.0, b1, b2])
@@ -516,7 +562,9 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     for u in unobservable:
         warnings.append(f"not identifiable: the combination {u} is unobservable with these joint sets")
     # Ratio residuals mix units, so their condition number is not comparable.
-    if rank == len(names) and config.method == "symmetric" and cond > COND_WARNING:
+    # The full scope mixes metres and radians in its columns and is ~100 on a good design.
+    if rank == len(names) and config.method == "symmetric" and cond > (COND_WARNING_FULL if problem.geometric
+                                                                        else COND_WARNING):
         warnings.append(f"poorly conditioned design (condition number {cond:.0f}): the offsets amplify "
                         "reading noise; add poses spread further along and about the beam")
     big = [f"delta_{i + 1}" for i in range(6) if abs(p[i]) > _MAX_PLAUSIBLE_OFFSET]
@@ -549,27 +597,65 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     if config.method == "symmetric" and config.weighted and vf > 25:
         warnings.append(f"fit residual {rms * 1e6:.1f} um is {np.sqrt(vf):.0f}x the expected noise: "
                         "an unmodelled error (laser mount? wrong robot model?) or a bad joint set")
+    adequacy = None
+    if config.method == "symmetric" and config.weighted and norms is not None:
+        adequacy = adequacy_test(norms, len(x), len(problem.groups),
+                                 exclude=outliers if config.loss != "linear" else ())
+        if not adequacy["passed"]:
+            warnings.append(
+                f"model inadequate: chi-square {adequacy['statistic']:.1f} > {adequacy['threshold']:.1f} (99.9 % for "
+                f"{adequacy['dof']} degrees of freedom, variance factor {adequacy['statistic'] / adequacy['dof']:.2f}): "
+                "the model does not explain the data (unmodelled geometry such as DH errors, joint compliance, "
+                "or a wrong noise level); the 1-sigma understates the error. Try --model-scope full, "
+                "--estimate-mount, or check --sigma-q-deg / --sigma-psd-um")
     return IdentificationResult(
         method=config.method, parameters=names, values=x.copy(), offsets_rad=p[:6].copy(),
-        mount=LaserMount.from_params(*p[6:]), mount_estimated=mount_est,
+        mount=LaserMount.from_params(*p[6:_N_CORE]), mount_estimated=mount_est,
         converged=converged, iterations=iterations, covariance=cov, std=std, correlation=corr,
         singular_values=sv, condition_number=cond, observability=observability, rank=rank,
         unobservable=unobservable, residuals_m=(e if e is not None else r.reshape(-1, 4)), residual_rms_m=rms,
         variance_factor=vf, cost_history=history, lm_steps=lm_steps, lines=lines, n_joint_sets=len(problem.q),
         n_placements=len(problem.groups), joint_names=problem.model.joint_names, warnings=warnings,
-        loss=config.loss, whitened_norms=norms, robust_weights=rweights, outliers=outliers)
+        loss=config.loss, whitened_norms=norms, robust_weights=rweights, outliers=outliers,
+        adequacy=adequacy, geometry=p[_N_CORE:].copy(), model=problem.model)
+
+
+# The chi-square test's level: a fit that the noise alone explains fails it once in a thousand.
+ADEQUACY_LEVEL = 0.999
+
+
+def adequacy_test(whitened_norms: np.ndarray, n_parameters: int, n_placements: int, exclude=()) -> dict:
+    """Chi-square test of the fit: the sum of squared whitened residuals against its degrees of freedom.
+
+    dof = 4 N - n_parameters - 4 per placement (the lines). With a robust loss the joint sets it
+    flagged as outliers (``exclude``) are left out, with their 4 equations each: they are already named.
+    """
+    from scipy.stats import chi2
+    z = np.asarray(whitened_norms, dtype=float)
+    keep = np.ones(len(z), dtype=bool)
+    keep[list(exclude)] = False
+    dof = int(4 * keep.sum() - n_parameters - 4 * n_placements)
+    stat = float(np.sum(z[keep] ** 2))
+    if dof < 1:
+        return {"passed": True, "statistic": stat, "dof": max(dof, 0), "threshold": float("inf")}
+    threshold = float(chi2.ppf(ADEQUACY_LEVEL, dof))
+    return {"passed": bool(stat <= threshold), "statistic": stat, "dof": dof, "threshold": threshold}
 
 
 def predicted_covariance(model: RobotModel, data: JointSets, truth: np.ndarray,
                          config: IdentificationConfig | None = None) -> np.ndarray:
     """Cramer-Rao bound of a design: the parameter covariance at the true values.
 
-    ``truth`` holds all ten parameters (delta_1..6, b1, b2, oy, oz); the joint
-    sets must be the exact aimed configurations of the design.
+    ``truth`` holds the ten parameters (delta_1..6, b1, b2, oy, oz), optionally followed by the
+    geometry corrections (GEOMETRY_PARAMETERS; absent: zeros); the joint sets must be the exact
+    aimed configurations of the design.
     """
     config = config or IdentificationConfig()
     problem = _Symmetric(model, data, config)
-    problem.base = np.asarray(truth, dtype=float).copy()
+    base = np.zeros(len(ALL_PARAMETERS))
+    truth = np.asarray(truth, dtype=float)
+    base[:len(truth)] = truth
+    problem.base = base
     x = problem.base[problem.est]
     frames = problem.frame(x)
     _, J, *_ = problem.evaluate(x, frames, problem.weights(x, frames))
@@ -604,3 +690,169 @@ def residual_functions(model: RobotModel, data: JointSets, config: Identificatio
         return np.einsum("nij,nj->ni", W, f - ell[problem.gi]).reshape(-1)
 
     return reduced, full, 4 * len(problem.groups)
+
+
+# ------------------------------------------------------------ full model scope
+
+MODEL_SCOPES = ("offsets", "full")
+# The candidates of the full scope: every DH parameter (theta as the zero offset), the Hayati angle of
+# the parallel axes 2-3 (a change of d_2 / d_3 is ill-defined there), and the laser mount.
+FULL_CANDIDATES = ("delta_1",) + OFFSET_PARAMETERS \
+    + tuple(f"{k}_{i}" for k in ("a", "alpha", "d") for i in range(1, 7)) + ("beta_2", "b1", "b2", "oy", "oz")
+# Line constraints carry no length scale: one length is held as the gauge.
+LENGTH_GAUGE = "a_2"
+# Relative size of |R_kk| (normalised columns) below which a candidate adds nothing new.
+_QR_TOLERANCE = 1e-6
+# A column this much smaller than the largest (before normalising) is the effect of the residual left
+# at the linearisation point, not of the parameter: delta_1 and d_1 (a base yaw and height, absorbed by
+# the lines) come out at ~1e-5 on noisy data, identifiable parameters above 1e-2 (rad and m columns
+# compare at the IRB120's ~0.3 m lever arms).
+_DEAD_COLUMN = 1e-3
+
+
+@dataclass(frozen=True)
+class BaseParameters:
+    names: tuple[str, ...]          # identifiable, in the order chosen
+    fixed: tuple[dict, ...]         # {name, reason}
+    rank: int
+
+
+def _whitened_jacobian(model: RobotModel, data: JointSets, config: IdentificationConfig, names) -> np.ndarray:
+    """The whitened, line-projected Jacobian of ``names`` at the model's nominal values."""
+    import dataclasses
+    problem = _Symmetric(model, data, dataclasses.replace(config, parameters=tuple(names), loss="linear"))
+    x = problem.base[problem.est].copy()
+    frames = problem.frame(x)
+    return problem.evaluate(x, frames, problem.weights(x, frames))[1]
+
+
+def select_base_parameters(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
+                           candidates: tuple[str, ...] = FULL_CANDIDATES) -> BaseParameters:
+    """The identifiable base parameters of these joint sets, by QR with column pivoting.
+
+    The columns of the whitened, line-projected Jacobian are normalised; the joint offsets
+    delta_2..delta_6 are taken first (they are what the calibration is for; where a candidate is
+    confounded with one, such as b1 with delta_6, the offset keeps the name), then pivoted QR picks
+    the most independent of the rest until what is left is below _QR_TOLERANCE. Every candidate
+    not chosen is named with its reason: the gauge, unobservable (no effect on the residual), or
+    merged into the chosen ones it is a combination of.
+    """
+    config = config or IdentificationConfig()
+    from scipy.linalg import qr
+    cand = [c for c in candidates if c != LENGTH_GAUGE]
+    J = _whitened_jacobian(model, data, config, cand)
+    norms = np.linalg.norm(J, axis=0)
+    top = norms.max()
+    fixed = [{"name": LENGTH_GAUGE, "reason": f"gauge: line constraints carry no length scale; held at "
+                                              f"{model.a_m[1]:.6f} m (--reference-length-m)"}]
+    dead = norms <= _DEAD_COLUMN * top
+    Jn = J / np.where(dead, 1.0, norms)
+    forced = [i for i, c in enumerate(cand) if c in OFFSET_PARAMETERS and not dead[i]]
+    chosen: list[int] = []
+    if forced:
+        Qf, Rf, pf = qr(Jn[:, forced], mode="economic", pivoting=True)
+        ok = np.abs(np.diag(Rf)) > _QR_TOLERANCE
+        chosen = [forced[k] for k in pf[ok]]
+        chosen = [i for i in forced if i in chosen]
+        Qf = np.linalg.qr(Jn[:, chosen])[0]
+    rest = [i for i in range(len(cand)) if i not in chosen and not dead[i]]
+    if rest:
+        A = Jn[:, rest]
+        if chosen:
+            A = A - Qf @ (Qf.T @ A)
+        _, R, piv = qr(A, mode="economic", pivoting=True)
+        d = np.abs(np.diag(R))
+        chosen += [rest[k] for k, keep in zip(piv, d > _QR_TOLERANCE) if keep]
+    chosen_set = set(chosen)
+    Jc = Jn[:, chosen]
+    for i, c in enumerate(cand):
+        if i in chosen_set:
+            continue
+        if dead[i]:
+            fixed.append({"name": c, "reason": "unobservable: it does not change any beam's line"})
+            continue
+        coef = np.linalg.lstsq(Jc, Jn[:, i], rcond=None)[0]
+        big = np.argsort(-np.abs(coef))[:3]
+        big = [k for k in big if abs(coef[k]) > 0.05 * np.abs(coef).max()]
+        fixed.append({"name": c, "reason": "merged into " + ", ".join(cand[chosen[k]] for k in big)
+                      + ": not separable from them with line constraints"})
+    names = tuple(cand[i] for i in sorted(chosen, key=lambda i: ALL_PARAMETERS.index(cand[i])))
+    return BaseParameters(names=names, fixed=tuple(fixed), rank=len(chosen))
+
+
+_STRUCTURAL: dict = {}
+
+
+def structural_base_parameters(model: RobotModel, config: IdentificationConfig | None = None) -> BaseParameters | None:
+    """The base parameters a rich design identifies on this model (two placements, 3 x 3 (s, roll) grids
+    on two IK arms), to tell a design that loses some of them; None if no such design can be made."""
+    key = (model.name, model.a_m.tobytes(), model.alpha_rad.tobytes(), model.d_m.tobytes(),
+           model.beta_rad.tobytes(), model.laser.direction.tobytes(), model.laser.origin_m.tobytes())
+    if key in _STRUCTURAL:
+        return _STRUCTURAL[key]
+    from .design import PoseDesign, aimed_configurations
+    design = PoseDesign(s_m=(-0.08, 0.0, 0.08), phi_rad=(-np.pi / 2, 0.0, np.pi / 2))
+    qs, labels = [], []
+    for k, q0 in enumerate((np.array([0.2, 0.3, 0.1, 0.4, 0.9, 0.3]), np.array([-0.4, 0.1, 0.3, -0.6, -1.1, 0.2]))):
+        o, d = beam(model, q0)
+        try:
+            poses = aimed_configurations(model, o + 0.35 * d, d, q0, design)
+        except CalibError:
+            continue
+        qs.append(poses.q_rad)
+        labels += [f"p{k}"] * len(poses.q_rad)
+    out = None
+    if len(labels) >= 12:
+        data = JointSets(np.vstack(qs), tuple(labels), model.joint_names)
+        import dataclasses
+        # Exact data of the nominal model: linearised where the beams are on their lines.
+        out = select_base_parameters(model, data, dataclasses.replace(config or IdentificationConfig(), initial={}))
+    _STRUCTURAL[key] = out
+    return out
+
+
+def full_scope_parameters(model: RobotModel, data: JointSets, config: IdentificationConfig) -> BaseParameters:
+    """The base parameters of ``data`` for the full scope, or a DataError when the design cannot
+    identify all that the device can (fixed roll, too few poses), with what is missing."""
+    if config.method != "symmetric":
+        raise DataError("--model-scope full needs the symmetric method")
+    check_data(data, config)
+    base = select_base_parameters(model, data, config)
+    ref = structural_base_parameters(model, config)
+    if ref is not None and base.rank < ref.rank:
+        missing = [n for n in ref.names if n not in base.names]
+        raise DataError(f"--model-scope full: these joint sets identify {base.rank} of the {ref.rank} base parameters "
+                        f"(not separable: {', '.join(missing) or 'a combination'}); the design needs poses spread along "
+                        "and rolled about the beam (e.g. a 3 x 3 (s, roll) grid per placement)")
+    n_unknown = base.rank + 4 * len(data.placement_labels)
+    if 4 * len(data) <= n_unknown:
+        raise DataError(f"--model-scope full: {len(data)} joint sets give {4 * len(data)} equations for {n_unknown} "
+                        f"unknowns ({base.rank} base parameters + 4 per placement line); record more joint sets")
+    return base
+
+
+def identify_scope(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
+                   scope: str = "offsets", *, progress=None) -> IdentificationResult:
+    """``identify`` in a model scope: ``offsets`` (config.parameters) or ``full`` (the base parameters)."""
+    import dataclasses
+    config = config or IdentificationConfig()
+    if scope not in MODEL_SCOPES:
+        raise DataError(f"unknown model scope '{scope}'; choose from {', '.join(MODEL_SCOPES)}")
+    if scope == "offsets":
+        res = identify(model, data, config, progress=progress)
+        res.fixed_parameters = [{"name": "delta_1", "reason": "unobservable: a base yaw is absorbed by the unknown "
+                                                              "device pose"},
+                                {"name": "geometry", "reason": "held at the model's DH values (model scope offsets)"}]
+        return res
+    if data.joint_names != model.joint_names:
+        raise DataError(f"joint names {list(data.joint_names)} do not match the model's {list(model.joint_names)}")
+    # Linearise where the beams are on their lines (the offsets fit), not at the nominal model, where
+    # they are millimetres off and the absorbed base parameters look observable.
+    start = identify(model, data, dataclasses.replace(config, loss="linear"))
+    init = {**{p: start.value(p) for p in start.parameters}, **dict(config.initial)}
+    config = dataclasses.replace(config, initial=init)
+    base = full_scope_parameters(model, data, config)
+    res = identify(model, data, dataclasses.replace(config, parameters=base.names), progress=progress)
+    res.model_scope = "full"
+    res.fixed_parameters = list(base.fixed)
+    return res

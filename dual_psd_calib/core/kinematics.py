@@ -20,7 +20,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
-    theta = np.asarray(q, dtype=float) + model.theta_home_rad
+    theta = np.asarray(q, dtype=float) + model.theta_home_rad + model.zero_offsets_rad
     return theta if delta is None else theta + np.asarray(delta, dtype=float)
 
 
@@ -42,6 +42,12 @@ def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
     A[..., 2, 2] = ca
     A[..., 2, 3] = model.d_m
     A[..., 3, 3] = 1.0
+    if model.has_beta:
+        # Hayati: A_i <- A_i Ry(beta_i); only the rotation columns x and z change.
+        cb, sb = np.cos(model.beta_rad), np.sin(model.beta_rad)
+        x, z = A[..., :3, 0].copy(), A[..., :3, 2].copy()
+        A[..., :3, 0] = x * cb[:, None] - z * sb[:, None]
+        A[..., :3, 2] = x * sb[:, None] + z * cb[:, None]
     return A
 
 
@@ -102,6 +108,65 @@ def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = 
     return o, d, J_o, J_d, R
 
 
+# The geometric parameters the full model scope can estimate, in the column order of
+# ``beam_parameter_jacobians``: corrections to the model's theta (= the zero offsets), a, alpha, d, beta.
+GEOMETRY_KINDS = ("delta", "a", "alpha", "d", "beta")
+
+
+def beam_parameter_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
+                             mount: LaserMount | None = None):
+    """Beam (o, d) and their Jacobians w.r.t. the 30 DH parameters (theta_i, a_i, alpha_i, d_i, beta_i).
+
+    Returns o, d (N, 3), J_o, J_d (N, 3, 30), columns grouped as GEOMETRY_KINDS x joints 1..6, and the
+    flange rotation R (N, 3, 3).
+    Link i is Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) Ry(beta_i): theta_i turns about z_(i-1),
+    d_i slides along it, a_i slides along x of the link's DH frame F_i = T_i Ry(-beta_i), alpha_i
+    and beta_i turn about x and y of F_i through its origin.
+    """
+    mount = model.laser if mount is None else mount
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    T = frames(model, q, delta)
+    R, pe = T[:, 6, :3, :3], T[:, 6, :3, 3]
+    o = pe + R @ mount.origin_m
+    d = R @ mount.direction
+    z_prev = T[:, :6, :3, 2]
+    p_prev = T[:, :6, :3, 3]
+    RF = T[:, 1:, :3, :3]
+    if model.has_beta:
+        cb, sb = np.cos(model.beta_rad), np.sin(model.beta_rad)
+        xT, zT = RF[..., :, 0], RF[..., :, 2]
+        xF = xT * cb[:, None] + zT * sb[:, None]        # columns of T_i Ry(-beta_i)
+    else:
+        xF = RF[..., :, 0]
+    yF = RF[..., :, 1]
+    pF = T[:, 1:, :3, 3]
+    n = len(q)
+    J_o = np.zeros((n, 3, 30))
+    J_d = np.zeros((n, 3, 30))
+    dop, dd_ = o[:, None, :] - p_prev, d[:, None, :]
+    J_o[:, :, 0:6] = np.swapaxes(_cross(z_prev, dop), 1, 2)
+    J_d[:, :, 0:6] = np.swapaxes(_cross(z_prev, dd_), 1, 2)
+    J_o[:, :, 6:12] = np.swapaxes(xF, 1, 2)
+    dof = o[:, None, :] - pF
+    J_o[:, :, 12:18] = np.swapaxes(_cross(xF, dof), 1, 2)
+    J_d[:, :, 12:18] = np.swapaxes(_cross(xF, dd_), 1, 2)
+    J_o[:, :, 18:24] = np.swapaxes(z_prev, 1, 2)
+    J_o[:, :, 24:30] = np.swapaxes(_cross(yF, dof), 1, 2)
+    J_d[:, :, 24:30] = np.swapaxes(_cross(yF, dd_), 1, 2)
+    return o, d, J_o, J_d, R
+
+
+def corrected_model(model: RobotModel, corrections: np.ndarray) -> RobotModel:
+    """``model`` with additive corrections (30, GEOMETRY_KINDS x joints) to zero offsets, a, alpha, d, beta."""
+    import dataclasses
+    c = np.asarray(corrections, dtype=float).reshape(5, 6)
+    if not c.any():
+        return model
+    return dataclasses.replace(model, zero_offsets_rad=model.zero_offsets_rad + c[0], a_m=model.a_m + c[1],
+                               alpha_rad=model.alpha_rad + c[2], d_m=model.d_m + c[3],
+                               beta_rad=model.beta_rad + c[4])
+
+
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
@@ -116,6 +181,8 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     wrapped to [-pi, pi); every branch is verified by FK to ``tol``.
     """
     T = np.asarray(T, dtype=float)
+    if model.has_beta or not _spherical(model, 1e-12):
+        return _ik_refined(model, T, delta, within_limits=within_limits, tol=tol)
     if not (abs(model.a_m[0]) < 1e-12 and abs(model.a_m[3]) < 1e-12 and abs(model.a_m[4]) < 1e-12
             and abs(model.d_m[1]) < 1e-12 and abs(model.d_m[2]) < 1e-12 and abs(model.d_m[4]) < 1e-12):
         raise KinematicsError(f"model {model.name}: analytic IK needs a spherical wrist (IRB120-like DH)")
@@ -162,7 +229,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     if not sols:
         return np.zeros((0, 6))
     theta = np.array(sols)
-    q = _wrap(theta - model.theta_home_rad - delta)
+    q = _wrap(theta - model.theta_home_rad - model.zero_offsets_rad - delta)
     ok = np.linalg.norm((fk(model, q, delta) - T).reshape(len(q), -1), axis=1) < tol
     q = q[ok]
     if within_limits:
@@ -171,6 +238,61 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     if len(q) > 1:
         same = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1) <= 1e-9
         first = np.argmax(same, axis=1)           # index of the first copy of each row
+        q = q[first == np.arange(len(q))]
+    return q
+
+
+# A calibrated model deviates from the IRB120 structure by fractions of a millimetre; beyond this the
+# analytic solution is no good starting point for Newton's method.
+_NEAR_SPHERICAL_M = 1e-3
+
+
+def _spherical(model: RobotModel, tol: float) -> bool:
+    return bool(abs(model.a_m[0]) < tol and abs(model.a_m[3]) < tol and abs(model.a_m[4]) < tol
+                and abs(model.d_m[1]) < tol and abs(model.d_m[2]) < tol and abs(model.d_m[4]) < tol)
+
+
+def refine_ik(model: RobotModel, T: np.ndarray, q0: np.ndarray, delta: np.ndarray | None = None,
+              iterations: int = 20, tol: float = 1e-13) -> np.ndarray:
+    """Newton iterations on ``model``'s own FK from readings q0 (6,) to the flange pose T.
+
+    For a model that is not exactly the analytic structure (DH errors, a Hayati angle): its analytic
+    IK is solved for the nearest IRB120-like structure, then refined here. The pose error is the
+    position error and the rotation vector of T_R R^T; the update is the geometric Jacobian's solve.
+    """
+    q = np.array(q0, dtype=float)
+    for _ in range(iterations):
+        Tq = fk(model, q, delta)
+        dp = T[:3, 3] - Tq[:3, 3]
+        Re = T[:3, :3] @ Tq[:3, :3].T
+        w = 0.5 * np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
+        err = np.r_[dp, w]
+        if np.max(np.abs(err)) < tol:
+            break
+        J = geometric_jacobian(model, q, delta)
+        q = q + np.linalg.lstsq(J, err, rcond=None)[0]
+    return q
+
+
+def _ik_refined(model, T, delta, *, within_limits, tol):
+    if np.max(np.abs(model.beta_rad)) > 0.01 or not _spherical(model, _NEAR_SPHERICAL_M):
+        raise KinematicsError(f"model {model.name}: analytic IK needs a spherical wrist (IRB120-like DH)")
+    import dataclasses
+    a, dd = model.a_m.copy(), model.d_m.copy()
+    a[[0, 3, 4]] = 0.0
+    dd[[1, 2, 4]] = 0.0
+    ideal = dataclasses.replace(model, a_m=a, d_m=dd, beta_rad=np.zeros(6))
+    start = ik(ideal, T, delta, tol=1e-3)
+    if not len(start):
+        return np.zeros((0, 6))
+    q = np.array([refine_ik(model, T, s, delta) for s in start])
+    ok = np.linalg.norm((fk(model, q, delta) - T).reshape(len(q), -1), axis=1) < tol
+    q = _wrap(q[ok])
+    if within_limits:
+        q = q[model.within_limits(q)]
+    if len(q) > 1:
+        same = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1) <= 1e-9
+        first = np.argmax(same, axis=1)
         q = q[first == np.arange(len(q))]
     return q
 
@@ -188,7 +310,7 @@ def urdf_origins(model: RobotModel, delta: np.ndarray | None = None,
     """
     delta = np.zeros(6) if delta is None else np.asarray(delta, dtype=float)
     mount = model.laser if mount is None else mount
-    fixed = dh_transforms(model, model.theta_home_rad + delta)        # Rz(home + delta) F_i, i = 1..6
+    fixed = dh_transforms(model, model.theta_home_rad + model.zero_offsets_rad + delta)   # Rz(home + delta) F_i
     O = np.empty((8, 4, 4))
     O[0] = np.eye(4)
     O[1:7] = fixed

@@ -83,10 +83,19 @@ class RobotModel:
     max_velocity_rad_s: np.ndarray
     encoder_noise_rad: float = 1.7453292519943295e-05
     laser: LaserMount = field(default_factory=LaserMount)
+    # A calibrated model's identified joint zeros: theta_i = q_i + theta_home_i + zero_offsets_i (+ delta_i).
+    zero_offsets_rad: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
+    # Hayati angle of each link: a rotation about its y axis after its DH transform (for near-parallel
+    # axes, where a change of d is ill-defined); 0 where unused.
+    beta_rad: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
 
     def __post_init__(self) -> None:
-        for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s"):
+        for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s",
+                  "zero_offsets_rad", "beta_rad"):
             object.__setattr__(self, k, _frozen(getattr(self, k)))
+        for k in ("zero_offsets_rad", "beta_rad"):
+            if getattr(self, k).shape != (N_JOINTS,):
+                raise ModelError(f"model {self.name}: '{k}' must have {N_JOINTS} values")
         if len(self.joint_names) != N_JOINTS or len(set(self.joint_names)) != N_JOINTS:
             raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
         if not (self.lower_rad < self.upper_rad).all():
@@ -128,7 +137,29 @@ class RobotModel:
             if "max_velocity_rad_s" in raw else np.full(N_JOINTS, np.pi),
             encoder_noise_rad=float(noise),
             laser=laser,
+            # Absent means zeros: every nominal model file stays valid.
+            zero_offsets_rad=read_vector(raw, "zero_offsets_rad", N_JOINTS, where)
+            if raw.get("zero_offsets_rad") is not None else np.zeros(N_JOINTS),
+            beta_rad=read_vector(dh, "beta_rad", N_JOINTS, where)
+            if dh.get("beta_rad") is not None else np.zeros(N_JOINTS),
         )
+
+    @property
+    def has_beta(self) -> bool:
+        return bool(np.any(self.beta_rad != 0.0))
+
+    def to_dict(self) -> dict:
+        """This model in the schema of ``config/irb120.yaml`` (what ``from_dict`` reads)."""
+        return {
+            "name": self.name, "joint_names": list(self.joint_names),
+            "dh": {"a_m": self.a_m.tolist(), "alpha_rad": self.alpha_rad.tolist(), "d_m": self.d_m.tolist(),
+                   "theta_home_rad": self.theta_home_rad.tolist(), "beta_rad": self.beta_rad.tolist()},
+            "zero_offsets_rad": self.zero_offsets_rad.tolist(),
+            "lower_rad": self.lower_rad.tolist(), "upper_rad": self.upper_rad.tolist(),
+            "max_velocity_rad_s": self.max_velocity_rad_s.tolist(),
+            "encoder_noise_rad": float(self.encoder_noise_rad),
+            "laser": {"origin_m": self.laser.origin_m.tolist(), "direction": self.laser.direction.tolist()},
+        }
 
 
 def load_yaml(path: str | Path, what: str = "file") -> dict:

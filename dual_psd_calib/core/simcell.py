@@ -48,9 +48,16 @@ class SimCell:
     encoder_resolution_rad: float
     psd_noise_m: float
     seed: int = 1
+    # The true robot when its geometry is not the nominal model's (truth.dh_errors): the arm and the
+    # virtual device use it, the estimator only ever sees ``model``.
+    true_model: RobotModel | None = None
     path: Path | None = field(default=None, compare=False)
     model_path: Path | None = field(default=None, compare=False)
     _designs: dict = field(default_factory=dict, compare=False, repr=False, init=False)
+
+    @property
+    def truth_model(self) -> RobotModel:
+        return self.model if self.true_model is None else self.true_model
 
     def placed_device(self, placement: Placement) -> DualPSD:
         R, t = pose_from_incident_line(self.device, placement.psd1_position_m, placement.incident_direction,
@@ -70,7 +77,7 @@ class SimCell:
         best = None
         for phi in np.radians(np.arange(0, 360, 15)) + placement.start_roll_rad:
             T = aim_pose(c1, d, -placement.standoff_m, phi, R_ref, self.mount)
-            sols = ik(self.model, T, self.offsets_rad, within_limits=True)
+            sols = ik(self.truth_model, T, self.offsets_rad, within_limits=True)
             if len(sols):
                 theta5 = sols[:, 4] + self.model.theta_home_rad[4] + self.offsets_rad[4]
                 sols = sols[np.abs(np.sin(theta5)) > 0.2]
@@ -87,7 +94,7 @@ class SimCell:
         """The exact aimed poses of the design at this placement, walked as the aimer walks it (cached)."""
         if placement.label not in self._designs:
             c1, d = self.placed_device(placement).incident_line()
-            self._designs[placement.label] = trace_design(self.model, c1, d, self.first_aimed_pose(placement),
+            self._designs[placement.label] = trace_design(self.truth_model, c1, d, self.first_aimed_pose(placement),
                                                           self.design, delta=self.offsets_rad, mount=self.mount)
         return self._designs[placement.label]
 
@@ -155,6 +162,7 @@ def load_cell(path: str | Path | None = None) -> SimCell:
                         phi_rad=tuple(float(v) for v in des.get("phi_rad", (-np.pi / 2, 0.0, np.pi / 2))))
     noise = raw.get("noise") or {}
     return SimCell(
+        true_model=_true_model(model, truth, where),
         model=model, device=device, offsets_rad=offsets, mount=mount, placements=tuple(placements),
         design=design,
         encoder_noise_rad=_num(noise, "encoder_noise_rad", model.encoder_noise_rad, where),
@@ -166,11 +174,30 @@ def load_cell(path: str | Path | None = None) -> SimCell:
     )
 
 
+def _true_model(model: RobotModel, truth: dict, where: str) -> RobotModel | None:
+    """The nominal model plus ``truth.dh_errors`` (a_m, alpha_rad, d_m, beta_rad: 6 values each, each
+    optional), or None when there are none."""
+    import dataclasses
+    errors = truth.get("dh_errors")
+    if not errors:
+        return None
+    if not isinstance(errors, dict):
+        raise ModelError(f"{where}: truth.dh_errors must be a mapping of a_m, alpha_rad, d_m, beta_rad")
+    unknown = set(errors) - {"a_m", "alpha_rad", "d_m", "beta_rad"}
+    if unknown:
+        raise ModelError(f"{where}: truth.dh_errors: unknown key(s) {', '.join(sorted(unknown))}")
+    e = {k: read_vector(errors, k, 6, where + " truth.dh_errors") if k in errors else np.zeros(6)
+         for k in ("a_m", "alpha_rad", "d_m", "beta_rad")}
+    return dataclasses.replace(model, a_m=model.a_m + e["a_m"], alpha_rad=model.alpha_rad + e["alpha_rad"],
+                               d_m=model.d_m + e["d_m"], beta_rad=model.beta_rad + e["beta_rad"],
+                               name=f"{model.name} (true geometry)")
+
+
 def aim_with_error(cell: SimCell, device: DualPSD, q: np.ndarray, target: np.ndarray, iterations: int = 3) -> np.ndarray:
     """True-robot readings whose spots sit at ``target`` (N, 4) [m]: Newton on the true image Jacobian."""
     q = np.array(q, dtype=float)
     for _ in range(iterations):
-        o, d, J_o, J_d, _ = beam_jacobians(cell.model, q, cell.offsets_rad, cell.mount)
+        o, d, J_o, J_d, _ = beam_jacobians(cell.truth_model, q, cell.offsets_rad, cell.mount)
         e = spots(device, o, d).vector - target
         Ji = image_jacobian(device, o, d, J_o, J_d)
         q = q - np.einsum("nij,nj->ni", np.linalg.pinv(Ji), e)

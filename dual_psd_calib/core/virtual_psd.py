@@ -129,7 +129,7 @@ class VirtualPSD:
         return placed.sensor1.measure(s1, self._rng), placed.sensor2.measure(s2, self._rng)
 
     def _true(self, placed: _Placed, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        o, d = beam(self._cell.model, q, self._cell.offsets_rad, self._cell.mount)
+        o, d = beam(self._cell.truth_model, q, self._cell.offsets_rad, self._cell.mount)
         sp = spots(placed.device, o, d)
         if q.ndim == 1:
             return sp.psd1[0], sp.psd2[0]

@@ -60,7 +60,24 @@ def result_dict(res: IdentificationResult, data=None) -> dict:
         "std": {p: _num(v) for p, v in zip(res.parameters, res.std)},
         "loss": res.loss,
         "outliers": res.outlier_report(data),
+        "model_scope": res.model_scope,
+        "base_parameters": [{"name": p, "value": float(v), "std": _num(sd)}
+                            for p, v, sd in zip(res.parameters, res.values, res.std)],
+        "fixed_parameters": [dict(f) for f in res.fixed_parameters],
+        "std_scaled_deg": {names[i]: (_num(np.degrees(res.std_scaled[res.parameters.index(f"delta_{i + 1}")]))
+                                      if f"delta_{i + 1}" in res.parameters else 0.0) for i in range(1, 6)},
+        "adequacy": None if res.adequacy is None else {
+            "passed": bool(res.adequacy["passed"]), "statistic": _num(res.adequacy["statistic"]),
+            "dof": int(res.adequacy["dof"]), "threshold": _num(res.adequacy["threshold"])},
     }
+
+
+def model_yaml(model) -> str:
+    """A robot model file in the schema of ``config/irb120.yaml`` (what ``load_model`` reads)."""
+    head = ("# Calibrated robot model written by dual-psd-calib (schema of config/irb120.yaml).\n"
+            "# theta_i = q_i + theta_home_i + zero_offsets_i; dh.beta_rad: Hayati rotation about the link's y axis\n"
+            "# after its DH transform.\n")
+    return head + yaml.safe_dump(model.to_dict(), sort_keys=False)
 
 
 def dumps(doc: dict) -> str:

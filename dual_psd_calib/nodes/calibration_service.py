@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
+from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify_scope
 from ..core.jointsets import JointSets
 from ..core.model import load_model
 from ..errors import CalibError, InputError
@@ -99,6 +99,9 @@ class CalibrationService(Node):
                        "(huber/cauchy: one bad aim cannot spoil the fit)", choices=("linear", "huber", "cauchy"))
         loss_scale = declare(self, "loss_scale", 3.0, "where the robust loss leaves the quadratic, in whitened "
                              "units (1 = one noise sigma)", lo=0.1, hi=100.0)
+        self.model_scope = declare(self, "model_scope", "offsets",
+                                   "offsets: the joint zero offsets; full: the identifiable base parameters of the "
+                                   "geometric model and the laser mount", choices=("offsets", "full"))
         self.min_sets = declare(self, "min_joint_sets", 3, "identify refuses with fewer joint sets than this",
                                 lo=3, hi=1_000_000)
 
@@ -205,7 +208,7 @@ class CalibrationService(Node):
             return self._fail(response, f"{n} joint set{'s' if n != 1 else ''} received on {self.sub.topic_name}; "
                                         f"at least {self.min_sets} are needed")
         try:
-            res = identify(self.model, data, self.config)
+            res = identify_scope(self.model, data, self.config, self.model_scope)
         except CalibError as exc:
             return self._fail(response, str(exc))
         doc = result_dict(res, data)
