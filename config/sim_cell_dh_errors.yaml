@@ -2,7 +2,7 @@
 # ~0.01 deg, a Hayati angle of 0.01 deg between the parallel axes 2 and 3 (truth.dh_errors, added to the
 # nominal model; hidden from the estimator, which starts from config/irb120.yaml). With the paper's
 # offsets-only model the fit is biased and fails its adequacy test (exit 3); with --model-scope full it
-# is not. The design is the full scope's: 5 s x 5 roll per placement.
+# is not. The design is the full scope's: 5 placements x 5 s x 5 roll (delta_2 1-sigma 0.004 deg).
 robot_model: irb120.yaml
 truth:
   # True joint zero offsets delta_1..delta_6 [rad]: (0, 1.2, 0.8, -1.4, -0.6, -1.0) deg, the paper's Table 3.
@@ -37,6 +37,17 @@ placements:
     psd1_position_m: [0.364, 0.143, 0.28]
     incident_direction: [0.33, 0.25, -1.0]
     roll_rad: -2.98
+    standoff_m: 0.30
+  # Two more stands: the full scope needs more data than the offsets for the same delta_2 precision.
+  - label: far
+    psd1_position_m: [0.42, -0.05, 0.24]
+    incident_direction: [0.3, -0.2, -1.0]
+    roll_rad: -2.3
+    standoff_m: 0.30
+  - label: side
+    psd1_position_m: [0.20, -0.25, 0.25]
+    incident_direction: [0.1, -0.4, -1.0]
+    roll_rad: -2.0
     standoff_m: 0.30
 design:
   s_m: [-0.12, -0.06, 0.0, 0.06, 0.12]        # slide along the beam [m], + towards the device
