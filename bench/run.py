@@ -73,12 +73,59 @@ def bench_scaling(cell) -> list[dict]:
     return rows
 
 
+def bench_full_scope() -> list[dict]:
+    """Full-scope identification (21 base parameters) of the DH-error cell at 100 and 1000 joint sets,
+    against scipy's least_squares with finite differences on the same (line-eliminated) residual."""
+    from dual_psd_calib.core.identification import IdentificationConfig, identify_scope
+    cell = load_cell(Path(__file__).resolve().parent.parent / "config" / "sim_cell_dh_errors.yaml")
+    big = dataclasses.replace(cell, design=PoseDesign(s_m=tuple(np.linspace(-0.12, 0.12, 15)),
+                                                      phi_rad=tuple(np.linspace(-np.pi / 2, np.pi / 2, 15))))
+    data = simulate_campaign(big, np.random.default_rng(5)).joint_sets
+    rows = []
+    rng = np.random.default_rng(0)
+    opts = dict(method="trf", jac="2-point", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=5000)
+    for n in (100, 1000):
+        idx = np.sort(rng.choice(len(data), size=min(n, len(data)), replace=False))
+        sub = data.subset(idx)
+        # Everything `identify --model-scope full` does: the offsets fit it starts from, the QR selection, GN.
+        t_all, res = median_time(lambda: identify_scope(cell.model, sub, None, "full"), 5)
+        start = identify_scope(cell.model, sub, None, "offsets")
+        init = {p: start.value(p) for p in start.parameters}
+        cfg = IdentificationConfig(parameters=res.parameters, initial=init)
+        t_gn, res_gn = median_time(lambda: identify(cell.model, sub, cfg), 5)
+        reduced, _, _ = residual_functions(cell.model, sub, cfg,
+                                           at=np.array([init.get(p, 0.0) for p in res.parameters]))
+        x0 = np.array([init.get(p, 0.0) for p in res.parameters])
+        t_sp, sol = median_time(lambda: least_squares(reduced, x0, **opts), 3)
+        rows.append({"n_joint_sets": len(sub), "n_parameters": len(res.parameters),
+                     "ours_full_scope_s": t_all, "ours_gn_only_s": t_gn, "ours_iterations": res_gn.iterations,
+                     "scipy_fd_s": t_sp, "scipy_fd_nfev": int(sol.nfev) + int(sol.njev) * len(x0), "ratio_vs_gn": t_sp / t_gn,
+                     "ratio_vs_full_scope": t_sp / t_all,
+                     "max_solution_diff_deg": float(np.degrees(np.abs(sol.x[:5] - res_gn.values[:5]).max())),
+                     "max_offset_error_deg": float(np.degrees(np.abs(res.offsets_rad - cell.offsets_rad)).max())})
+    return rows
+
+
+def _print_full_scope(rows) -> None:
+    print("full model scope (DH-error cell, 21 base parameters; scipy least_squares FD on the same residual)")
+    for r in rows:
+        print(f"  N = {r['n_joint_sets']:5d}  ours {r['ours_full_scope_s'] * 1e3:8.1f} ms all in "
+              f"({r['ours_gn_only_s'] * 1e3:7.1f} ms GN alone, {r['ours_iterations']} iterations); scipy FD "
+              f"{r['scipy_fd_s'] * 1e3:8.1f} ms ({r['scipy_fd_nfev']} residual evaluations), ratio {r['ratio_vs_gn']:5.1f}x "
+              f"vs GN, {r['ratio_vs_full_scope']:5.1f}x vs all in; max |d delta| {r['max_solution_diff_deg']:.1e} deg, "
+              f"max error {r['max_offset_error_deg']:.4f} deg")
+
+
 def main() -> int:
+    if sys.argv[1:] == ["full-scope"]:          # this part alone (no ROS): python bench/run.py full-scope
+        _print_full_scope(bench_full_scope())
+        return 0
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import graph_bench
     cell = load_cell()
     solver = bench_solver(cell)
     scaling = bench_scaling(cell)
+    full_scope = bench_full_scope()
     aim_core = graph_bench.aim_offline()
     aim_ros = graph_bench.aim_over_ros()
     psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
@@ -94,7 +141,7 @@ def main() -> int:
     demo = graph_bench.demo_wall()
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
                        "platform": platform.platform()},
-           "solver": solver, "scaling": scaling, "aim_offline": aim_core, "aim_ros": aim_ros,
+           "solver": solver, "scaling": scaling, "full_scope": full_scope, "aim_offline": aim_core, "aim_ros": aim_ros,
            "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay,
            "serial_parser": serial_parser, "serial_driver": serial_driver, "demo": demo}
     path = Path(__file__).resolve().parent / "results.json"
@@ -111,6 +158,7 @@ def main() -> int:
     for r in scaling:
         print(f"  N = {r['n_joint_sets']:6d}  {r['seconds'] * 1e3:8.1f} ms  {r['us_per_joint_set']:6.1f} us/set"
               f"  {r['iterations']} iterations  max error {r['max_error_deg']:.2e} deg")
+    _print_full_scope(full_scope)
     print("servo (aim from the operator's start pose, ~0.3-1.3 mm off)")
     print(f"  core, instant robot: median {aim_core['iterations_median']:.0f} iterations (max "
           f"{aim_core['iterations_max']}), {aim_core['ms_median']:.1f} ms of computation per aim")

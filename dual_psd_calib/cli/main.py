@@ -161,6 +161,9 @@ def cmd_validate(args) -> int:
     from .progress import Progress
 
     model, config, data, res = _identify_bag(args)
+    if res.model_scope == "full":       # the folds fit the base parameters this data chose
+        import dataclasses
+        config = dataclasses.replace(config, parameters=res.parameters)
     rep = validate(model, data, res)
     with Progress("cross-validation", args.folds) as bar:
         cv = cross_validate(model, data, config, args.folds, rng=np.random.default_rng(args.seed),

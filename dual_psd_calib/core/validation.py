@@ -84,6 +84,10 @@ class ValidationReport:
 
 def validate(model: RobotModel, data: JointSets, result: IdentificationResult) -> ValidationReport:
     """The spread of ``data``'s beams before (nominal model) and after (``result``) calibration."""
+    if result.model_scope == "full":     # the geometry was identified too: the calibrated model's beams
+        cal = result.calibrated_model()
+        return ValidationReport(before=spreads(model, data, np.zeros(6), model.laser),
+                                after=spreads(cal, data, np.zeros(6), cal.laser))
     return ValidationReport(before=spreads(model, data, np.zeros(6), model.laser),
                             after=spreads(model, data, result.offsets_rad, result.mount))
 
