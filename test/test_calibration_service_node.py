@@ -182,3 +182,30 @@ def test_bad_parameters_exit_2(ros, tmp_path, args, what):
     p = ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path}", *args)
     assert p.wait(15) == 2
     assert what in ros.procs.log("calibration_service")
+
+
+def test_inadequate_model_is_refused_full_scope_accepted(ros, tmp_path):
+    """Issue 11: joint sets of a robot off its DH table. model_scope offsets: success=false with the
+    adequacy reason and nothing written; model_scope full: success."""
+    from dual_psd_calib.core.simcell import load_cell, simulate_campaign
+    cell = load_cell(CONFIG.parent / "sim_cell_dh_errors.yaml")
+    data = simulate_campaign(cell, np.random.default_rng(4)).joint_sets
+    pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)
+    base = 1_700_000_000_000_000_000
+    for j, (q, label) in enumerate(zip(data.q_rad, data.placements)):
+        pub.publish(joint_set_msg(q, label, base + j * 10_000_000))
+    client = ros.node.create_client(Trigger, "/calibration/identify")
+    for scope, ok in (("offsets", False), ("full", True)):
+        out = tmp_path / f"results_{scope}"
+        proc = ros.procs.start("calibration_service", "-p", f"output_dir:={out}", "-p", f"model_scope:={scope}")
+        diag = DiagWatch(ros.node)
+        assert ros.spin_until(lambda: diag.received() == len(data), 15), (diag.values,
+                                                                          ros.procs.log("calibration_service"))
+        r = ros.call(client, Trigger.Request())
+        assert r.success is ok, r.message
+        if ok:
+            assert len(list(out.glob("*.yaml"))) == 1 and len(list(out.glob("*_corrections.csv"))) == 1
+        else:
+            assert "model inadequate" in r.message and "--model-scope full" in r.message, r.message
+            assert not list(out.glob("*"))
+        assert ros.procs.stop(proc) == 0

@@ -112,8 +112,10 @@ def test_model_yaml_extensions_and_fk_with_beta(tmp_path):
     np.testing.assert_allclose(d2, d, atol=1e-12)
 
 
-def test_ik_of_a_non_nominal_robot_by_newton_refinement():
-    truth = perturbed(np.random.default_rng(2), length_m=3e-4, twist_rad=0.05 * DEG, beta2_rad=0.02 * DEG)
+@pytest.mark.parametrize("errors", [dict(length_m=3e-4, twist_rad=0.05 * DEG, beta2_rad=0.02 * DEG),
+                                    dict(length_m=0.0, twist_rad=0.01 * DEG)])      # twists alone too
+def test_ik_of_a_non_nominal_robot_by_newton_refinement(errors):
+    truth = perturbed(np.random.default_rng(2), **errors)
     rng = np.random.default_rng(3)
     for q in rng.uniform(-1.2, 1.2, (10, 6)):
         T = fk(truth, q, TRUE_OFFSETS)

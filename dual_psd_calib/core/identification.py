@@ -606,7 +606,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
                 f"model inadequate: chi-square {adequacy['statistic']:.1f} > {adequacy['threshold']:.1f} (99.9 % for "
                 f"{adequacy['dof']} degrees of freedom, variance factor {adequacy['statistic'] / adequacy['dof']:.2f}): "
                 "the model does not explain the data (unmodelled geometry such as DH errors, joint compliance, "
-                "or a wrong noise level); the 1-sigma understates the error. Try --model-scope full, "
+                "or a wrong noise level); the 1-sigma understates the error. Try the full model scope (--model-scope full), "
                 "--estimate-mount, or check --sigma-q-deg / --sigma-psd-um")
     return IdentificationResult(
         method=config.method, parameters=names, values=x.copy(), offsets_rad=p[:6].copy(),

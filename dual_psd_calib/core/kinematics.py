@@ -181,7 +181,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     wrapped to [-pi, pi); every branch is verified by FK to ``tol``.
     """
     T = np.asarray(T, dtype=float)
-    if model.has_beta or not _spherical(model, 1e-12):
+    if model.has_beta or not _spherical(model, 1e-12) or _twist_error(model) > 1e-12:
         return _ik_refined(model, T, delta, within_limits=within_limits, tol=tol)
     if not (abs(model.a_m[0]) < 1e-12 and abs(model.a_m[3]) < 1e-12 and abs(model.a_m[4]) < 1e-12
             and abs(model.d_m[1]) < 1e-12 and abs(model.d_m[2]) < 1e-12 and abs(model.d_m[4]) < 1e-12):
@@ -252,6 +252,12 @@ def _spherical(model: RobotModel, tol: float) -> bool:
                 and abs(model.d_m[1]) < tol and abs(model.d_m[2]) < tol and abs(model.d_m[4]) < tol)
 
 
+def _twist_error(model: RobotModel) -> float:
+    """How far the twists are from multiples of 90 deg (the analytic IK's arrangement), rad."""
+    q = np.pi / 2
+    return float(np.max(np.abs(model.alpha_rad - np.round(model.alpha_rad / q) * q)))
+
+
 def refine_ik(model: RobotModel, T: np.ndarray, q0: np.ndarray, delta: np.ndarray | None = None,
               iterations: int = 20, tol: float = 1e-13) -> np.ndarray:
     """Newton iterations on ``model``'s own FK from readings q0 (6,) to the flange pose T.
@@ -275,13 +281,16 @@ def refine_ik(model: RobotModel, T: np.ndarray, q0: np.ndarray, delta: np.ndarra
 
 
 def _ik_refined(model, T, delta, *, within_limits, tol):
-    if np.max(np.abs(model.beta_rad)) > 0.01 or not _spherical(model, _NEAR_SPHERICAL_M):
+    if np.max(np.abs(model.beta_rad)) > 0.01 or _twist_error(model) > 0.01 \
+            or not _spherical(model, _NEAR_SPHERICAL_M):
         raise KinematicsError(f"model {model.name}: analytic IK needs a spherical wrist (IRB120-like DH)")
     import dataclasses
     a, dd = model.a_m.copy(), model.d_m.copy()
     a[[0, 3, 4]] = 0.0
     dd[[1, 2, 4]] = 0.0
-    ideal = dataclasses.replace(model, a_m=a, d_m=dd, beta_rad=np.zeros(6))
+    q90 = np.pi / 2
+    ideal = dataclasses.replace(model, a_m=a, d_m=dd, beta_rad=np.zeros(6),
+                                alpha_rad=np.round(model.alpha_rad / q90) * q90)
     start = ik(ideal, T, delta, tol=1e-3)
     if not len(start):
         return np.zeros((0, 6))
