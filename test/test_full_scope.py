@@ -202,9 +202,8 @@ def test_full_scope_on_random_robots_against_the_oracle():
         q = rng.uniform(-1.0, 1.0, (20, 6))
         o_t, d_t = rtb_beam(truth, q, TRUE_OFFSETS)
         o_c, d_c = beam(cal, q)
-        # What a line constraint sees: the beam's line (not the origin along it, not the length scale
-        # a_2 fixes, not the base yaw/height). Compare the lines after the best rigid base fit would
-        # be the complete check; here the directions, which no gauge changes up to the base yaw.
+        # The beams' directions: no gauge of the full scope changes them (a_2 fixes the length scale,
+        # d_1 the base height, both move origins only; the base yaw delta_1 is 0 in truth and model).
         ang = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", d_t, d_c), -1, 1)))
         assert ang.max() < 5e-4
 
