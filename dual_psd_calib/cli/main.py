@@ -252,16 +252,28 @@ def cmd_design(args) -> int:
         default = AIMER_DESIGN
     if not model.within_limits(q_first, 0.0):
         raise InputError("--first-pose is outside the model's joint limits")
+    from ..core.identification import IdentificationConfig, structural_base_parameters
+    config = IdentificationConfig()
+    if args.model_scope == "full":
+        # The Cramer-Rao bound of the base parameters a rich design identifies on this model.
+        ref = structural_base_parameters(model)
+        if ref is None:
+            raise InputError("--model-scope full: no reference design to choose the base parameters on this model")
+        config = IdentificationConfig(parameters=ref.names)
     with Progress("designs", 30) as bar:
         choice = optimise_design(model, q_first, levels=(args.levels[0], args.levels[1]), criterion=args.criterion,
-                                 progress=lambda done, _n: bar.update(done))
+                                 config=config, progress=lambda done, _n: bar.update(done))
     o, d = beam(model, q_first)
     base = trace_design(model, o, d, q_first, default)
-    base_std = predicted_std(model, JointSets(base.q_rad, ("p",) * len(base.q_rad)), np.zeros(6), model.laser) \
-        if not base.skipped and len(base.q_rad) >= 3 else None
+    base_std = predicted_std(model, JointSets(base.q_rad, ("p",) * len(base.q_rad)), np.zeros(6), model.laser,
+                             config) if not base.skipped and len(base.q_rad) >= 3 else None
+    # The offsets in degrees; the full scope's geometry is in the base parameters' own SI units.
+    choice.predicted_std = {k: v for k, v in choice.predicted_std.items() if k.startswith("delta_")}
+    if base_std is not None:
+        base_std = {k: v for k, v in base_std.items() if k.startswith("delta_")}
     s_list = [round(float(v), 6) for v in choice.design.s_m]
     phi_list = [round(float(v), 6) for v in choice.design.phi_rad]
-    doc = {"criterion": choice.criterion, "design_s_m": s_list, "design_phi_rad": phi_list,
+    doc = {"criterion": choice.criterion, "model_scope": args.model_scope, "design_s_m": s_list, "design_phi_rad": phi_list,
            "predicted_std_deg": {k: float(np.degrees(v)) for k, v in choice.predicted_std.items()},
            "default_design_predicted_std_deg": None if base_std is None else
            {k: float(np.degrees(v)) for k, v in base_std.items()},
@@ -444,6 +456,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="grid points along s and phi (default 3 3)")
     p.add_argument("--criterion", choices=("A", "D"), default="A",
                    help="A: smallest sum of variances (default); D: smallest determinant")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="the parameters whose Cramer-Rao bound is minimised (default offsets)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_design)
 

@@ -140,7 +140,9 @@ def result_yaml(res: IdentificationResult, *, model_name: str, source: str, mode
     if model is not None:
         head["model"] = {"name": model.name, "joint_names": list(model.joint_names),
                          "dh": {"a_m": model.a_m.tolist(), "alpha_rad": model.alpha_rad.tolist(),
-                                "d_m": model.d_m.tolist(), "theta_home_rad": model.theta_home_rad.tolist()},
+                                "d_m": model.d_m.tolist(), "theta_home_rad": model.theta_home_rad.tolist(),
+                                "beta_rad": model.beta_rad.tolist()},
+                         "zero_offsets_rad": model.zero_offsets_rad.tolist(),
                          "laser_mount_nominal": {"direction": model.laser.direction.tolist(),
                                                  "origin_m": model.laser.origin_m.tolist()}}
     return yaml.safe_dump({**head, **doc}, sort_keys=False)
