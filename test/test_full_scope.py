@@ -275,3 +275,27 @@ def test_cli_dh_error_cell_offsets_exit_3_full_scope_and_output_model(tmp_path, 
     # --force writes what the adequacy test refused, and still exits 3.
     assert main(["identify", str(bag), "--corrections", str(corr), "--force"]) == 3
     assert corr.exists()
+
+
+def test_reference_length_recovers_the_geometry(tmp_path, capsys):
+    """With a_2 set to the true robot's (--reference-length-m), the full scope recovers the DH errors of
+    the parameters it identifies on their own (exact data of a perturbed robot, beta_2 included)."""
+    rng = np.random.default_rng(11)
+    truth = perturbed(rng, beta2_rad=0.01 * DEG)
+    data = exact_data(truth, TRUE_OFFSETS)
+    bag = tmp_path / "bag"
+    write_joint_sets(bag, data)
+    assert main(["identify", str(bag), "--json", "--model-scope", "full",
+                 "--reference-length-m", repr(float(truth.a_m[1]))]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    got = {b["name"]: b["value"] for b in doc["base_parameters"]}
+    for k in ("a_3", "a_4", "a_5", "d_4", "d_5"):
+        i = int(k[-1]) - 1
+        true = (truth.a_m if k[0] == "a" else truth.d_m)[i] - (MODEL.a_m if k[0] == "a" else MODEL.d_m)[i]
+        assert got[k] == pytest.approx(true, abs=2e-7), k
+    for i in (2, 3, 4, 5):
+        assert got[f"alpha_{i}"] == pytest.approx(truth.alpha_rad[i - 1] - MODEL.alpha_rad[i - 1], abs=1e-6)
+    assert got["beta_2"] == pytest.approx(0.01 * DEG, abs=1e-6)
+    # d_2 and d_3 only act through their sum: d_2 carries it.
+    assert got["d_2"] == pytest.approx(truth.d_m[1] + truth.d_m[2], abs=2e-7)
+    assert main(["identify", str(bag), "--model-scope", "full", "--reference-length-m", "2.0"]) == 2
