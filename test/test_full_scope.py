@@ -299,3 +299,21 @@ def test_reference_length_recovers_the_geometry(tmp_path, capsys):
     # d_2 and d_3 only act through their sum: d_2 carries it.
     assert got["d_2"] == pytest.approx(truth.d_m[1] + truth.d_m[2], abs=2e-7)
     assert main(["identify", str(bag), "--model-scope", "full", "--reference-length-m", "2.0"]) == 2
+
+
+@pytest.mark.parametrize("name, index, size", [("a_4", 3, 1e-4), ("d_6", 5, 1e-4), ("alpha_3", 2, 0.01 * DEG)])
+def test_bias_budget_predicts_the_offsets_fit_bias(name, index, size):
+    """The alias matrix against the real thing: a robot off by one tolerance in one DH parameter, fitted
+    with the offsets only; the bias of delta_2..delta_6 is what the budget says (to first order)."""
+    from dual_psd_calib.core.identification import bias_budget
+    kind = name.split("_")[0]
+    field = {"a": "a_m", "d": "d_m", "alpha": "alpha_rad"}[kind]
+    values = getattr(MODEL, field).copy()
+    values[index] += size
+    truth = dataclasses.replace(MODEL, **{field: values})
+    data = exact_data(truth, TRUE_OFFSETS)
+    res = identify(MODEL, data)
+    bias = res.offsets_rad[1:] - TRUE_OFFSETS[1:]
+    predicted = bias_budget(MODEL, data, res)[name]
+    assert np.abs(bias).max() > 1e-5                        # a real bias, the budget's size
+    np.testing.assert_allclose(predicted, bias, atol=0.03 * np.abs(bias).max())

@@ -189,6 +189,14 @@ def cmd_validate(args) -> int:
             "units": "deg for joint offsets, SI for the mount",
         },
     }
+    if res.model_scope == "offsets" and res.method == "symmetric":
+        from ..core.identification import bias_budget
+        budget = bias_budget(model, data, res, config)
+        est = [model.joint_names[int(p.split("_")[1]) - 1] for p in res.parameters if p.startswith("delta_")]
+        doc["bias_budget"] = {
+            "per": "0.1 mm of a length (a_i, d_i, oy, oz), 0.01 deg of an angle (alpha_i, beta_2, mount tilts b1, b2, "
+                   "delta_1)",
+            "bias_deg": {u: {j: float(np.degrees(v[k])) for k, j in enumerate(est)} for u, v in budget.items()}}
     if args.json:
         print(dumps(doc))
         return 0 if res.ok else 3
@@ -205,6 +213,14 @@ def cmd_validate(args) -> int:
     for n in names:
         print(f"{n:<9}{doc['cross_validation']['spread_across_folds'][n]:>22.5f}"
               f"{doc['cross_validation']['reported_std'][n]:>18.5f}")
+    if "bias_budget" in doc:
+        rows = sorted(doc["bias_budget"]["bias_deg"].items(), key=lambda kv: -max(abs(v) for v in kv[1].values()))
+        print(f"\nbias budget of the offsets [deg] per {doc['bias_budget']['per']} the fit does not estimate "
+              "(largest 8):")
+        joints = list(rows[0][1]) if rows else []
+        print(f"{'':<9}" + "".join(f"{j:>10}" for j in joints))
+        for u, v in rows[:8]:
+            print(f"{u:<9}" + "".join(f"{v[j]:>+10.4f}" for j in joints))
     worst = sorted(doc["per_configuration"], key=lambda r: -(r["whitened_residual"] or 0))[:3]
     print("largest residuals: " + ", ".join(f"joint set {r['joint_set']} ({r['placement']}) "
                                             f"{r['residual_m'] * 1e6:.1f} um" for r in worst))

@@ -856,3 +856,32 @@ def identify_scope(model: RobotModel, data: JointSets, config: IdentificationCon
     res.model_scope = "full"
     res.fixed_parameters = list(base.fixed)
     return res
+
+
+# The tolerances a bias budget is quoted per: 0.1 mm of a length, 0.01 deg of an angle (or mount tilt).
+BUDGET_LENGTH_M = 1e-4
+BUDGET_ANGLE_RAD = np.radians(0.01)
+
+
+def _is_length(name: str) -> bool:
+    return name.startswith(("a_", "d_")) or name in ("oy", "oz")
+
+
+def bias_budget(model: RobotModel, data: JointSets, result: IdentificationResult,
+                config: IdentificationConfig | None = None) -> dict[str, np.ndarray]:
+    """The alias matrix of a fit: the bias of each estimated parameter per BUDGET_LENGTH_M / BUDGET_ANGLE_RAD
+    of each candidate (FULL_CANDIDATES) it does not estimate, linearised at the result.
+
+    bias = J_e^+ J_u du, with J the whitened, line-projected Jacobian: what the least-squares fit puts
+    into its parameters when the robot is off the model by du (the fit makes J_e dx = J_u du, what the
+    data of the true robot shows). Returns {unestimated name: (n_estimated,)}.
+    """
+    import dataclasses
+    config = config or IdentificationConfig()
+    est = list(result.parameters)
+    others = [c for c in FULL_CANDIDATES if c not in est]
+    init = {**dict(config.initial), **{p: float(v) for p, v in zip(result.parameters, result.values)}}
+    cfg = dataclasses.replace(config, initial=init)
+    J = _whitened_jacobian(model, data, cfg, tuple(est) + tuple(others))
+    alias = np.linalg.pinv(J[:, :len(est)]) @ J[:, len(est):]
+    return {c: alias[:, k] * (BUDGET_LENGTH_M if _is_length(c) else BUDGET_ANGLE_RAD) for k, c in enumerate(others)}
