@@ -233,3 +233,25 @@ def test_end_to_end_small_cell(tmp_path, cell):
     for j, v in live["offsets_rad"].items():
         assert abs(rep["result"]["offsets_rad"][j] - v) <= 1e-12, (j, rep["result"]["offsets_rad"][j], v)
     assert all(code == 0 for code in rep["exit_codes"].values()), rep["exit_codes"]
+
+
+def test_end_to_end_small_dh_error_cell_full_scope(tmp_path, cell):
+    """Issue 11: the graph on a robot off its DH table (one placement of the packaged DH-error cell, a
+    3 x 3 design): calibration_service with model_scope full recovers the offsets and passes its adequacy
+    test; the offsets-only fit of the same joint sets is reported beside it."""
+    from dual_psd_calib.cli.demo import run_demo
+    from dual_psd_calib.core.simcell import load_cell
+    raw = yaml.safe_load((cell.path.parent / "sim_cell_dh_errors.yaml").read_text())
+    raw["placements"] = raw["placements"][:1]
+    raw["design"] = {"s_m": [-0.12, 0.0, 0.12], "phi_rad": [-1.5707963267948966, 0.0, 1.5707963267948966]}
+    raw["robot_model"] = str(cell.path.parent / "irb120.yaml")
+    small = tmp_path / "small_dh_cell.yaml"
+    small.write_text(yaml.safe_dump(raw))
+    doc = run_demo(load_cell(small), say=lambda _m: None, workdir=tmp_path / "run", model_scope="full")
+    r = doc["result"]
+    assert r["model_scope"] == "full" and r["converged"] and r["n_joint_sets"] == 9 and r["adequacy"]["passed"]
+    for j, err in doc["errors_deg"].items():
+        assert abs(err) < 5 * doc["predicted_std_deg"][j], (j, err)
+    off = doc["offsets_only"]
+    assert off is not None and set(off["errors_deg"]) == set(doc["errors_deg"]) and "passed" in off["adequacy"]
+    assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]

@@ -71,11 +71,13 @@ class GraphClient:
 
 
 def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0, psd: str = "sim",
-             optimise_design: bool = False) -> dict:
+             optimise_design: bool = False, model_scope: str = "offsets") -> dict:
     """Run the graph on ``cell`` and return the demo document (see the CLI's --json).
 
     ``psd``: ``sim`` (psd_driver's virtual device) or ``serial`` (fake_psd_device writing frames to a
-    pty, psd_driver reading them in mode serial: the real driver in the loop).
+    pty, psd_driver reading them in mode serial: the real driver in the loop). ``model_scope``: the
+    calibration_service's; with ``full`` the document also holds what the offsets-only fit of the same
+    joint sets would have reported (``offsets_only``).
     """
     from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
@@ -106,7 +108,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
                              "settle_window_s": 0.2, "cell_file": cell_file,
                              "model_file": str(cell.model_path) if cell.model_path else ""})
-    graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
+    graph.start("calibration_service", {"output_dir": str(graph.workdir / "results"), "model_scope": model_scope})
     graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
                           "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3,
                           # Six processes on two cores: a slow moment can cost an iteration or two.
@@ -161,8 +163,21 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     exact = [cell.designed_poses(p) for p in cell.placements]
     design_sets = JointSets(np.vstack([e.q_rad for e in exact]),
                             tuple(p.label for p, e in zip(cell.placements, exact) for _ in e.q_rad))
-    pred = predicted_std(cell.model, design_sets, cell.offsets_rad, cell.mount, IdentificationConfig())
+    pred = predicted_std(cell.model, design_sets, cell.offsets_rad, cell.mount,
+                         IdentificationConfig(parameters=tuple(result["parameters"])))
     bags = sorted((graph.workdir / "bags").glob("calib_*"))
+    offsets_only = None
+    if model_scope == "full" and bags:
+        # Beside it, the paper's model on the same joint sets (from the recorder's bag).
+        from ..core.identification import identify
+        from ..io.bag import read_joint_sets
+        from ..io.results import result_dict
+        data = read_joint_sets(bags[-1], joint_names=cell.model.joint_names)
+        off = result_dict(identify(cell.model, data), data)
+        offsets_only = {"offsets_deg": off["offsets_deg"], "std_deg": off["std_deg"], "adequacy": off["adequacy"],
+                        "warnings": off["warnings"],
+                        "errors_deg": {names[i]: float(off["offsets_deg"][names[i]] - np.degrees(cell.offsets_rad[i]))
+                                       for i in range(1, 6)}}
     return {
         "bag": str(bags[-1]) if bags else None,
         "truth_offsets_deg": {names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
@@ -174,6 +189,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         "psd": psd,
         "workdir": str(graph.workdir),
         "exit_codes": codes,
+        "model_scope": model_scope,
+        "offsets_only": offsets_only,
     }
 
 
@@ -181,7 +198,8 @@ def cmd_demo(args) -> int:
     cell = load_cell(args.cell)
     quiet = args.json
     say = (lambda _m: None) if quiet else (lambda m: print(m, flush=True))
-    doc = run_demo(cell, say=say, psd=args.psd, optimise_design=args.optimise_design)
+    doc = run_demo(cell, say=say, psd=args.psd, optimise_design=args.optimise_design,
+                   model_scope=getattr(args, "model_scope", "offsets"))
     if args.json:
         print(json.dumps(doc, indent=2, allow_nan=False))
         return 0
@@ -194,6 +212,19 @@ def cmd_demo(args) -> int:
     print(f"{r['n_joint_sets']} joint sets, {r['n_placements']} placements, condition number "
           f"{r['condition_number']:.1f}, residual rms {r['residual_rms_m'] * 1e6:.2f} um; "
           f"max |error| {max(abs(v) for v in doc['errors_deg'].values()):.5f} deg; wall {doc['wall_s']:.1f} s")
+    off = doc.get("offsets_only")
+    if off is not None:
+        a = off["adequacy"]
+        if a is None:
+            verdict = "no adequacy test"
+        elif a["passed"]:
+            verdict = "adequacy test passed"
+        else:
+            verdict = f"adequacy test FAILED, chi-square {a['statistic']:.0f} > {a['threshold']:.0f}"
+        print(f"\nthe offsets-only fit of the same joint sets would have reported ({verdict}):")
+        print(f"{'joint':<9}{'identified':>13}{'error':>11}{'1-sigma':>10}")
+        for j in off["errors_deg"]:
+            print(f"{j:<9}{off['offsets_deg'][j]:>13.5f}{off['errors_deg'][j]:>+11.5f}{off['std_deg'][j]:>10.5f}")
     if doc["bag"]:
         print(f"recorded: {doc['bag']}\n  re-identify offline: dual-psd-calib identify {doc['bag']}\n"
               f"  replay into the graph: dual-psd-calib replay {doc['bag']}")

@@ -494,6 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--psd", choices=("sim", "serial"), default="sim",
                    help="psd_driver's source: its virtual device (sim), or the fake device on a pty read "
                         "by the serial driver (serial)")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="calibration_service's model scope; with full, the offsets-only fit is shown beside")
     p.add_argument("--optimise-design", action="store_true", dest="optimise_design",
                    help="the aimer chooses each placement's (s, phi) extents from its first aimed pose")
     p.set_defaults(func=cmd_demo)
