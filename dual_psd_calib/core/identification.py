@@ -15,6 +15,7 @@ solver:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
@@ -157,7 +158,6 @@ class IdentificationResult:
 
     def calibrated_model(self) -> RobotModel:
         """The robot model with what was identified: DH corrections, zero offsets, the laser mount."""
-        import dataclasses
         if self.model is None:
             raise IdentificationError("this result carries no model to calibrate")
         m = corrected_model(self.model, np.r_[self.offsets_rad, self.geometry])
@@ -719,7 +719,6 @@ class BaseParameters:
 
 def _whitened_jacobian(model: RobotModel, data: JointSets, config: IdentificationConfig, names) -> np.ndarray:
     """The whitened, line-projected Jacobian of ``names`` at the model's nominal values."""
-    import dataclasses
     problem = _Symmetric(model, data, dataclasses.replace(config, parameters=tuple(names), loss="linear"))
     x = problem.base[problem.est].copy()
     frames = problem.frame(x)
@@ -775,7 +774,7 @@ def select_base_parameters(model: RobotModel, data: JointSets, config: Identific
         big = np.argsort(-np.abs(coef))[:3]
         big = [k for k in big if abs(coef[k]) > 0.05 * np.abs(coef).max()]
         fixed.append({"name": c, "reason": "merged into " + ", ".join(cand[chosen[k]] for k in big)
-                      + ": not separable from them with line constraints"})
+                      + ": not separable with line constraints"})
     names = tuple(cand[i] for i in sorted(chosen, key=lambda i: ALL_PARAMETERS.index(cand[i])))
     return BaseParameters(names=names, fixed=tuple(fixed), rank=len(chosen))
 
@@ -804,7 +803,6 @@ def structural_base_parameters(model: RobotModel, config: IdentificationConfig |
     out = None
     if len(labels) >= 12:
         data = JointSets(np.vstack(qs), tuple(labels), model.joint_names)
-        import dataclasses
         # Exact data of the nominal model: linearised where the beams are on their lines.
         out = select_base_parameters(model, data, dataclasses.replace(config or IdentificationConfig(), initial={}))
     _STRUCTURAL[key] = out
@@ -834,7 +832,6 @@ def full_scope_parameters(model: RobotModel, data: JointSets, config: Identifica
 def identify_scope(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
                    scope: str = "offsets", *, progress=None) -> IdentificationResult:
     """``identify`` in a model scope: ``offsets`` (config.parameters) or ``full`` (the base parameters)."""
-    import dataclasses
     config = config or IdentificationConfig()
     if scope not in MODEL_SCOPES:
         raise DataError(f"unknown model scope '{scope}'; choose from {', '.join(MODEL_SCOPES)}")
@@ -876,7 +873,6 @@ def bias_budget(model: RobotModel, data: JointSets, result: IdentificationResult
     into its parameters when the robot is off the model by du (the fit makes J_e dx = J_u du, what the
     data of the true robot shows). Returns {unestimated name: (n_estimated,)}.
     """
-    import dataclasses
     config = config or IdentificationConfig()
     est = list(result.parameters)
     others = [c for c in FULL_CANDIDATES if c not in est]

@@ -6,6 +6,8 @@ Everything is vectorised over a leading batch axis: q has shape (N, 6) (or
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ..errors import KinematicsError
@@ -158,7 +160,6 @@ def beam_parameter_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray
 
 def corrected_model(model: RobotModel, corrections: np.ndarray) -> RobotModel:
     """``model`` with additive corrections (30, GEOMETRY_KINDS x joints) to zero offsets, a, alpha, d, beta."""
-    import dataclasses
     c = np.asarray(corrections, dtype=float).reshape(5, 6)
     if not c.any():
         return model
@@ -284,7 +285,6 @@ def _ik_refined(model, T, delta, *, within_limits, tol):
     if np.max(np.abs(model.beta_rad)) > 0.01 or _twist_error(model) > 0.01 \
             or not _spherical(model, _NEAR_SPHERICAL_M):
         raise KinematicsError(f"model {model.name}: analytic IK needs a spherical wrist (IRB120-like DH)")
-    import dataclasses
     a, dd = model.a_m.copy(), model.d_m.copy()
     a[[0, 3, 4]] = 0.0
     dd[[1, 2, 4]] = 0.0
