@@ -251,8 +251,9 @@ class _Problem:
             self._cache = (key, out)
             return out
         n = len(self.q)
-        Jo_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
-        Jd_x = np.zeros((n, 3, len(ALL_PARAMETERS)))
+        width = len(ALL_PARAMETERS) if self.geometric else _N_CORE
+        Jo_x = np.zeros((n, 3, width))
+        Jd_x = np.zeros((n, 3, width))
         if self.geometric:
             o, d, Jo30, Jd30, R = beam_parameter_jacobians(model, self.q, p[:6], mount)
             J_o, J_d = Jo30[:, :, :6], Jd30[:, :, :6]
@@ -630,7 +631,7 @@ def adequacy_test(whitened_norms: np.ndarray, n_parameters: int, n_placements: i
     dof = 4 N - n_parameters - 4 per placement (the lines). With a robust loss the joint sets it
     flagged as outliers (``exclude``) are left out, with their 4 equations each: they are already named.
     """
-    from scipy.stats import chi2
+    from scipy.special import chdtri     # the chi-square quantile; scipy.stats' ppf costs 40x more
     z = np.asarray(whitened_norms, dtype=float)
     keep = np.ones(len(z), dtype=bool)
     keep[list(exclude)] = False
@@ -638,7 +639,7 @@ def adequacy_test(whitened_norms: np.ndarray, n_parameters: int, n_placements: i
     stat = float(np.sum(z[keep] ** 2))
     if dof < 1:
         return {"passed": True, "statistic": stat, "dof": max(dof, 0), "threshold": float("inf")}
-    threshold = float(chi2.ppf(ADEQUACY_LEVEL, dof))
+    threshold = float(chdtri(dof, 1.0 - ADEQUACY_LEVEL))
     return {"passed": bool(stat <= threshold), "statistic": stat, "dof": dof, "threshold": threshold}
 
 

@@ -96,6 +96,8 @@ class RobotModel:
         for k in ("zero_offsets_rad", "beta_rad"):
             if getattr(self, k).shape != (N_JOINTS,):
                 raise ModelError(f"model {self.name}: '{k}' must have {N_JOINTS} values")
+        # Asked at every FK call: the Hayati rotation is skipped (the fast path) when all are 0.
+        object.__setattr__(self, "_has_beta", bool(np.any(self.beta_rad != 0.0)))
         if len(self.joint_names) != N_JOINTS or len(set(self.joint_names)) != N_JOINTS:
             raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
         if not (self.lower_rad < self.upper_rad).all():
@@ -146,7 +148,7 @@ class RobotModel:
 
     @property
     def has_beta(self) -> bool:
-        return bool(np.any(self.beta_rad != 0.0))
+        return self._has_beta
 
     def to_dict(self) -> dict:
         """This model in the schema of ``config/irb120.yaml`` (what ``from_dict`` reads)."""
