@@ -38,6 +38,9 @@ def test_report_files(report, cell):
     for name in cell.model.joint_names[1:]:
         assert name in text
     assert "95 % interval" in text and "converged and identifiable" in text
+    # Issue 11: the adequacy test and the offsets' bias budget (d_6: the largest lever on delta_2).
+    assert re.search(r"chi-square [0-9.]+ for 91 degrees of freedom.*<b>passed</b>", text)
+    assert "<h2>Bias budget</h2>" in text and "<td>d_6</td>" in text
     import matplotlib.image as mpimg
     for f in FIGURES:
         img = mpimg.imread(index.parent / "figures" / f)

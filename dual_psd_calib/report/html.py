@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..core.identification import IdentificationConfig, identify
+from ..core.identification import IdentificationConfig, bias_budget, identify
 from ..core.model import RobotModel
 from ..core.validation import (cross_validate, cross_validation_problem, design_coverage, per_configuration,
                                validate)
@@ -61,6 +61,7 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     tick()
     rep = validate(model, data, res)
     rows = per_configuration(res, data)
+    budget = bias_budget(model, data, res, config) if res.method == "symmetric" else None
     tick()
     cv_problem = cross_validation_problem(data, folds)
     cv = None if cv_problem else cross_validate(model, data, config, folds, rng=np.random.default_rng(0))
@@ -96,7 +97,7 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
             figures.cross_validation(cv.held_out_before_m, cv.held_out_after_m, tmp / "figures" / "cv.png")
             figs.append(("cv.png", f"{cv.k}-fold cross-validation: spread of the held-out joint sets"))
         tick()
-        page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom)
+        page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget)
         (tmp / "index.html").write_text(page, encoding="utf-8")
         tmp.rename(out)                       # the report appears whole, or not at all
     except BaseException:
@@ -106,7 +107,7 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     return out / "index.html"
 
 
-def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom) -> str:
+def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget=None) -> str:
     names = model.joint_names
     offsets = []
     for i in range(6):
@@ -125,6 +126,20 @@ def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom) -> str
     outl = [[str(o["joint_set"]), html.escape(o["placement"]), f"{o['whitened_residual']:.1f}",
              f"{o['weight']:.3f}"] for o in res.outlier_report(data)]
     warn = "".join(f"<li>{html.escape(w)}</li>" for w in res.warnings) or "<li>none</li>"
+    a = res.adequacy
+    adequacy_html = "<p>not tested (no noise model for this method)</p>" if a is None else (
+        f"<p>chi-square {a['statistic']:.1f} for {a['dof']} degrees of freedom, 99.9 % threshold "
+        f"{a['threshold']:.1f}: <b>{'passed' if a['passed'] else 'FAILED'}</b> (variance factor "
+        f"{res.variance_factor:.2f}; the 1-sigma scaled by its square root is what the residual says)</p>")
+    budget_html = ""
+    if budget:
+        est = [i for i, p in enumerate(res.parameters) if p.startswith("delta_")]
+        ranked = sorted(budget.items(), key=lambda kv: -float(np.abs(kv[1][est]).max()))[:10]
+        budget_html = ("<h2>Bias budget</h2><p>The bias of each offset [deg] per 0.1 mm of a length or 0.01 deg of an "
+                       "angle that this fit does not estimate (largest 10, linearised at the fit): what the robot's "
+                       "tolerances cost with this model.</p>" + _table(
+                           ["parameter"] + [names[int(res.parameters[i].split("_")[1]) - 1] for i in est],
+                           [[html.escape(u)] + [f"{math.degrees(v[i]):+.4f}" for i in est] for u, v in ranked]))
     cv_html = f"<h2>Cross-validation</h2><p>left out: {html.escape(cv_problem)}</p>"
     if cv is not None:
         cv_rows = [[str(i + 1), str(len(cv.folds[i])), f"{cv.held_out_before_m[i] * 1e6:.1f}",
@@ -161,6 +176,9 @@ figure {{ margin: 1em 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
 {_table(["index", "value"], obs)}
 <h2>Joint sets that do not fit</h2>
 {_table(["joint set", "placement", "whitened residual", "weight"], outl) if outl else "<p>none</p>"}
+<h2>Model adequacy</h2>
+{adequacy_html}
+{budget_html}
 <h2>Warnings</h2><ul>{warn}</ul>
 {cv_html}
 <h2>Figures</h2>
