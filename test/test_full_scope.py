@@ -209,7 +209,8 @@ def test_full_scope_on_random_robots_against_the_oracle():
 
 
 def test_full_scope_monte_carlo_within_crlb():
-    """Noisy readings of one perturbed robot: the spread of delta_2..delta_6 is within 20 % of the CRLB.
+    """Noisy readings of one perturbed robot: the spread of every base parameter (the offsets and the
+    geometry) is within 20 % of its CRLB, over 200 runs (the spread's own standard error: 5 %).
 
     The beams are exactly on their lines (no PSD noise), so the noise model says so (a PSD noise of 1 nm)."""
     rng = np.random.default_rng(77)
@@ -219,15 +220,17 @@ def test_full_scope_monte_carlo_within_crlb():
                                                                               enumerate(TRUE_OFFSETS)}))
     cfg = IdentificationConfig(parameters=base.names, sigma_psd_m=1e-9)
     pred = predicted_std(truth, exact, TRUE_OFFSETS, truth.laser, cfg)
-    errs = []
-    for _ in range(100):
+    values = []
+    for _ in range(200):
         q = exact.q_rad + rng.normal(0, MODEL.encoder_noise_rad, exact.q_rad.shape)
         res = identify(MODEL, JointSets(q, exact.placements, exact.joint_names), cfg)
         assert res.converged
-        errs.append(res.offsets_rad[1:] - TRUE_OFFSETS[1:])
-    spread = np.std(errs, axis=0)
-    ratio = spread / np.array([pred[f"delta_{i}"] for i in range(2, 7)])
-    assert np.all(np.abs(ratio - 1) < 0.2), ratio
+        values.append(res.values)
+    ratio = np.std(values, axis=0) / np.array([pred[n] for n in base.names])
+    assert np.all(np.abs(ratio - 1) < 0.2), dict(zip(base.names, ratio.round(3)))
+    # Unbiased: the mean error of the offsets is within 3 standard errors.
+    err = np.array(values)[:, :5] - TRUE_OFFSETS[1:]
+    assert np.all(np.abs(err.mean(axis=0)) < 3 * err.std(axis=0) / np.sqrt(len(err)))
 
 
 # ------------------------------------------------------------------ the CLI and the second cell
