@@ -727,7 +727,8 @@ def _whitened_jacobian(model: RobotModel, data: JointSets, config: Identificatio
 
 
 def select_base_parameters(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
-                           candidates: tuple[str, ...] = FULL_CANDIDATES) -> BaseParameters:
+                           candidates: tuple[str, ...] = FULL_CANDIDATES,
+                           unobservable: tuple[str, ...] = ()) -> BaseParameters:
     """The identifiable base parameters of these joint sets, by QR with column pivoting.
 
     The columns of the whitened, line-projected Jacobian are normalised; the joint offsets
@@ -745,7 +746,9 @@ def select_base_parameters(model: RobotModel, data: JointSets, config: Identific
     top = norms.max()
     fixed = [{"name": LENGTH_GAUGE, "reason": f"gauge: line constraints carry no length scale; held at "
                                               f"{model.a_m[1]:.6f} m (--reference-length-m)"}]
-    dead = norms <= _DEAD_COLUMN * top
+    # ``unobservable``: what no design can see on this model (from exact data, see
+    # structural_base_parameters), whatever residual the linearisation point leaves.
+    dead = (norms <= _DEAD_COLUMN * top) | np.array([c in unobservable for c in cand])
     Jn = J / np.where(dead, 1.0, norms)
     forced = [i for i, c in enumerate(cand) if c in OFFSET_PARAMETERS and not dead[i]]
     chosen: list[int] = []
@@ -816,8 +819,9 @@ def full_scope_parameters(model: RobotModel, data: JointSets, config: Identifica
     if config.method != "symmetric":
         raise DataError("--model-scope full needs the symmetric method")
     check_data(data, config)
-    base = select_base_parameters(model, data, config)
     ref = structural_base_parameters(model, config)
+    never = tuple(f["name"] for f in ref.fixed if f["reason"].startswith("unobservable")) if ref is not None else ()
+    base = select_base_parameters(model, data, config, unobservable=never)
     if ref is not None and base.rank < ref.rank:
         missing = [n for n in ref.names if n not in base.names]
         raise DataError(f"--model-scope full: these joint sets identify {base.rank} of the {ref.rank} base parameters "

@@ -243,9 +243,9 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     return q
 
 
-# A calibrated model deviates from the IRB120 structure by fractions of a millimetre; beyond this the
-# analytic solution is no good starting point for Newton's method.
-_NEAR_SPHERICAL_M = 1e-3
+# A real or calibrated arm deviates from the IRB120 structure by fractions of a millimetre; Newton from
+# the analytic solution converges (checked to 1 mm, 0.1 deg); far beyond, it is no IRB120-like arm.
+_NEAR_SPHERICAL_M = 5e-3
 
 
 def _spherical(model: RobotModel, tol: float) -> bool:
@@ -291,7 +291,7 @@ def _ik_refined(model, T, delta, *, within_limits, tol):
     q90 = np.pi / 2
     ideal = dataclasses.replace(model, a_m=a, d_m=dd, beta_rad=np.zeros(6),
                                 alpha_rad=np.round(model.alpha_rad / q90) * q90)
-    start = ik(ideal, T, delta, tol=1e-3)
+    start = ik(ideal, T, delta, tol=5e-2)     # only a start: the refined branches are checked below
     if not len(start):
         return np.zeros((0, 6))
     q = np.array([refine_ik(model, T, s, delta) for s in start])
