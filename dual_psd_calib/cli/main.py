@@ -34,6 +34,19 @@ def _config(args, model):
     )
 
 
+def _with_reference_length(model, args):
+    """The model with a_2 (the length gauge of the full scope) set from a measurement, if given."""
+    ref = getattr(args, "reference_length_m", None)
+    if ref is None:
+        return model
+    if not (np.isfinite(ref) and 0.5 * abs(model.a_m[1]) < ref < 1.5 * abs(model.a_m[1])):
+        raise InputError(f"--reference-length-m must be a measured a_2 near the model's {model.a_m[1]:.4f} m, got {ref}")
+    import dataclasses
+    a = model.a_m.copy()
+    a[1] = ref
+    return dataclasses.replace(model, a_m=a)
+
+
 def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
     out = out or sys.stdout
     names = res.joint_names
@@ -61,6 +74,23 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
         mp = res.mount.params
         print(f"laser mount: b2 = {mp['b2']:+.6f}, origin oy = {mp['oy'] * 1e3:+.4f} mm, oz = {mp['oz'] * 1e3:+.4f} mm "
               "(b1 is absorbed by joint_6)", file=out)
+    if res.adequacy is not None:
+        a = res.adequacy
+        print(f"adequacy (chi-square, 99.9 %): {'passed' if a['passed'] else 'FAILED'}, {a['statistic']:.1f} for "
+              f"{a['dof']} degrees of freedom (threshold {a['threshold']:.1f}); variance factor "
+              f"{res.variance_factor:.2f}", file=out)
+    if res.model_scope == "full":
+        def shown(p, v, sd):
+            if p.startswith(("a_", "d_", "oy", "oz")):
+                return f"{p} {v * 1e3:+.4f}+-{sd * 1e3:.4f} mm"
+            if p.startswith(("alpha_", "beta_")):
+                return f"{p} {np.degrees(v):+.5f}+-{np.degrees(sd):.5f} deg"
+            return f"{p} {v:+.6f}+-{sd:.6f}"
+        print(f"model scope full: {len(res.parameters)} base parameters; corrections: " + ", ".join(
+            shown(p, v, sd) for p, v, sd in zip(res.parameters, res.values, res.std) if not p.startswith("delta_")),
+            file=out)
+        print("fixed: " + "; ".join(f"{f['name']} ({f['reason'].split(':')[0]})" for f in res.fixed_parameters),
+              file=out)
     for w in res.warnings:
         print(f"warning: {w}", file=out)
 
@@ -68,10 +98,10 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
 def cmd_identify(args) -> int:
     from ..io.results import dumps, result_dict, result_yaml, write_new
 
-    for opt in ("output", "urdf", "corrections"):      # refuse before any work is done
+    for opt in ("output", "urdf", "corrections", "output_model"):      # refuse before any work is done
         path = getattr(args, opt)
         if path and Path(path).exists():
-            raise InputError(f"{path} exists already; not overwriting (choose another --{opt})")
+            raise InputError(f"{path} exists already; not overwriting (choose another --{opt.replace('_', '-')})")
     model, config, data, res = _identify_bag(args)
     if args.output:
         from ..io.bag import read_custom_data
@@ -81,16 +111,26 @@ def cmd_identify(args) -> int:
         print(dumps(result_dict(res, data)))
     else:
         _print_result_table(res)
-    if args.urdf or args.corrections:
+    if args.urdf or args.corrections or args.output_model:
         from ..io.outputs import correction_table, urdf_fragment
-        if not res.ok:       # a result that is not usable is not written where a controller would take it
-            print("dual-psd-calib identify: not writing --urdf / --corrections: the result is not usable",
+        from ..io.results import model_yaml
+        # A result that is not usable is not written where a controller would take it; --force
+        # overrides the adequacy test only (never a fit that did not converge or is not identifiable).
+        usable = res.ok or (args.force and res.solved)
+        if not usable:
+            why = "the result is not usable" if not res.solved else \
+                "the model does not explain the data (adequacy test failed; --force writes anyway)"
+            print(f"dual-psd-calib identify: not writing --urdf / --corrections / --output-model: {why}",
                   file=sys.stderr)
         else:
+            if not res.ok:
+                print("dual-psd-calib identify: --force: writing although the adequacy test failed", file=sys.stderr)
             if args.urdf:
                 write_new(args.urdf, urdf_fragment(model, res))
             if args.corrections:
                 write_new(args.corrections, correction_table(res))
+            if args.output_model:
+                write_new(args.output_model, model_yaml(res.calibrated_model()))
     return 0 if res.ok else 3
 
 
@@ -100,14 +140,14 @@ def _identify_bag(args):
     A bag whose recording was interrupted gives a result from what was committed: that is said in
     the result's warnings and on stderr.
     """
-    from ..core.identification import identify
+    from ..core.identification import identify_scope
     from ..core.model import load_model
     from ..io.bag import read_joint_sets
-    model = load_model(args.model)
+    model = _with_reference_length(load_model(args.model), args)
     config = _config(args, model)
     notes: list[str] = []
     data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
-    res = identify(model, data, config)
+    res = identify_scope(model, data, config, args.model_scope)
     for note in notes:
         res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
                             "before the interruption")
@@ -121,6 +161,9 @@ def cmd_validate(args) -> int:
     from .progress import Progress
 
     model, config, data, res = _identify_bag(args)
+    if res.model_scope == "full":       # the folds fit the base parameters this data chose
+        import dataclasses
+        config = dataclasses.replace(config, parameters=res.parameters)
     rep = validate(model, data, res)
     with Progress("cross-validation", args.folds) as bar:
         cv = cross_validate(model, data, config, args.folds, rng=np.random.default_rng(args.seed),
@@ -146,6 +189,14 @@ def cmd_validate(args) -> int:
             "units": "deg for joint offsets, SI for the mount",
         },
     }
+    if res.model_scope == "offsets" and res.method == "symmetric":
+        from ..core.identification import bias_budget
+        budget = bias_budget(model, data, res, config)
+        est = [model.joint_names[int(p.split("_")[1]) - 1] for p in res.parameters if p.startswith("delta_")]
+        doc["bias_budget"] = {
+            "per": "0.1 mm of a length (a_i, d_i, oy, oz), 0.01 deg of an angle (alpha_i, beta_2, mount tilts b1, b2, "
+                   "delta_1)",
+            "bias_deg": {u: {j: float(np.degrees(v[k])) for k, j in enumerate(est)} for u, v in budget.items()}}
     if args.json:
         print(dumps(doc))
         return 0 if res.ok else 3
@@ -162,6 +213,14 @@ def cmd_validate(args) -> int:
     for n in names:
         print(f"{n:<9}{doc['cross_validation']['spread_across_folds'][n]:>22.5f}"
               f"{doc['cross_validation']['reported_std'][n]:>18.5f}")
+    if "bias_budget" in doc:
+        rows = sorted(doc["bias_budget"]["bias_deg"].items(), key=lambda kv: -max(abs(v) for v in kv[1].values()))
+        print(f"\nbias budget of the offsets [deg] per {doc['bias_budget']['per']} the fit does not estimate "
+              "(largest 8):")
+        joints = list(rows[0][1]) if rows else []
+        print(f"{'':<9}" + "".join(f"{j:>10}" for j in joints))
+        for u, v in rows[:8]:
+            print(f"{u:<9}" + "".join(f"{v[j]:>+10.4f}" for j in joints))
     worst = sorted(doc["per_configuration"], key=lambda r: -(r["whitened_residual"] or 0))[:3]
     print("largest residuals: " + ", ".join(f"joint set {r['joint_set']} ({r['placement']}) "
                                             f"{r['residual_m'] * 1e6:.1f} um" for r in worst))
@@ -211,16 +270,28 @@ def cmd_design(args) -> int:
         raise InputError("--first-pose is outside the model's joint limits")
     if args.check:
         return _check_design(args, model, q_first, default)
+    from ..core.identification import IdentificationConfig, structural_base_parameters
+    config = IdentificationConfig()
+    if args.model_scope == "full":
+        # The Cramer-Rao bound of the base parameters a rich design identifies on this model.
+        ref = structural_base_parameters(model)
+        if ref is None:
+            raise InputError("--model-scope full: no reference design to choose the base parameters on this model")
+        config = IdentificationConfig(parameters=ref.names)
     with Progress("designs", 30) as bar:
         choice = optimise_design(model, q_first, levels=(args.levels[0], args.levels[1]), criterion=args.criterion,
-                                 progress=lambda done, _n: bar.update(done))
+                                 config=config, progress=lambda done, _n: bar.update(done))
     o, d = beam(model, q_first)
     base = trace_design(model, o, d, q_first, default)
-    base_std = predicted_std(model, JointSets(base.q_rad, ("p",) * len(base.q_rad)), np.zeros(6), model.laser) \
-        if not base.skipped and len(base.q_rad) >= 3 else None
+    base_std = predicted_std(model, JointSets(base.q_rad, ("p",) * len(base.q_rad)), np.zeros(6), model.laser,
+                             config) if not base.skipped and len(base.q_rad) >= 3 else None
+    # The offsets in degrees; the full scope's geometry is in the base parameters' own SI units.
+    choice.predicted_std = {k: v for k, v in choice.predicted_std.items() if k.startswith("delta_")}
+    if base_std is not None:
+        base_std = {k: v for k, v in base_std.items() if k.startswith("delta_")}
     s_list = [round(float(v), 6) for v in choice.design.s_m]
     phi_list = [round(float(v), 6) for v in choice.design.phi_rad]
-    doc = {"criterion": choice.criterion, "design_s_m": s_list, "design_phi_rad": phi_list,
+    doc = {"criterion": choice.criterion, "model_scope": args.model_scope, "design_s_m": s_list, "design_phi_rad": phi_list,
            "predicted_std_deg": {k: float(np.degrees(v)) for k, v in choice.predicted_std.items()},
            "default_design_predicted_std_deg": None if base_std is None else
            {k: float(np.degrees(v)) for k, v in base_std.items()},
@@ -313,7 +384,7 @@ def cmd_demo(args) -> int:
 
 def cmd_simulate(args) -> int:
     from ..core.design import predicted_std
-    from ..core.identification import identify
+    from ..core.identification import IdentificationConfig, identify_scope
     from ..core.simcell import load_cell, simulate_campaign
     from ..io.results import dumps, result_dict
 
@@ -322,8 +393,9 @@ def cmd_simulate(args) -> int:
     if args.bag and Path(args.bag).exists():
         raise InputError(f"{args.bag} exists already; not overwriting")
     campaign = simulate_campaign(cell, np.random.default_rng(args.seed if args.seed is not None else cell.seed))
-    res = identify(cell.model, campaign.joint_sets)
-    pred = predicted_std(cell.model, campaign.exact_joint_sets, cell.offsets_rad, cell.mount)
+    res = identify_scope(cell.model, campaign.joint_sets, None, args.model_scope)
+    pred = predicted_std(cell.model, campaign.exact_joint_sets, cell.offsets_rad, cell.mount,
+                         IdentificationConfig(parameters=res.parameters))
     if args.bag:
         from ..io.bag import write_joint_sets
         write_joint_sets(args.bag, campaign.joint_sets, storage=args.storage,
@@ -365,6 +437,11 @@ def _identification_options(p: argparse.ArgumentParser) -> None:
                    help="robust loss of each joint set's whitened residual (default linear: least squares)")
     p.add_argument("--loss-scale", type=float, default=3.0,
                    help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="offsets: the joint zero offsets (default); full: the identifiable base parameters of "
+                        "the geometric model and the laser mount")
+    p.add_argument("--reference-length-m", type=float, dest="reference_length_m",
+                   help="full scope: the measured a_2 [m], the length gauge (default: the model's)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -378,6 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", help="write the result YAML to this new file")
     p.add_argument("--urdf", help="write a URDF fragment with the calibrated joint origins to this new file")
     p.add_argument("--corrections", help="write the per-joint correction table (CSV) to this new file")
+    p.add_argument("--output-model", dest="output_model",
+                   help="write the calibrated robot model (schema of config/irb120.yaml) to this new file")
+    p.add_argument("--force", action="store_true",
+                   help="write --urdf / --corrections / --output-model even when the adequacy test fails")
     _identification_options(p)
     p.set_defaults(func=cmd_identify)
 
@@ -413,6 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(exit 3 when it cannot identify the offsets), as /aimer/check_campaign does")
     p.add_argument("--s-m", type=float, nargs="+", metavar="S", help="with --check: the design's slides [m]")
     p.add_argument("--phi-rad", type=float, nargs="+", metavar="PHI", help="with --check: the design's rolls [rad]")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="the parameters whose Cramer-Rao bound is minimised (default offsets)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_design)
 
@@ -433,6 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--psd", choices=("sim", "serial"), default="sim",
                    help="psd_driver's source: its virtual device (sim), or the fake device on a pty read "
                         "by the serial driver (serial)")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="calibration_service's model scope; with full, the offsets-only fit is shown beside")
     p.add_argument("--optimise-design", action="store_true", dest="optimise_design",
                    help="the aimer chooses each placement's (s, phi) extents from its first aimed pose")
     p.add_argument("--no-acquire", action="store_false", dest="rough_start",
@@ -464,6 +549,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="noise seed (default: the cell's)")
     p.add_argument("--bag", help="also write the simulated joint sets to this new bag")
     p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="bag storage (default sqlite3)")
+    p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
+                   help="offsets (default) or full: identify the base parameters of the geometric model too")
     p.set_defaults(func=cmd_simulate)
     return ap
 
