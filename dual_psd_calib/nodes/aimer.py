@@ -165,7 +165,8 @@ class AimerNode(Node):
         self._progress = self.create_publisher(String, "~/progress", 10)
         # Aims and campaigns block for seconds to minutes: they run in their own callback group, on
         # another thread of the multi-threaded executor, while the streams, the recorder's answers,
-        # cancel and check_campaign are served meanwhile.
+        # cancel and check_campaign are served meanwhile. (An async service callback awaiting a worker
+        # thread was tried: rclpy Jazzy's executor then starves the subscriptions.)
         work, quick = ReentrantCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self._record = self.create_client(Trigger, p["record_service"], callback_group=quick)
         self._busy = threading.Lock()                      # one aim or campaign at a time
@@ -417,7 +418,10 @@ class AimerNode(Node):
                 now = time.monotonic()
                 q = None if self._q is None else self._q.copy()
                 fresh = bool(self._spots) and now - self._spots[-1][0] < 0.5
-                if (q is not None and now - self._joint_t < 0.5 and fresh) or now > deadline:
+                # The reading must be of now (its stamp, not only its arrival): a backlog would start
+                # the search or the servo from where the arm was a moment ago.
+                current = self.get_clock().now().nanoseconds - self._joint_stamp < 0.1e9
+                if (q is not None and now - self._joint_t < 0.5 and fresh and current) or now > deadline:
                     break
                 self._cond.wait(0.1)
         if q is None or time.monotonic() - self._joint_t > 1.0:
