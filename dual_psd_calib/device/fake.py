@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import math
 import os
+import secrets
 import time
 import tty
 from pathlib import Path
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.sensors import QuadrantPSD
+from ..errors import InputError
 from .protocol import format_psd2, format_psq
 
 __all__ = ["PtyDevice", "corrupt", "sample_line"]
@@ -81,20 +83,48 @@ class PtyDevice:
         self.dropped = 0
         self.written = 0
         self.waits = 0                            # times write(wait_s > 0) found the buffer full
+        self.slave_path = ""
+        if self.link is not None and (self.link.exists() or self.link.is_symlink()) \
+                and not self._stale_pty_link(self.link):
+            raise InputError(f"--link {self.link}: exists and is not a pty link; not replacing it "
+                             "(choose another path)")
         self._open()
 
+    @staticmethod
+    def _stale_pty_link(path: Path) -> bool:
+        """A symlink to a pseudo-terminal (one a killed device left behind): safe to move."""
+        try:
+            return path.is_symlink() and os.readlink(path).startswith("/dev/pts/")
+        except OSError:
+            return False
+
+    def _ours(self) -> bool:
+        """The link still points at our pty (nobody replaced it meanwhile)."""
+        try:
+            return self.link.is_symlink() and os.readlink(self.link) == self.slave_path
+        except OSError:
+            return False
+
     def _open(self) -> None:
+        ours = self.link is not None and self.slave_path and self._ours()
+        if self.link is not None and not ours and (self.link.exists() or self.link.is_symlink()) \
+                and not self._stale_pty_link(self.link):
+            raise InputError(f"--link {self.link}: replaced by something else meanwhile; not touching it")
         self.master, slave = os.openpty()
         tty.setraw(slave)
         self.slave_path = os.ttyname(slave)
         os.close(slave)                           # the driver opens it by name
         os.set_blocking(self.master, False)
         if self.link is not None:
-            tmp = self.link.with_name(self.link.name + ".new")
-            if tmp.is_symlink() or tmp.exists():
-                tmp.unlink()
+            # A fresh name, created exclusively (symlink fails if it exists): nothing of anyone else's
+            # is replaced, and only what was created here is ever removed.
+            tmp = self.link.with_name(f".{self.link.name}.new{secrets.token_hex(4)}")
             tmp.symlink_to(self.slave_path)
-            tmp.replace(self.link)                # atomic: the driver never sees a missing link
+            try:
+                tmp.replace(self.link)            # atomic: the driver never sees a missing link
+            except OSError:
+                tmp.unlink()
+                raise
 
     @property
     def path(self) -> str:
@@ -150,5 +180,5 @@ class PtyDevice:
 
     def close(self) -> None:
         self.unplug()
-        if self.link is not None and self.link.is_symlink():
+        if self.link is not None and self._ours():   # never delete what replaced our link
             self.link.unlink()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -67,6 +68,12 @@ def dumps(doc: dict) -> str:
     return json.dumps(doc, indent=2, allow_nan=False)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_new(path: str | Path, text: str) -> Path:
     """Write a new file; never overwrite (O_EXCL), never leave a partial one."""
     p = Path(path)
@@ -74,12 +81,18 @@ def write_new(path: str | Path, text: str) -> Path:
         raise InputError(f"{p} exists already; not overwriting (choose another --output)")
     if not p.parent.is_dir():
         raise InputError(f"{p.parent}: no such directory for the output file")
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "x") as fh:
+        # mkstemp creates the temporary exclusively under a fresh name: only what it made is unlinked.
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    except OSError as exc:
+        raise InputError(f"cannot write {p}: {exc.strerror}") from None
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "w") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.link(tmp, p)            # atomic, and fails if p appeared meanwhile
     except FileExistsError:
         raise InputError(f"{p} exists already; not overwriting (choose another --output)") from None

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import html
 import math
+import os
 import shutil
+import tempfile
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -70,11 +72,14 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     q_norm = (data.q_rad - model.lower_rad) / np.where(span > 0, span, 1.0)
     tick()
 
-    tmp = out.with_name(f".{out.name}.partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    (tmp / "figures").mkdir(parents=True)
     try:
+        # A fresh directory beside DIR, created here: nothing of anyone else's is deleted on failure.
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    except OSError as exc:
+        raise InputError(f"cannot write the report beside {out}: {exc.strerror}") from None
+    try:
+        os.chmod(tmp, 0o755)
+        (tmp / "figures").mkdir()
         figs = []
         figures.spread(rep.before, rep.after, tmp / "figures" / "spread.png")
         figs.append(("spread.png", "Projected beam origins per placement, before and after calibration "
@@ -98,6 +103,8 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         tick()
         page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom)
         (tmp / "index.html").write_text(page, encoding="utf-8")
+        if out.exists() or out.is_symlink():  # rename would replace an empty directory made meanwhile
+            raise InputError(f"{out} exists already; not overwriting (choose another --output)")
         tmp.rename(out)                       # the report appears whole, or not at all
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
