@@ -48,3 +48,9 @@ def one_line(exc: BaseException) -> str:
     """An exception's text on one line (YAML, sqlite and serial errors can span several), at most 300 chars."""
     text = " ".join(str(exc).split()) or type(exc).__name__
     return text if len(text) <= 300 else text[:297] + "..."
+
+
+def printable(text: str) -> str:
+    """``text`` with control characters (terminal escape sequences, newlines) shown escaped, e.g. ``\\x1b``."""
+    return "".join(c if c.isprintable() else (f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}")
+                   for c in str(text))

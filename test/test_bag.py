@@ -354,8 +354,7 @@ GOOD = joint_state(NAMES, np.linspace(0.1, 0.6, 6))
 @pytest.mark.parametrize("bad, fragments", [
     (joint_state(NAMES[:5], np.zeros(5)), ["joint set 2 of 2", "expected"]),
     (joint_state(NAMES, np.zeros(5)), ["joint set 2 of 2", "5 positions for 6 joint names"]),
-    (joint_state(NAMES, [0, 0, np.nan, 0, 0, 0]), ["joint set 2 of 2", "non-finite position for joint_3"]),
-    (joint_state(NAMES, [0, 0, 0, 0, np.inf, 0]), ["joint set 2 of 2", "non-finite position for joint_5"]),
+    # (non-finite positions are skipped with a warning, not refused: test_faults.py item 4)
     (joint_state(NAMES, np.zeros(6), frame_id=""), ["joint set 2 of 2", "empty header.frame_id"]),
     (joint_state(NAMES, np.zeros(6), frame_id="  "), ["joint set 2 of 2", "empty header.frame_id"]),
     (joint_state((*NAMES[:5], "wrist"), np.zeros(6)), ["joint set 2 of 2", "wrist", "expected"]),

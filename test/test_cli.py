@@ -158,11 +158,12 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, campaign, capsys):
     # wrong names
     wrong = write_bag_with_rosbags(tmp_path / "names", c.q_rad, c.placements, names=[f"j{i}" for i in range(6)])
     _bad(wrong, capsys)
-    # non-finite values
+    # non-finite values: that joint set is skipped with a warning (issue 13, item 4), not the whole bag
     q = c.q_rad.copy()
     q[4, 2] = np.nan
     nan = write_bag_with_rosbags(tmp_path / "nan", q, c.placements)
-    _bad(nan, capsys)
+    assert main(["identify", str(nan)]) == 0
+    assert "joint set 5 of" in capsys.readouterr().err
     # wrong message type
     s = write_bag_with_rosbags(tmp_path / "str", c.q_rad, c.placements, msgtype="std_msgs/msg/String")
     assert "expected sensor_msgs/msg/JointState" in _bad(s, capsys)

@@ -76,3 +76,144 @@ def test_item03_write_new_keeps_a_foreign_temporary_and_writes(tmp_path):
         write_new(tmp_path / "result.yaml", "other\n")
     assert p.read_text() == "new text\n" and squat.read_text() == "not mine"
     assert len(list(tmp_path.iterdir())) == 2
+
+
+# -- 4, 7, 8. one rule for unusable and duplicated joint sets: skipped with a warning, live and offline ---
+
+def _raw_bag(path, cell, rows, *, storage="sqlite3"):
+    """A bag of the given (label, stamp_ns, q) rows, written with rosbags directly (no checks)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from dual_psd_calib.io.bag import JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore
+    ts = typestore()
+    t = ts.types
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conn = w.add_connection(JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore=ts)
+        for i, (label, stamp, q) in enumerate(rows):
+            sec, ns = divmod(stamp, 1_000_000_000)
+            msg = t[JOINT_STATE_TYPE](
+                header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns),
+                                                frame_id=label),
+                name=list(cell.model.joint_names), position=np.array(q, dtype=np.float64),
+                velocity=np.zeros(0), effort=np.zeros(0))
+            w.write(conn, stamp + i, ts.serialize_cdr(msg, JOINT_STATE_TYPE))
+    return path
+
+
+@pytest.fixture(scope="module")
+def campaign_rows(cell):
+    from dual_psd_calib.core.simcell import simulate_campaign
+    js = simulate_campaign(cell, np.random.default_rng(2)).joint_sets
+    return [(label, 1_700_000_000_000_000_000 + 1_000_000_000 * j, q)
+            for j, (label, q) in enumerate(zip(js.placements, js.q_rad))]
+
+
+def _cli(*args):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "dual_psd_calib.cli.main", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_item04_07_bad_sets_in_a_bag_are_skipped_with_a_warning_not_the_whole_bag(tmp_path, cell, campaign_rows):
+    import json
+    rows = [list(r) for r in campaign_rows]
+    rows[3][2] = np.where(np.arange(6) == 2, np.inf, rows[3][2])        # the overflowed mean of 1e308 readings
+    rows[7][2] = np.where(np.arange(6) == 1, 50.0, rows[7][2])          # finite, but no joint position
+    rows[11][2] = rows[11][2] + 1000.0                                  # item 7: every reading +1000 rad
+    bag = _raw_bag(tmp_path / "bag", cell, rows)
+    good = _raw_bag(tmp_path / "good", cell, [r for i, r in enumerate(campaign_rows) if i not in (3, 7, 11)])
+    p = _cli("identify", bag, "--json")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert res["n_joint_sets"] == len(rows) - 3
+    text = " ".join(res["warnings"])
+    for k, frag in ((4, "joint_3 reading inf is not finite"), (8, "joint_2 reading 50 rad is outside the joint limits"),
+                    (12, "outside the joint limits")):
+        assert f"joint set {k} of {len(rows)}" in text and frag in text, text
+    assert p.stderr.count("warning:") == 3
+    # the same offsets as the bag without those sets
+    ref = json.loads(_cli("identify", good, "--json").stdout)
+    assert res["offsets_rad"] == pytest.approx(ref["offsets_rad"], abs=1e-12)
+    info = _cli("bag", "info", bag)
+    assert info.returncode == 0, info.stderr
+    assert f"joint sets: {len(rows) - 3} in" in info.stdout and info.stdout.count("warning: joint set") == 3
+
+
+def test_item04_bad_sets_that_leave_too_few_exit_3(tmp_path, cell, campaign_rows):
+    rows = [[label, stamp, np.asarray(q) + (1000.0 if i >= 2 else 0.0)]
+            for i, (label, stamp, q) in enumerate(campaign_rows[:6])]
+    bag = _raw_bag(tmp_path / "bag", cell, rows)
+    for cmd in (("identify", bag), ("validate", bag), ("report", bag, "--output", tmp_path / "rep")):
+        p = _cli(*cmd)
+        assert p.returncode == 3, (cmd, p.stdout, p.stderr)
+        assert "skipped" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "rep").exists()
+
+
+def test_item08_duplicated_joint_sets_are_counted_once_and_reported(tmp_path, cell, campaign_rows):
+    import json
+    from dual_psd_calib.io.bag import read_joint_sets
+    bag = _raw_bag(tmp_path / "bag", cell, list(campaign_rows) + list(campaign_rows))
+    once = _raw_bag(tmp_path / "once", cell, list(campaign_rows))
+    p = _cli("identify", bag, "--json")
+    assert p.returncode == 0, p.stderr
+    res, ref = json.loads(p.stdout), json.loads(_cli("identify", once, "--json").stdout)
+    n = len(campaign_rows)
+    assert res["n_joint_sets"] == n and sum("duplicate" in w for w in res["warnings"]) == n
+    assert res["std_deg"] == pytest.approx(ref["std_deg"], rel=1e-9)     # not sqrt(2) too small
+    assert len(read_joint_sets(bag)) == n
+    # The same stamp and label but other readings is not a duplicate: both are used.
+    label, stamp, q = campaign_rows[0]
+    twin = _raw_bag(tmp_path / "twin", cell, list(campaign_rows) + [(label, stamp, np.asarray(q) + 1e-4)])
+    assert len(read_joint_sets(twin)) == n + 1
+    assert res["offsets_rad"] == pytest.approx(ref["offsets_rad"], abs=1e-12)
+
+
+def test_item08_replay_of_a_bag_with_duplicates_identifies_each_set_once(tmp_path, cell, campaign_rows):
+    import json
+    from dual_psd_calib.cli.replay import replay_identify
+    from dual_psd_calib.io.bag import write_joint_sets
+    from dual_psd_calib.core.jointsets import JointSets
+    rows = list(campaign_rows[:8])
+    # rows twice, on a latched topic (write_joint_sets offers transient-local): 16 messages, 8 joint sets
+    js = JointSets(np.array([q for _, _, q in rows * 2]), tuple(r[0] for r in rows * 2),
+                   joint_names=cell.model.joint_names, stamps_ns=tuple(r[1] for r in rows * 2))
+    bag = write_joint_sets(tmp_path / "bag", js)
+    ref = json.loads(_cli("identify", bag, "--json").stdout)
+    rep = replay_identify(bag, rate=20.0, workdir=tmp_path / "replay", say=lambda _m: None, timeout_s=90)
+    assert rep["result"]["n_joint_sets"] == 8 == ref["n_joint_sets"]
+    assert rep["result"]["offsets_rad"] == pytest.approx(ref["offsets_rad"], abs=1e-12)
+
+
+def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros, tmp_path):
+    from std_srvs.srv import Trigger
+    from test_recorder_node import Feeder, settle
+    from dual_psd_calib.io.bag import read_joint_sets
+    out = tmp_path / "runs"
+    ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", "spot_max_age_s:=0.6",
+                    "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
+    feeder = Feeder(ros.node, np.random.default_rng(3))
+    feeder.noise = 0.0
+    rec = ros.node.create_client(Trigger, "/recorder/record")
+    assert rec.wait_for_service(timeout_sec=10)
+
+    def record(q):
+        feeder.q = np.asarray(q, dtype=float)
+        for _ in range(5):
+            settle(ros, 0.35)
+            r = ros.call(rec, Trigger.Request())
+            if not any(w in r.message for w in ("stale", "not full", "too few joint_states")):
+                return r
+        return r
+    q0 = feeder.q.copy()
+    r = record(np.where(np.arange(6) == 2, 1e308, q0))
+    assert not r.success and "joint_3" in r.message and "not finite" in r.message, r.message
+    r = record(np.where(np.arange(6) == 1, 50.0, q0))
+    assert not r.success and "joint_2 reading 50 rad is outside the joint limits" in r.message, r.message
+    r = record(q0)
+    assert r.success, r.message
+    ros.procs.stop_all()
+    (bag,) = list(out.glob("calib_*"))
+    data = read_joint_sets(bag)
+    assert len(data) == 1 and np.abs(data.q_rad[0] - q0).max() < 1e-9

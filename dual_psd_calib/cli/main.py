@@ -100,14 +100,16 @@ def _identify_bag(args):
     A bag whose recording was interrupted gives a result from what was committed: that is said in
     the result's warnings and on stderr.
     """
-    from ..core.identification import identify
+    from ..core.identification import identify_screened
     from ..core.model import load_model
-    from ..io.bag import read_joint_sets
+    from ..io.bag import read_screened
     model = load_model(args.model)
     config = _config(args, model)
     notes: list[str] = []
-    data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
-    res = identify(model, data, config)
+    data, skipped = read_screened(args.bag, model, notes=notes)
+    res = identify_screened(model, data, skipped, config)
+    for why in skipped:
+        print(f"dual-psd-calib: warning: bag {args.bag}: {why}", file=sys.stderr)
     for note in notes:
         res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
                             "before the interruption")
@@ -242,9 +244,12 @@ def cmd_design(args) -> int:
 
 
 def cmd_bag_info(args) -> int:
+    from ..core.model import load_model
+    from ..errors import printable
     from ..io.bag import summarize
     from ..io.results import dumps
-    info = summarize(args.bag)
+    model = load_model(args.model)
+    info = summarize(args.bag, limits=(model.lower_rad, model.upper_rad))
     if args.json:
         print(dumps(info.to_dict()))
         return 0
@@ -253,7 +258,9 @@ def cmd_bag_info(args) -> int:
         print(f"  {t.topic:<40} {t.msgtype:<36} {t.count:>8} messages")
     n = sum(info.joint_sets_per_placement.values())
     print(f"joint sets: {n} in {len(info.joint_sets_per_placement)} placement(s)" +
-          "".join(f"\n  {label}: {k}" for label, k in info.joint_sets_per_placement.items()))
+          "".join(f"\n  {printable(label)}: {k}" for label, k in info.joint_sets_per_placement.items()))
+    for why in info.skipped:
+        print(f"warning: {why}")
     for sp in info.spots:
         radius = "no valid spot" if sp.mean_radius_m is None else \
             f"|spot| mean {sp.mean_radius_m * 1e6:.1f} um, max {sp.max_radius_m * 1e6:.1f} um"
@@ -399,6 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = bag_sub.add_parser("info", help="topics, time span, joint sets per placement, spot statistics")
     b.add_argument("bag", help="rosbag2 directory (sqlite3 or mcap) or a single .mcap file")
     b.add_argument("--json", action="store_true", help="print the summary as JSON")
+    b.add_argument("--model", help="robot model YAML whose joint limits screen the joint sets "
+                                   "(default: the packaged IRB120)")
     b.set_defaults(func=cmd_bag_info)
 
     p = sub.add_parser("paper", help="reproduce the paper's simulation (Section III, Tables 2 and 3)")

@@ -15,7 +15,8 @@ import re
 import time
 from pathlib import Path
 
-from ..io.bag import read_joint_sets
+from ..core.model import load_model
+from ..io.bag import read_screened
 from .demo import DemoError, GraphClient
 from .graph import Graph
 
@@ -33,7 +34,8 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
     from std_srvs.srv import Trigger
 
     bag = Path(bag).resolve()
-    n_sets = len(read_joint_sets(bag))      # what the service must receive
+    # What the service must receive: the bag's usable sets, once each (the service's own rule).
+    n_sets = len(read_screened(bag, load_model())[0])
     t0 = time.monotonic()
     graph = Graph.create(workdir)
     say(f"replaying {bag} at {rate:g}x into a fresh calibration_service on ROS domain {graph.domain_id}")

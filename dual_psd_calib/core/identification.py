@@ -604,3 +604,21 @@ def residual_functions(model: RobotModel, data: JointSets, config: Identificatio
         return np.einsum("nij,nj->ni", W, f - ell[problem.gi]).reshape(-1)
 
     return reduced, full, 4 * len(problem.groups)
+
+
+def identify_screened(model: RobotModel, data: JointSets, skipped: list[str],
+                      config: IdentificationConfig | None = None) -> IdentificationResult:
+    """:func:`identify` on joint sets read from a bag after ``skipped`` unusable ones were left out.
+
+    The skipped sets are warnings of the result; if what is left is too little to fit, that is a
+    fit that cannot be made (IdentificationError, exit 3), not a bad input file.
+    """
+    try:
+        res = identify(model, data, config)
+    except DataError as exc:
+        if not skipped:
+            raise
+        raise IdentificationError(f"{exc} (after {len(skipped)} unusable joint set(s) were skipped; "
+                                  f"the first: {skipped[0]})") from None
+    res.warnings.extend(skipped)
+    return res

@@ -66,3 +66,56 @@ class JointSets:
             joint_names=self.joint_names,
             stamps_ns=tuple(self.stamps_ns[i] for i in idx) if self.stamps_ns else (),
         )
+
+
+# How far past a joint limit a reading may lie and still be a reading of the arm (encoder noise, a
+# controller that stops just beyond its soft limit). Beyond it the number is not a joint position.
+LIMIT_TOLERANCE_RAD = 0.01
+
+
+def reading_problem(q, joint_names, lower_rad=None, upper_rad=None) -> str:
+    """Why the readings ``q`` are not a joint set of this arm ('' if they are one).
+
+    The one rule for the recorder (before it acknowledges a set) and for reading a bag (which skips
+    such a set with a warning): every reading finite and, given the model's limits, within them
+    (plus LIMIT_TOLERANCE_RAD).
+    """
+    q = np.asarray(q, dtype=float)
+    names = tuple(joint_names)
+    for i, v in enumerate(q):
+        if not np.isfinite(v):
+            return f"{names[i]} reading {v} is not finite"
+    if lower_rad is not None and upper_rad is not None:
+        for i, v in enumerate(q):
+            lo, hi = float(lower_rad[i]), float(upper_rad[i])
+            if not lo - LIMIT_TOLERANCE_RAD <= v <= hi + LIMIT_TOLERANCE_RAD:
+                return (f"{names[i]} reading {v:.6g} rad is outside the joint limits "
+                        f"[{lo:.4g}, {hi:.4g}] rad")
+    return ""
+
+
+class JointSetFilter:
+    """The one rule, live (calibration_service) and offline (bag reading), for which sets are used.
+
+    :meth:`check` answers '' for a set to use, else why it is not used: a repeat of a set already
+    seen (the same stamp, label and readings: a latched history sent again, a bag written twice)
+    is ``DUPLICATE``; readings that are no joint set of the arm (:func:`reading_problem`) are the
+    other answers. Every set seen is remembered, so a repeat stays a repeat after a clear.
+    """
+
+    DUPLICATE = "a duplicate of an earlier joint set (same stamp, label and readings)"
+
+    def __init__(self, joint_names, lower_rad=None, upper_rad=None):
+        self.joint_names = tuple(joint_names)
+        self.lower_rad, self.upper_rad = lower_rad, upper_rad
+        self._seen: set[tuple] = set()
+
+    def check(self, stamp_ns: int, label: str, q) -> str:
+        problem = reading_problem(q, self.joint_names, self.lower_rad, self.upper_rad)
+        if problem:
+            return problem
+        key = (int(stamp_ns), str(label), tuple(float(v) for v in q))
+        if key in self._seen:
+            return self.DUPLICATE
+        self._seen.add(key)
+        return ""

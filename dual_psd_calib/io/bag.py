@@ -26,8 +26,8 @@ import yaml
 from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
-from ..core.jointsets import JointSets
-from ..errors import BagError, DataError, one_line
+from ..core.jointsets import JointSetFilter, JointSets
+from ..errors import BagError, DataError, one_line, printable
 from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, open_bag, typestore
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
@@ -39,6 +39,7 @@ __all__ = [
     "BagSummary",
     "read_custom_data",
     "read_joint_sets",
+    "read_screened",
     "summarize",
     "typestore",
     "write_joint_sets",
@@ -75,6 +76,8 @@ def read_joint_sets(
     topic: str = JOINT_SETS_TOPIC,
     joint_names: Sequence[str] | None = None,
     notes: list[str] | None = None,
+    limits: tuple[Sequence[float], Sequence[float]] | None = None,
+    skipped: list[str] | None = None,
 ) -> JointSets:
     """Read the joint sets recorded on ``topic`` in the bag at ``path``.
 
@@ -83,6 +86,12 @@ def read_joint_sets(
     joints (in any order), one position each, all finite, and carry a
     non-empty placement label in ``header.frame_id``. ``notes``: if given,
     how an interrupted recording was read is appended to it (see open_bag).
+
+    A set that is no joint set of the arm (a non-finite reading; with ``limits`` = the model's
+    (lower, upper) [rad], a reading outside them) or a duplicate of an earlier one is skipped, by
+    the rule of the live service (core.jointsets.JointSetFilter), and why is appended to
+    ``skipped``: one bad set never costs the whole bag. If every set is skipped, the result is
+    empty (zero joint sets), for the caller to refuse as too few.
 
     Raises:
         BagError: the bag is missing, unreadable or corrupt, the topic is
@@ -105,13 +114,24 @@ def read_joint_sets(
         raw = [data for _, _, data in bag.messages([topic])]
         if notes is not None and bag.recovered:
             notes.append(bag.recovered)
-    return _joint_sets(p, raw, topic, expected)
+    return _joint_sets(p, raw, topic, expected, limits, skipped)
 
 
-def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None) -> JointSets:
+def read_screened(path: str | Path, model, *, notes: list[str] | None = None) -> tuple[JointSets, list[str]]:
+    """The joint sets of a bag for ``model`` (RobotModel): its joint order, and its limits screening
+    out sets that are no readings of the arm. Returns the sets and why each skipped one was skipped."""
+    skipped: list[str] = []
+    data = read_joint_sets(path, joint_names=model.joint_names, notes=notes,
+                           limits=(model.lower_rad, model.upper_rad), skipped=skipped)
+    return data, skipped
+
+
+def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None,
+                limits=None, skipped: list[str] | None = None) -> JointSets:
     """The joint sets of the CDR JointState records ``raw``, checked against the contract."""
     if not raw:
         raise BagError(f"bag {p}: no joint sets on {topic}")
+    keep: JointSetFilter | None = None
     rows: list[np.ndarray] = []
     labels: list[str] = []
     stamps: list[int] = []
@@ -136,18 +156,23 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
         if set(names) != set(expected):
             raise BagError(f"{where}: joint names {names}, expected {list(expected)}")
         row = position[[names.index(n) for n in expected]]
-        if not np.isfinite(row).all():
-            bad = expected[int(np.flatnonzero(~np.isfinite(row))[0])]
-            raise BagError(f"{where}: non-finite position for {bad}")
         if not label.strip():
             raise BagError(f"{where}: empty header.frame_id (the placement label)")
+        if keep is None:
+            keep = JointSetFilter(expected, *(limits or (None, None)))
+        problem = keep.check(stamp, label, row)
+        if problem:
+            if skipped is not None:
+                skipped.append(f"joint set {index} of {len(raw)} ({printable(label)}) skipped: {problem}")
+            continue
         rows.append(row)
         labels.append(label)
         stamps.append(stamp)
 
     assert expected is not None  # raw is non-empty, so the loop set it
     return JointSets(
-        q_rad=np.vstack(rows), placements=tuple(labels), joint_names=expected,
+        q_rad=np.vstack(rows) if rows else np.zeros((0, len(expected))), placements=tuple(labels),
+        joint_names=expected,
         stamps_ns=tuple(stamps))
 
 
@@ -354,6 +379,7 @@ class BagSummary:
     spots: tuple[SpotSummary, ...]
     custom_data: dict[str, str]
     recovered: str = ""               # how an interrupted recording was read ("" if it was closed)
+    skipped: tuple[str, ...] = ()     # joint sets not counted, and why (read_joint_sets' rule)
 
     @property
     def duration_s(self) -> float:
@@ -369,15 +395,17 @@ class BagSummary:
             "spots": [vars(s) for s in self.spots],
             "custom_data": dict(self.custom_data),
             "recovered": self.recovered,
+            "skipped_joint_sets": list(self.skipped),
         }
 
 
-def summarize(path: str | Path) -> BagSummary:
+def summarize(path: str | Path, limits=None) -> BagSummary:
     """Topics, time span, joint sets per placement and spot statistics of a bag.
 
     Raises BagError for a missing, unreadable or corrupt bag. The joint-set
     topic, if present, must hold valid joint sets (the same checks as
-    :func:`read_joint_sets`); a bag without it is summarised all the same.
+    :func:`read_joint_sets`, which also skips the same sets, given the model's ``limits``); a
+    bag without it is summarised all the same.
     """
     p = Path(path)
     spot_xy: dict[str, list[tuple[float, float]]] = {t: [] for t in SPOT_TOPICS}
@@ -399,8 +427,9 @@ def summarize(path: str | Path) -> BagSummary:
                 joint_set_records.append(data)
         storage, recovered = bag.storage, bag.recovered
     per_placement: dict[str, int] = {}
+    skipped: list[str] = []
     if joint_set_records:
-        for label in _joint_sets(p, joint_set_records, JOINT_SETS_TOPIC, None).placements:
+        for label in _joint_sets(p, joint_set_records, JOINT_SETS_TOPIC, None, limits, skipped).placements:
             per_placement[label] = per_placement.get(label, 0) + 1
     spots = []
     for topic, xy in spot_xy.items():
@@ -415,4 +444,4 @@ def summarize(path: str | Path) -> BagSummary:
         path=str(p), storage=storage, start_ns=start, end_ns=end,
         topics=tuple(TopicSummary(t, m, n) for (t, m), n in sorted(counts.items())),
         joint_sets_per_placement=per_placement, spots=tuple(spots), custom_data=read_custom_data(p),
-        recovered=recovered)
+        recovered=recovered, skipped=tuple(skipped))

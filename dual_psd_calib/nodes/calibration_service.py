@@ -23,7 +23,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
-from ..core.jointsets import JointSets
+from ..core.jointsets import JointSetFilter, JointSets
 from ..core.model import load_model
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
@@ -116,7 +116,7 @@ class CalibrationService(Node):
         self.rows: list[np.ndarray] = []
         self.labels: list[str] = []
         self.stamps: list[int] = []
-        self._seen: set[tuple[int, str]] = set()
+        self._filter = JointSetFilter(self.model.joint_names, self.model.lower_rad, self.model.upper_rad)
         self.rejected = 0
         self.duplicates = 0
         self.last_summary = "no identification yet"
@@ -155,16 +155,20 @@ class CalibrationService(Node):
             if pos.shape != (len(names),):
                 return self._reject(f"{pos.size} positions for {len(names)} joint names")
             row = pos[[names.index(n) for n in expected]]
-            if not np.isfinite(row).all():
-                return self._reject("non-finite position")
             if not label.strip():
                 return self._reject("empty header.frame_id (the placement label)")
             with self._lock:
-                key = (stamp, label)
-                if key in self._seen:
+                # The rule of bag reading: unusable readings rejected, repeats dropped and counted.
+                problem = self._filter.check(stamp, label, row)
+                if problem == JointSetFilter.DUPLICATE:
                     self.duplicates += 1
+                    dup = self.duplicates
+                    self.get_logger().info(f"ignored a duplicate joint set ({label}; {dup} so far)",
+                                           throttle_duration_sec=5.0)
                     return None
-                self._seen.add(key)
+            if problem:
+                return self._reject(problem)
+            with self._lock:
                 self.rows.append(row)
                 self.labels.append(label)
                 self.stamps.append(stamp)
@@ -253,7 +257,7 @@ class CalibrationService(Node):
             self.rows.clear()
             self.labels.clear()
             self.stamps.clear()
-            # Keep _seen: the latched history of a publisher must not bring the forgotten sets back.
+            # Keep the filter's memory: a publisher's latched history must not bring forgotten sets back.
         response.success = True
         response.message = f"forgot {n} joint set{'s' if n != 1 else ''}"
         self.get_logger().info(response.message)

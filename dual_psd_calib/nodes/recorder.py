@@ -27,6 +27,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from ..core.jointsets import reading_problem
 from ..core.model import load_model
 from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
@@ -111,6 +112,8 @@ class Recorder(Node):
         if not os.access(self.output_dir, os.W_OK | os.X_OK):
             raise InputError(f"parameter output_dir: {self.output_dir} is not writable")
         self.storage = storage
+        # A robot model, checked as one (its limits screen each joint set), before its text goes into the bag.
+        self.model = load_model(model_file or None)
         self.custom_data = experiment_metadata(
             model_file=model_file or None, cell_file=cell_file or None, joint_names=names,
             parameters={"settle_window_s": window, "still_tolerance_rad": still_tol, "spot_tolerance_m": tol,
@@ -331,7 +334,15 @@ class Recorder(Node):
             response.message = "not recorded: " + "; ".join(reasons)
             self.get_logger().info(response.message)
             return response
-        q = self.still.mean(now)
+        with np.errstate(over="ignore", invalid="ignore"):
+            q = self.still.mean(now)
+        # The rule bag reading applies: a set that it would skip is never acknowledged.
+        problem = reading_problem(q, self.joint_names, self.model.lower_rad, self.model.upper_rad)
+        if problem:
+            response.success = False
+            response.message = f"not recorded: {problem} (averaged over the settle window)"
+            self.get_logger().warning(response.message)
+            return response
         s1, s2 = self.spots.mean(now)
         label = self.labels.current
         msg = JointState()

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..core.identification import IdentificationConfig, identify
+from ..core.identification import IdentificationConfig, identify_screened
 from ..core.model import RobotModel
 from ..core.validation import (cross_validate, cross_validation_problem, design_coverage, per_configuration,
                                validate)
 from ..errors import InputError
-from ..io.bag import read_custom_data, read_joint_sets
+from ..io.bag import read_custom_data, read_screened
 from ..io.outputs import Z95
 from . import figures
 
@@ -57,9 +57,9 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         if progress is not None:
             progress(step[0], STEPS)
 
-    data = read_joint_sets(bag, joint_names=model.joint_names)
+    data, skipped = read_screened(bag, model)
     custom = read_custom_data(bag)
-    res = identify(model, data, config)
+    res = identify_screened(model, data, skipped, config)
     tick()
     rep = validate(model, data, res)
     rows = per_configuration(res, data)
