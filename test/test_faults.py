@@ -217,3 +217,81 @@ def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros,
     (bag,) = list(out.glob("calib_*"))
     data = read_joint_sets(bag)
     assert len(data) == 1 and np.abs(data.q_rad[0] - q0).max() < 1e-9
+
+
+# -- 5. a set refused on a full disk never reaches the bag later --------------------------------------------
+
+@pytest.fixture
+def small_fs(tmp_path):
+    """A 4 MiB tmpfs (root only; skipped elsewhere), and a function that fills it up / frees it."""
+    import subprocess
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    filler = mnt / "filler"
+
+    def fill(full: bool):
+        if not full:
+            filler.unlink(missing_ok=True)
+            return
+        fd = os.open(filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+        try:
+            for size in (65536, 4096, 512, 1):
+                while True:
+                    try:
+                        os.write(fd, b"\0" * size)
+                    except OSError:
+                        break
+        finally:
+            os.close(fd)
+    try:
+        yield mnt, fill
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_item05_live_bag_set_refused_on_a_full_disk_is_not_in_the_bag(small_fs, storage):
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets
+    from dual_psd_calib.io.live_bag import LiveBag
+    from test_bag import joint_state
+    from dual_psd_calib.io.bag import typestore
+    mnt, fill = small_fs
+    ts = typestore()
+
+    def cdr(k):
+        return bytes(ts.serialize_cdr(joint_state([f"joint_{i}" for i in range(1, 7)], np.full(6, 0.01 * k),
+                                                  stamp_ns=1_000 + k), JOINT_STATE_TYPE))
+    acknowledged, bags = [], []
+    bag = LiveBag(mnt, storage=storage)
+    bags.append(bag.path)
+    bag.add_topic("/calibration/joint_sets", JOINT_STATE_TYPE, latched=True)
+    for k in range(1, 9):
+        if k == 3:
+            fill(True)
+        if k == 6:
+            fill(False)
+        try:
+            if bag is None:
+                bag = LiveBag(mnt, storage=storage, prefix=f"calib{k}")
+                bags.append(bag.path)
+                bag.add_topic("/calibration/joint_sets", JOINT_STATE_TYPE, latched=True)
+            bag.write("/calibration/joint_sets", 1_000 + k, cdr(k))
+            bag.commit()
+            acknowledged.append(k)
+        except BagError:
+            if bag is not None and getattr(bag, "broken", False):
+                bag.abort()
+                bag = None
+    bag.close()
+    assert 1 in acknowledged and 8 in acknowledged and 3 not in acknowledged, acknowledged
+    found = []
+    for path in bags:
+        try:
+            found += [round(q[0] / 0.01) for q in read_joint_sets(path).q_rad]
+        except BagError:
+            pass
+    assert sorted(found) == acknowledged

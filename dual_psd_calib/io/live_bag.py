@@ -112,6 +112,11 @@ class LiveBag:
         self._topics: dict[str, object] = {}
         self._dirty = False
         self.closed = False
+        # A commit that failed leaves an MCAP writer holding what it could not write (in its chunk
+        # and its file buffer), to be written by any later flush: such a bag is cut back to its
+        # last commit and takes no more (``broken``); the caller starts a new one.
+        self.broken = False
+        self._durable = 0                # MCAP: the file's length at the last commit
         try:
             _fsync_dir(base)
             self.commit()               # a readable (empty) bag from the start
@@ -186,8 +191,8 @@ class LiveBag:
 
     def commit(self) -> None:
         """Make everything written so far durable, and metadata.yaml match it."""
-        if self.closed:
-            raise BagError(f"bag {self.path}: closed")
+        if self.closed or self.broken:
+            raise BagError(f"bag {self.path}: {'closed' if self.closed else 'a commit failed; it takes no more'}")
         if not self._dirty and (self.path / "metadata.yaml").exists():
             return
         w = self._writer
@@ -208,8 +213,25 @@ class LiveBag:
             tmp.replace(self.path / "metadata.yaml")
             _fsync_dir(self.path)
         except _ERRORS + (AttributeError,) as exc:
+            if self.storage == "mcap":
+                self._cut_back()
             raise BagError(f"bag {self.path}: cannot commit: {one_line(exc)}") from exc
+        if self.storage == "mcap":
+            self._durable = w.storage.bio.tell()
         self._dirty = False
+
+    def _cut_back(self) -> None:
+        """MCAP after a failed commit: the file back to its last commit; nothing more reaches it."""
+        self.broken = True
+        with contextlib.suppress(OSError, AttributeError, ValueError):
+            fd = self._writer.storage.bio.fileno()
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, self._durable)
+                os.fsync(fd)
+            # The writer's pending bytes (and whatever it writes at abort) go nowhere from now on.
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
 
     def metadata_text(self) -> str:
         """metadata.yaml as rosbags' Writer.close() writes it, for what is written so far."""
@@ -260,6 +282,9 @@ class LiveBag:
     def close(self) -> None:
         """Close: rosbags writes the final metadata (and the MCAP summary). Idempotent."""
         if self.closed:
+            return
+        if self.broken:                 # its metadata.yaml is that of the last commit: keep it
+            self.abort()
             return
         self.closed = True
         try:

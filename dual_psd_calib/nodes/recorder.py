@@ -231,6 +231,10 @@ class Recorder(Node):
     def _bag_failed(self, exc: Exception) -> None:
         self.bag_error = str(exc)
         self.get_logger().error(f"bag: {exc}", throttle_duration_sec=5.0)
+        if self.bag is not None and self.bag.broken:
+            # Cut back to its last commit (MCAP): the next record starts a new bag.
+            self.bag.abort()
+            self.bag = None
 
     def _write_pending(self) -> None:
         """The streams received since the last commit, into the bag (raises BagError)."""
