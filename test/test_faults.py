@@ -295,3 +295,47 @@ def test_item05_live_bag_set_refused_on_a_full_disk_is_not_in_the_bag(small_fs, 
         except BagError:
             pass
     assert sorted(found) == acknowledged
+
+
+# -- 6. a damaged bag is an error, not a quiet wrong answer ---------------------------------------------
+
+def test_item06_a_db3_cut_short_is_an_error(tmp_path, cell, campaign_rows):
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
+    (db,) = bag.glob("*.db3")
+    db.write_bytes(db.read_bytes()[:-17])
+    p = _cli("identify", bag)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert "cut short" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+@pytest.mark.parametrize("writer", ["live", "offline"])
+def test_item06_a_flipped_byte_in_an_mcap_chunk_is_an_error(tmp_path, cell, campaign_rows, writer):
+    import struct
+    from dual_psd_calib.core.jointsets import JointSets
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets, typestore, write_joint_sets
+    from dual_psd_calib.io.live_bag import LiveBag
+    js = JointSets(np.array([q for _, _, q in campaign_rows]), tuple(r[0] for r in campaign_rows),
+                   joint_names=cell.model.joint_names, stamps_ns=tuple(r[1] for r in campaign_rows))
+    if writer == "offline":
+        bag = write_joint_sets(tmp_path / "bag", js, storage="mcap")
+    else:                                                  # the recorder's bags: committed set by set
+        from test_bag import joint_state
+        live = LiveBag(tmp_path, storage="mcap")
+        live.add_topic("/calibration/joint_sets", JOINT_STATE_TYPE, latched=True)
+        ts = typestore()
+        for label, stamp, q in campaign_rows:
+            live.write("/calibration/joint_sets", stamp, bytes(ts.serialize_cdr(
+                joint_state(cell.model.joint_names, q, frame_id=label, stamp_ns=stamp), JOINT_STATE_TYPE)))
+            live.commit()
+        live.close()
+        bag = live.path
+    assert len(read_joint_sets(bag)) == len(campaign_rows)
+    (f,) = bag.glob("*.mcap")
+    raw = bytearray(f.read_bytes())
+    at = raw.find(struct.pack("<d", campaign_rows[5][2][3]))
+    assert at > 0
+    raw[at + 7] ^= 0x01                                    # joint_4 of set 6, sign bit-ish: a plausible reading
+    f.write_bytes(bytes(raw))
+    with pytest.raises(BagError, match="fails its CRC check"):
+        read_joint_sets(bag)

@@ -28,7 +28,7 @@ from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSetFilter, JointSets
 from ..errors import BagError, DataError, one_line, printable
-from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, open_bag, typestore
+from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, open_bag, typestore, write_chunk_crcs
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 
@@ -234,6 +234,7 @@ def write_joint_sets(
         writer = Writer(p, version=9, storage_plugin=plugin)
         writer.open()
         opened = True
+        write_chunk_crcs(writer)
         for key, value in custom.items():
             writer.set_custom_data(key, value)
         conn = writer.add_connection(

@@ -32,6 +32,7 @@ import shutil
 import sqlite3
 import struct
 import tempfile
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +54,7 @@ except ImportError:  # pragma: no cover
     SQLITE_ERRORS = (sqlite3.Error,)
 
 __all__ = ["BagFile", "BagTopic", "READ_ERRORS", "check_bag_path", "decode_cdr", "open_bag",
-           "typestore"]
+           "typestore", "write_chunk_crcs"]
 
 # What reading a broken bag can raise inside rosbags. TypeError: rosbags'
 # mcap reader calls ord() on an empty read at end of file. MemoryError and
@@ -177,6 +178,7 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
     p = Path(path)
     check_bag_path(p)
     storage = _storage_of(p)
+    _check_storage_integrity(p, storage)
     with contextlib.ExitStack() as stack:
         if storage == "sqlite3" and p.is_dir() and _has_journal(p):
             tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dual_psd_calib_recover_")))
@@ -208,6 +210,84 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
                 yield by_conn[conn.id], t, data
 
         yield BagFile(p, storage, tuple(topics), recovered, messages)
+
+
+# ------------------------------------------------------------ integrity
+
+def _check_storage_integrity(p: Path, storage: str) -> None:
+    """Damage the storage layer itself would not notice: a torn sqlite3 page, an MCAP chunk whose CRC fails."""
+    files = [p] if p.is_file() else sorted(p.glob("*.db3" if storage == "sqlite3" else "*.mcap"))
+    for f in files:
+        try:
+            if storage == "sqlite3":
+                if not (p.is_dir() and _has_journal(p)):      # a hot journal restores its pages
+                    _check_sqlite_pages(f)
+            else:
+                _check_mcap_crcs(f)
+        except _Damaged as exc:
+            raise BagError(f"bag {p}: cannot read: {f.name} is damaged: {exc}") from exc
+        except (OSError, ValueError, struct.error):
+            pass                                             # reported by the reader below, as before
+
+
+class _Damaged(ValueError):
+    pass
+
+
+def _chunk_crc_problem(body, body_start: int) -> str:
+    """'' if the chunk record ``body`` has no CRC (0) or a matching one; else what is wrong."""
+    (crc,) = struct.unpack_from("<I", body, 24)
+    if not crc:
+        return ""
+    (n,) = struct.unpack_from("<I", body, 28)
+    at = 32 + n
+    (rec_size,) = struct.unpack_from("<Q", body, at)
+    if bytes(body[32:at]):                                   # compressed: the CRC is of what it expands to
+        return ""
+    if zlib.crc32(body[at + 8:at + 8 + rec_size]) != crc:
+        return f"the mcap chunk at byte {body_start - 9} fails its CRC check"
+    return ""
+
+
+def _check_mcap_crcs(f: Path) -> None:
+    """Every chunk of an MCAP file with a CRC matches it (a cut-off last record is the reader's business)."""
+    import mmap
+    with f.open("rb") as fh:
+        if fh.seek(0, 2) < 17:
+            return
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            data = memoryview(m)
+            try:
+                pos = 8
+                while pos + 9 <= len(data):
+                    op, size = struct.unpack_from("<BQ", data, pos)
+                    start = pos + 9
+                    if start + size > len(data) or op == 0x02:
+                        return
+                    if op == 0x06:
+                        problem = _chunk_crc_problem(data[start:start + size], start)
+                        if problem:
+                            raise _Damaged(problem)
+                    pos = start + size
+            finally:
+                data.release()
+
+
+def _check_sqlite_pages(f: Path) -> None:
+    """A sqlite3 file is whole pages, as many as its header says (when that count is valid)."""
+    size = f.stat().st_size
+    with f.open("rb") as fh:
+        head = fh.read(100)
+    if len(head) < 100 or not head.startswith(b"SQLite format 3\0"):
+        return                                               # not sqlite: the reader says so
+    (page,) = struct.unpack_from(">H", head, 16)
+    page = 65536 if page == 1 else page
+    if page < 512 or size % page:
+        raise _Damaged(f"its size ({size} bytes) is not a whole number of {page}-byte pages: "
+                       "the file was cut short (a torn last page)")
+    (pages,) = struct.unpack_from(">I", head, 28)
+    if head[24:28] == head[92:96] and pages and size < pages * page:  # the header's count is current
+        raise _Damaged(f"it has {size // page} of its {pages} pages: the file was cut short")
 
 
 # ---------------------------------------------------------------- sqlite3
@@ -285,6 +365,8 @@ def mcap_records(f: Path) -> Iterator[tuple[int, memoryview]]:
             records = body[at + 8:at + 8 + rec_size]
             if compression:
                 raise ValueError(f"compressed ({compression}) mcap chunks cannot be recovered")
+            if problem := _chunk_crc_problem(body, body_start):
+                raise _Damaged(problem)
             cpos = 0
             while cpos + 9 <= len(records):
                 cop, csize = struct.unpack_from("<BQ", records, cpos)
@@ -294,6 +376,29 @@ def mcap_records(f: Path) -> Iterator[tuple[int, memoryview]]:
                 cpos += 9 + csize
         else:
             yield op, body
+
+
+def write_chunk_crcs(writer) -> None:
+    """Make an open rosbags MCAP ``writer`` write each (uncompressed) chunk's CRC-32, where it writes 0.
+
+    With the CRC a reader (``open_bag``) tells a damaged chunk from a good one; without it a flipped
+    byte reads as another number.
+    """
+    store = getattr(writer, "storage", None)
+    close_chunk = getattr(store, "close_chunk", None)
+    if close_chunk is None or getattr(store, "compression", "") != "":
+        return
+
+    def close_chunk_with_crc() -> None:
+        bio = store.bio
+        start = bio.tell()
+        crc = zlib.crc32(store.chunk.bio.getbuffer())
+        close_chunk()
+        end = bio.tell()
+        bio.seek(start + 9 + 24)          # opcode, length; start, end, uncompressed size: the CRC
+        bio.write(struct.pack("<I", crc))
+        bio.seek(end)
+    store.close_chunk = close_chunk_with_crc
 
 
 def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:

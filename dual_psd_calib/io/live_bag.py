@@ -29,7 +29,7 @@ from rosbags.serde import SerdeError
 from ruamel.yaml import YAML
 
 from ..errors import BagError, DataError, InputError, one_line
-from .bagfile import SQLITE_ERRORS, typestore
+from .bagfile import SQLITE_ERRORS, typestore, write_chunk_crcs
 
 __all__ = ["LiveBag", "STORAGES", "checked_custom_data", "qos"]
 
@@ -107,6 +107,7 @@ class LiveBag:
         if self._writer is None:
             raise BagError(f"bag {base}/{prefix}_{stamp}: 999 bags of that name exist already")
         self.path: Path = self._writer.path
+        write_chunk_crcs(self._writer)
         for key, value in custom.items():
             self._writer.set_custom_data(key, value)
         self._topics: dict[str, object] = {}
