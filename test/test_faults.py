@@ -339,3 +339,33 @@ def test_item06_a_flipped_byte_in_an_mcap_chunk_is_an_error(tmp_path, cell, camp
     f.write_bytes(bytes(raw))
     with pytest.raises(BagError, match="fails its CRC check"):
         read_joint_sets(bag)
+
+
+# -- 10. report exits as identify / validate do for the same result ---------------------------------------
+
+def test_item10_report_exit_codes_match_identify_and_validate(tmp_path, cell, campaign_rows):
+    from dual_psd_calib.core import paper
+    from dual_psd_calib.io.bag import write_joint_sets
+    js = paper.readings(paper.exact_table2_true_angles(cell.model)[[0, 3, 6]])
+    bag = write_joint_sets(tmp_path / "t3", js)
+    ident = _cli("identify", bag, "--estimate-mount")
+    rep = _cli("report", bag, "--output", tmp_path / "rep", "--estimate-mount")
+    assert ident.returncode == 3 and rep.returncode == 3, (ident.returncode, rep.returncode, rep.stderr)
+    assert (tmp_path / "rep" / "index.html").is_file()          # the report says why it is not usable
+    good = _raw_bag(tmp_path / "good", cell, campaign_rows)
+    val = _cli("validate", good, "--folds", "0")
+    rep0 = _cli("report", good, "--output", tmp_path / "rep0", "--folds", "0")
+    assert val.returncode == 2 and rep0.returncode == 2, (val.returncode, rep0.returncode, rep0.stdout)
+    assert rep0.stderr.count("\n") == 1 and "folds" in rep0.stderr and not (tmp_path / "rep0").exists()
+
+
+# -- 14. bad input is exit 2 (or 3 for a fit that cannot be made), one line, never "internal error" -----
+
+def test_item14_identical_joint_sets_exit_3_for_identify_validate_and_report(tmp_path, cell, campaign_rows):
+    label, stamp, q = campaign_rows[0]
+    rows = [(label, stamp + k, q) for k in range(6)]                 # distinct stamps: not duplicates
+    bag = _raw_bag(tmp_path / "same", cell, rows)
+    for cmd in (("identify", bag), ("validate", bag, "--folds", "2"), ("report", bag, "--output", tmp_path / "r")):
+        p = _cli(*cmd)
+        assert p.returncode == 3, (cmd, p.returncode, p.stderr)
+        assert "internal error" not in p.stderr and "Traceback" not in p.stderr, p.stderr

@@ -172,15 +172,17 @@ def cmd_validate(args) -> int:
 
 def cmd_report(args) -> int:
     from ..core.model import load_model
-    from ..report.html import STEPS, build_report
+    from ..report.html import STEPS, write_report
     from .progress import Progress
     model = load_model(args.model)
     config = _config(args, model)
     with Progress("report", STEPS) as bar:
-        index = build_report(args.bag, args.output, model, config, folds=args.folds,
-                             progress=lambda done, _n: bar.update(done))
+        index, res = write_report(args.bag, args.output, model, config, folds=args.folds,
+                                  progress=lambda done, _n: bar.update(done))
     print(f"report written: {index}")
-    return 0
+    if not res.ok:                # as identify: the report says why the result is not usable
+        print(f"dual-psd-calib report: the result is not usable: {'; '.join(res.warnings)}", file=sys.stderr)
+    return 0 if res.ok else 3
 
 
 def cmd_design(args) -> int:

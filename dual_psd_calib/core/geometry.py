@@ -78,7 +78,9 @@ def closest_line_to_rays(origins: np.ndarray, directions: np.ndarray) -> tuple[n
     d = d * np.sign(d @ d[0])[:, None]
     u = unit(d.mean(axis=0))
     P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-    p = np.linalg.solve(P.sum(axis=0), np.einsum("nij,nj->i", P, origins))
+    # Least squares, not solve: rays that are exactly parallel (identical joint sets) leave the point
+    # free along them; the minimum-norm one is a point of the line all the same.
+    p = np.linalg.lstsq(P.sum(axis=0), np.einsum("nij,nj->i", P, origins), rcond=None)[0]
     return p, u
 
 

@@ -120,14 +120,19 @@ class CrossValidation:
         return self.fold_values.std(axis=0, ddof=1) if self.k > 1 else np.zeros(len(self.parameters))
 
 
+def cross_validation_problem_of_k(k: int) -> str:
+    """Why ``k`` folds cannot cross-validate any data ('' if they could)."""
+    return f"cross-validation needs at least 2 folds, got {k}" if k < 2 else ""
+
+
 def cross_validation_problem(data: JointSets, k: int) -> str:
     """Why ``data`` cannot be cross-validated with ``k`` folds ('' if it can).
 
     Each fold must hold out 2 joint sets of every placement (a spread needs 2
     beams) and leave 3 of it to fit.
     """
-    if k < 2:
-        return f"cross-validation needs at least 2 folds, got {k}"
+    if problem := cross_validation_problem_of_k(k):
+        return problem
     idx = data.placement_index()
     for p, label in enumerate(data.placement_labels):
         n = int((idx == p).sum())

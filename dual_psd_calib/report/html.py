@@ -23,14 +23,14 @@ import numpy as np
 from .. import __version__
 from ..core.identification import IdentificationConfig, identify_screened
 from ..core.model import RobotModel
-from ..core.validation import (cross_validate, cross_validation_problem, design_coverage, per_configuration,
-                               validate)
+from ..core.validation import (cross_validate, cross_validation_problem, cross_validation_problem_of_k,
+                               design_coverage, per_configuration, validate)
 from ..errors import InputError
 from ..io.bag import read_custom_data, read_screened
 from ..io.outputs import Z95
 from . import figures
 
-__all__ = ["build_report"]
+__all__ = ["build_report", "write_report"]
 
 STEPS = 8
 
@@ -44,7 +44,15 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 def build_report(bag: str | Path, output: str | Path, model: RobotModel, config: IdentificationConfig | None = None,
                  *, folds: int = 3, progress: Callable[[int, int], None] | None = None) -> Path:
     """Write the report of ``bag`` into the new directory ``output``; returns index.html's path."""
+    return write_report(bag, output, model, config, folds=folds, progress=progress)[0]
+
+
+def write_report(bag: str | Path, output: str | Path, model: RobotModel, config: IdentificationConfig | None = None,
+                 *, folds: int = 3, progress: Callable[[int, int], None] | None = None):
+    """:func:`build_report`, returning (index.html's path, the identification result) for the exit code."""
     out = Path(output)
+    if folds < 2:                         # the user's argument, refused as validate refuses it
+        raise InputError(cross_validation_problem_of_k(folds))
     if out.exists() or out.is_symlink():
         raise InputError(f"{out} exists already; not overwriting (choose another --output)")
     if not out.parent.is_dir():
@@ -110,7 +118,7 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     tick()
-    return out / "index.html"
+    return out / "index.html", res
 
 
 def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom) -> str:
