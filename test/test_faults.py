@@ -369,3 +369,30 @@ def test_item14_identical_joint_sets_exit_3_for_identify_validate_and_report(tmp
         p = _cli(*cmd)
         assert p.returncode == 3, (cmd, p.returncode, p.stderr)
         assert "internal error" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+# -- 11. a spot outside the PSD's active area is no spot ------------------------------------------------
+
+def test_item11_spot_outside_the_active_area_is_nan_and_counted(ros, tmp_path):
+    import math
+    from test_psd_serial_node import SerialDriver
+    from dual_psd_calib.device.protocol import checksum, parse_line
+    from dual_psd_calib.device.spots import DeviceConfig, frame_spots
+    from dual_psd_calib.device.fake import sample_line
+
+    def line(body):                                    # positions in um, written as a device might
+        return b"$" + body + b"*%02X\r\n" % checksum(body)
+    absurd = line(b"PSD2,1,1e308,0,1000,0,1e12,1000")             # 1e302 m and 1e6 m
+    drops = {}
+    s1, s2 = frame_spots(parse_line(line(b"PSD2,1,1e308,0,1000,1000,-1000,1000")), DeviceConfig(), drops)
+    assert math.isnan(s1[0]) and math.isnan(s1[1]) and s2 == pytest.approx((1e-3, -1e-3)) and drops == {"off_area": 1}
+    drv = SerialDriver(ros, tmp_path)
+    drv.wait_open()
+    drv.dev.write(sample_line("psd2", 0, (1e-3, 2e-3), (0.0, 0.0)))
+    drv.dev.write(absurd)                                                     # valid checksum, absurd spots
+    drv.dev.write(sample_line("psd2", 2, (5.001e-3, 0.0), (0.0, -4.999e-3)))  # just off / just on a 5 mm half side
+    assert ros.spin_until(lambda: len(drv.s1) >= 3 and len(drv.s2) >= 3, 10), (len(drv.s1), len(drv.s2))
+    assert all(math.isnan(v) for v in drv.s1[1][1:] + drv.s2[1][1:] + drv.s1[2][1:])
+    assert drv.s2[2][2] == pytest.approx(-4.999e-3) and drv.s1[0][1] == pytest.approx(1e-3)
+    assert ros.spin_until(lambda: drv.diag.get("dropped_off_area") == "3", 5), drv.diag
+    assert ros.procs.stop_all() == {"psd_driver": 0}

@@ -41,6 +41,7 @@ CAUSES = (
     "not_finite",      # nan / inf
     "out_of_range",    # a negative sum or current
     "wrong_format",    # a valid frame of the type the driver is not configured for
+    "off_area",        # a spot outside its PSD's active area (the spot is published as NaN, the other kept)
 )
 
 

@@ -4,7 +4,9 @@
 the quadrant model of each PSD (spot radius, gap, gain balance) turns into
 positions. A spot whose intensity (the sum signal, or the sum of the four
 currents) is below ``min_intensity`` is NaN: there is no light on it, and a
-stale position must never stand in for it.
+stale position must never stand in for it. Nor is a position outside the
+PSD's active area (|x| or |y| beyond its half side, e.g. 1e302 m from a line
+with a valid checksum) a spot: NaN too, and counted as ``off_area``.
 """
 
 from __future__ import annotations
@@ -46,16 +48,29 @@ def _quadrant(model: QuadrantPSD, currents, min_intensity: float) -> tuple[float
     return (x, y) if math.isfinite(x) and math.isfinite(y) else NAN2
 
 
-def frame_spots(frame: PositionFrame | QuadrantFrame,
-                config: DeviceConfig) -> tuple[tuple[float, float], tuple[float, float]]:
-    """``(spot1, spot2)``, each (x, y) [m] or NaN; FrameError('wrong_format') for the other frame type."""
+def _on_area(spot: tuple[float, float], model: QuadrantPSD, drops: dict | None) -> tuple[float, float]:
+    hw = model.half_width_m
+    if math.isnan(spot[0]) or (abs(spot[0]) <= hw and abs(spot[1]) <= hw):
+        return spot
+    if drops is not None:
+        drops["off_area"] = drops.get("off_area", 0) + 1
+    return NAN2
+
+
+def frame_spots(frame: PositionFrame | QuadrantFrame, config: DeviceConfig,
+                drops: dict | None = None) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``(spot1, spot2)``, each (x, y) [m] or NaN; FrameError('wrong_format') for the other frame type.
+
+    A spot outside its PSD's active area is NaN, and counted in ``drops['off_area']`` if given.
+    """
     if isinstance(frame, PositionFrame):
         if config.frame_format != "psd2":
             raise FrameError("wrong_format", "a $PSD2 frame, but frame_format is quadrant")
         s1 = (frame.x1_m, frame.y1_m) if frame.sum1 >= config.min_intensity else NAN2
         s2 = (frame.x2_m, frame.y2_m) if frame.sum2 >= config.min_intensity else NAN2
-        return s1, s2
-    if config.frame_format != "quadrant":
-        raise FrameError("wrong_format", "a $PSQ frame, but frame_format is psd2")
-    return (_quadrant(config.quadrant1, frame.currents1, config.min_intensity),
-            _quadrant(config.quadrant2, frame.currents2, config.min_intensity))
+    else:
+        if config.frame_format != "quadrant":
+            raise FrameError("wrong_format", "a $PSQ frame, but frame_format is psd2")
+        s1 = _quadrant(config.quadrant1, frame.currents1, config.min_intensity)
+        s2 = _quadrant(config.quadrant2, frame.currents2, config.min_intensity)
+    return _on_area(s1, config.quadrant1, drops), _on_area(s2, config.quadrant2, drops)

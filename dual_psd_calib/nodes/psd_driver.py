@@ -389,7 +389,7 @@ class SerialSource(SpotSource):
     def _on_line(self, line: bytes, t_ns: int) -> None:
         try:
             frame = parse_line(line)
-            s1, s2 = frame_spots(frame, self.config)
+            s1, s2 = frame_spots(frame, self.config, self.drops)
         except FrameError as exc:
             self.drops[exc.cause] += 1
             return
