@@ -396,3 +396,61 @@ def test_item11_spot_outside_the_active_area_is_nan_and_counted(ros, tmp_path):
     assert drv.s2[2][2] == pytest.approx(-4.999e-3) and drv.s1[0][1] == pytest.approx(1e-3)
     assert ros.spin_until(lambda: drv.diag.get("dropped_off_area") == "3", 5), drv.diag
     assert ros.procs.stop_all() == {"psd_driver": 0}
+
+
+# -- 12. SIGTERM / SIGHUP to demo or replay stop the graph as Ctrl-C does -----------------------------------
+
+def _children(pid):
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                kids.append(int(d.name))
+    return kids
+
+
+def _alive(pid):
+    try:
+        return (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]) != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("command, sig", [("replay", "SIGTERM"), ("replay", "SIGHUP"), ("demo", "SIGTERM")])
+def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, cell, campaign_rows, command, sig):
+    import signal
+    import subprocess
+    import sys
+    import time
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
+    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"))
+    args = ["replay", str(bag), "--rate", "0.05"] if command == "replay" else ["demo"]
+    n_nodes = 2 if command == "replay" else 5
+    p = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    nodes = []
+    try:
+        end = time.monotonic() + 60
+        while len(_children(p.pid)) < n_nodes and time.monotonic() < end and p.poll() is None:
+            time.sleep(0.2)
+        nodes = _children(p.pid)
+        assert len(nodes) == n_nodes, (nodes, p.poll())
+        time.sleep(2.0)                              # the client is up and waiting for joint sets
+        p.send_signal(getattr(signal, sig))
+        out, err = p.communicate(timeout=30)
+        end = time.monotonic() + 10
+        while any(_alive(n) for n in nodes) and time.monotonic() < end:
+            time.sleep(0.1)
+        assert not any(_alive(n) for n in nodes), [n for n in nodes if _alive(n)]
+        assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
+        assert "terminated" in err and "Traceback" not in err, err
+    finally:
+        if p.poll() is None:
+            p.kill()
+        for n in nodes:                              # what leaked (a node is its own process group)
+            if _alive(n):
+                os.killpg(n, signal.SIGKILL)

@@ -87,32 +87,36 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
 
     t0 = time.monotonic()
     graph = Graph.create(workdir)
-    cell_file = str(cell.path)
-    first = cell.placements[0].label
-    say(f"starting the graph on ROS domain {graph.domain_id} (logs in {graph.workdir})")
-    # 125 Hz joint states and spots keep five Python processes well within two cores.
-    graph.start("sim_robot", {"cell_file": cell_file, "initial_placement": first, "max_acceleration_rad_s2": 60.0,
-                              "rate_hz": 250.0,
-                              "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
-    if psd == "serial":
-        port = graph.workdir / "psd_port"
-        graph.start("fake_psd_device", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0,
-                                        "link": str(port)})
-        graph.start("psd_driver", {"mode": "serial", "port": str(port), "reconnect_period_s": 0.2})
-        placement_node = "/fake_psd_device"
-    else:
-        graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
-        placement_node = "/psd_driver"
-    graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
-                             "settle_window_s": 0.2, "cell_file": cell_file,
-                             "model_file": str(cell.model_path) if cell.model_path else ""})
-    graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
-    graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
-                          "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3,
-                          # Six processes on two cores: a slow moment can cost an iteration or two.
-                          "max_iterations": 20,
-                          "design_optimise": bool(optimise_design)})
-    client = GraphClient(graph, t0 + timeout_s)
+    try:                      # from the first node on, whatever happens, the graph is stopped
+        cell_file = str(cell.path)
+        first = cell.placements[0].label
+        say(f"starting the graph on ROS domain {graph.domain_id} (logs in {graph.workdir})")
+        # 125 Hz joint states and spots keep five Python processes well within two cores.
+        graph.start("sim_robot", {"cell_file": cell_file, "initial_placement": first, "max_acceleration_rad_s2": 60.0,
+                                  "rate_hz": 250.0,
+                                  "encoder_noise_rad": 2e-6, "encoder_bias_rad": float(cell.encoder_noise_rad)})
+        if psd == "serial":
+            port = graph.workdir / "psd_port"
+            graph.start("fake_psd_device", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0,
+                                            "link": str(port)})
+            graph.start("psd_driver", {"mode": "serial", "port": str(port), "reconnect_period_s": 0.2})
+            placement_node = "/fake_psd_device"
+        else:
+            graph.start("psd_driver", {"cell_file": cell_file, "placement": first, "rate_hz": 250.0})
+            placement_node = "/psd_driver"
+        graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
+                                 "settle_window_s": 0.2, "cell_file": cell_file,
+                                 "model_file": str(cell.model_path) if cell.model_path else ""})
+        graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
+        graph.start("aimer", {"design_s_m": list(cell.design.s_m), "design_phi_rad": list(cell.design.phi_rad),
+                              "spot_samples": 5, "record_settle_s": 0.22, "drift_limit_m": 2e-3,
+                              # Six processes on two cores: a slow moment can cost an iteration or two.
+                              "max_iterations": 20,
+                              "design_optimise": bool(optimise_design)})
+        client = GraphClient(graph, t0 + timeout_s)
+    except BaseException:
+        graph.stop()
+        raise
     node, spin_until, call = client.node, client.spin_until, client.call
     try:
         latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,

@@ -11,11 +11,35 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 NODES = ("sim_robot", "psd_driver", "recorder", "calibration_service", "aimer")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP to the process that runs a graph: unwinds as Ctrl-C does, so the graph is stopped."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def stop_on_termination() -> None:
+    """Make SIGTERM and SIGHUP raise :class:`Terminated` (in the main thread; elsewhere they cannot be caught).
+
+    The nodes run in sessions of their own (a Ctrl-C on the terminal must reach only the CLI, which
+    stops them in order), so nothing else stops them when the CLI is terminated: its ``finally`` must run.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def terminated(signum, _frame):
+        raise Terminated(signum)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, terminated)
 
 
 def private_ros_env(log_dir: Path, domain_id: int | None = None) -> dict:
@@ -53,6 +77,7 @@ class Graph:
         wd = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="dual_psd_calib_"))
         wd.mkdir(parents=True, exist_ok=True)
         (wd / "ros_log").mkdir(exist_ok=True)
+        stop_on_termination()
         return cls(wd, private_ros_env(wd / "ros_log", domain_id))
 
     @property
@@ -80,6 +105,16 @@ class Graph:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
 
     def stop(self, grace_s: float = 5.0) -> dict[str, int]:
+        # A second SIGTERM while stopping must not cut the stop short.
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGHUP):
+                signal.signal(sig, signal.SIG_IGN)
+        try:
+            return self._stop(grace_s)
+        finally:
+            stop_on_termination()
+
+    def _stop(self, grace_s: float) -> dict[str, int]:
         for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)

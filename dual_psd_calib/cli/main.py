@@ -468,9 +468,10 @@ def main(argv: list[str] | None = None) -> int:
     except CalibError as exc:
         print(f"dual-psd-calib {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"dual-psd-calib {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", 2)          # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
+        print(f"dual-psd-calib {args.command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
+        return 128 + signum
     except Exception as exc:  # noqa: BLE001 - the one edge where a bug must not become a traceback
         if os.environ.get("DUAL_PSD_CALIB_DEBUG"):
             raise

@@ -39,10 +39,14 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
     t0 = time.monotonic()
     graph = Graph.create(workdir)
     say(f"replaying {bag} at {rate:g}x into a fresh calibration_service on ROS domain {graph.domain_id}")
-    graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
-    graph.start("bag_replay", {"bag": str(bag), "rate": float(rate), "start_delay_s": 0.5})
     deadline = t0 + timeout_s
-    client = GraphClient(graph, deadline)
+    try:                      # from the first node on, whatever happens, the graph is stopped
+        graph.start("calibration_service", {"output_dir": str(graph.workdir / "results")})
+        graph.start("bag_replay", {"bag": str(bag), "rate": float(rate), "start_delay_s": 0.5})
+        client = GraphClient(graph, deadline)
+    except BaseException:
+        graph.stop()
+        raise
     node, spin_until = client.node, client.spin_until
     try:
         latched = QoSProfile(depth=max(n_sets, 1), reliability=ReliabilityPolicy.RELIABLE,
