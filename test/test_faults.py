@@ -454,3 +454,24 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
         for n in nodes:                              # what leaked (a node is its own process group)
             if _alive(n):
                 os.killpg(n, signal.SIGKILL)
+
+
+# -- 13. an unparsable --params-file or -p override: one line, exit 2, on every node ----------------------
+
+NODES = ("aimer", "bag_replay", "calibration_service", "fake_psd_device", "psd_driver", "recorder", "sim_robot")
+
+
+@pytest.mark.parametrize("node", NODES)
+def test_item13_unparsable_ros_arguments_give_one_line_and_exit_2(tmp_path, node):
+    import subprocess
+    import sys
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("bad: [1, 2\n")
+    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"))
+    for args in (["--params-file", str(bad)], ["-p", "x:=[1,"], ["--params-file", str(tmp_path / "none.yaml")]):
+        p = subprocess.run([sys.executable, "-m", f"dual_psd_calib.nodes.{node}", "--ros-args", *args],
+                           capture_output=True, text=True, timeout=60, env=env)
+        assert p.returncode == 2, (args, p.returncode, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in p.stderr and node in lines[0], (args, p.stderr)
+        assert ("params file" in lines[0] or "override" in lines[0]) and "/project/src" not in lines[0], lines

@@ -153,11 +153,15 @@ class BagReplay(Node):
 
 
 def main(args: list[str] | None = None) -> int:
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+    RCLError = rclpy_implementation.RCLError
     argv = list(args if args is not None else sys.argv)
     try:
         BagReplay.CLI = parse_cli(argv)
     except SystemExit as exc:         # argparse: --help, or a usage error (already printed)
         return int(exc.code or 0)
+    except RCLError:                  # unparsable ROS arguments: run() says so, in one line, at rclpy.init
+        pass
     code = run(BagReplay, argv)
     return code
 

@@ -3,6 +3,8 @@ diagnostics, and a main() with a clean shutdown on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
+import os
+import re
 import signal
 import sys
 import threading
@@ -13,10 +15,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.exceptions import ParameterException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..errors import CalibError, InputError
+from ..errors import CalibError, InputError, one_line
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
 JOINT_STATES = "joint_states"
@@ -98,6 +101,32 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+def _rcl_text(exc: BaseException) -> str:
+    """rcl's error on one line, without its C source locations (", at /project/src/parse.c:841")."""
+    text = re.sub(r",? at /\S+:\d+", "", str(exc))
+    return one_line(text.replace("failed to initialize rcl: ", "cannot use the ROS arguments: "))
+
+
+def _init_quietly(args: list[str]) -> None:
+    """rclpy.init; what rcl writes to stderr meanwhile is passed on only if it succeeds (on failure it
+    repeats the error, on a line of its own, which _rcl_text already says)."""
+    import tempfile
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            rclpy.init(args=args)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read()
+    if text:
+        sys.stderr.buffer.write(text)
+        sys.stderr.flush()
+
+
 def _spin_quietly(executor) -> None:
     try:
         executor.spin()
@@ -113,12 +142,20 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
     times more messages per second than the SingleThreadedExecutor (the
     recorder, which subscribes to every stream).
     """
-    rclpy.init(args=args if args is not None else sys.argv)
+    name = getattr(node_cls, "NODE_NAME", getattr(node_cls, "__name__", "node"))
+    try:
+        _init_quietly(args if args is not None else sys.argv)
+    except _rclpy.RCLError as exc:        # an unparsable --params-file or -p override
+        print(f"[{name}] fatal: {_rcl_text(exc)}", file=sys.stderr)
+        return 2
     node = None
     code = 0
     sides: list = []
     try:
-        node = node_cls()
+        try:
+            node = node_cls()
+        except _rclpy.RCLError as exc:
+            raise InputError(_rcl_text(exc)) from None
         # rclpy's multi-threaded executor costs several times more CPU per
         # message: only nodes that block in a callback (the aimer) use it.
         if events:
@@ -153,7 +190,6 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except CalibError as exc:
-        name = getattr(node_cls, "NODE_NAME", getattr(node_cls, "__name__", "node"))
         print(f"[{name}] fatal: {exc}", file=sys.stderr)
         code = exc.exit_code
     finally:
