@@ -475,3 +475,47 @@ def test_item13_unparsable_ros_arguments_give_one_line_and_exit_2(tmp_path, node
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and "Traceback" not in p.stderr and node in lines[0], (args, p.stderr)
         assert ("params file" in lines[0] or "override" in lines[0]) and "/project/src" not in lines[0], lines
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ('doc["design"] = [1, 2]', "'design' must be a mapping"),
+    ('doc["design"]["s_m"] = 0.1', "'s_m' must be a non-empty list"),
+    ('doc["design"]["s_m"] = ["a", "b", "c"]', "'s_m' must be a non-empty list"),
+    ('doc["seed"] = "abc"', "'seed' must be a whole number"),
+    ('doc["seed"] = -5', "'seed' must be a whole number"),
+    ('doc["noise"] = [1]', "'noise' must be a mapping"),
+])
+def test_item14_cell_yaml_with_wrong_types_exits_2_with_one_line(tmp_path, change, fragment):
+    import shutil
+    import yaml
+    from dual_psd_calib.resources import config_path
+    doc = yaml.safe_load(config_path("sim_cell.yaml").read_text())
+    exec(change)
+    shutil.copy(config_path(doc["robot_model"]), tmp_path / doc["robot_model"])
+    (tmp_path / "cell.yaml").write_text(yaml.safe_dump(doc))
+    p = _cli("simulate", "--cell", tmp_path / "cell.yaml")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and fragment in p.stderr, p.stderr
+
+
+def test_item14_negative_seed_and_absurd_model_exit_2(tmp_path, cell, campaign_rows):
+    from dual_psd_calib.resources import config_path
+    p = _cli("simulate", "--seed", "-1")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--seed" in p.stderr, p.stderr
+    big = tmp_path / "big.yaml"
+    text = config_path("irb120.yaml").read_text()
+    big.write_text(text.replace("0.270", "1e300", 1))
+    assert "1e300" in big.read_text()
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
+    for cmd in (("identify", bag), ("validate", bag), ("report", bag, "--output", tmp_path / "r")):
+        p = _cli(*cmd, "--model", big)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "a_m" in p.stderr, (cmd, p.stderr)
+
+
+def test_item14_report_on_a_full_disk_exits_2_and_leaves_nothing(small_fs, cell, campaign_rows):
+    mnt, fill = small_fs
+    bag = _raw_bag(mnt / "bag", cell, campaign_rows)
+    fill(True)
+    p = _cli("report", bag, "--output", mnt / "rep")
+    fill(False)
+    assert p.returncode == 2 and "No space left" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+    assert sorted(x.name for x in mnt.iterdir()) == ["bag"]

@@ -311,6 +311,8 @@ def cmd_simulate(args) -> int:
     from ..io.results import dumps, result_dict
 
     t0 = time.monotonic()
+    if args.seed is not None and args.seed < 0:
+        raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
     cell = load_cell(args.cell)
     if args.bag and Path(args.bag).exists():
         raise InputError(f"{args.bag} exists already; not overwriting")

@@ -13,6 +13,9 @@ from ..errors import ModelError
 N_JOINTS = 6
 
 
+MAX_LENGTH_M = 100.0            # no robot arm has a link (or a laser offset) longer than this
+
+
 def read_vector(raw, key: str, n: int, where: str) -> np.ndarray:
     """raw[key] as n finite floats, or a ModelError naming the file and the key."""
     try:
@@ -115,12 +118,19 @@ class RobotModel:
         noise = raw.get("encoder_noise_rad", 1.7453292519943295e-05)
         if not isinstance(noise, (int, float)) or not np.isfinite(noise) or noise < 0:
             raise ModelError(f"{where}: 'encoder_noise_rad' must be a non-negative number")
+        lengths = {k: read_vector(dh, k, N_JOINTS, where) for k in ("a_m", "d_m")}
+        lengths["laser origin_m"] = np.asarray(laser.origin_m, dtype=float)
+        for key, v in lengths.items():
+            # Finite is not enough: 1e300 m overflows every product downstream (a singular fit, not an answer).
+            if np.abs(v).max() > MAX_LENGTH_M:
+                raise ModelError(f"{where}: '{key}' has a length of {np.abs(v).max():.3g} m; a robot's are "
+                                 f"within {MAX_LENGTH_M:g} m")
         return cls(
             name=str(raw.get("name", "robot")),
             joint_names=tuple(names),
-            a_m=read_vector(dh, "a_m", N_JOINTS, where),
+            a_m=lengths["a_m"],
             alpha_rad=read_vector(dh, "alpha_rad", N_JOINTS, where),
-            d_m=read_vector(dh, "d_m", N_JOINTS, where),
+            d_m=lengths["d_m"],
             theta_home_rad=read_vector(dh, "theta_home_rad", N_JOINTS, where),
             lower_rad=read_vector(raw, "lower_rad", N_JOINTS, where),
             upper_rad=read_vector(raw, "upper_rad", N_JOINTS, where),

@@ -109,6 +109,32 @@ def _num(raw: dict, key: str, default: float, where: str, minimum: float = 0.0) 
     return float(v)
 
 
+def _section(raw: dict, key: str, where: str) -> dict:
+    """raw[key] as a mapping ({} if absent), or a ModelError."""
+    v = raw.get(key)
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise ModelError(f"{where}: '{key}' must be a mapping, got {type(v).__name__}")
+    return v
+
+
+def _numbers(raw: dict, key: str, default, where: str) -> tuple[float, ...]:
+    """raw[key] as a non-empty list of finite numbers (not strings), or a ModelError."""
+    v = raw.get(key, default)
+    if not isinstance(v, (list, tuple)) or not v or \
+            not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v):
+        raise ModelError(f"{where}: '{key}' must be a non-empty list of finite numbers")
+    return tuple(float(x) for x in v)
+
+
+def _seed(raw: dict, where: str) -> int:
+    v = raw.get("seed", 1)
+    if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2**63:
+        raise ModelError(f"{where}: 'seed' must be a whole number >= 0, got {v!r}")
+    return v
+
+
 def load_cell(path: str | Path | None = None) -> SimCell:
     """Load a sim cell YAML (default: the packaged ``config/sim_cell.yaml``)."""
     from ..resources import config_path
@@ -116,23 +142,27 @@ def load_cell(path: str | Path | None = None) -> SimCell:
     raw = load_yaml(path, "sim cell")
     where = f"sim cell {path}"
     model_ref = raw.get("robot_model", "irb120.yaml")
+    if not isinstance(model_ref, str) or not model_ref:
+        raise ModelError(f"{where}: 'robot_model' must be a file name")
     model_path = Path(model_ref)
     if not model_path.is_absolute():
         local = path.parent / model_path
         model_path = local if local.is_file() else config_path(str(model_ref))
     model = load_model(model_path)
-    truth = raw.get("truth") or {}
+    truth = _section(raw, "truth", where)
     offsets = read_vector(truth, "offsets_rad", 6, where + " truth")
-    laser = truth.get("laser") or {}
+    laser = _section(truth, "laser", where + " truth")
     try:
         mount = LaserMount(origin_m=laser.get("origin_m", [0, 0, 0]), direction=laser.get("direction", [1, 0, 0]))
     except (TypeError, ValueError, AttributeError):
         raise ModelError(f"{where}: truth.laser needs origin_m and direction 3-vectors") from None
-    dev = raw.get("device") or {}
+    dev = _section(raw, "device", where)
     device = DualPSD.standard(separation_m=_num(dev, "separation_m", 0.06, where),
                               incidence_rad=_num(dev, "incidence_rad", np.radians(30), where),
                               half_width_m=_num(dev, "half_width_m", 5e-3, where))
     placements = []
+    if not isinstance(raw.get("placements") or [], list):
+        raise ModelError(f"{where}: 'placements' must be a list")
     for i, p in enumerate(raw.get("placements") or []):
         w = f"{where} placement {i + 1}"
         if not isinstance(p, dict):
@@ -150,17 +180,17 @@ def load_cell(path: str | Path | None = None) -> SimCell:
         raise ModelError(f"{where}: needs at least one entry under 'placements'")
     if len({p.label for p in placements}) != len(placements):
         raise ModelError(f"{where}: placement labels must be distinct")
-    des = raw.get("design") or {}
-    design = PoseDesign(s_m=tuple(float(v) for v in des.get("s_m", (-0.1, 0.0, 0.1))),
-                        phi_rad=tuple(float(v) for v in des.get("phi_rad", (-np.pi / 2, 0.0, np.pi / 2))))
-    noise = raw.get("noise") or {}
+    des = _section(raw, "design", where)
+    design = PoseDesign(s_m=_numbers(des, "s_m", [-0.1, 0.0, 0.1], where + " design"),
+                        phi_rad=_numbers(des, "phi_rad", [-np.pi / 2, 0.0, np.pi / 2], where + " design"))
+    noise = _section(raw, "noise", where)
     return SimCell(
         model=model, device=device, offsets_rad=offsets, mount=mount, placements=tuple(placements),
         design=design,
         encoder_noise_rad=_num(noise, "encoder_noise_rad", model.encoder_noise_rad, where),
         encoder_resolution_rad=_num(noise, "encoder_resolution_rad", 0.0, where),
         psd_noise_m=_num(noise, "psd_noise_m", 2e-6, where),
-        seed=int(raw.get("seed", 1)),
+        seed=_seed(raw, where),
         path=path,
         model_path=Path(model_path),
     )

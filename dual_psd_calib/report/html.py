@@ -25,7 +25,7 @@ from ..core.identification import IdentificationConfig, identify_screened
 from ..core.model import RobotModel
 from ..core.validation import (cross_validate, cross_validation_problem, cross_validation_problem_of_k,
                                design_coverage, per_configuration, validate)
-from ..errors import InputError
+from ..errors import InputError, one_line
 from ..io.bag import read_custom_data, read_screened
 from ..io.outputs import Z95
 from . import figures
@@ -114,6 +114,9 @@ def write_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         if out.exists() or out.is_symlink():  # rename would replace an empty directory made meanwhile
             raise InputError(f"{out} exists already; not overwriting (choose another --output)")
         tmp.rename(out)                       # the report appears whole, or not at all
+    except OSError as exc:                    # a full disk, a directory gone: nothing half-written is left
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(f"cannot write the report {out}: {exc.strerror or one_line(exc)}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
