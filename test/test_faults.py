@@ -519,3 +519,19 @@ def test_item14_report_on_a_full_disk_exits_2_and_leaves_nothing(small_fs, cell,
     fill(False)
     assert p.returncode == 2 and "No space left" in p.stderr and p.stderr.count("\n") == 1, p.stderr
     assert sorted(x.name for x in mnt.iterdir()) == ["bag"]
+
+
+# -- 15. replay of a bag without latched QoS metadata --------------------------------------------------
+
+def test_item15_replay_of_a_bag_without_qos_metadata_gets_every_set(tmp_path, cell, campaign_rows):
+    import json
+    from dual_psd_calib.cli import replay
+    from dual_psd_calib.io.bagfile import open_bag
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows[:9])         # rosbags' default: no offered QoS
+    with open_bag(bag) as b:
+        assert not b.topic("/calibration/joint_sets").latched
+    assert replay.bag_span_s(bag) == pytest.approx(8.0 + 8e-9)
+    ref = json.loads(_cli("identify", bag, "--json").stdout)
+    rep = replay.replay_identify(bag, rate=10.0, workdir=tmp_path / "replay", say=lambda _m: None)
+    assert rep["result"]["n_joint_sets"] == 9 and rep["wall_s"] < 8.0 / 10 + replay.MARGIN_S
+    assert rep["result"]["offsets_rad"] == pytest.approx(ref["offsets_rad"], abs=1e-12)

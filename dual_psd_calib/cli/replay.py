@@ -16,14 +16,32 @@ import time
 from pathlib import Path
 
 from ..core.model import load_model
+from ..errors import InputError
 from ..io.bag import read_screened
 from .demo import DemoError, GraphClient
 from .graph import Graph
 
 
+# Beyond the bag's own span (at the replay rate): start-up, discovery, the identification itself.
+MARGIN_S = 60.0
+
+
+def bag_span_s(bag: Path) -> float:
+    """From the first to the last record of the bag [s] (what bag_replay takes at rate 1)."""
+    from ..io.bagfile import open_bag
+    first = last = None
+    with open_bag(bag) as b:
+        for _, t, _ in b.messages():
+            first = t if first is None else min(first, t)
+            last = t if last is None else max(last, t)
+    return 0.0 if first is None else (last - first) / 1e9
+
+
 def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=print,
-                    timeout_s: float = 300.0) -> dict:
+                    timeout_s: float | None = None) -> dict:
     """Replay ``bag`` into a fresh calibration_service and identify; returns ``{result, message, ...}``.
+
+    Waits at most the bag's span at ``rate`` plus MARGIN_S (and at most ``timeout_s`` if given).
 
     Raises BagError for a bad bag (before anything is started), DemoError
     if a node dies, times out or identification fails.
@@ -33,9 +51,13 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
 
+    if not (rate > 0 and rate < float("inf")):
+        raise InputError(f"--rate must be a positive number, got {rate}")
     bag = Path(bag).resolve()
     # What the service must receive: the bag's usable sets, once each (the service's own rule).
     n_sets = len(read_screened(bag, load_model())[0])
+    limit = bag_span_s(bag) / rate + MARGIN_S
+    timeout_s = limit if timeout_s is None else min(timeout_s, limit)
     t0 = time.monotonic()
     graph = Graph.create(workdir)
     say(f"replaying {bag} at {rate:g}x into a fresh calibration_service on ROS domain {graph.domain_id}")

@@ -28,7 +28,7 @@ from rclpy.utilities import remove_ros_args
 from ..errors import CalibError, InputError
 from ..io.bagfile import open_bag
 from ..io.replay import ReplayConfig, ReplayStats, replay_bag, topics_to_replay
-from .common import ERROR, OK, WARN, Diagnostics, declare, run
+from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, Diagnostics, declare, run
 
 
 def message_class(msgtype: str):
@@ -86,7 +86,9 @@ class BagReplay(Node):
             if cls is None:
                 skipped.append(f"{t.name} ({t.msgtype})")
                 continue
-            if t.latched:
+            # The contract's latched topics are offered latched whatever the bag recorded (a bag written
+            # without QoS metadata): a late subscriber, the calibration_service, must get every joint set.
+            if t.latched or t.name.lstrip("/") in ALWAYS_LATCHED:
                 qos = QoSProfile(depth=max(t.depth, t.count, 1), history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
             else:
@@ -150,6 +152,9 @@ class BagReplay(Node):
     def shutdown(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+
+
+ALWAYS_LATCHED = frozenset({JOINT_SETS, CAMPAIGN})
 
 
 def main(args: list[str] | None = None) -> int:
