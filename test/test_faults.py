@@ -535,3 +535,21 @@ def test_item15_replay_of_a_bag_without_qos_metadata_gets_every_set(tmp_path, ce
     rep = replay.replay_identify(bag, rate=10.0, workdir=tmp_path / "replay", say=lambda _m: None)
     assert rep["result"]["n_joint_sets"] == 9 and rep["wall_s"] < 8.0 / 10 + replay.MARGIN_S
     assert rep["result"]["offsets_rad"] == pytest.approx(ref["offsets_rad"], abs=1e-12)
+
+
+# -- 16. a failed bag write cleans up what it created ---------------------------------------------------
+
+def test_item16_simulate_bag_on_a_full_disk_leaves_nothing_and_the_retry_works(small_fs):
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.live_bag import LiveBag
+    mnt, fill = small_fs
+    fill(True)
+    p = _cli("simulate", "--bag", mnt / "sim")
+    with pytest.raises(BagError):
+        LiveBag(mnt / "", storage="sqlite3")                 # the recorder's bags too
+    left = sorted(x.name for x in mnt.iterdir())
+    fill(False)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
+    assert left == ["filler"], left
+    p = _cli("simulate", "--bag", mnt / "sim")
+    assert p.returncode == 0, p.stderr

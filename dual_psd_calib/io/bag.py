@@ -232,7 +232,13 @@ def write_joint_sets(
     opened = False
     try:
         writer = Writer(p, version=9, storage_plugin=plugin)
-        writer.open()
+        try:
+            writer.open()
+        except WriterError:           # p appeared meanwhile: not ours, not touched
+            raise
+        except _WRITE_ERRORS:
+            opened = p.is_dir()       # created by open(), whose storage then failed (a full disk): ours
+            raise
         opened = True
         write_chunk_crcs(writer)
         for key, value in custom.items():

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 from collections.abc import Mapping
 from datetime import datetime, timezone
 from io import StringIO
@@ -100,7 +101,9 @@ class LiveBag:
                 writer.open()           # mkdir without exist_ok: a race with another writer fails here
             except WriterError:
                 continue
-            except OSError as exc:
+            except _ERRORS as exc:
+                if path.is_dir():       # made by open(), whose storage then failed (a full disk): ours
+                    shutil.rmtree(path, ignore_errors=True)
                 raise BagError(f"bag {path}: cannot create: {one_line(exc)}") from exc
             self._writer = writer
             break
