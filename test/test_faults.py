@@ -553,3 +553,43 @@ def test_item16_simulate_bag_on_a_full_disk_leaves_nothing_and_the_retry_works(s
     assert left == ["filler"], left
     p = _cli("simulate", "--bag", mnt / "sim")
     assert p.returncode == 0, p.stderr
+
+
+# -- 17. what is read from a bag's metadata, and copied into a result, is bounded ------------------------
+
+def _with_custom_yaml(bag, custom_yaml):
+    meta = bag / "metadata.yaml"
+    text = meta.read_text()
+    assert "custom_data" not in text or "custom_data: null" in text or "custom_data: {}" in text, text
+    text = text.replace("  custom_data: null\n", "").replace("  custom_data: {}\n", "")
+    meta.write_text(text.rstrip("\n") + "\n  custom_data:\n" + custom_yaml)
+
+
+def test_item17_a_yaml_alias_bomb_in_custom_data_is_not_expanded(tmp_path, cell, campaign_rows):
+    import time
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
+    levels = ['    l0: &l0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]\n']
+    levels += [f"    l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 10)}]\n" for i in range(1, 9)]
+    bomb = "".join(levels)
+    assert len(bomb) < 1200
+    _with_custom_yaml(bag, bomb + '    note: "a string entry"\n    long: "' + "x" * 200_000 + '"\n')
+    t0 = time.monotonic()
+    p = _cli("identify", bag, "--output", tmp_path / "result.yaml")
+    wall = time.monotonic() - t0
+    assert p.returncode == 0, p.stderr
+    size = (tmp_path / "result.yaml").stat().st_size
+    assert size < 100_000, size
+    text = (tmp_path / "result.yaml").read_text()
+    assert "a string entry" in text and "not a string: left out" in text and "more characters, left out" in text
+    info = _cli("bag", "info", bag)
+    assert info.returncode == 0 and len(info.stdout) < 100_000
+    assert wall < 60, wall                        # a guard against expansion only, not a speed test
+
+
+def test_item17_metadata_with_many_aliases_is_refused(tmp_path, cell, campaign_rows):
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.bag import read_custom_data
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
+    _with_custom_yaml(bag, "    a: &a x\n" + "".join(f"    k{i}: *a\n" for i in range(2000)))
+    with pytest.raises(BagError, match="aliases"):
+        read_custom_data(bag)

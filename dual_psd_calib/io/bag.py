@@ -282,7 +282,7 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
     check_bag_path(p)
     try:
         if p.is_dir():
-            info = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))
+            info = _bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
         elif p.suffix == ".mcap":
             info = _mcap_metadata(p)
         else:
@@ -298,7 +298,24 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
     custom = info.get("custom_data") or {}
     if not isinstance(custom, dict):
         raise BagError(f"bag {p}: invalid metadata: custom_data is not a mapping")
-    return {str(k): str(v) for k, v in custom.items()}
+    # rosbag2's custom data is strings to strings: anything else (a nested structure, perhaps an
+    # alias bomb that str() would expand a billion-fold) is not copied anywhere.
+    return {k: (v if isinstance(v, str) else NOT_A_STRING) for k, v in custom.items() if isinstance(k, str)}
+
+
+NOT_A_STRING = "(not a string: left out)"
+MAX_METADATA_BYTES = 16 << 20        # metadata.yaml of a bag: counts, topics, QoS, custom data (a few kB)
+MAX_ALIASES = 1000                   # rosbag2 writes none; a few from another writer's YAML library
+
+
+def _bounded_yaml(text: str) -> object:
+    """yaml.safe_load of bag metadata, refused (ValueError) when oversized or full of aliases."""
+    if len(text) > MAX_METADATA_BYTES:
+        raise ValueError(f"metadata of {len(text)} bytes (more than {MAX_METADATA_BYTES})")
+    aliases = sum(isinstance(e, yaml.AliasEvent) for e in yaml.parse(text, Loader=yaml.SafeLoader))
+    if aliases > MAX_ALIASES:
+        raise ValueError(f"metadata with {aliases} YAML aliases (more than {MAX_ALIASES})")
+    return yaml.safe_load(text)
 
 
 def _mcap_metadata(p: Path) -> object:
@@ -335,7 +352,7 @@ def _mcap_metadata(p: Path) -> object:
                 key, pos = string(body, pos)
                 value, pos = string(body, pos)
                 if key == "serialized_metadata":
-                    return yaml.safe_load(value)
+                    return _bounded_yaml(value)
     return None
 
 
@@ -350,7 +367,7 @@ def _db3_metadata(p: Path) -> object:
         row = con.execute("SELECT metadata FROM metadata ORDER BY id DESC LIMIT 1").fetchone()
     finally:
         con.close()
-    return yaml.safe_load(row[0]) if row else None
+    return _bounded_yaml(row[0]) if row else None
 
 
 SPOT_TOPICS = ("/psd1/spot", "/psd2/spot")

@@ -103,6 +103,19 @@ def write_new(path: str | Path, text: str) -> Path:
     return p
 
 
+# What of a bag's custom data a result file copies: the recorder's entries are short; a bag's
+# metadata is someone else's input, so a result never grows with it.
+MAX_COPIED_ENTRIES = 100
+MAX_COPIED_CHARS = 4096
+
+
+def _bounded(text: str) -> str:
+    text = str(text)
+    if len(text) <= MAX_COPIED_CHARS:
+        return text
+    return text[:MAX_COPIED_CHARS] + f" ... ({len(text) - MAX_COPIED_CHARS} more characters, left out)"
+
+
 def result_yaml(res: IdentificationResult, *, model_name: str, source: str, model=None, data=None,
                 custom_data: dict | None = None) -> str:
     """The result file: the JSON's numbers (rad and deg, std, ...), the model, and where the data came from.
@@ -121,7 +134,7 @@ def result_yaml(res: IdentificationResult, *, model_name: str, source: str, mode
         if data.stamps_ns:
             provenance["first_stamp_ns"], provenance["last_stamp_ns"] = int(min(data.stamps_ns)), int(max(data.stamps_ns))
     if custom_data:
-        provenance["recording"] = {k: v for k, v in custom_data.items()
+        provenance["recording"] = {k: _bounded(v) for k, v in list(custom_data.items())[:MAX_COPIED_ENTRIES]
                                    if not k.endswith((".robot_model", ".cell", ".campaign", "parameters"))}
     head = {
         "dual_psd_calib_result": 1,
