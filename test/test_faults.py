@@ -593,3 +593,52 @@ def test_item17_metadata_with_many_aliases_is_refused(tmp_path, cell, campaign_r
     _with_custom_yaml(bag, "    a: &a x\n" + "".join(f"    k{i}: *a\n" for i in range(2000)))
     with pytest.raises(BagError, match="aliases"):
         read_custom_data(bag)
+
+
+# -- 18. nothing written outside output_dir, no file copied that is not a model, no file read outside a bag --
+
+@pytest.mark.parametrize("param", ["bag_prefix:=../escaped", "placement_prefix:=a/b", "bag_prefix:=/tmp/x",
+                                   "model_file:=/etc/passwd"])
+def test_item18_recorder_refuses_paths_as_prefixes_and_non_models(ros, tmp_path, param):
+    out = tmp_path / "out"
+    out.mkdir()
+    p = ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", param)
+    assert p.wait(30) == 2, ros.procs.log("recorder")
+    log = ros.procs.log("recorder")
+    assert "Traceback" not in log and param.split(":=")[0].split("_")[0] in log, log
+    assert list(out.iterdir()) == [] and not (tmp_path / "escaped").exists()
+
+
+def test_item18_live_bag_prefix_is_a_plain_name(tmp_path):
+    from dual_psd_calib.io.live_bag import LiveBag
+    (tmp_path / "out").mkdir()
+    with pytest.raises(InputError, match="plain name"):
+        LiveBag(tmp_path / "out", prefix="../up")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["out"] and not list((tmp_path / "out").iterdir())
+
+
+def test_item18_storage_paths_outside_the_bag_are_refused(tmp_path, cell, campaign_rows):
+    import yaml
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.bag import read_joint_sets
+    outside = _raw_bag(tmp_path / "other", cell, campaign_rows)
+    (db,) = outside.glob("*.db3")
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows[:3])
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    for name in (f"../other/{db.name}", str(db)):
+        meta["rosbag2_bagfile_information"]["relative_file_paths"] = [name]
+        (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+        with pytest.raises(BagError, match="outside the bag"):
+            read_joint_sets(bag)
+        p = _cli("identify", bag)
+        assert p.returncode == 2 and "outside the bag" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+def test_item18_bag_info_escapes_terminal_sequences(tmp_path, cell, campaign_rows):
+    evil = "\x1b]0;owned\x07\x1b[2J"
+    rows = [(evil if i < 4 else label, stamp, q) for i, (label, stamp, q) in enumerate(campaign_rows)]
+    bag = _raw_bag(tmp_path / "bag", cell, rows)
+    p = _cli("bag", "info", bag)
+    assert p.returncode == 0, p.stderr
+    assert "\x1b" not in p.stdout and "\x07" not in p.stdout
+    assert "\\x1b]0;owned\\x07\\x1b[2J: 4" in p.stdout, p.stdout

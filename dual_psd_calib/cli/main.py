@@ -255,9 +255,10 @@ def cmd_bag_info(args) -> int:
     if args.json:
         print(dumps(info.to_dict()))
         return 0
-    print(f"bag {info.path} ({info.storage}): {info.duration_s:.3f} s")
+    # Everything a bag says is shown escaped: a label or a topic must not drive the terminal.
+    print(f"bag {printable(info.path)} ({info.storage}): {info.duration_s:.3f} s")
     for t in info.topics:
-        print(f"  {t.topic:<40} {t.msgtype:<36} {t.count:>8} messages")
+        print(f"  {printable(t.topic):<40} {printable(t.msgtype):<36} {t.count:>8} messages")
     n = sum(info.joint_sets_per_placement.values())
     print(f"joint sets: {n} in {len(info.joint_sets_per_placement)} placement(s)" +
           "".join(f"\n  {printable(label)}: {k}" for label, k in info.joint_sets_per_placement.items()))
@@ -266,11 +267,11 @@ def cmd_bag_info(args) -> int:
     for sp in info.spots:
         radius = "no valid spot" if sp.mean_radius_m is None else \
             f"|spot| mean {sp.mean_radius_m * 1e6:.1f} um, max {sp.max_radius_m * 1e6:.1f} um"
-        print(f"spots {sp.topic}: {sp.count} samples, {100 * sp.valid_fraction:.1f} % valid, {radius}")
+        print(f"spots {printable(sp.topic)}: {sp.count} samples, {100 * sp.valid_fraction:.1f} % valid, {radius}")
     for k, v in info.custom_data.items():
         lines = v.splitlines() or [""]
         shown = lines[0] if len(lines[0]) <= 100 else lines[0][:97] + "..."
-        print(f"custom data {k}: {shown}" + (f" ... ({len(lines)} lines)" if len(lines) > 1 else ""))
+        print(f"custom data {printable(k)}: {printable(shown)}" + (f" ... ({len(lines)} lines)" if len(lines) > 1 else ""))
     if info.recovered:
         print(f"note: {info.recovered} (the recorder was not shut down cleanly)")
     return 0

@@ -47,3 +47,11 @@ def vector(name: str, value, n: int | None = None) -> np.ndarray:
     if not np.isfinite(v).all():
         raise InputError(f"{name} has a non-finite value")
     return v
+
+
+def plain_name(name: str, value) -> str:
+    """``value`` as a name that can be part of a file name: non-empty, printable, no path separator."""
+    text = str(value).strip() if isinstance(value, str) else ""
+    if not text or text in (".", "..") or "/" in text or "\\" in text or not text.isprintable() or len(text) > 100:
+        raise InputError(f"{name} must be a plain name (printable, no '/', at most 100 characters), got {value!r}")
+    return text

@@ -15,6 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import DataError, InputError
+from .checks import plain_name
 
 # Reading noise must not count as motion: the spread is taken over the
 # averages of this many consecutive parts of the settle window (a raw
@@ -242,10 +243,8 @@ class PlacementLabels:
     """``<prefix>_1``, ``<prefix>_2``, ...: ``current``, and ``next()`` to start the following one."""
 
     def __init__(self, prefix: str = "placement"):
-        prefix = str(prefix).strip()
-        if not prefix:
-            raise InputError("the placement prefix must be a non-empty string")
-        self.prefix = prefix
+        # Labels name placements in bags, results and reports: a plain name, never a path.
+        self.prefix = plain_name("the placement prefix", prefix)
         self.index = 1
 
     @property

@@ -28,7 +28,8 @@ from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSetFilter, JointSets
 from ..errors import BagError, DataError, one_line, printable
-from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, open_bag, typestore, write_chunk_crcs
+from .bagfile import (READ_ERRORS, SQLITE_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, typestore,
+                      write_chunk_crcs)
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 
@@ -282,7 +283,7 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
     check_bag_path(p)
     try:
         if p.is_dir():
-            info = _bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
+            info = bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
         elif p.suffix == ".mcap":
             info = _mcap_metadata(p)
         else:
@@ -304,18 +305,6 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
 
 
 NOT_A_STRING = "(not a string: left out)"
-MAX_METADATA_BYTES = 16 << 20        # metadata.yaml of a bag: counts, topics, QoS, custom data (a few kB)
-MAX_ALIASES = 1000                   # rosbag2 writes none; a few from another writer's YAML library
-
-
-def _bounded_yaml(text: str) -> object:
-    """yaml.safe_load of bag metadata, refused (ValueError) when oversized or full of aliases."""
-    if len(text) > MAX_METADATA_BYTES:
-        raise ValueError(f"metadata of {len(text)} bytes (more than {MAX_METADATA_BYTES})")
-    aliases = sum(isinstance(e, yaml.AliasEvent) for e in yaml.parse(text, Loader=yaml.SafeLoader))
-    if aliases > MAX_ALIASES:
-        raise ValueError(f"metadata with {aliases} YAML aliases (more than {MAX_ALIASES})")
-    return yaml.safe_load(text)
 
 
 def _mcap_metadata(p: Path) -> object:
@@ -352,7 +341,7 @@ def _mcap_metadata(p: Path) -> object:
                 key, pos = string(body, pos)
                 value, pos = string(body, pos)
                 if key == "serialized_metadata":
-                    return _bounded_yaml(value)
+                    return bounded_yaml(value)
     return None
 
 
@@ -367,7 +356,7 @@ def _db3_metadata(p: Path) -> object:
         row = con.execute("SELECT metadata FROM metadata ORDER BY id DESC LIMIT 1").fetchone()
     finally:
         con.close()
-    return _bounded_yaml(row[0]) if row else None
+    return bounded_yaml(row[0]) if row else None
 
 
 SPOT_TOPICS = ("/psd1/spot", "/psd2/spot")

@@ -44,7 +44,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from ..errors import BagError, one_line
+from ..errors import BagError, one_line, printable
 
 try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
     import apsw
@@ -53,7 +53,7 @@ try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through s
 except ImportError:  # pragma: no cover
     SQLITE_ERRORS = (sqlite3.Error,)
 
-__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "check_bag_path", "decode_cdr", "open_bag",
+__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "decode_cdr", "open_bag",
            "typestore", "write_chunk_crcs"]
 
 # What reading a broken bag can raise inside rosbags. TypeError: rosbags'
@@ -94,6 +94,20 @@ def decode_cdr(data: bytes | memoryview, msgtype: str) -> object:
     return message
 
 
+MAX_METADATA_BYTES = 16 << 20        # metadata.yaml of a bag: counts, topics, QoS, custom data (a few kB)
+MAX_ALIASES = 1000                   # rosbag2 writes none; a few from another writer's YAML library
+
+
+def bounded_yaml(text: str) -> object:
+    """yaml.safe_load of bag metadata, refused (ValueError) when oversized or full of aliases."""
+    if len(text) > MAX_METADATA_BYTES:
+        raise ValueError(f"metadata of {len(text)} bytes (more than {MAX_METADATA_BYTES})")
+    aliases = sum(isinstance(e, yaml.AliasEvent) for e in yaml.parse(text, Loader=yaml.SafeLoader))
+    if aliases > MAX_ALIASES:
+        raise ValueError(f"metadata with {aliases} YAML aliases (more than {MAX_ALIASES})")
+    return yaml.safe_load(text)
+
+
 def check_bag_path(p: Path) -> None:
     """Reject what rosbags' Reader would fail on with a less helpful message."""
     if not p.exists():
@@ -101,9 +115,26 @@ def check_bag_path(p: Path) -> None:
     if p.is_dir():
         if not (p / "metadata.yaml").is_file():
             raise BagError(f"bag {p}: not a rosbag2 directory: no metadata.yaml")
+        _check_storage_paths(p)
     elif p.suffix not in STORAGE_SUFFIXES:
         raise BagError(
             f"bag {p}: not a rosbag2 bag (expected a directory with metadata.yaml, a .mcap or a .db3 file)")
+
+
+def _check_storage_paths(p: Path) -> None:
+    """The storage files metadata.yaml names are inside the bag (a bag must not make us read elsewhere)."""
+    try:
+        info = bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        raise BagError(f"bag {p}: cannot read metadata: {one_line(exc)}") from exc
+    if isinstance(info, dict):
+        info = info.get("rosbag2_bagfile_information", info)
+    files = info.get("relative_file_paths") if isinstance(info, dict) else None
+    inside = p.resolve()
+    for name in files if isinstance(files, list) else []:
+        target = (p / str(name)).resolve()
+        if Path(str(name)).is_absolute() or inside not in target.parents:
+            raise BagError(f"bag {p}: metadata names a storage file outside the bag: {printable(str(name))}")
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.serde import SerdeError
 from ruamel.yaml import YAML
 
+from ..core.checks import plain_name
 from ..errors import BagError, DataError, InputError, one_line
 from .bagfile import SQLITE_ERRORS, typestore, write_chunk_crcs
 
@@ -88,6 +89,7 @@ class LiveBag:
         if plugin is None:
             raise BagError(f"bag storage {storage!r}: unknown (use sqlite3 or mcap)")
         custom = checked_custom_data(custom_data)
+        prefix = plain_name("the bag prefix", prefix)       # the bag stays inside ``directory``
         self.storage = storage
         base = Path(directory)
         stamp = (now or datetime.now(timezone.utc)).strftime("%Y%m%dT%H%M%SZ")

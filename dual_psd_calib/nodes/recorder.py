@@ -27,6 +27,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from ..core.checks import plain_name
 from ..core.jointsets import reading_problem
 from ..core.model import load_model
 from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
@@ -75,7 +76,8 @@ class Recorder(Node):
         depth = declare(self, "queue_depth", 2000,
                         "subscription queue of each stream: messages that may arrive while the recorder is busy "
                         "committing to disk (2000: 100 ms at 20 kHz)", lo=10, hi=1_000_000)
-        self.bag_prefix = declare(self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n]")
+        self.bag_prefix = plain_name("parameter bag_prefix", declare(
+            self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n] (a plain name, no '/')"))
         model_file = declare(self, "model_file", "",
                              "robot model YAML stored in the bag's custom data ('' = the packaged IRB120)")
         cell_file = declare(self, "cell_file", "",
