@@ -642,3 +642,94 @@ def test_item18_bag_info_escapes_terminal_sequences(tmp_path, cell, campaign_row
     assert p.returncode == 0, p.stderr
     assert "\x1b" not in p.stdout and "\x07" not in p.stdout
     assert "\\x1b]0;owned\\x07\\x1b[2J: 4" in p.stdout, p.stdout
+
+
+# -- 19. texts that say what is wrong; CR-only line endings ------------------------------------------------
+
+def test_item19_corrupt_bag_texts_say_what_is_wrong(tmp_path, cell, campaign_rows):
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.bag import read_joint_sets
+    bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
+    meta = bag / "metadata.yaml"
+    good = meta.read_bytes()
+    meta.write_bytes(good[:40] + b"\x89\xff" + good[42:])
+    with pytest.raises(BagError) as info:
+        read_joint_sets(bag)
+    assert "codec" not in str(info.value) and "not UTF-8" in str(info.value), info.value
+    # Python's own texts for a record cut short are replaced by what it means for the bag
+    from dual_psd_calib.io.bagfile import read_problem
+    for exc in (TypeError("ord() expected a character, but string of length 0 found"),
+                TypeError("'NoneType' object is not subscriptable"), IndexError("index out of range")):
+        text = read_problem(exc)
+        assert "cut short or damaged" in text and "ord()" not in text and "NoneType" not in text
+
+
+def test_item19_a_huge_spot_offset_is_printed_short():
+    from dual_psd_calib.core.recording import SpotMonitor
+    m = SpotMonitor(5e-6, 0.5, window_s=0.1)
+    for k in range(5):
+        m.add(0.02 * k, (1e302, 0.0), (0.0, 0.0))
+    v = m.centred(0.09)
+    assert not v and "1e+308 um off centre" in v.reason and len(v.reason) < 200, v.reason
+
+
+def test_item19_zero_incident_direction_is_one_clear_error(tmp_path):
+    import shutil
+    import yaml
+    from dual_psd_calib.resources import config_path
+    doc = yaml.safe_load(config_path("sim_cell.yaml").read_text())
+    doc["placements"][0]["incident_direction"] = [0, 0, 0]
+    shutil.copy(config_path(doc["robot_model"]), tmp_path / doc["robot_model"])
+    (tmp_path / "cell.yaml").write_text(yaml.safe_dump(doc))
+    p = _cli("simulate", "--cell", tmp_path / "cell.yaml")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
+    assert "non-zero" in p.stderr and "Warning" not in p.stderr and "move the device" not in p.stderr, p.stderr
+
+
+def test_item19_demo_dead_node_error_is_one_line(tmp_path):
+    import subprocess
+    import sys
+    from dual_psd_calib.cli.demo import DemoError, GraphClient
+    from dual_psd_calib.cli.graph import Graph
+    g = Graph.create(tmp_path / "g")
+    # a "node" that says three lines and dies
+    (g.workdir / "dead.log").write_text("first\nsecond line\nthird: fatal\n")
+    g.procs["dead"] = subprocess.Popen([sys.executable, "-c", "raise SystemExit(2)"])
+    g.procs["dead"].wait()
+    client = GraphClient(g, float("inf"))
+    try:
+        with pytest.raises(DemoError) as info:
+            client.spin_until(lambda: False, "nothing")
+    finally:
+        client.close()
+        g.stop()
+    text = str(info.value)
+    assert "\n" not in text and "node dead exited (code 2)" in text and "third: fatal" in text, text
+
+
+def test_item19_cr_only_line_endings_are_lines_too():
+    from dual_psd_calib.device.fake import sample_line
+    from dual_psd_calib.device.protocol import LineSplitter, parse_line
+    frames = [sample_line("psd2", i, (i * 1e-6, 0.0), (0.0, -i * 1e-6)).rstrip(b"\r\n") for i in range(6)]
+    for ending in (b"\r", b"\n", b"\r\n"):
+        stream = b"".join(f + ending for f in frames)
+        for cut in range(len(stream) + 1):                       # every split into two reads
+            sp = LineSplitter()
+            lines = sp.feed(stream[:cut]) + sp.feed(stream[cut:])
+            assert [parse_line(x).seq for x in lines] == list(range(6)), (ending, cut, lines)
+    sp = LineSplitter()                                           # mixed endings, one byte at a time
+    stream = frames[0] + b"\r" + frames[1] + b"\r\n" + frames[2] + b"\n" + frames[3] + b"\r"
+    lines = [x for b in stream for x in sp.feed(bytes([b]))]
+    assert [parse_line(x).seq for x in lines] == [0, 1, 2, 3]
+
+
+def test_item19_serial_driver_reads_a_cr_only_device(ros, tmp_path):
+    from test_psd_serial_node import SerialDriver
+    from dual_psd_calib.device.fake import sample_line
+    drv = SerialDriver(ros, tmp_path)
+    drv.wait_open()
+    for i in range(20):
+        drv.dev.write(sample_line("psd2", i, (i * 1e-6, 0.0), (0.0, 0.0)).rstrip(b"\r\n") + b"\r")
+    assert ros.spin_until(lambda: len(drv.s1) >= 20, 10), (len(drv.s1), drv.diag)
+    assert [round(x * 1e6) for _, x, _ in drv.s1] == list(range(20))
+    assert ros.procs.stop_all() == {"psd_driver": 0}

@@ -18,7 +18,7 @@ from ..core.design import predicted_std
 from ..core.identification import IdentificationConfig
 from ..core.jointsets import JointSets
 from ..core.simcell import SimCell, load_cell
-from ..errors import CalibError
+from ..errors import CalibError, one_line
 from .graph import Graph
 
 
@@ -51,7 +51,9 @@ class GraphClient:
         while not pred():
             dead = self.graph.dead()
             if dead:
-                raise DemoError(f"node {dead[0]} exited: {self.graph.log_tail(dead[0], 3)}")
+                tail = " / ".join(x.strip() for x in self.graph.log_tail(dead[0], 3).splitlines() if x.strip())
+                raise DemoError(one_line(f"node {dead[0]} exited (code {self.graph.procs[dead[0]].returncode}): "
+                                         f"{tail or 'no output'}"))
             if time.monotonic() > end:
                 raise DemoError(f"timed out waiting for {what}")
             self.ex.spin_once(timeout_sec=0.05)

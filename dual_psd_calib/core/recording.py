@@ -35,6 +35,11 @@ class Verdict:
         return self.ok
 
 
+def _short(value: float) -> str:
+    """A number for a message: 0.1 resolution, but 3 significant digits when huge (not 300 digits of 1e302)."""
+    return f"{value:.1f}" if abs(value) < 1e6 else f"{value:.3g}"
+
+
 def _age(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 100 else f"{seconds:.0f} s"
 
@@ -131,7 +136,7 @@ class StillnessDetector:
         spread = self.spread(now)
         j = int(np.argmax(spread / self.tol_rad))
         if spread[j] >= self.tol_rad:
-            return Verdict(False, f"robot moving: {self._name(j)} moved {spread[j] * 1e6:.1f} urad within "
+            return Verdict(False, f"robot moving: {self._name(j)} moved {_short(spread[j] * 1e6)} urad within "
                                   f"{self.window_s:.2f} s (tolerance {self.tol_rad * 1e6:.1f} urad)")
         if self.velocity_tol > 0:
             V = [self._v[i] for i in idx if self._v[i] is not None]
@@ -235,7 +240,7 @@ class SpotMonitor:
             return Verdict(False, "; ".join(reasons))
         for psd, r in zip((1, 2), self.offsets(now)):
             if not r <= self.tol_m:
-                reasons.append(f"PSD{psd} spot {r * 1e6:.1f} um off centre (tolerance {self.tol_m * 1e6:.1f} um)")
+                reasons.append(f"PSD{psd} spot {_short(r * 1e6)} um off centre (tolerance {self.tol_m * 1e6:.1f} um)")
         return Verdict(not reasons, "; ".join(reasons))
 
 

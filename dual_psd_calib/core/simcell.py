@@ -128,6 +128,14 @@ def _numbers(raw: dict, key: str, default, where: str) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
+def _direction(raw: dict, key: str, where: str) -> np.ndarray:
+    """raw[key] as a 3-vector that has a direction (not zero), or a ModelError."""
+    v = read_vector(raw, key, 3, where)
+    if not np.linalg.norm(v) > 1e-12:
+        raise ModelError(f"{where}: '{key}' must be a non-zero 3-vector (a direction), got {v.tolist()}")
+    return v
+
+
 def _seed(raw: dict, where: str) -> int:
     v = raw.get("seed", 1)
     if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2**63:
@@ -170,7 +178,7 @@ def load_cell(path: str | Path | None = None) -> SimCell:
         placements.append(Placement(
             label=str(p.get("label", f"placement_{i + 1}")),
             psd1_position_m=read_vector(p, "psd1_position_m", 3, w),
-            incident_direction=read_vector(p, "incident_direction", 3, w),
+            incident_direction=_direction(p, "incident_direction", w),
             roll_rad=_num(p, "roll_rad", 0.0, w, minimum=-np.inf),
             standoff_m=_num(p, "standoff_m", 0.35, w),
             start_roll_rad=_num(p, "start_roll_rad", 0.0, w, minimum=-np.inf),

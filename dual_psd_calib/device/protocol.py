@@ -139,6 +139,8 @@ def parse_line(line: bytes) -> PositionFrame | QuadrantFrame:
     """One frame from one line (with or without its line ending). Raises FrameError."""
     if line.endswith(b"\n"):
         line = line[:-2] if line.endswith(b"\r\n") else line[:-1]
+    elif line.endswith(b"\r"):                 # a device that ends its lines with CR alone
+        line = line[:-1]
     if len(line) > MAX_LINE_BYTES:
         raise FrameError("too_long", f"{len(line)} bytes")
     if line.translate(None, _PRINTABLE):
@@ -199,19 +201,29 @@ class LineSplitter:
         self.max_bytes = max_bytes
         self._buf = bytearray()
         self._discarding = False
+        self._after_cr = False                # the last chunk ended in CR: a LF first in the next is its CRLF
         self.too_long = 0
 
     def reset(self) -> None:
         self._buf.clear()
         self._discarding = False
+        self._after_cr = False
 
     def feed(self, data: bytes) -> list[bytes]:
+        """The complete lines in ``data`` (and what came before it), each ending in LF, CRLF or CR alone."""
         lines = []
         start = 0
+        n = len(data)
         limit = self.max_bytes + 2            # room for "\r\n"
+        if self._after_cr and data[:1] == b"\n":
+            start = 1
+        self._after_cr = False
+        # The next CR and LF, each searched for once as the scan passes it (LF-only data has no CR:
+        # searching for it again at every line would scan the rest of the chunk each time).
+        cr = data.find(b"\r", start)
+        nl = data.find(b"\n", start)
         while True:
-            nl = data.find(b"\n", start)
-            if nl < 0:
+            if cr < 0 and nl < 0:
                 rest = data[start:]
                 if not self._discarding:
                     self._buf += rest
@@ -220,8 +232,20 @@ class LineSplitter:
                         self._discarding = True
                         self.too_long += 1
                 return lines
-            piece = data[start:nl + 1]
-            start = nl + 1
+            if nl < 0 or 0 <= cr < nl:        # a line ended by CR: CRLF, or CR alone
+                if cr + 1 < n:
+                    end = cr + 2 if data[cr + 1] == 0x0A else cr + 1
+                else:
+                    end = cr + 1
+                    self._after_cr = True     # its LF, if any, comes in the next chunk
+            else:
+                end = nl + 1
+            piece = data[start:end]
+            start = end
+            if 0 <= cr < start:
+                cr = data.find(b"\r", start)
+            if 0 <= nl < start:
+                nl = data.find(b"\n", start)
             if self._discarding:
                 self._discarding = False          # the end of the over-long line
                 continue

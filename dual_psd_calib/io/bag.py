@@ -28,8 +28,8 @@ from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSetFilter, JointSets
 from ..errors import BagError, DataError, one_line, printable
-from .bagfile import (READ_ERRORS, SQLITE_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, typestore,
-                      write_chunk_crcs)
+from .bagfile import (READ_ERRORS, SQLITE_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem,
+                      typestore, write_chunk_crcs)
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 
@@ -145,7 +145,7 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
             label = str(msg.header.frame_id)
             stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
         except (SerdeError, struct.error, IndexError, ValueError, TypeError, AttributeError) as exc:
-            raise BagError(f"{where}: cannot decode: {one_line(exc)}") from exc
+            raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
         if len(names) != len(set(names)):
             raise BagError(f"{where}: duplicate joint names {names}")
         if position.shape != (len(names),):
@@ -289,7 +289,7 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
         else:
             info = _db3_metadata(p)
     except READ_ERRORS as exc:
-        raise BagError(f"bag {p}: cannot read metadata: {one_line(exc)}") from exc
+        raise BagError(f"bag {p}: cannot read metadata: {read_problem(exc)}") from exc
     if info is None:
         return {}
     if isinstance(info, dict) and "rosbag2_bagfile_information" in info:
@@ -434,7 +434,7 @@ def summarize(path: str | Path, limits=None) -> BagSummary:
                 try:
                     _, x, y = point_stamped(data)
                 except CdrError as exc:
-                    raise BagError(f"bag {p}: a message on {t.name} cannot be decoded: {one_line(exc)}") from exc
+                    raise BagError(f"bag {p}: a message on {t.name} cannot be decoded: {read_problem(exc)}") from exc
                 spot_xy[t.name].append((x, y))
             elif t.name == JOINT_SETS_TOPIC and t.msgtype == JOINT_STATE_TYPE:
                 joint_set_records.append(data)

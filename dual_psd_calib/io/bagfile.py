@@ -53,7 +53,7 @@ try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through s
 except ImportError:  # pragma: no cover
     SQLITE_ERRORS = (sqlite3.Error,)
 
-__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "decode_cdr", "open_bag",
+__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "read_problem", "decode_cdr", "open_bag",
            "typestore", "write_chunk_crcs"]
 
 # What reading a broken bag can raise inside rosbags. TypeError: rosbags'
@@ -98,6 +98,28 @@ MAX_METADATA_BYTES = 16 << 20        # metadata.yaml of a bag: counts, topics, Q
 MAX_ALIASES = 1000                   # rosbag2 writes none; a few from another writer's YAML library
 
 
+def read_problem(exc: BaseException) -> str:
+    """What a low-level error while reading a bag says about the bag, in words (then the detail, short).
+
+    Python's own texts ("'utf-8' codec can't decode byte 0x89", "ord() expected a character",
+    "'NoneType' object is not subscriptable") name no problem of the bag.
+    """
+    detail = one_line(exc)
+    if isinstance(exc, UnicodeDecodeError):
+        return f"text that is not UTF-8 (byte {exc.start}): the file is damaged or not what it should be"
+    if isinstance(exc, yaml.YAMLError):
+        mark = getattr(exc, "problem_mark", None)
+        return "not valid YAML" + (f" at line {mark.line + 1}" if mark is not None else "") + \
+            f" ({getattr(exc, 'problem', None) or 'damaged'})"
+    if isinstance(exc, (TypeError, AttributeError, IndexError, EOFError, struct.error)):
+        return f"a record is cut short or damaged ({type(exc).__name__})"
+    if isinstance(exc, (OverflowError, MemoryError)):
+        return "a record gives an impossible length: the file is damaged"
+    if isinstance(exc, KeyError):
+        return f"a required entry is missing: {detail}"
+    return detail
+
+
 def bounded_yaml(text: str) -> object:
     """yaml.safe_load of bag metadata, refused (ValueError) when oversized or full of aliases."""
     if len(text) > MAX_METADATA_BYTES:
@@ -126,7 +148,7 @@ def _check_storage_paths(p: Path) -> None:
     try:
         info = bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
     except (OSError, ValueError, yaml.YAMLError) as exc:
-        raise BagError(f"bag {p}: cannot read metadata: {one_line(exc)}") from exc
+        raise BagError(f"bag {p}: cannot read metadata: {read_problem(exc)}") from exc
     if isinstance(info, dict):
         info = info.get("rosbag2_bagfile_information", info)
     files = info.get("relative_file_paths") if isinstance(info, dict) else None
@@ -168,7 +190,7 @@ class BagFile:
         except BagError:
             raise
         except READ_ERRORS as exc:
-            raise BagError(f"bag {self.path}: cannot read: {one_line(exc)}") from exc
+            raise BagError(f"bag {self.path}: cannot read: {read_problem(exc)}") from exc
 
 
 def _storage_of(p: Path) -> str:
@@ -224,7 +246,7 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
             if storage == "mcap" and _mcap_file(p) is not None and not _mcap_complete(_mcap_file(p)):
                 yield _recovered_mcap(p, _mcap_file(p), exc)
                 return
-            raise BagError(f"bag {p}: cannot read: {one_line(exc)}") from exc
+            raise BagError(f"bag {p}: cannot read: {read_problem(exc)}") from exc
         topics = []
         by_conn = {}
         for c in reader.connections:
@@ -466,9 +488,9 @@ def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:
                     rows.append((log_time, cid, bytes(body[22:])))
                     counts[cid] += 1
     except (ValueError, struct.error, UnicodeDecodeError, OSError, MemoryError) as exc:
-        raise BagError(f"bag {p}: cannot read: {one_line(exc)}") from exc
+        raise BagError(f"bag {p}: cannot read: {read_problem(exc)}") from exc
     if not channels:
-        raise BagError(f"bag {p}: cannot read: {one_line(cause)} (and an incomplete mcap file with no "
+        raise BagError(f"bag {p}: cannot read: {read_problem(cause)} (and an incomplete mcap file with no "
                        "channels)") from cause
     rows.sort(key=lambda r: r[0])
     topics = {cid: BagTopic(topic, msgtype, counts[cid], latched, depth)
