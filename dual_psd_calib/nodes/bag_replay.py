@@ -28,7 +28,7 @@ from rclpy.utilities import remove_ros_args
 from ..errors import CalibError, InputError
 from ..io.bagfile import open_bag
 from ..io.replay import ReplayConfig, ReplayStats, replay_bag, topics_to_replay
-from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, Diagnostics, declare, run
+from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, Diagnostics, RuntimeParameters, declare, run
 
 
 def message_class(msgtype: str):
@@ -68,6 +68,8 @@ class BagReplay(Node):
             self, "exit_at_end", False, "exit when the bag has been played (false: keep latched topics up)")))
         delay = declare(self, "start_delay_s", 1.0,
                         "wait this long before the first message, so subscribers are connected [s]", lo=0.0, hi=60.0)
+        # A replay is set up once: every change at run time is refused, with the reason.
+        self.parameters = RuntimeParameters(self, (), apply=lambda _changes: None)
         bag = cli.get("bag", bag)
         if not bag:
             raise InputError("no bag given: bag_replay BAG, or the parameter bag")

@@ -28,7 +28,8 @@ from ..core.model import load_model
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
-from .common import IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, declare, run
+from .common import (IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, RuntimeParameters, declare,
+                     run)
 
 RESULT = "calibration/result"
 CLEAR = "calibration/clear"
@@ -76,12 +77,28 @@ def summary(res, path: Path | None = None) -> str:
     return text
 
 
+RUNTIME = ("estimate_mount", "method", "sigma_q_rad", "sigma_psd_m", "psd1_clearance_m", "separation_m", "loss",
+           "loss_scale", "min_joint_sets", "output_dir")
+
+
+def _output_dir(text: str) -> Path:
+    """The result directory (~ expanded, created if missing, writable), or InputError."""
+    path = Path(os.path.expanduser(text))
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"parameter output_dir: cannot create {path}: {exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"parameter output_dir: {path} is not writable")
+    return path
+
+
 class CalibrationService(Node):
     NODE_NAME = "calibration_service"
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        model_file = declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)")
+        model_file = declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True)
         estimate_mount = declare(self, "estimate_mount", False,
                                  "also identify the laser mount (b2, oy, oz; b1 is absorbed by joint_6)")
         method = declare(self, "method", "symmetric",
@@ -106,11 +123,10 @@ class CalibrationService(Node):
         self.config = identification_config(estimate_mount=estimate_mount, method=method, sigma_q_rad=sigma_q,
                                             sigma_psd_m=sigma_psd, psd1_clearance_m=clearance,
                                             separation_m=separation, loss=loss, loss_scale=loss_scale)
-        self.output_dir = Path(os.path.expanduser(out))
-        try:
-            self.output_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"parameter output_dir: cannot create {self.output_dir}: {exc.strerror or exc}") from None
+        self.output_dir = _output_dir(out)
+        # Everything but the model can be changed at run time; used from the next identify on.
+        self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters,
+                                            validate=self._validate_parameters)
 
         self._lock = threading.Lock()
         self.rows: list[np.ndarray] = []
@@ -133,6 +149,30 @@ class CalibrationService(Node):
         self.get_logger().info(
             f"model {self.model.name}; method {self.config.method}; parameters {', '.join(self.config.parameters)}; "
             f"results into {self.output_dir}")
+
+    # ---------------------------------------------------------- parameters
+
+    def _settings(self, changes: dict):
+        v = self.parameters.current(changes)
+        config = identification_config(
+            estimate_mount=v["estimate_mount"], method=v["method"], sigma_q_rad=v["sigma_q_rad"],
+            sigma_psd_m=v["sigma_psd_m"], psd1_clearance_m=v["psd1_clearance_m"], separation_m=v["separation_m"],
+            loss=v["loss"], loss_scale=v["loss_scale"])
+        return config, v
+
+    def _validate_parameters(self, changes: dict) -> str:
+        self._settings(changes)                       # raises InputError with the reason
+        if "output_dir" in changes:
+            _output_dir(changes["output_dir"])
+        return ""
+
+    def _apply_parameters(self, changes: dict) -> None:
+        config, v = self._settings(changes)
+        with self._lock:
+            self.config = config
+            self.min_sets = int(v["min_joint_sets"])
+            if "output_dir" in changes:
+                self.output_dir = _output_dir(changes["output_dir"])
 
     # ---------------------------------------------------------- joint sets
 

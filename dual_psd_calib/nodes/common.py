@@ -3,16 +3,18 @@ diagnostics, and a main() with a clean shutdown on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.exceptions import ParameterException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -49,6 +51,54 @@ STREAM = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=Relia
 OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR, DiagnosticStatus.STALE)
 
 
+@dataclass(frozen=True)
+class ParameterSpec:
+    """What :func:`declare` was told of a parameter: its default (so its type), range, choices."""
+
+    default: object
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+    read_only: bool = False
+
+
+def declared(node: Node) -> dict[str, ParameterSpec]:
+    """The parameters declared with :func:`declare` on ``node``, by name."""
+    return node.__dict__.setdefault("_dual_psd_calib_parameters", {})
+
+
+def value_problem(spec: ParameterSpec, value) -> str:
+    """Why ``value`` is not a value of the parameter ``spec`` describes ('' if it is one).
+
+    The one check of a value against its declaration, at start-up and for a run-time change:
+    the type of the default, a finite number within [lo, hi], one of the choices.
+    """
+    d = spec.default
+    if isinstance(d, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(d, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(d, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif isinstance(d, str):
+        ok = isinstance(value, str)
+    elif isinstance(d, (list, tuple)):
+        ok = isinstance(value, (list, tuple)) and (not d or all(isinstance(v, type(d[0])) for v in value))
+    else:
+        ok = True
+    if not ok:
+        return f"{value!r} is not a {type(d).__name__}" + (f" of {type(d[0]).__name__}" if isinstance(
+            d, (list, tuple)) and d else "")
+    if isinstance(d, (int, float)) and not isinstance(d, bool):
+        if not math.isfinite(float(value)):
+            return f"{value!r} is not a finite number"
+        if spec.lo is not None and spec.hi is not None and not spec.lo <= value <= spec.hi:
+            return f"{value!r} is outside [{spec.lo:g}, {spec.hi:g}]"
+    if spec.choices is not None and value not in spec.choices:
+        return f"'{value}' is not one of {', '.join(spec.choices)}"
+    return ""
+
+
 def declare(node: Node, name: str, default, description: str, *, lo: float | None = None,
             hi: float | None = None, read_only: bool = False, choices: Sequence[str] | None = None):
     """Declare a parameter with a description (and range) and return its value."""
@@ -61,6 +111,8 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
             d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
         elif isinstance(default, float):
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    spec = ParameterSpec(default, lo, hi, tuple(choices) if choices is not None else None, read_only)
+    declared(node)[name] = spec
     try:
         value = node.declare_parameter(name, default, d).value
     except ParameterException as exc:
@@ -72,9 +124,66 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
         if isinstance(default, float) and "'INTEGER'" in text:
             text += f" (write it as a float, e.g. {float(default)!r})"
         raise InputError(f"parameter {name}: {text}") from None
-    if choices is not None and value not in choices:
-        raise InputError(f"parameter {name}: '{value}' is not one of {', '.join(choices)}")
+    if choices is not None and (problem := value_problem(spec, value)):
+        raise InputError(f"parameter {name}: {problem}")
     return value
+
+
+class RuntimeParameters:
+    """Run-time parameter changes of a node, one way for every node that uses it.
+
+    Every parameter declared with :func:`declare` is read-only, or in ``runtime``: a change is
+    checked against its declaration (:func:`value_problem`), then by ``validate(changes)`` (the
+    node's own rule, e.g. one that relates several values; returns a reason or ''), and refused
+    with the reason (SetParametersResult(successful=False)); accepted, it is handed to
+    ``apply(changes)`` and used from the next operation on. A parameter that is neither is refused,
+    so a change is never accepted and then ignored.
+    """
+
+    def __init__(self, node: Node, runtime: Sequence[str], apply: Callable[[dict], None],
+                 validate: Callable[[dict], str] | None = None):
+        self.node = node
+        self.runtime = frozenset(runtime)
+        unknown = self.runtime - set(declared(node))
+        if unknown:
+            raise ValueError(f"run-time parameters not declared: {sorted(unknown)}")
+        self._apply, self._validate = apply, validate
+        node.add_on_set_parameters_callback(self._check)
+        node.add_post_set_parameters_callback(self._applied)
+
+    def _changes(self, params) -> dict:
+        specs = declared(self.node)
+        return {p.name: p.value for p in params if p.name in specs}
+
+    def _check(self, params) -> SetParametersResult:
+        changes = self._changes(params)
+        specs = declared(self.node)
+        for name, value in changes.items():
+            if name not in self.runtime:
+                return SetParametersResult(successful=False, reason=(
+                    f"parameter {name} cannot be changed at run time; restart the node with the new value"))
+            if problem := value_problem(specs[name], value):
+                return SetParametersResult(successful=False, reason=f"parameter {name}: {problem}")
+        if changes and self._validate is not None:
+            try:
+                problem = self._validate(changes)
+            except CalibError as exc:
+                problem = str(exc)
+            if problem:
+                return SetParametersResult(successful=False, reason=problem)
+        return SetParametersResult(successful=True)
+
+    def _applied(self, params) -> None:
+        changes = self._changes(params)
+        if changes:
+            self._apply(changes)
+            self.node.get_logger().info("parameters changed: " + ", ".join(f"{k} = {v!r}" for k, v in changes.items()))
+
+    def current(self, changes: dict | None = None) -> dict:
+        """Every declared parameter's value, with ``changes`` applied (for ``validate``)."""
+        values = {name: self.node.get_parameter(name).value for name in declared(self.node)}
+        values.update(changes or {})
+        return values
 
 
 class Diagnostics:

@@ -59,6 +59,8 @@ class FakePSDDevice(Node):
         self.corrupted = 0
         # The virtual device of psd_driver's sim mode, emitting into the pty instead of onto topics.
         self.source = SimSource(self, self._write)
+        # corrupt_fraction is the device's own run-time parameter (applied in _post_set_parameters).
+        self.source.runtime_parameters = self.source.runtime_parameters | {"corrupt_fraction"}
         self.add_on_set_parameters_callback(self.source.check_parameters)
         self.add_post_set_parameters_callback(self.source.apply_parameters)
         self.add_post_set_parameters_callback(self._post_set_parameters)

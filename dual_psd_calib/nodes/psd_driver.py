@@ -45,7 +45,8 @@ from ..device.serial_link import SerialLink
 from ..device.spots import DeviceConfig, frame_spots
 from ..core.virtual_psd import VirtualPSD
 from ..errors import InputError
-from .common import ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, WARN, Diagnostics, declare, run
+from .common import (ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, WARN, Diagnostics, declare, declared, run,
+                     value_problem)
 
 NODE_NAME = "psd_driver"
 FRAME_IDS = ("psd1", "psd2")
@@ -125,12 +126,23 @@ class SpotSource:
         """Apply an accepted run-time change."""
 
     def check_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """The node's on-set-parameters callback for this source's run-time parameters."""
+        """The node's on-set-parameters callback for this source's run-time parameters.
+
+        A parameter of the node that this source does not change at run time (e.g. a serial one in
+        mode sim) is refused: a change is never accepted and then ignored.
+        """
+        specs = declared(self._node)
         for p in params:
             if p.name in self.runtime_parameters:
-                reason = self.validate(p.name, p.value)
+                reason = value_problem(specs[p.name], p.value) if p.name in specs else ""
+                reason = reason and f"parameter {p.name}: {reason}"
+                reason = reason or self.validate(p.name, p.value)
                 if reason:
                     return SetParametersResult(successful=False, reason=reason)
+            elif p.name in specs:
+                return SetParametersResult(successful=False, reason=(
+                    f"parameter {p.name} cannot be changed at run time in mode {self.mode}; restart the node "
+                    "with the new value"))
         return SetParametersResult(successful=True)
 
     def apply_parameters(self, params: list[Parameter]) -> None:

@@ -11,6 +11,7 @@ and before it is published, latched; the streams are committed every
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -35,7 +36,7 @@ from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
 from .common import (CAMPAIGN, ERROR, JOINT_SETS, LATEST, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
-                     STREAM, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
+                     STREAM, TRAJECTORY_COMMANDS, WARN, Diagnostics, RuntimeParameters, declare, run)
 
 DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/bags"
 # The raw streams recorded with record_streams: (topic, type, type name in the bag).
@@ -57,6 +58,11 @@ def _joint_names_default() -> list[str]:
         return list(load_model().joint_names)
     except CalibError:
         return [f"joint_{i}" for i in range(1, 7)]
+
+
+RUNTIME = ("spot_tolerance_m", "still_tolerance_rad", "settle_window_s", "spot_max_age_s",
+           "joint_states_max_age_s", "still_velocity_tolerance_rad_s")
+PARAMETERS_KEY = "dual_psd_calib.recorder_parameters"
 
 
 class Recorder(Node):
@@ -125,6 +131,9 @@ class Recorder(Node):
         self.still = StillnessDetector(window, still_tol, max_age_s=joint_age, velocity_tol_rad_s=vel_tol,
                                        joint_names=self.joint_names)
         self.spots = SpotMonitor(tol, spot_age, window_s=window)
+        # The acceptance criteria can be changed at run time (from the next record on); what makes
+        # up the bag (directory, storage, streams, names, model) cannot.
+        self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters)
         self._now_ns = self._make_now_ns()
         self.bag: LiveBag | None = None
         self.bags: list[Path] = []
@@ -165,6 +174,25 @@ class Recorder(Node):
         self.get_logger().info(
             f"recording {', '.join(self.joint_names)} into {self.output_dir}; placement {self.labels.current}; "
             f"settle window {window:.2f} s, still < {still_tol * 1e6:.1f} urad, spots < {tol * 1e6:.1f} um")
+
+    # ---------------------------------------------------------- parameters
+
+    def _apply_parameters(self, changes: dict) -> None:
+        v = self.parameters.current(changes)
+        self.spots.tol_m = v["spot_tolerance_m"]
+        self.spots.max_age_s = v["spot_max_age_s"]
+        self.spots.window_s = self.still.window_s = v["settle_window_s"]
+        self.still.tol_rad = v["still_tolerance_rad"]
+        self.still.max_age_s = v["joint_states_max_age_s"]
+        self.still.velocity_tol = v["still_velocity_tolerance_rad_s"]
+        self._spot_horizon_ns = int((max(self.spots.window_s, self.spots.max_age_s) + 0.1) * 1e9)
+        # The bag says with which criteria its joint sets were recorded (from now on: these).
+        params = json.loads(self.custom_data.get(PARAMETERS_KEY, "{}"))
+        params.update({k: changes[k] for k in ("settle_window_s", "still_tolerance_rad", "spot_tolerance_m")
+                       if k in changes})
+        self.custom_data[PARAMETERS_KEY] = json.dumps(params, sort_keys=True, default=str)
+        if self.bag is not None:
+            self.bag.set_custom_data(PARAMETERS_KEY, self.custom_data[PARAMETERS_KEY])
 
     # ------------------------------------------------------------ streams
 
