@@ -733,3 +733,143 @@ def test_item19_serial_driver_reads_a_cr_only_device(ros, tmp_path):
     assert ros.spin_until(lambda: len(drv.s1) >= 20, 10), (len(drv.s1), drv.diag)
     assert [round(x * 1e6) for _, x, _ in drv.s1] == list(range(20))
     assert ros.procs.stop_all() == {"psd_driver": 0}
+
+
+# -- 9. every run-time parameter change is validated and applied, or refused with a reason ------------------
+
+def _param_clients(ros, node):
+    from rcl_interfaces.srv import ListParameters, SetParameters, DescribeParameters
+    c = {k: ros.node.create_client(t, f"/{node}/{k}") for k, t in
+         (("list_parameters", ListParameters), ("set_parameters", SetParameters),
+          ("describe_parameters", DescribeParameters))}
+    for x in c.values():
+        assert x.wait_for_service(timeout_sec=20)
+    return c
+
+
+def _set(ros, clients, name, value):
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+    req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+    return ros.call(clients["set_parameters"], req).results[0]
+
+
+def _declared(ros, clients):
+    from rcl_interfaces.srv import DescribeParameters, ListParameters
+    names = [n for n in ros.call(clients["list_parameters"], ListParameters.Request()).result.names
+             if n not in ("use_sim_time", "start_type_description_service")]
+    desc = ros.call(clients["describe_parameters"], DescribeParameters.Request(names=names)).descriptors
+    return {d.name: d for d in desc}
+
+
+SERVICE_CHANGES = {        # name: (a valid new value, an invalid one)
+    "estimate_mount": (True, "yes"), "method": ("paper", "bogus"), "sigma_q_rad": (2e-5, float("nan")),
+    "sigma_psd_m": (3e-6, -1.0), "psd1_clearance_m": (0.2, 0.0), "separation_m": (0.07, 20.0),
+    "loss": ("linear", "bogus"), "loss_scale": (2.0, 1000.0), "min_joint_sets": (1000, 1),
+    "output_dir": (None, "/proc/no_such_dir/x"),
+}
+
+
+def test_item09_calibration_service_parameters_at_run_time(ros, tmp_path, cell):
+    import json
+    import time
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+    from test_calibration_service_node import joint_set_msg
+    from test_identification import exact_sets
+    from sensor_msgs.msg import JointState
+    from dual_psd_calib.nodes.common import LATCHED
+    out, new_out = tmp_path / "results", tmp_path / "elsewhere"
+    ros.procs.start("calibration_service", "-p", f"output_dir:={out}")
+    clients = _param_clients(ros, "calibration_service")
+    declared = _declared(ros, clients)
+    assert set(declared) == set(SERVICE_CHANGES) | {"model_file"}, sorted(declared)
+    r = _set(ros, clients, "model_file", "/etc/passwd")
+    assert not r.successful and "read-only" in r.reason.lower(), r.reason
+    for name, (good, bad) in SERVICE_CHANGES.items():
+        r = _set(ros, clients, name, bad)
+        assert not r.successful and r.reason, (name, bad)
+        r = _set(ros, clients, name, str(new_out) if name == "output_dir" else good)
+        assert r.successful, (name, r.reason)
+    r = _set(ros, clients, "loss", "huber")                  # valid alone, not with method paper
+    assert not r.successful and "symmetric" in r.reason, r.reason
+    # applied: min_joint_sets 1000 refuses; then 3 identifies, with the new method/loss, into the new directory
+    data = exact_sets(cell, np.asarray(cell.offsets_rad), cell.model.laser, placements=1)
+    pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)
+    for j, (q, label) in enumerate(zip(data.q_rad, data.placements)):
+        pub.publish(joint_set_msg(q, label, 1_700_000_000_000_000_000 + j * 10_000_000))
+    results = []
+    ros.node.create_subscription(String, "/calibration/result", lambda m: results.append(json.loads(m.data)),
+                                 LATCHED)
+    identify = ros.node.create_client(Trigger, "/calibration/identify")
+    time.sleep(1.0)
+    r = ros.call(identify, Trigger.Request())
+    assert not r.success and "at least 1000" in r.message, r.message
+    for name, value in (("min_joint_sets", 3), ("estimate_mount", False)):
+        assert _set(ros, clients, name, value).successful
+    r = ros.call(identify, Trigger.Request(), timeout=60)
+    assert r.success, r.message
+    assert ros.spin_until(lambda: results, 10)
+    assert results[-1]["method"] == "paper" and results[-1]["loss"] == "linear"
+    assert results[-1]["parameters"] == ["delta_2", "delta_3", "delta_4", "delta_5", "delta_6"]
+    assert list(new_out.glob("calibration_*.yaml")) and not list(out.glob("calibration_*.yaml"))
+    ros.procs.stop_all()
+
+
+RECORDER_CHANGES = {
+    "spot_tolerance_m": (1e-6, 1.0), "still_tolerance_rad": (1e-4, 0.0), "settle_window_s": (0.25, 100.0),
+    "spot_max_age_s": (0.7, -1.0), "joint_states_max_age_s": (0.7, 1e9),
+    "still_velocity_tolerance_rad_s": (0.5, float("inf")),
+}
+RECORDER_FIXED = {"output_dir": "/tmp", "storage": "bogus", "record_streams": False, "flush_period_s": 0.2,
+                  "queue_depth": 100, "bag_prefix": "x", "model_file": "/etc/passwd", "cell_file": "",
+                  "placement_prefix": "p", "joint_names": ["a"]}
+
+
+def test_item09_recorder_parameters_at_run_time(ros, tmp_path):
+    from std_srvs.srv import Trigger
+    from test_recorder_node import Feeder, settle
+    ros.procs.start("recorder", "-p", f"output_dir:={tmp_path / 'bags'}", "-p", "spot_max_age_s:=0.6",
+                    "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
+    clients = _param_clients(ros, "recorder")
+    declared = _declared(ros, clients)
+    assert set(declared) == set(RECORDER_CHANGES) | set(RECORDER_FIXED), sorted(declared)
+    for name, value in RECORDER_FIXED.items():
+        r = _set(ros, clients, name, value)
+        assert not r.successful and r.reason, (name, value)
+    feeder = Feeder(ros.node, np.random.default_rng(4))
+    feeder.spot1 = np.array([3e-6, 0.0])                     # 3 um off: within the default 5 um
+    rec = ros.node.create_client(Trigger, "/recorder/record")
+    assert rec.wait_for_service(timeout_sec=10)
+
+    def record():
+        for _ in range(5):
+            settle(ros, 0.35)
+            r = ros.call(rec, Trigger.Request())
+            if not any(w in r.message for w in ("stale", "not full", "too few joint_states")):
+                return r
+        return r
+    r = record()
+    assert r.success, r.message
+    for name, (good, bad) in RECORDER_CHANGES.items():
+        r = _set(ros, clients, name, bad)
+        assert not r.successful and r.reason, (name, bad)
+        r = _set(ros, clients, name, good)
+        assert r.successful, (name, r.reason)
+    r = record()                                             # spot_tolerance_m is now 1 um
+    assert not r.success and "PSD1" in r.message and "tolerance 1.0 um" in r.message, r.message
+    assert _set(ros, clients, "spot_tolerance_m", 5e-6).successful
+    r = record()
+    assert r.success, r.message
+    ros.procs.stop_all()
+
+
+def test_item09_psd_driver_refuses_what_its_mode_does_not_apply(ros, tmp_path):
+    ros.procs.start("psd_driver", "-p", "rate_hz:=100.0")
+    clients = _param_clients(ros, "psd_driver")
+    for name, value in (("min_intensity", 5.0), ("silence_timeout_s", 2.0)):    # serial-mode parameters
+        r = _set(ros, clients, name, value)
+        assert not r.successful and "mode sim" in r.reason, (name, r.reason)
+    assert not _set(ros, clients, "rate_hz", float("nan")).successful
+    assert _set(ros, clients, "rate_hz", 200.0).successful
+    assert ros.procs.stop_all() == {"psd_driver": 0}
