@@ -873,3 +873,41 @@ def test_item09_psd_driver_refuses_what_its_mode_does_not_apply(ros, tmp_path):
     assert not _set(ros, clients, "rate_hz", float("nan")).successful
     assert _set(ros, clients, "rate_hz", 200.0).successful
     assert ros.procs.stop_all() == {"psd_driver": 0}
+
+
+def test_item05_recorder_on_a_full_disk_acknowledges_exactly_what_is_in_its_bags(ros, small_fs):
+    from std_srvs.srv import Trigger
+    from test_recorder_node import Feeder, settle
+    from dual_psd_calib.io.bag import read_joint_sets
+    mnt, fill = small_fs
+    out = mnt / "bags"
+    ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", "storage:=mcap", "-p", "record_streams:=false",
+                    "-p", "spot_max_age_s:=0.6", "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
+    feeder = Feeder(ros.node, np.random.default_rng(6))
+    feeder.noise = 0.0
+    rec = ros.node.create_client(Trigger, "/recorder/record")
+    assert rec.wait_for_service(timeout_sec=10)
+    acknowledged, refused = [], 0
+    for k in range(9):
+        if k == 3:
+            fill(True)
+        if k == 6:
+            fill(False)
+        feeder.q = feeder.q.copy()
+        feeder.q[0] = 0.01 * (k + 1)
+        for _ in range(5):
+            settle(ros, 0.35)
+            r = ros.call(rec, Trigger.Request())
+            if not any(w in r.message for w in ("stale", "not full", "too few joint_states")):
+                break
+        if r.success:
+            acknowledged.append(k + 1)
+        else:
+            assert "not recorded" in r.message, r.message
+            refused += 1
+    assert ros.procs.stop_all() == {"recorder": 0}
+    assert refused >= 3 and acknowledged[:3] == [1, 2, 3] and acknowledged[-1] == 9, (acknowledged, refused)
+    found = []
+    for bag in sorted(out.glob("calib_*")):
+        found += [round(q[0] / 0.01) for q in read_joint_sets(bag).q_rad]
+    assert sorted(found) == acknowledged, (found, acknowledged)

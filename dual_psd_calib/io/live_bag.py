@@ -128,6 +128,7 @@ class LiveBag:
             self.commit()               # a readable (empty) bag from the start
         except BagError:
             self.abort()
+            shutil.rmtree(self.path, ignore_errors=True)     # ours, and nothing in it was committed
             raise
 
     # ------------------------------------------------------------------ writing
