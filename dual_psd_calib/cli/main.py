@@ -140,14 +140,16 @@ def _identify_bag(args):
     A bag whose recording was interrupted gives a result from what was committed: that is said in
     the result's warnings and on stderr.
     """
-    from ..core.identification import identify_scope
+    from ..core.identification import identify_screened
     from ..core.model import load_model
-    from ..io.bag import read_joint_sets
+    from ..io.bag import read_screened
     model = _with_reference_length(load_model(args.model), args)
     config = _config(args, model)
     notes: list[str] = []
-    data = read_joint_sets(args.bag, joint_names=model.joint_names, notes=notes)
-    res = identify_scope(model, data, config, args.model_scope)
+    data, skipped = read_screened(args.bag, model, notes=notes)
+    res = identify_screened(model, data, skipped, config, args.model_scope)
+    for why in skipped:
+        print(f"dual-psd-calib: warning: bag {args.bag}: {why}", file=sys.stderr)
     for note in notes:
         res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
                             "before the interruption")
@@ -229,15 +231,17 @@ def cmd_validate(args) -> int:
 
 def cmd_report(args) -> int:
     from ..core.model import load_model
-    from ..report.html import STEPS, build_report
+    from ..report.html import STEPS, write_report
     from .progress import Progress
     model = load_model(args.model)
     config = _config(args, model)
     with Progress("report", STEPS) as bar:
-        index = build_report(args.bag, args.output, model, config, folds=args.folds,
-                             progress=lambda done, _n: bar.update(done))
+        index, res = write_report(args.bag, args.output, model, config, folds=args.folds,
+                                  progress=lambda done, _n: bar.update(done))
     print(f"report written: {index}")
-    return 0
+    if not res.ok:                # as identify: the report says why the result is not usable
+        print(f"dual-psd-calib report: the result is not usable: {'; '.join(res.warnings)}", file=sys.stderr)
+    return 0 if res.ok else 3
 
 
 def cmd_design(args) -> int:
@@ -329,26 +333,32 @@ def _check_design(args, model, q_first, default) -> int:
 
 
 def cmd_bag_info(args) -> int:
+    from ..core.model import load_model
+    from ..errors import printable
     from ..io.bag import summarize
     from ..io.results import dumps
-    info = summarize(args.bag)
+    model = load_model(args.model)
+    info = summarize(args.bag, limits=(model.lower_rad, model.upper_rad))
     if args.json:
         print(dumps(info.to_dict()))
         return 0
-    print(f"bag {info.path} ({info.storage}): {info.duration_s:.3f} s")
+    # Everything a bag says is shown escaped: a label or a topic must not drive the terminal.
+    print(f"bag {printable(info.path)} ({info.storage}): {info.duration_s:.3f} s")
     for t in info.topics:
-        print(f"  {t.topic:<40} {t.msgtype:<36} {t.count:>8} messages")
+        print(f"  {printable(t.topic):<40} {printable(t.msgtype):<36} {t.count:>8} messages")
     n = sum(info.joint_sets_per_placement.values())
     print(f"joint sets: {n} in {len(info.joint_sets_per_placement)} placement(s)" +
-          "".join(f"\n  {label}: {k}" for label, k in info.joint_sets_per_placement.items()))
+          "".join(f"\n  {printable(label)}: {k}" for label, k in info.joint_sets_per_placement.items()))
+    for why in info.skipped:
+        print(f"warning: {why}")
     for sp in info.spots:
         radius = "no valid spot" if sp.mean_radius_m is None else \
             f"|spot| mean {sp.mean_radius_m * 1e6:.1f} um, max {sp.max_radius_m * 1e6:.1f} um"
-        print(f"spots {sp.topic}: {sp.count} samples, {100 * sp.valid_fraction:.1f} % valid, {radius}")
+        print(f"spots {printable(sp.topic)}: {sp.count} samples, {100 * sp.valid_fraction:.1f} % valid, {radius}")
     for k, v in info.custom_data.items():
         lines = v.splitlines() or [""]
         shown = lines[0] if len(lines[0]) <= 100 else lines[0][:97] + "..."
-        print(f"custom data {k}: {shown}" + (f" ... ({len(lines)} lines)" if len(lines) > 1 else ""))
+        print(f"custom data {printable(k)}: {printable(shown)}" + (f" ... ({len(lines)} lines)" if len(lines) > 1 else ""))
     if info.recovered:
         print(f"note: {info.recovered} (the recorder was not shut down cleanly)")
     return 0
@@ -389,6 +399,8 @@ def cmd_simulate(args) -> int:
     from ..io.results import dumps, result_dict
 
     t0 = time.monotonic()
+    if args.seed is not None and args.seed < 0:
+        raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
     cell = load_cell(args.cell)
     if args.bag and Path(args.bag).exists():
         raise InputError(f"{args.bag} exists already; not overwriting")
@@ -504,6 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = bag_sub.add_parser("info", help="topics, time span, joint sets per placement, spot statistics")
     b.add_argument("bag", help="rosbag2 directory (sqlite3 or mcap) or a single .mcap file")
     b.add_argument("--json", action="store_true", help="print the summary as JSON")
+    b.add_argument("--model", help="robot model YAML whose joint limits screen the joint sets "
+                                   "(default: the packaged IRB120)")
     b.set_defaults(func=cmd_bag_info)
 
     p = sub.add_parser("paper", help="reproduce the paper's simulation (Section III, Tables 2 and 3)")
@@ -569,9 +583,10 @@ def main(argv: list[str] | None = None) -> int:
     except CalibError as exc:
         print(f"dual-psd-calib {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"dual-psd-calib {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", 2)          # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
+        print(f"dual-psd-calib {args.command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
+        return 128 + signum
     except Exception as exc:  # noqa: BLE001 - the one edge where a bug must not become a traceback
         if os.environ.get("DUAL_PSD_CALIB_DEBUG"):
             raise

@@ -886,3 +886,21 @@ def bias_budget(model: RobotModel, data: JointSets, result: IdentificationResult
     J = _whitened_jacobian(model, data, cfg, tuple(est) + tuple(others))
     alias = np.linalg.pinv(J[:, :len(est)]) @ J[:, len(est):]
     return {c: alias[:, k] * (BUDGET_LENGTH_M if _is_length(c) else BUDGET_ANGLE_RAD) for k, c in enumerate(others)}
+
+
+def identify_screened(model: RobotModel, data: JointSets, skipped: list[str],
+                      config: IdentificationConfig | None = None, scope: str = "offsets") -> IdentificationResult:
+    """:func:`identify` on joint sets read from a bag after ``skipped`` unusable ones were left out.
+
+    The skipped sets are warnings of the result; if what is left is too little to fit, that is a
+    fit that cannot be made (IdentificationError, exit 3), not a bad input file.
+    """
+    try:
+        res = identify_scope(model, data, config, scope)
+    except DataError as exc:
+        if not skipped:
+            raise
+        raise IdentificationError(f"{exc} (after {len(skipped)} unusable joint set(s) were skipped; "
+                                  f"the first: {skipped[0]})") from None
+    res.warnings.extend(skipped)
+    return res

@@ -26,9 +26,10 @@ import yaml
 from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
-from ..core.jointsets import JointSets
-from ..errors import BagError, DataError, one_line
-from .bagfile import READ_ERRORS, SQLITE_ERRORS, check_bag_path, decode_cdr, open_bag, typestore
+from ..core.jointsets import JointSetFilter, JointSets
+from ..errors import BagError, DataError, one_line, printable
+from .bagfile import (READ_ERRORS, SQLITE_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem,
+                      typestore, write_chunk_crcs)
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 
@@ -39,6 +40,7 @@ __all__ = [
     "BagSummary",
     "read_custom_data",
     "read_joint_sets",
+    "read_screened",
     "summarize",
     "typestore",
     "write_joint_sets",
@@ -75,6 +77,8 @@ def read_joint_sets(
     topic: str = JOINT_SETS_TOPIC,
     joint_names: Sequence[str] | None = None,
     notes: list[str] | None = None,
+    limits: tuple[Sequence[float], Sequence[float]] | None = None,
+    skipped: list[str] | None = None,
 ) -> JointSets:
     """Read the joint sets recorded on ``topic`` in the bag at ``path``.
 
@@ -83,6 +87,12 @@ def read_joint_sets(
     joints (in any order), one position each, all finite, and carry a
     non-empty placement label in ``header.frame_id``. ``notes``: if given,
     how an interrupted recording was read is appended to it (see open_bag).
+
+    A set that is no joint set of the arm (a non-finite reading; with ``limits`` = the model's
+    (lower, upper) [rad], a reading outside them) or a duplicate of an earlier one is skipped, by
+    the rule of the live service (core.jointsets.JointSetFilter), and why is appended to
+    ``skipped``: one bad set never costs the whole bag. If every set is skipped, the result is
+    empty (zero joint sets), for the caller to refuse as too few.
 
     Raises:
         BagError: the bag is missing, unreadable or corrupt, the topic is
@@ -105,13 +115,24 @@ def read_joint_sets(
         raw = [data for _, _, data in bag.messages([topic])]
         if notes is not None and bag.recovered:
             notes.append(bag.recovered)
-    return _joint_sets(p, raw, topic, expected)
+    return _joint_sets(p, raw, topic, expected, limits, skipped)
 
 
-def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None) -> JointSets:
+def read_screened(path: str | Path, model, *, notes: list[str] | None = None) -> tuple[JointSets, list[str]]:
+    """The joint sets of a bag for ``model`` (RobotModel): its joint order, and its limits screening
+    out sets that are no readings of the arm. Returns the sets and why each skipped one was skipped."""
+    skipped: list[str] = []
+    data = read_joint_sets(path, joint_names=model.joint_names, notes=notes,
+                           limits=(model.lower_rad, model.upper_rad), skipped=skipped)
+    return data, skipped
+
+
+def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None,
+                limits=None, skipped: list[str] | None = None) -> JointSets:
     """The joint sets of the CDR JointState records ``raw``, checked against the contract."""
     if not raw:
         raise BagError(f"bag {p}: no joint sets on {topic}")
+    keep: JointSetFilter | None = None
     rows: list[np.ndarray] = []
     labels: list[str] = []
     stamps: list[int] = []
@@ -124,7 +145,7 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
             label = str(msg.header.frame_id)
             stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
         except (SerdeError, struct.error, IndexError, ValueError, TypeError, AttributeError) as exc:
-            raise BagError(f"{where}: cannot decode: {one_line(exc)}") from exc
+            raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
         if len(names) != len(set(names)):
             raise BagError(f"{where}: duplicate joint names {names}")
         if position.shape != (len(names),):
@@ -136,18 +157,23 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
         if set(names) != set(expected):
             raise BagError(f"{where}: joint names {names}, expected {list(expected)}")
         row = position[[names.index(n) for n in expected]]
-        if not np.isfinite(row).all():
-            bad = expected[int(np.flatnonzero(~np.isfinite(row))[0])]
-            raise BagError(f"{where}: non-finite position for {bad}")
         if not label.strip():
             raise BagError(f"{where}: empty header.frame_id (the placement label)")
+        if keep is None:
+            keep = JointSetFilter(expected, *(limits or (None, None)))
+        problem = keep.check(stamp, label, row)
+        if problem:
+            if skipped is not None:
+                skipped.append(f"joint set {index} of {len(raw)} ({printable(label)}) skipped: {problem}")
+            continue
         rows.append(row)
         labels.append(label)
         stamps.append(stamp)
 
     assert expected is not None  # raw is non-empty, so the loop set it
     return JointSets(
-        q_rad=np.vstack(rows), placements=tuple(labels), joint_names=expected,
+        q_rad=np.vstack(rows) if rows else np.zeros((0, len(expected))), placements=tuple(labels),
+        joint_names=expected,
         stamps_ns=tuple(stamps))
 
 
@@ -207,8 +233,15 @@ def write_joint_sets(
     opened = False
     try:
         writer = Writer(p, version=9, storage_plugin=plugin)
-        writer.open()
+        try:
+            writer.open()
+        except WriterError:           # p appeared meanwhile: not ours, not touched
+            raise
+        except _WRITE_ERRORS:
+            opened = p.is_dir()       # created by open(), whose storage then failed (a full disk): ours
+            raise
         opened = True
+        write_chunk_crcs(writer)
         for key, value in custom.items():
             writer.set_custom_data(key, value)
         conn = writer.add_connection(
@@ -250,13 +283,13 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
     check_bag_path(p)
     try:
         if p.is_dir():
-            info = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))
+            info = bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
         elif p.suffix == ".mcap":
             info = _mcap_metadata(p)
         else:
             info = _db3_metadata(p)
     except READ_ERRORS as exc:
-        raise BagError(f"bag {p}: cannot read metadata: {one_line(exc)}") from exc
+        raise BagError(f"bag {p}: cannot read metadata: {read_problem(exc)}") from exc
     if info is None:
         return {}
     if isinstance(info, dict) and "rosbag2_bagfile_information" in info:
@@ -266,7 +299,12 @@ def read_custom_data(path: str | Path) -> dict[str, str]:
     custom = info.get("custom_data") or {}
     if not isinstance(custom, dict):
         raise BagError(f"bag {p}: invalid metadata: custom_data is not a mapping")
-    return {str(k): str(v) for k, v in custom.items()}
+    # rosbag2's custom data is strings to strings: anything else (a nested structure, perhaps an
+    # alias bomb that str() would expand a billion-fold) is not copied anywhere.
+    return {k: (v if isinstance(v, str) else NOT_A_STRING) for k, v in custom.items() if isinstance(k, str)}
+
+
+NOT_A_STRING = "(not a string: left out)"
 
 
 def _mcap_metadata(p: Path) -> object:
@@ -303,7 +341,7 @@ def _mcap_metadata(p: Path) -> object:
                 key, pos = string(body, pos)
                 value, pos = string(body, pos)
                 if key == "serialized_metadata":
-                    return yaml.safe_load(value)
+                    return bounded_yaml(value)
     return None
 
 
@@ -318,7 +356,7 @@ def _db3_metadata(p: Path) -> object:
         row = con.execute("SELECT metadata FROM metadata ORDER BY id DESC LIMIT 1").fetchone()
     finally:
         con.close()
-    return yaml.safe_load(row[0]) if row else None
+    return bounded_yaml(row[0]) if row else None
 
 
 SPOT_TOPICS = ("/psd1/spot", "/psd2/spot")
@@ -354,6 +392,7 @@ class BagSummary:
     spots: tuple[SpotSummary, ...]
     custom_data: dict[str, str]
     recovered: str = ""               # how an interrupted recording was read ("" if it was closed)
+    skipped: tuple[str, ...] = ()     # joint sets not counted, and why (read_joint_sets' rule)
 
     @property
     def duration_s(self) -> float:
@@ -369,15 +408,17 @@ class BagSummary:
             "spots": [vars(s) for s in self.spots],
             "custom_data": dict(self.custom_data),
             "recovered": self.recovered,
+            "skipped_joint_sets": list(self.skipped),
         }
 
 
-def summarize(path: str | Path) -> BagSummary:
+def summarize(path: str | Path, limits=None) -> BagSummary:
     """Topics, time span, joint sets per placement and spot statistics of a bag.
 
     Raises BagError for a missing, unreadable or corrupt bag. The joint-set
     topic, if present, must hold valid joint sets (the same checks as
-    :func:`read_joint_sets`); a bag without it is summarised all the same.
+    :func:`read_joint_sets`, which also skips the same sets, given the model's ``limits``); a
+    bag without it is summarised all the same.
     """
     p = Path(path)
     spot_xy: dict[str, list[tuple[float, float]]] = {t: [] for t in SPOT_TOPICS}
@@ -393,14 +434,15 @@ def summarize(path: str | Path) -> BagSummary:
                 try:
                     _, x, y = point_stamped(data)
                 except CdrError as exc:
-                    raise BagError(f"bag {p}: a message on {t.name} cannot be decoded: {one_line(exc)}") from exc
+                    raise BagError(f"bag {p}: a message on {t.name} cannot be decoded: {read_problem(exc)}") from exc
                 spot_xy[t.name].append((x, y))
             elif t.name == JOINT_SETS_TOPIC and t.msgtype == JOINT_STATE_TYPE:
                 joint_set_records.append(data)
         storage, recovered = bag.storage, bag.recovered
     per_placement: dict[str, int] = {}
+    skipped: list[str] = []
     if joint_set_records:
-        for label in _joint_sets(p, joint_set_records, JOINT_SETS_TOPIC, None).placements:
+        for label in _joint_sets(p, joint_set_records, JOINT_SETS_TOPIC, None, limits, skipped).placements:
             per_placement[label] = per_placement.get(label, 0) + 1
     spots = []
     for topic, xy in spot_xy.items():
@@ -415,4 +457,4 @@ def summarize(path: str | Path) -> BagSummary:
         path=str(p), storage=storage, start_ns=start, end_ns=end,
         topics=tuple(TopicSummary(t, m, n) for (t, m), n in sorted(counts.items())),
         joint_sets_per_placement=per_placement, spots=tuple(spots), custom_data=read_custom_data(p),
-        recovered=recovered)
+        recovered=recovered, skipped=tuple(skipped))

@@ -32,6 +32,7 @@ import shutil
 import sqlite3
 import struct
 import tempfile
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +44,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from ..errors import BagError, one_line
+from ..errors import BagError, one_line, printable
 
 try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
     import apsw
@@ -52,8 +53,8 @@ try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through s
 except ImportError:  # pragma: no cover
     SQLITE_ERRORS = (sqlite3.Error,)
 
-__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "check_bag_path", "decode_cdr", "open_bag",
-           "typestore"]
+__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "read_problem", "decode_cdr", "open_bag",
+           "typestore", "write_chunk_crcs"]
 
 # What reading a broken bag can raise inside rosbags. TypeError: rosbags'
 # mcap reader calls ord() on an empty read at end of file. MemoryError and
@@ -93,6 +94,42 @@ def decode_cdr(data: bytes | memoryview, msgtype: str) -> object:
     return message
 
 
+MAX_METADATA_BYTES = 16 << 20        # metadata.yaml of a bag: counts, topics, QoS, custom data (a few kB)
+MAX_ALIASES = 1000                   # rosbag2 writes none; a few from another writer's YAML library
+
+
+def read_problem(exc: BaseException) -> str:
+    """What a low-level error while reading a bag says about the bag, in words (then the detail, short).
+
+    Python's own texts ("'utf-8' codec can't decode byte 0x89", "ord() expected a character",
+    "'NoneType' object is not subscriptable") name no problem of the bag.
+    """
+    detail = one_line(exc)
+    if isinstance(exc, UnicodeDecodeError):
+        return f"text that is not UTF-8 (byte {exc.start}): the file is damaged or not what it should be"
+    if isinstance(exc, yaml.YAMLError):
+        mark = getattr(exc, "problem_mark", None)
+        return "not valid YAML" + (f" at line {mark.line + 1}" if mark is not None else "") + \
+            f" ({getattr(exc, 'problem', None) or 'damaged'})"
+    if isinstance(exc, (TypeError, AttributeError, IndexError, EOFError, struct.error)):
+        return f"a record is cut short or damaged ({type(exc).__name__})"
+    if isinstance(exc, (OverflowError, MemoryError)):
+        return "a record gives an impossible length: the file is damaged"
+    if isinstance(exc, KeyError):
+        return f"a required entry is missing: {detail}"
+    return detail
+
+
+def bounded_yaml(text: str) -> object:
+    """yaml.safe_load of bag metadata, refused (ValueError) when oversized or full of aliases."""
+    if len(text) > MAX_METADATA_BYTES:
+        raise ValueError(f"metadata of {len(text)} bytes (more than {MAX_METADATA_BYTES})")
+    aliases = sum(isinstance(e, yaml.AliasEvent) for e in yaml.parse(text, Loader=yaml.SafeLoader))
+    if aliases > MAX_ALIASES:
+        raise ValueError(f"metadata with {aliases} YAML aliases (more than {MAX_ALIASES})")
+    return yaml.safe_load(text)
+
+
 def check_bag_path(p: Path) -> None:
     """Reject what rosbags' Reader would fail on with a less helpful message."""
     if not p.exists():
@@ -100,9 +137,26 @@ def check_bag_path(p: Path) -> None:
     if p.is_dir():
         if not (p / "metadata.yaml").is_file():
             raise BagError(f"bag {p}: not a rosbag2 directory: no metadata.yaml")
+        _check_storage_paths(p)
     elif p.suffix not in STORAGE_SUFFIXES:
         raise BagError(
             f"bag {p}: not a rosbag2 bag (expected a directory with metadata.yaml, a .mcap or a .db3 file)")
+
+
+def _check_storage_paths(p: Path) -> None:
+    """The storage files metadata.yaml names are inside the bag (a bag must not make us read elsewhere)."""
+    try:
+        info = bounded_yaml((p / "metadata.yaml").read_text(encoding="utf-8"))
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        raise BagError(f"bag {p}: cannot read metadata: {read_problem(exc)}") from exc
+    if isinstance(info, dict):
+        info = info.get("rosbag2_bagfile_information", info)
+    files = info.get("relative_file_paths") if isinstance(info, dict) else None
+    inside = p.resolve()
+    for name in files if isinstance(files, list) else []:
+        target = (p / str(name)).resolve()
+        if Path(str(name)).is_absolute() or inside not in target.parents:
+            raise BagError(f"bag {p}: metadata names a storage file outside the bag: {printable(str(name))}")
 
 
 @dataclass(frozen=True)
@@ -136,7 +190,7 @@ class BagFile:
         except BagError:
             raise
         except READ_ERRORS as exc:
-            raise BagError(f"bag {self.path}: cannot read: {one_line(exc)}") from exc
+            raise BagError(f"bag {self.path}: cannot read: {read_problem(exc)}") from exc
 
 
 def _storage_of(p: Path) -> str:
@@ -177,6 +231,7 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
     p = Path(path)
     check_bag_path(p)
     storage = _storage_of(p)
+    _check_storage_integrity(p, storage)
     with contextlib.ExitStack() as stack:
         if storage == "sqlite3" and p.is_dir() and _has_journal(p):
             tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dual_psd_calib_recover_")))
@@ -191,7 +246,7 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
             if storage == "mcap" and _mcap_file(p) is not None and not _mcap_complete(_mcap_file(p)):
                 yield _recovered_mcap(p, _mcap_file(p), exc)
                 return
-            raise BagError(f"bag {p}: cannot read: {one_line(exc)}") from exc
+            raise BagError(f"bag {p}: cannot read: {read_problem(exc)}") from exc
         topics = []
         by_conn = {}
         for c in reader.connections:
@@ -208,6 +263,84 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
                 yield by_conn[conn.id], t, data
 
         yield BagFile(p, storage, tuple(topics), recovered, messages)
+
+
+# ------------------------------------------------------------ integrity
+
+def _check_storage_integrity(p: Path, storage: str) -> None:
+    """Damage the storage layer itself would not notice: a torn sqlite3 page, an MCAP chunk whose CRC fails."""
+    files = [p] if p.is_file() else sorted(p.glob("*.db3" if storage == "sqlite3" else "*.mcap"))
+    for f in files:
+        try:
+            if storage == "sqlite3":
+                if not (p.is_dir() and _has_journal(p)):      # a hot journal restores its pages
+                    _check_sqlite_pages(f)
+            else:
+                _check_mcap_crcs(f)
+        except _Damaged as exc:
+            raise BagError(f"bag {p}: cannot read: {f.name} is damaged: {exc}") from exc
+        except (OSError, ValueError, struct.error):
+            pass                                             # reported by the reader below, as before
+
+
+class _Damaged(ValueError):
+    pass
+
+
+def _chunk_crc_problem(body, body_start: int) -> str:
+    """'' if the chunk record ``body`` has no CRC (0) or a matching one; else what is wrong."""
+    (crc,) = struct.unpack_from("<I", body, 24)
+    if not crc:
+        return ""
+    (n,) = struct.unpack_from("<I", body, 28)
+    at = 32 + n
+    (rec_size,) = struct.unpack_from("<Q", body, at)
+    if bytes(body[32:at]):                                   # compressed: the CRC is of what it expands to
+        return ""
+    if zlib.crc32(body[at + 8:at + 8 + rec_size]) != crc:
+        return f"the mcap chunk at byte {body_start - 9} fails its CRC check"
+    return ""
+
+
+def _check_mcap_crcs(f: Path) -> None:
+    """Every chunk of an MCAP file with a CRC matches it (a cut-off last record is the reader's business)."""
+    import mmap
+    with f.open("rb") as fh:
+        if fh.seek(0, 2) < 17:
+            return
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            data = memoryview(m)
+            try:
+                pos = 8
+                while pos + 9 <= len(data):
+                    op, size = struct.unpack_from("<BQ", data, pos)
+                    start = pos + 9
+                    if start + size > len(data) or op == 0x02:
+                        return
+                    if op == 0x06:
+                        problem = _chunk_crc_problem(data[start:start + size], start)
+                        if problem:
+                            raise _Damaged(problem)
+                    pos = start + size
+            finally:
+                data.release()
+
+
+def _check_sqlite_pages(f: Path) -> None:
+    """A sqlite3 file is whole pages, as many as its header says (when that count is valid)."""
+    size = f.stat().st_size
+    with f.open("rb") as fh:
+        head = fh.read(100)
+    if len(head) < 100 or not head.startswith(b"SQLite format 3\0"):
+        return                                               # not sqlite: the reader says so
+    (page,) = struct.unpack_from(">H", head, 16)
+    page = 65536 if page == 1 else page
+    if page < 512 or size % page:
+        raise _Damaged(f"its size ({size} bytes) is not a whole number of {page}-byte pages: "
+                       "the file was cut short (a torn last page)")
+    (pages,) = struct.unpack_from(">I", head, 28)
+    if head[24:28] == head[92:96] and pages and size < pages * page:  # the header's count is current
+        raise _Damaged(f"it has {size // page} of its {pages} pages: the file was cut short")
 
 
 # ---------------------------------------------------------------- sqlite3
@@ -285,6 +418,8 @@ def mcap_records(f: Path) -> Iterator[tuple[int, memoryview]]:
             records = body[at + 8:at + 8 + rec_size]
             if compression:
                 raise ValueError(f"compressed ({compression}) mcap chunks cannot be recovered")
+            if problem := _chunk_crc_problem(body, body_start):
+                raise _Damaged(problem)
             cpos = 0
             while cpos + 9 <= len(records):
                 cop, csize = struct.unpack_from("<BQ", records, cpos)
@@ -294,6 +429,29 @@ def mcap_records(f: Path) -> Iterator[tuple[int, memoryview]]:
                 cpos += 9 + csize
         else:
             yield op, body
+
+
+def write_chunk_crcs(writer) -> None:
+    """Make an open rosbags MCAP ``writer`` write each (uncompressed) chunk's CRC-32, where it writes 0.
+
+    With the CRC a reader (``open_bag``) tells a damaged chunk from a good one; without it a flipped
+    byte reads as another number.
+    """
+    store = getattr(writer, "storage", None)
+    close_chunk = getattr(store, "close_chunk", None)
+    if close_chunk is None or getattr(store, "compression", "") != "":
+        return
+
+    def close_chunk_with_crc() -> None:
+        bio = store.bio
+        start = bio.tell()
+        crc = zlib.crc32(store.chunk.bio.getbuffer())
+        close_chunk()
+        end = bio.tell()
+        bio.seek(start + 9 + 24)          # opcode, length; start, end, uncompressed size: the CRC
+        bio.write(struct.pack("<I", crc))
+        bio.seek(end)
+    store.close_chunk = close_chunk_with_crc
 
 
 def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:
@@ -330,9 +488,9 @@ def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:
                     rows.append((log_time, cid, bytes(body[22:])))
                     counts[cid] += 1
     except (ValueError, struct.error, UnicodeDecodeError, OSError, MemoryError) as exc:
-        raise BagError(f"bag {p}: cannot read: {one_line(exc)}") from exc
+        raise BagError(f"bag {p}: cannot read: {read_problem(exc)}") from exc
     if not channels:
-        raise BagError(f"bag {p}: cannot read: {one_line(cause)} (and an incomplete mcap file with no "
+        raise BagError(f"bag {p}: cannot read: {read_problem(cause)} (and an incomplete mcap file with no "
                        "channels)") from cause
     rows.sort(key=lambda r: r[0])
     topics = {cid: BagTopic(topic, msgtype, counts[cid], latched, depth)

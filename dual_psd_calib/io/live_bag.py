@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 from collections.abc import Mapping
 from datetime import datetime, timezone
 from io import StringIO
@@ -28,8 +29,9 @@ from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.serde import SerdeError
 from ruamel.yaml import YAML
 
+from ..core.checks import plain_name
 from ..errors import BagError, DataError, InputError, one_line
-from .bagfile import SQLITE_ERRORS, typestore
+from .bagfile import SQLITE_ERRORS, typestore, write_chunk_crcs
 
 __all__ = ["LiveBag", "STORAGES", "checked_custom_data", "qos"]
 
@@ -87,6 +89,7 @@ class LiveBag:
         if plugin is None:
             raise BagError(f"bag storage {storage!r}: unknown (use sqlite3 or mcap)")
         custom = checked_custom_data(custom_data)
+        prefix = plain_name("the bag prefix", prefix)       # the bag stays inside ``directory``
         self.storage = storage
         base = Path(directory)
         stamp = (now or datetime.now(timezone.utc)).strftime("%Y%m%dT%H%M%SZ")
@@ -100,23 +103,32 @@ class LiveBag:
                 writer.open()           # mkdir without exist_ok: a race with another writer fails here
             except WriterError:
                 continue
-            except OSError as exc:
+            except _ERRORS as exc:
+                if path.is_dir():       # made by open(), whose storage then failed (a full disk): ours
+                    shutil.rmtree(path, ignore_errors=True)
                 raise BagError(f"bag {path}: cannot create: {one_line(exc)}") from exc
             self._writer = writer
             break
         if self._writer is None:
             raise BagError(f"bag {base}/{prefix}_{stamp}: 999 bags of that name exist already")
         self.path: Path = self._writer.path
+        write_chunk_crcs(self._writer)
         for key, value in custom.items():
             self._writer.set_custom_data(key, value)
         self._topics: dict[str, object] = {}
         self._dirty = False
         self.closed = False
+        # A commit that failed leaves an MCAP writer holding what it could not write (in its chunk
+        # and its file buffer), to be written by any later flush: such a bag is cut back to its
+        # last commit and takes no more (``broken``); the caller starts a new one.
+        self.broken = False
+        self._durable = 0                # MCAP: the file's length at the last commit
         try:
             _fsync_dir(base)
             self.commit()               # a readable (empty) bag from the start
         except BagError:
             self.abort()
+            shutil.rmtree(self.path, ignore_errors=True)     # ours, and nothing in it was committed
             raise
 
     # ------------------------------------------------------------------ writing
@@ -186,8 +198,8 @@ class LiveBag:
 
     def commit(self) -> None:
         """Make everything written so far durable, and metadata.yaml match it."""
-        if self.closed:
-            raise BagError(f"bag {self.path}: closed")
+        if self.closed or self.broken:
+            raise BagError(f"bag {self.path}: {'closed' if self.closed else 'a commit failed; it takes no more'}")
         if not self._dirty and (self.path / "metadata.yaml").exists():
             return
         w = self._writer
@@ -208,8 +220,25 @@ class LiveBag:
             tmp.replace(self.path / "metadata.yaml")
             _fsync_dir(self.path)
         except _ERRORS + (AttributeError,) as exc:
+            if self.storage == "mcap":
+                self._cut_back()
             raise BagError(f"bag {self.path}: cannot commit: {one_line(exc)}") from exc
+        if self.storage == "mcap":
+            self._durable = w.storage.bio.tell()
         self._dirty = False
+
+    def _cut_back(self) -> None:
+        """MCAP after a failed commit: the file back to its last commit; nothing more reaches it."""
+        self.broken = True
+        with contextlib.suppress(OSError, AttributeError, ValueError):
+            fd = self._writer.storage.bio.fileno()
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, self._durable)
+                os.fsync(fd)
+            # The writer's pending bytes (and whatever it writes at abort) go nowhere from now on.
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
 
     def metadata_text(self) -> str:
         """metadata.yaml as rosbags' Writer.close() writes it, for what is written so far."""
@@ -260,6 +289,9 @@ class LiveBag:
     def close(self) -> None:
         """Close: rosbags writes the final metadata (and the MCAP summary). Idempotent."""
         if self.closed:
+            return
+        if self.broken:                 # its metadata.yaml is that of the last commit: keep it
+            self.abort()
             return
         self.closed = True
         try:

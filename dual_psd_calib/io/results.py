@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -84,6 +85,12 @@ def dumps(doc: dict) -> str:
     return json.dumps(doc, indent=2, allow_nan=False)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_new(path: str | Path, text: str) -> Path:
     """Write a new file; never overwrite (O_EXCL), never leave a partial one."""
     p = Path(path)
@@ -91,12 +98,18 @@ def write_new(path: str | Path, text: str) -> Path:
         raise InputError(f"{p} exists already; not overwriting (choose another --output)")
     if not p.parent.is_dir():
         raise InputError(f"{p.parent}: no such directory for the output file")
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "x") as fh:
+        # mkstemp creates the temporary exclusively under a fresh name: only what it made is unlinked.
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    except OSError as exc:
+        raise InputError(f"cannot write {p}: {exc.strerror}") from None
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "w") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.link(tmp, p)            # atomic, and fails if p appeared meanwhile
     except FileExistsError:
         raise InputError(f"{p} exists already; not overwriting (choose another --output)") from None
@@ -105,6 +118,19 @@ def write_new(path: str | Path, text: str) -> Path:
     finally:
         tmp.unlink(missing_ok=True)
     return p
+
+
+# What of a bag's custom data a result file copies: the recorder's entries are short; a bag's
+# metadata is someone else's input, so a result never grows with it.
+MAX_COPIED_ENTRIES = 100
+MAX_COPIED_CHARS = 4096
+
+
+def _bounded(text: str) -> str:
+    text = str(text)
+    if len(text) <= MAX_COPIED_CHARS:
+        return text
+    return text[:MAX_COPIED_CHARS] + f" ... ({len(text) - MAX_COPIED_CHARS} more characters, left out)"
 
 
 def result_yaml(res: IdentificationResult, *, model_name: str, source: str, model=None, data=None,
@@ -125,7 +151,7 @@ def result_yaml(res: IdentificationResult, *, model_name: str, source: str, mode
         if data.stamps_ns:
             provenance["first_stamp_ns"], provenance["last_stamp_ns"] = int(min(data.stamps_ns)), int(max(data.stamps_ns))
     if custom_data:
-        provenance["recording"] = {k: v for k, v in custom_data.items()
+        provenance["recording"] = {k: _bounded(v) for k, v in list(custom_data.items())[:MAX_COPIED_ENTRIES]
                                    if not k.endswith((".robot_model", ".cell", ".campaign", "parameters"))}
     head = {
         "dual_psd_calib_result": 1,

@@ -28,7 +28,7 @@ from rclpy.utilities import remove_ros_args
 from ..errors import CalibError, InputError
 from ..io.bagfile import open_bag
 from ..io.replay import ReplayConfig, ReplayStats, replay_bag, topics_to_replay
-from .common import ERROR, OK, WARN, Diagnostics, declare, run
+from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, Diagnostics, RuntimeParameters, declare, run
 
 
 def message_class(msgtype: str):
@@ -68,6 +68,8 @@ class BagReplay(Node):
             self, "exit_at_end", False, "exit when the bag has been played (false: keep latched topics up)")))
         delay = declare(self, "start_delay_s", 1.0,
                         "wait this long before the first message, so subscribers are connected [s]", lo=0.0, hi=60.0)
+        # A replay is set up once: every change at run time is refused, with the reason.
+        self.parameters = RuntimeParameters(self, (), apply=lambda _changes: None)
         bag = cli.get("bag", bag)
         if not bag:
             raise InputError("no bag given: bag_replay BAG, or the parameter bag")
@@ -86,7 +88,9 @@ class BagReplay(Node):
             if cls is None:
                 skipped.append(f"{t.name} ({t.msgtype})")
                 continue
-            if t.latched:
+            # The contract's latched topics are offered latched whatever the bag recorded (a bag written
+            # without QoS metadata): a late subscriber, the calibration_service, must get every joint set.
+            if t.latched or t.name.lstrip("/") in ALWAYS_LATCHED:
                 qos = QoSProfile(depth=max(t.depth, t.count, 1), history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
             else:
@@ -152,12 +156,19 @@ class BagReplay(Node):
         self._thread.join(timeout=2.0)
 
 
+ALWAYS_LATCHED = frozenset({JOINT_SETS, CAMPAIGN})
+
+
 def main(args: list[str] | None = None) -> int:
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+    RCLError = rclpy_implementation.RCLError
     argv = list(args if args is not None else sys.argv)
     try:
         BagReplay.CLI = parse_cli(argv)
     except SystemExit as exc:         # argparse: --help, or a usage error (already printed)
         return int(exc.code or 0)
+    except RCLError:                  # unparsable ROS arguments: run() says so, in one line, at rclpy.init
+        pass
     code = run(BagReplay, argv)
     return code
 

@@ -46,7 +46,7 @@ from ..device.spots import DeviceConfig, frame_spots
 from ..core.virtual_psd import VirtualPSD
 from ..errors import InputError
 from .common import (ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, STREAM_IN, WARN, Diagnostics,
-                     declare, run)
+                     declare, declared, run, value_problem)
 
 NODE_NAME = "psd_driver"
 FRAME_IDS = ("psd1", "psd2")
@@ -126,12 +126,23 @@ class SpotSource:
         """Apply an accepted run-time change."""
 
     def check_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """The node's on-set-parameters callback for this source's run-time parameters."""
+        """The node's on-set-parameters callback for this source's run-time parameters.
+
+        A parameter of the node that this source does not change at run time (e.g. a serial one in
+        mode sim) is refused: a change is never accepted and then ignored.
+        """
+        specs = declared(self._node)
         for p in params:
             if p.name in self.runtime_parameters:
-                reason = self.validate(p.name, p.value)
+                reason = value_problem(specs[p.name], p.value) if p.name in specs else ""
+                reason = reason and f"parameter {p.name}: {reason}"
+                reason = reason or self.validate(p.name, p.value)
                 if reason:
                     return SetParametersResult(successful=False, reason=reason)
+            elif p.name in specs:
+                return SetParametersResult(successful=False, reason=(
+                    f"parameter {p.name} cannot be changed at run time in mode {self.mode}; restart the node "
+                    "with the new value"))
         return SetParametersResult(successful=True)
 
     def apply_parameters(self, params: list[Parameter]) -> None:
@@ -390,7 +401,7 @@ class SerialSource(SpotSource):
     def _on_line(self, line: bytes, t_ns: int) -> None:
         try:
             frame = parse_line(line)
-            s1, s2 = frame_spots(frame, self.config)
+            s1, s2 = frame_spots(frame, self.config, self.drops)
         except FrameError as exc:
             self.drops[exc.cause] += 1
             return

@@ -11,6 +11,7 @@ and before it is published, latched; the streams are committed every
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -27,13 +28,15 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from ..core.checks import plain_name
+from ..core.jointsets import reading_problem
 from ..core.model import load_model
 from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
 from .common import (CAMPAIGN, ERROR, JOINT_SETS, LATEST, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
-                     STREAM, STREAM_IN, TRAJECTORY_COMMANDS, WARN, Diagnostics, declare, run)
+                     STREAM, STREAM_IN, TRAJECTORY_COMMANDS, WARN, Diagnostics, RuntimeParameters, declare, run)
 
 DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/bags"
 # The raw streams recorded with record_streams: (topic, type, type name in the bag).
@@ -57,6 +60,11 @@ def _joint_names_default() -> list[str]:
         return [f"joint_{i}" for i in range(1, 7)]
 
 
+RUNTIME = ("spot_tolerance_m", "still_tolerance_rad", "settle_window_s", "spot_max_age_s",
+           "joint_states_max_age_s", "still_velocity_tolerance_rad_s")
+PARAMETERS_KEY = "dual_psd_calib.recorder_parameters"
+
+
 class Recorder(Node):
     NODE_NAME = "recorder"
 
@@ -74,7 +82,8 @@ class Recorder(Node):
         depth = declare(self, "queue_depth", 2000,
                         "subscription queue of each stream: messages that may arrive while the recorder is busy "
                         "committing to disk (2000: 100 ms at 20 kHz)", lo=10, hi=1_000_000)
-        self.bag_prefix = declare(self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n]")
+        self.bag_prefix = plain_name("parameter bag_prefix", declare(
+            self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n] (a plain name, no '/')"))
         model_file = declare(self, "model_file", "",
                              "robot model YAML stored in the bag's custom data ('' = the packaged IRB120)")
         cell_file = declare(self, "cell_file", "",
@@ -116,6 +125,8 @@ class Recorder(Node):
         if not os.access(self.output_dir, os.W_OK | os.X_OK):
             raise InputError(f"parameter output_dir: {self.output_dir} is not writable")
         self.storage = storage
+        # A robot model, checked as one (its limits screen each joint set), before its text goes into the bag.
+        self.model = load_model(model_file or None)
         self.custom_data = experiment_metadata(
             model_file=model_file or None, cell_file=cell_file or None, joint_names=names,
             parameters={"settle_window_s": window, "still_tolerance_rad": still_tol, "spot_tolerance_m": tol,
@@ -125,6 +136,9 @@ class Recorder(Node):
         self.still = StillnessDetector(window, still_tol, max_age_s=joint_age, velocity_tol_rad_s=vel_tol,
                                        joint_names=self.joint_names)
         self.spots = SpotMonitor(tol, spot_age, window_s=window)
+        # The acceptance criteria can be changed at run time (from the next record on); what makes
+        # up the bag (directory, storage, streams, names, model) cannot.
+        self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters)
         self._now_ns = self._make_now_ns()
         self.bag: LiveBag | None = None
         self.bags: list[Path] = []
@@ -167,6 +181,25 @@ class Recorder(Node):
         self.get_logger().info(
             f"recording {', '.join(self.joint_names)} into {self.output_dir}; placement {self.labels.current}; "
             f"settle window {window:.2f} s, still < {still_tol * 1e6:.1f} urad, spots < {tol * 1e6:.1f} um")
+
+    # ---------------------------------------------------------- parameters
+
+    def _apply_parameters(self, changes: dict) -> None:
+        v = self.parameters.current(changes)
+        self.spots.tol_m = v["spot_tolerance_m"]
+        self.spots.max_age_s = v["spot_max_age_s"]
+        self.spots.window_s = self.still.window_s = v["settle_window_s"]
+        self.still.tol_rad = v["still_tolerance_rad"]
+        self.still.max_age_s = v["joint_states_max_age_s"]
+        self.still.velocity_tol = v["still_velocity_tolerance_rad_s"]
+        self._spot_horizon_ns = int((max(self.spots.window_s, self.spots.max_age_s) + 0.1) * 1e9)
+        # The bag says with which criteria its joint sets were recorded (from now on: these).
+        params = json.loads(self.custom_data.get(PARAMETERS_KEY, "{}"))
+        params.update({k: changes[k] for k in ("settle_window_s", "still_tolerance_rad", "spot_tolerance_m")
+                       if k in changes})
+        self.custom_data[PARAMETERS_KEY] = json.dumps(params, sort_keys=True, default=str)
+        if self.bag is not None:
+            self.bag.set_custom_data(PARAMETERS_KEY, self.custom_data[PARAMETERS_KEY])
 
     # ------------------------------------------------------------ streams
 
@@ -235,6 +268,10 @@ class Recorder(Node):
     def _bag_failed(self, exc: Exception) -> None:
         self.bag_error = str(exc)
         self.get_logger().error(f"bag: {exc}", throttle_duration_sec=5.0)
+        if self.bag is not None and self.bag.broken:
+            # Cut back to its last commit (MCAP): the next record starts a new bag.
+            self.bag.abort()
+            self.bag = None
 
     def _write_pending(self) -> None:
         """The streams received since the last commit, into the bag (raises BagError)."""
@@ -338,7 +375,15 @@ class Recorder(Node):
             response.message = "not recorded: " + "; ".join(reasons)
             self.get_logger().info(response.message)
             return response
-        q = self.still.mean(now)
+        with np.errstate(over="ignore", invalid="ignore"):
+            q = self.still.mean(now)
+        # The rule bag reading applies: a set that it would skip is never acknowledged.
+        problem = reading_problem(q, self.joint_names, self.model.lower_rad, self.model.upper_rad)
+        if problem:
+            response.success = False
+            response.message = f"not recorded: {problem} (averaged over the settle window)"
+            self.get_logger().warning(response.message)
+            return response
         s1, s2 = self.spots.mean(now)
         label = self.labels.current
         msg = JointState()

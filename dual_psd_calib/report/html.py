@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import html
 import math
+import os
 import shutil
+import tempfile
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -19,16 +21,16 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..core.identification import IdentificationConfig, bias_budget, identify
+from ..core.identification import IdentificationConfig, bias_budget, identify_screened
 from ..core.model import RobotModel
-from ..core.validation import (cross_validate, cross_validation_problem, design_coverage, per_configuration,
-                               validate)
-from ..errors import InputError
-from ..io.bag import read_custom_data, read_joint_sets
+from ..core.validation import (cross_validate, cross_validation_problem, cross_validation_problem_of_k,
+                               design_coverage, per_configuration, validate)
+from ..errors import InputError, one_line
+from ..io.bag import read_custom_data, read_screened
 from ..io.outputs import Z95
 from . import figures
 
-__all__ = ["build_report"]
+__all__ = ["build_report", "write_report"]
 
 STEPS = 8
 
@@ -42,7 +44,15 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 def build_report(bag: str | Path, output: str | Path, model: RobotModel, config: IdentificationConfig | None = None,
                  *, folds: int = 3, progress: Callable[[int, int], None] | None = None) -> Path:
     """Write the report of ``bag`` into the new directory ``output``; returns index.html's path."""
+    return write_report(bag, output, model, config, folds=folds, progress=progress)[0]
+
+
+def write_report(bag: str | Path, output: str | Path, model: RobotModel, config: IdentificationConfig | None = None,
+                 *, folds: int = 3, progress: Callable[[int, int], None] | None = None):
+    """:func:`build_report`, returning (index.html's path, the identification result) for the exit code."""
     out = Path(output)
+    if folds < 2:                         # the user's argument, refused as validate refuses it
+        raise InputError(cross_validation_problem_of_k(folds))
     if out.exists() or out.is_symlink():
         raise InputError(f"{out} exists already; not overwriting (choose another --output)")
     if not out.parent.is_dir():
@@ -55,9 +65,9 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         if progress is not None:
             progress(step[0], STEPS)
 
-    data = read_joint_sets(bag, joint_names=model.joint_names)
+    data, skipped = read_screened(bag, model)
     custom = read_custom_data(bag)
-    res = identify(model, data, config)
+    res = identify_screened(model, data, skipped, config)
     tick()
     rep = validate(model, data, res)
     rows = per_configuration(res, data)
@@ -71,11 +81,14 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     q_norm = (data.q_rad - model.lower_rad) / np.where(span > 0, span, 1.0)
     tick()
 
-    tmp = out.with_name(f".{out.name}.partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    (tmp / "figures").mkdir(parents=True)
     try:
+        # A fresh directory beside DIR, created here: nothing of anyone else's is deleted on failure.
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    except OSError as exc:
+        raise InputError(f"cannot write the report beside {out}: {exc.strerror}") from None
+    try:
+        os.chmod(tmp, 0o755)
+        (tmp / "figures").mkdir()
         figs = []
         figures.spread(rep.before, rep.after, tmp / "figures" / "spread.png")
         figs.append(("spread.png", "Projected beam origins per placement, before and after calibration "
@@ -99,12 +112,17 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         tick()
         page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget)
         (tmp / "index.html").write_text(page, encoding="utf-8")
+        if out.exists() or out.is_symlink():  # rename would replace an empty directory made meanwhile
+            raise InputError(f"{out} exists already; not overwriting (choose another --output)")
         tmp.rename(out)                       # the report appears whole, or not at all
+    except OSError as exc:                    # a full disk, a directory gone: nothing half-written is left
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(f"cannot write the report {out}: {exc.strerror or one_line(exc)}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     tick()
-    return out / "index.html"
+    return out / "index.html", res
 
 
 def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget=None) -> str:
