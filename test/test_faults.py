@@ -766,7 +766,7 @@ SERVICE_CHANGES = {        # name: (a valid new value, an invalid one)
     "estimate_mount": (True, "yes"), "method": ("paper", "bogus"), "sigma_q_rad": (2e-5, float("nan")),
     "sigma_psd_m": (3e-6, -1.0), "psd1_clearance_m": (0.2, 0.0), "separation_m": (0.07, 20.0),
     "loss": ("linear", "bogus"), "loss_scale": (2.0, 1000.0), "min_joint_sets": (1000, 1),
-    "output_dir": (None, "/proc/no_such_dir/x"),
+    "output_dir": (None, "/proc/no_such_dir/x"), "model_scope": ("offsets", "bogus"),
 }
 
 
@@ -823,7 +823,8 @@ RECORDER_CHANGES = {
 }
 RECORDER_FIXED = {"output_dir": "/tmp", "storage": "bogus", "record_streams": False, "flush_period_s": 0.2,
                   "queue_depth": 100, "bag_prefix": "x", "model_file": "/etc/passwd", "cell_file": "",
-                  "placement_prefix": "p", "joint_names": ["a"]}
+                  "placement_prefix": "p", "joint_names": ["a"], "position_command_topic": "x",
+                  "trajectory_command_topic": "y"}
 
 
 def test_item09_recorder_parameters_at_run_time(ros, tmp_path):
@@ -911,3 +912,56 @@ def test_item05_recorder_on_a_full_disk_acknowledges_exactly_what_is_in_its_bags
     for bag in sorted(out.glob("calib_*")):
         found += [round(q[0] / 0.01) for q in read_joint_sets(bag).q_rad]
     assert sorted(found) == acknowledged, (found, acknowledged)
+
+
+AIMER_CHANGES = {        # name: (a valid new value, an invalid one)
+    "gain": (0.8, 2.0), "damping_m_per_rad": (2e-3, -1.0), "tolerance_m": (3e-6, 0.0), "max_iterations": (12, 0),
+    "max_step_rad": (0.01, 1.0), "probe_step_rad": (1e-3, 0.5), "move_step_rad": (0.2, 0.0),
+    "drift_limit_m": (2e-3, 1.0), "limit_margin_rad": (0.02, -0.1), "design_s_m": ([-0.1, 0.0, 0.1], [float("nan")]),
+    "design_phi_rad": ([-1.0, 0.0, 1.0], []), "design_optimise": (True, "yes"), "design_criterion": ("D", "E"),
+    "spot_samples": (8, 0), "stable_tolerance_m": (5e-6, 0.0), "arrive_tolerance_rad": (2e-4, 1.0),
+    "still_velocity_rad_s": (3e-3, -1.0), "move_timeout_s": (20.0, 0.0), "spot_timeout_s": (3.0, 0.0),
+    "record_settle_s": (0.3, -1.0), "velocity_scale": (0.2, 1.5), "acceleration_scale": (0.6, 0.0),
+    "min_poses_per_placement": (4, 0), "auto_acquire": (False, 1), "acquire_radius_m": (0.02, 1.0),
+    "acquire_angle_rad": (0.04, 1.0), "acquire_standoff_m": (0.4, 0.0),
+}
+AIMER_FIXED = {"model_file": "/etc/passwd", "command_interface": "trajectory", "record_service": "x",
+               "command_rate_hz": 100.0, "position_command_topic": "x", "trajectory_command_topic": "y"}
+
+
+def test_item09_aimer_parameters_at_run_time(ros):
+    """Every aimer parameter is read-only or checked when set; an accepted one is used (the campaign JSON)."""
+    import json
+    from std_msgs.msg import String
+    from dual_psd_calib.nodes.common import LATEST
+    ros.procs.start("aimer")
+    clients = _param_clients(ros, "aimer")
+    declared = _declared(ros, clients)
+    assert set(declared) == set(AIMER_CHANGES) | set(AIMER_FIXED), sorted(declared)
+    for name, value in AIMER_FIXED.items():
+        r = _set(ros, clients, name, value)
+        assert not r.successful and r.reason, (name, value)
+    for name, (good, bad) in AIMER_CHANGES.items():
+        r = _set(ros, clients, name, bad)
+        assert not r.successful and r.reason, (name, bad)
+        r = _set(ros, clients, name, good)
+        assert r.successful, (name, r.reason)
+    campaign = []
+    ros.node.create_subscription(String, "/aimer/campaign", lambda m: campaign.append(json.loads(m.data)), LATEST)
+    assert ros.spin_until(lambda: campaign, 10.0)
+    doc = campaign[-1]
+    assert doc["design"]["s_m"] == [-0.1, 0.0, 0.1] and doc["aimer_parameters"]["max_iterations"] == 12
+    assert doc["aimer_parameters"]["velocity_scale"] == 0.2
+
+
+@pytest.mark.parametrize("override", ["design_s_m:=[]", "design_phi_rad:=[nan]", "velocity_scale:=2.0",
+                                      "acquire_radius_m:=abc"])
+def test_item13_aimer_bad_overrides_exit_2_with_one_line(tmp_path, override):
+    import subprocess
+    import sys
+    from rostest import ros_env
+    p = subprocess.run([sys.executable, "-m", "dual_psd_calib.nodes.aimer", "--ros-args", "-p", override],
+                       env=ros_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, (p.returncode, p.stderr[-800:])
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr

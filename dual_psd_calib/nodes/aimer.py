@@ -22,7 +22,6 @@ from collections import deque
 import numpy as np
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -132,7 +131,11 @@ class AimerNode(Node):
         self.model = load_model(p["model_file"] or None)
         self.fine_below_m = 10 * p["tolerance_m"]
         self.cfg, self.design, self.limits, self.acquire_cfg = self._configure(p)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # Every parameter that is not read-only can be changed at run time: checked as a whole, used
+        # from the next aim or campaign on.
+        self.parameters = common.RuntimeParameters(
+            self, [n for n, spec in common.declared(self).items() if not spec.read_only],
+            apply=self._apply_parameters, validate=self._validate_parameters)
 
         self._cond = threading.Condition()
         self._q: np.ndarray | None = None
@@ -203,25 +206,18 @@ class AimerNode(Node):
             raise InputError(f"aimer parameters: {exc}") from None
         return cfg, design, limits, acquire
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """Run-time changes are checked as a whole and used from the next aim or campaign on."""
-        new = dict(self.p)
-        for prm in params:
-            if prm.name in new:
-                new[prm.name] = prm.value
-        if new.get("design_criterion") not in ("A", "D"):
-            return SetParametersResult(successful=False, reason="design_criterion: one of A, D")
-        try:
-            built = self._configure(new)
-        except InputError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+    def _validate_parameters(self, changes: dict) -> str:
+        self._configure({**self.p, **changes})          # raises InputError with the reason
+        return ""
+
+    def _apply_parameters(self, changes: dict) -> None:
+        new = {**self.p, **changes}
+        self.cfg, self.design, self.limits, self.acquire_cfg = self._configure(new)
         self.p = new
         self.fine_below_m = 10 * new["tolerance_m"]
-        self.cfg, self.design, self.limits, self.acquire_cfg = built
         if not self._busy.locked():
             self._design_used = (self.design, False)
             self._publish_campaign()
-        return SetParametersResult(successful=True)
 
     # -- inputs ---------------------------------------------------------------------------
 

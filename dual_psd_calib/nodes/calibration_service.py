@@ -78,7 +78,7 @@ def summary(res, path: Path | None = None) -> str:
 
 
 RUNTIME = ("estimate_mount", "method", "sigma_q_rad", "sigma_psd_m", "psd1_clearance_m", "separation_m", "loss",
-           "loss_scale", "min_joint_sets", "output_dir")
+           "loss_scale", "min_joint_sets", "output_dir", "model_scope")
 
 
 def _output_dir(text: str) -> Path:
@@ -174,6 +174,7 @@ class CalibrationService(Node):
         with self._lock:
             self.config = config
             self.min_sets = int(v["min_joint_sets"])
+            self.model_scope = v["model_scope"]
             if "output_dir" in changes:
                 self.output_dir = _output_dir(changes["output_dir"])
 

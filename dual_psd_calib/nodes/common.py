@@ -3,6 +3,7 @@ diagnostics, and a main() with a clean shutdown on SIGINT/SIGTERM."""
 
 from __future__ import annotations
 
+import array
 import math
 import os
 import re
@@ -72,6 +73,15 @@ def declared(node: Node) -> dict[str, ParameterSpec]:
     return node.__dict__.setdefault("_dual_psd_calib_parameters", {})
 
 
+def _element_ok(example, v) -> bool:
+    """v is an element of the kind of ``example`` (an int counts as a float; a bool as nothing else)."""
+    if isinstance(example, bool) or isinstance(v, bool):
+        return isinstance(example, bool) and isinstance(v, bool)
+    if isinstance(example, float):
+        return isinstance(v, (int, float))
+    return isinstance(v, type(example))
+
+
 def value_problem(spec: ParameterSpec, value) -> str:
     """Why ``value`` is not a value of the parameter ``spec`` describes ('' if it is one).
 
@@ -88,7 +98,9 @@ def value_problem(spec: ParameterSpec, value) -> str:
     elif isinstance(d, str):
         ok = isinstance(value, str)
     elif isinstance(d, (list, tuple)):
-        ok = isinstance(value, (list, tuple)) and (not d or all(isinstance(v, type(d[0])) for v in value))
+        # rclpy hands array parameters over as array.array (doubles, integers) or lists.
+        ok = isinstance(value, (list, tuple, array.array)) and all(_element_ok(d[0], v) for v in value) \
+            if d else isinstance(value, (list, tuple, array.array))
     else:
         ok = True
     if not ok:
@@ -129,6 +141,8 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
         if isinstance(default, float) and "'INTEGER'" in text:
             text += f" (write it as a float, e.g. {float(default)!r})"
         raise InputError(f"parameter {name}: {text}") from None
+    if isinstance(default, (list, tuple)) and value is None:
+        value = []                      # rclpy reads an override "[]" as no value at all
     if choices is not None and (problem := value_problem(spec, value)):
         raise InputError(f"parameter {name}: {problem}")
     return value
