@@ -185,3 +185,83 @@ def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
             "largest_command_step_rad": float(aim.get("largest_command_step_rad", "nan")),
             "one_period_at_scale_rad": vmax / 250.0,
             "rejected_by_strict_driver": int(sim.get("commands too far from the arm", "-1"))}
+
+
+def acquire_offline(n: int = 60) -> dict:
+    """Moves to acquire from random rough poses (beam <= 29 mm from PSD1, <= 2.9 deg off the line), no ROS."""
+    from dual_psd_calib.core.aiming import AimConfig, Aimer
+    from dual_psd_calib.core.kinematics import beam
+    from dual_psd_calib.core.optics import spots
+    from dual_psd_calib.core.simcell import load_cell
+    cell = load_cell()
+    rng = np.random.default_rng(11)
+    moves, found = [], 0
+    for i in range(n):
+        pl = cell.placements[i % len(cell.placements)]
+        dev = cell.placed_device(pl)
+        q0 = cell.rough_pose(pl, np.sqrt(rng.uniform()) * 0.029, rng.uniform(0, np.radians(2.9)),
+                             rng.uniform(0, 2 * np.pi))
+        state = {"q": q0}
+
+        def move(q, state=state):
+            state["q"] = np.array(q)
+
+        def measure(state=state, dev=dev):
+            o, d = beam(cell.model, state["q"], cell.offsets_rad, cell.mount)
+            return spots(dev, o[None], d[None]).vector[0] + rng.normal(0, 0.6e-6, 4)
+
+        try:
+            rep = Aimer(cell.model, AimConfig(), move, measure, q0).acquire()
+        except Exception:                      # counted as not found
+            continue
+        found += 1
+        moves.append(rep.moves)
+    return {"n": n, "found": found, "moves_median": float(np.median(moves)), "moves_max": int(max(moves))}
+
+
+def acquire_over_ros(velocity_scale: float = 0.1, cases=((0, 0.02, 2.0), (1, 0.013, 1.1), (2, 0.028, 2.6))) -> dict:
+    """/aimer/acquire from rough poses over ROS at velocity_scale: search moves and wall time to aimed."""
+    import re
+    from std_srvs.srv import Trigger
+    from dual_psd_calib.cli.graph import Graph
+    from dual_psd_calib.core.simcell import load_cell
+    cell = load_cell()
+    runs = []
+    for k, offset, tilt_deg in cases:
+        pl = cell.placements[k]
+        q0 = cell.rough_pose(pl, offset, np.radians(tilt_deg), 0.9 * k)
+        graph = Graph.create()
+        graph.start("sim_robot", {"initial_positions": [float(v) for v in q0], "max_acceleration_rad_s2": 60.0,
+                                  "encoder_noise_rad": 2e-6})
+        graph.start("psd_driver", {"placement": pl.label, "rate_hz": 250.0})
+        graph.start("aimer", {"velocity_scale": velocity_scale, "acceleration_scale": 1.0, "spot_samples": 5,
+                              "move_timeout_s": 60.0})
+        rclpy, ctx, node, ex = ros_client(graph)
+        try:
+            cli = node.create_client(Trigger, "/aimer/acquire")
+            t_end = time.monotonic() + 30
+            while not cli.service_is_ready() and time.monotonic() < t_end:
+                ex.spin_once(timeout_sec=0.05)
+            _spin_for(ex, 3.0)
+            t = time.monotonic()
+            fut = cli.call_async(Trigger.Request())
+            while not fut.done() and time.monotonic() - t < 900:
+                ex.spin_once(timeout_sec=0.01)
+            res = fut.result()
+            wall = time.monotonic() - t
+        finally:
+            ex.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown(context=ctx)
+            graph.stop()
+        m = re.search(r"acquired in (\d+) moves.*\((\d+) moves, (\d+) probe\)", res.message if res else "")
+        runs.append({"placement": pl.label, "offset_mm": offset * 1e3, "tilt_deg": tilt_deg,
+                     "ok": bool(res and res.success and m), "wall_s": wall,
+                     "search_moves": int(m.group(1)) if m else None, "moves": int(m.group(2)) if m else None,
+                     "message": None if res is None else res.message})
+    ok = [r for r in runs if r["ok"]]
+    return {"velocity_scale": velocity_scale, "runs": runs,
+            "wall_s_median": float(np.median([r["wall_s"] for r in ok])) if ok else None,
+            "wall_s_max": max(r["wall_s"] for r in ok) if ok else None,
+            "moves_median": float(np.median([r["moves"] for r in ok])) if ok else None,
+            "moves_max": max(r["moves"] for r in ok) if ok else None}

@@ -129,6 +129,7 @@ def main() -> int:
     aim_core = graph_bench.aim_offline()
     aim_ros = graph_bench.aim_over_ros()
     campaign = [graph_bench.campaign_over_ros(v) for v in (0.1, 1.0)]
+    acquire = {"offline": graph_bench.acquire_offline(), "ros": graph_bench.acquire_over_ros(0.1)}
     psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
     import bag_bench
     bag_core = bag_bench.write_core()
@@ -143,7 +144,7 @@ def main() -> int:
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
                        "platform": platform.platform()},
            "solver": solver, "scaling": scaling, "full_scope": full_scope, "aim_offline": aim_core, "aim_ros": aim_ros,
-           "campaign": campaign,
+           "campaign": campaign, "acquire": acquire,
            "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay,
            "serial_parser": serial_parser, "serial_driver": serial_driver, "demo": demo}
     path = Path(__file__).resolve().parent / "results.json"
@@ -175,6 +176,12 @@ def main() -> int:
               f"({c['moves_per_pose']:.1f} per pose), largest step between set points "
               f"{c['largest_command_step_rad']:.5f} rad (one period at that speed {c['one_period_at_scale_rad']:.5f}), "
               f"{c['rejected_by_strict_driver']} rejected")
+    a, r = acquire["offline"], acquire["ros"]
+    print(f"acquire from rough poses (beam <= 29 mm from PSD1, <= 2.9 deg off the line): offline {a['found']} of "
+          f"{a['n']} found, moves median {a['moves_median']:.0f}, worst {a['moves_max']}")
+    print(f"  over ROS at velocity_scale {r['velocity_scale']:g}: wall median {r['wall_s_median']:.1f} s, worst "
+          f"{r['wall_s_max']:.1f} s; moves (search + probe + servo) median {r['moves_median']:.0f}, worst "
+          f"{r['moves_max']}")
     print("psd_driver (mode sim) -> subscriber in another process")
     for p in psd:
         print(f"  {p['requested_hz']:6.0f} Hz requested: {p['achieved_hz']:7.1f} Hz received (ratio {p['ratio']:.3f}), "
