@@ -53,7 +53,7 @@ def aim_over_ros(repeats: int = 3) -> dict:
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
     from dual_psd_calib.cli.graph import Graph
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
     graph = Graph.create()
     graph.start("sim_robot", {"max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6})
@@ -97,7 +97,7 @@ def aim_offline(repeats: int = 20) -> dict:
     from dual_psd_calib.core.aiming import AimConfig, Aimer
     from dual_psd_calib.core.kinematics import beam
     from dual_psd_calib.core.optics import spots
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
     its, times = [], []
     rng = np.random.default_rng(0)
@@ -123,7 +123,7 @@ def aim_offline(repeats: int = 20) -> dict:
 
 def demo_wall() -> dict:
     from dual_psd_calib.cli.demo import run_demo
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     doc = run_demo(load_cell(), say=lambda _m: None)
     return {"wall_s": doc["wall_s"], "max_abs_error_deg": max(abs(v) for v in doc["errors_deg"].values()),
             "std_over_crlb": {j: doc["result"]["std_deg"][j] / doc["predicted_std_deg"][j] for j in doc["errors_deg"]}}
@@ -137,7 +137,7 @@ def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
     from std_srvs.srv import Trigger
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.core.motion import LEAD_PERIODS
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
     pl = cell.placements[placement]
     vmax = float(np.max(cell.model.max_velocity_rad_s)) * velocity_scale
@@ -192,7 +192,7 @@ def acquire_offline(n: int = 60) -> dict:
     from dual_psd_calib.core.aiming import AimConfig, Aimer
     from dual_psd_calib.core.kinematics import beam
     from dual_psd_calib.core.optics import spots
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
     rng = np.random.default_rng(11)
     moves, found = [], 0
@@ -224,7 +224,7 @@ def acquire_over_ros(velocity_scale: float = 0.1, cases=((0, 0.02, 2.0), (1, 0.0
     import re
     from std_srvs.srv import Trigger
     from dual_psd_calib.cli.graph import Graph
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
     runs = []
     for k, offset, tilt_deg in cases:

@@ -20,7 +20,7 @@ from scipy.optimize import least_squares
 
 from dual_psd_calib.core.design import PoseDesign
 from dual_psd_calib.core.identification import identify, residual_functions
-from dual_psd_calib.core.simcell import load_cell, simulate_campaign
+from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
 
 
 def median_time(fn, repeats: int) -> tuple[float, object]:

@@ -6,7 +6,7 @@ import numpy as np
 import yaml
 
 from dual_psd_calib.core.kinematics import beam
-from dual_psd_calib.core.simcell import load_cell
+from dual_psd_calib.sim.simcell import load_cell
 
 
 def cell_around_pose(tmp_path, base_cell, q_near_rad, *, design=None, standoff_m: float = 0.3,

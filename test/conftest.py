@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from dual_psd_calib.core.model import load_model
-from dual_psd_calib.core.simcell import load_cell
+from dual_psd_calib.sim.simcell import load_cell
 
 
 @pytest.fixture(scope="session")

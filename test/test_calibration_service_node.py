@@ -187,7 +187,7 @@ def test_bad_parameters_exit_2(ros, tmp_path, args, what):
 def test_inadequate_model_is_refused_full_scope_accepted(ros, tmp_path):
     """Issue 11: joint sets of a robot off its DH table. model_scope offsets: success=false with the
     adequacy reason and nothing written; model_scope full: success."""
-    from dual_psd_calib.core.simcell import load_cell, simulate_campaign
+    from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
     cell = load_cell(CONFIG.parent / "sim_cell_dh_errors.yaml")
     data = simulate_campaign(cell, np.random.default_rng(4)).joint_sets
     pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)

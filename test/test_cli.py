@@ -12,7 +12,7 @@ from rosbags.rosbag2 import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from dual_psd_calib.cli.main import main
-from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.io.bag import write_joint_sets
 
 CLI = Path(sys.executable).parent / "dual-psd-calib"

@@ -167,7 +167,7 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
 
 def _small_cell(tmp_path, cell):
     """One placement, a 3 x 2 design: the default cell cut down for the end-to-end tests."""
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     raw = yaml.safe_load(cell.path.read_text())
     raw["placements"] = raw["placements"][:1]
     raw["design"] = {"s_m": [-0.12, 0.0, 0.12], "phi_rad": [-1.5707963267948966, 0.0]}
@@ -244,7 +244,7 @@ def test_end_to_end_small_dh_error_cell_full_scope(tmp_path, cell):
     3 x 3 design): calibration_service with model_scope full recovers the offsets and passes its adequacy
     test; the offsets-only fit of the same joint sets is reported beside it."""
     from dual_psd_calib.cli.demo import run_demo
-    from dual_psd_calib.core.simcell import load_cell
+    from dual_psd_calib.sim.simcell import load_cell
     raw = yaml.safe_load((cell.path.parent / "sim_cell_dh_errors.yaml").read_text())
     raw["placements"] = raw["placements"][:1]
     raw["design"] = {"s_m": [-0.12, 0.0, 0.12], "phi_rad": [-1.5707963267948966, 0.0, 1.5707963267948966]}

@@ -10,7 +10,7 @@ from dual_psd_calib.core.identification import (MOUNT_PARAMETERS, OFFSET_PARAMET
                                                 identify)
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.model import LaserMount
-from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.errors import DataError
 
 TRUE_DEG = np.array([0.0, 1.2, 0.8, -1.4, -0.6, -1.0])

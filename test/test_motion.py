@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dual_psd_calib.core.motion import LEAD_PERIODS, CommandStreamer, JointMove, MotionLimits
-from dual_psd_calib.core.robot_sim import JointFollower, bang_bang_time
+from dual_psd_calib.sim.robot_sim import JointFollower, bang_bang_time
 from dual_psd_calib.errors import InputError
 
 

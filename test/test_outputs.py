@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from dual_psd_calib.core.geometry import matrix_to_rpy, rpy
 from dual_psd_calib.core.identification import IdentificationConfig, MOUNT_PARAMETERS, identify
 from dual_psd_calib.core.kinematics import beam, fk, urdf_origins
-from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.core.validation import validate
 from dual_psd_calib.io.outputs import correction_table, corrected_readings, urdf_fragment
 

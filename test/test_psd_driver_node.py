@@ -13,7 +13,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from dual_psd_calib.core.virtual_psd import VirtualPSD  # noqa: E402
+from dual_psd_calib.sim.virtual_psd import VirtualPSD  # noqa: E402
 from dual_psd_calib.nodes.common import STREAM  # noqa: E402
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]

@@ -211,7 +211,7 @@ def test_fake_device_drives_the_serial_driver_like_mode_sim(ros, tmp_path, cell,
     import subprocess
     import sys
     from sensor_msgs.msg import JointState
-    from dual_psd_calib.core.virtual_psd import VirtualPSD
+    from dual_psd_calib.sim.virtual_psd import VirtualPSD
     from dual_psd_calib.nodes.common import STREAM
     link = tmp_path / "psd_port"
     fake = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", "fake-device", "--link", str(link),

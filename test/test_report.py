@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.errors import InputError
 from dual_psd_calib.io.bag import write_joint_sets
 from dual_psd_calib.report.html import STEPS, build_report

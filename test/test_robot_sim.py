@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dual_psd_calib.core.robot_sim import EncoderModel, JointFollower, bang_bang_time
+from dual_psd_calib.sim.robot_sim import EncoderModel, JointFollower, bang_bang_time
 from dual_psd_calib.errors import InputError
 
 DT = 1.0 / 250.0

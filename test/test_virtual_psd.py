@@ -1,11 +1,11 @@
-"""core.virtual_psd: the simulated device, checked against an independent composition of the core."""
+"""sim.virtual_psd: the simulated device, checked against an independent composition of the core."""
 
 import numpy as np
 import pytest
 
 from dual_psd_calib.core.kinematics import beam, fk
 from dual_psd_calib.core.optics import spots
-from dual_psd_calib.core.virtual_psd import VirtualPSD
+from dual_psd_calib.sim.virtual_psd import VirtualPSD
 from dual_psd_calib.errors import InputError
 
 

@@ -19,7 +19,7 @@ from ..core.design import predicted_std
 from ..core.identification import IdentificationConfig
 from ..core.jointsets import JointSets
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
-from ..core.simcell import SimCell, load_cell
+from ..sim.simcell import SimCell, load_cell
 from ..errors import CalibError, one_line
 from .graph import Graph
 

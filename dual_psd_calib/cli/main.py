@@ -252,7 +252,7 @@ def cmd_design(args) -> int:
     from ..io.results import dumps
     from .progress import Progress
     if args.cell:
-        from ..core.simcell import load_cell
+        from ..sim.simcell import load_cell
         cell = load_cell(args.cell)
         model = cell.model
         labels = [p.label for p in cell.placements]
@@ -395,7 +395,7 @@ def cmd_demo(args) -> int:
 def cmd_simulate(args) -> int:
     from ..core.design import predicted_std
     from ..core.identification import IdentificationConfig, identify_scope
-    from ..core.simcell import load_cell, simulate_campaign
+    from ..sim.simcell import load_cell, simulate_campaign
     from ..io.results import dumps, result_dict
 
     t0 = time.monotonic()

@@ -2,7 +2,7 @@
 
 Spot sources (parameter ``mode``):
 
-* ``sim`` -- a :class:`~dual_psd_calib.core.virtual_psd.VirtualPSD` in the
+* ``sim`` -- a :class:`~dual_psd_calib.sim.virtual_psd.VirtualPSD` in the
   simulated cell, driven by the arm's true joint positions
   (``sim/true_joint_states`` from sim_robot), sampled at ``rate_hz`` by a
   steady-clock timer thread (:class:`SampleTimer`), one ``measure`` call per
@@ -39,11 +39,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from ..core.sensors import QuadrantPSD
-from ..core.simcell import SimCell, load_cell
+from ..sim.simcell import SimCell, load_cell
 from ..device.protocol import CAUSES, FrameError, SequenceTracker, parse_line
 from ..device.serial_link import SerialLink
 from ..device.spots import DeviceConfig, frame_spots
-from ..core.virtual_psd import VirtualPSD
+from ..sim.virtual_psd import VirtualPSD
 from ..errors import InputError
 from .common import (ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, STREAM_IN, WARN, Diagnostics,
                      declare, declared, run, value_problem)

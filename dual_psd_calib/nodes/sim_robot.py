@@ -21,8 +21,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
-from ..core.robot_sim import EncoderModel, JointFollower
-from ..core.simcell import load_cell
+from ..sim.robot_sim import EncoderModel, JointFollower
+from ..sim.simcell import load_cell
 from ..errors import InputError
 from . import common
 from .common import ERROR, OK, WARN, declare, run

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, ModelError
-from .design import PoseDesign, _align, aim_pose, trace_design
-from .jointsets import JointSets
-from .kinematics import beam_jacobians, fk, ik, nearest_equivalent
-from .model import LaserMount, RobotModel, load_model, load_yaml, read_vector
-from .optics import DualPSD, image_jacobian, pose_from_incident_line, spots
-from .geometry import perpendicular_basis, rotation
+from ..core.design import PoseDesign, _align, aim_pose, trace_design
+from ..core.jointsets import JointSets
+from ..core.kinematics import beam_jacobians, fk, ik, nearest_equivalent
+from ..core.model import LaserMount, RobotModel, load_model, load_yaml, read_vector
+from ..core.optics import DualPSD, image_jacobian, pose_from_incident_line, spots
+from ..core.geometry import perpendicular_basis, rotation
 
 
 @dataclass(frozen=True)

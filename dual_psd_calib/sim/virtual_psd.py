@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from .kinematics import beam
-from .optics import DualPSD, spots
-from .sensors import LateralPSD
+from ..core.kinematics import beam
+from ..core.optics import DualPSD, spots
+from ..core.sensors import LateralPSD
 from .simcell import Placement, SimCell
 
 __all__ = ["VirtualPSD"]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .checks import non_negative, vector
+from ..core.checks import non_negative, vector
 
 __all__ = ["JointFollower", "EncoderModel", "bang_bang_time"]
 
