@@ -1,8 +1,59 @@
-"""The ROS test harness itself: an isolated domain, a Context per test, processes reaped."""
+"""The ROS test harness itself (an isolated domain, a Context per test, processes reaped), and the guard
+every node's callbacks go through."""
 
+import time
 
 
 def test_context_and_node(ros):
     assert ros.node.get_name() == "test_client"
     assert 1 <= int(ros.env["ROS_DOMAIN_ID"]) <= 100
     assert ros.env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+
+
+def test_a_failing_callback_drops_its_message_and_is_counted(ros):
+    """common.CalibNode: an exception in a subscription callback never kills the node; diagnostics count it."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_msgs.msg import String
+    from rclpy.executors import SingleThreadedExecutor
+    from dual_psd_calib.nodes.common import CalibNode, Diagnostics, OK
+
+    class Fragile(CalibNode):
+        def __init__(self):
+            super().__init__("fragile", context=ros.context)
+            self.got = []
+            self.create_subscription(String, "/fragile/in", self._on, 10)
+            Diagnostics(self, period_s=0.2).add("state", lambda: (OK, "fine", {}))
+
+        def _on(self, msg):
+            if msg.data == "bad":
+                raise IndexError("list index out of range")
+            self.got.append(msg.data)
+
+    node = Fragile()
+    ex = SingleThreadedExecutor(context=ros.context)
+    ex.add_node(node)
+    ex.add_node(ros.node)
+    diags = []
+    ros.node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+    pub = ros.node.create_publisher(String, "/fragile/in", 10)
+    try:
+        end = time.monotonic() + 10
+        while pub.get_subscription_count() == 0 and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        for text in ("good", "bad", "bad", "after"):
+            pub.publish(String(data=text))
+        end = time.monotonic() + 10
+        while "after" not in node.got and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert node.got == ["good", "after"]                      # the bad ones dropped, the node alive
+        assert node.callback_errors == {"/fragile/in": 2} and "IndexError" in node.last_callback_error
+        diags.clear()
+        end = time.monotonic() + 5
+        while not diags and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        values = {v.key: v.value for v in diags[-1].status[0].values}
+        assert values["callback errors (messages dropped)"] == "2"
+    finally:
+        ex.remove_node(ros.node)
+        ex.shutdown()
+        node.destroy_node()

@@ -23,7 +23,6 @@ import numpy as np
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -37,13 +36,14 @@ from ..core.model import load_model
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..errors import AimingError, CalibError, InputError
 from . import common
+from .common import CalibNode
 from .common import ERROR, OK, WARN, declare, run
 
 # Spots NaN for this long (not just a blanked sample or two) mean the beam is off a sensor.
 NAN_CONFIRM_S = 0.3
 
 
-class AimerNode(Node):
+class AimerNode(CalibNode):
     NODE_NAME = "aimer"
 
     def __init__(self):

@@ -21,13 +21,13 @@ import threading
 from pathlib import Path
 
 import rclpy
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
 from ..errors import CalibError, InputError
 from ..io.bagfile import open_bag
 from ..io.replay import ReplayConfig, ReplayStats, replay_bag, topics_to_replay
+from .common import CalibNode
 from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, Diagnostics, RuntimeParameters, declare, run
 
 
@@ -53,7 +53,7 @@ def parse_cli(argv: list[str]) -> dict:
     return {k: v for k, v in vars(args).items() if v is not None}
 
 
-class BagReplay(Node):
+class BagReplay(CalibNode):
     NODE_NAME = "bag_replay"
     CLI: dict = {}            # set by main() from the command line; wins over the parameters
 

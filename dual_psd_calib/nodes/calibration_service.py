@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -28,6 +27,7 @@ from ..core.model import load_model
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
+from .common import CalibNode
 from .common import (IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, RuntimeParameters, declare,
                      run)
 
@@ -93,7 +93,7 @@ def _output_dir(text: str) -> Path:
     return path
 
 
-class CalibrationService(Node):
+class CalibrationService(CalibNode):
     NODE_NAME = "calibration_service"
 
     def __init__(self, **kwargs):

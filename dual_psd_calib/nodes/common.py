@@ -218,6 +218,35 @@ class RuntimeParameters:
         return values
 
 
+class CalibNode(Node):
+    """A node whose subscription callbacks cannot kill it.
+
+    Every callback goes through one guard: an exception in it drops that message, is logged
+    (at most one line per 5 s) and counted per topic; :class:`Diagnostics` reports the counts
+    (WARN while new ones come in). A malformed message from another process is the sender's
+    fault, never a reason for this node to exit.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.callback_errors: dict[str, int] = {}
+        self.last_callback_error = ""
+
+    def create_subscription(self, msg_type, topic, callback, qos_profile, **kwargs):
+        return super().create_subscription(msg_type, topic, self._guarded(topic, callback), qos_profile, **kwargs)
+
+    def _guarded(self, topic: str, callback):
+        def guarded(msg):
+            try:
+                callback(msg)
+            except Exception as exc:        # noqa: BLE001 - the guard is for exactly what nobody foresaw
+                self.callback_errors[topic] = self.callback_errors.get(topic, 0) + 1
+                self.last_callback_error = f"{topic}: {type(exc).__name__}: {one_line(exc)}"
+                self.get_logger().error(f"dropped a message on {self.last_callback_error}",
+                                        throttle_duration_sec=5.0)
+        return guarded
+
+
 class Diagnostics:
     """Publishes one DiagnosticStatus per registered check on /diagnostics, at a fixed rate."""
 
@@ -234,8 +263,16 @@ class Diagnostics:
     def publish(self) -> None:
         msg = DiagnosticArray()
         msg.header.stamp = self._node.get_clock().now().to_msg()
+        errors = dict(getattr(self._node, "callback_errors", {}))
+        new_errors = sum(errors.values()) - getattr(self, "_errors_seen", 0)
+        self._errors_seen = sum(errors.values())
         for name, check in self._checks:
             level, text, values = check()
+            if errors:
+                values = {**values, "callback errors (messages dropped)": sum(errors.values()),
+                          "last callback error": self._node.last_callback_error}
+                if new_errors and (level if isinstance(level, int) else level[0]) < WARN[0]:
+                    level, text = WARN, f"{text}; {new_errors} message(s) dropped by a failing callback"
             msg.status.append(DiagnosticStatus(
                 level=bytes([level]) if isinstance(level, int) else level, name=name, message=text,
                 hardware_id=self._hw, values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
@@ -301,20 +338,14 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         else:
             executor = SingleThreadedExecutor()
         executor.add_node(node)
-        # SIGTERM (from a supervisor or the demo) shuts down like Ctrl-C.
-        stop = lambda *_: threading.Thread(target=rclpy.try_shutdown, daemon=True).start()  # noqa: E731
-        signal.signal(signal.SIGTERM, stop)
+        # rclpy's own signal handlers (installed by rclpy.init) shut the context down on SIGINT and
+        # SIGTERM; spin() then ends with ExternalShutdownException (or KeyboardInterrupt).
         if events:
-            # A KeyboardInterrupt raised inside a Python callback run by the C++ EventsExecutor comes
-            # out as a pybind11 conversion error with a traceback: SIGINT shuts down instead.
-            signal.signal(signal.SIGINT, stop)
-        while rclpy.ok():
-            try:
+            # The EventsExecutor's spin() serves no services here (rclpy Jazzy): spin it in steps.
+            while rclpy.ok():
                 executor.spin_once(timeout_sec=0.5)
-            except RuntimeError as exc:
-                # rclpy failed to take or run one callback (seen: a message taken from an entity
-                # re-created in the same wake-up). One lost message must not take the node down.
-                node.get_logger().warning(f"executor: {str(exc).splitlines()[0]}", throttle_duration_sec=5.0)
+        else:
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except CalibError as exc:

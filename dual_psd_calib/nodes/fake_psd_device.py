@@ -15,17 +15,17 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from rclpy.node import Node
 
 from ..core.sensors import QuadrantPSD
 from ..device.fake import PtyDevice, corrupt, sample_line
 from ..device.spots import FORMATS
 from ..errors import InputError
+from .common import CalibNode
 from .common import OK, WARN, Diagnostics, declare, run
 from .psd_driver import SimSource
 
 
-class FakePSDDevice(Node):
+class FakePSDDevice(CalibNode):
     NODE_NAME = "fake_psd_device"
 
     def __init__(self, **kwargs):

@@ -45,6 +45,7 @@ from ..device.serial_link import SerialLink
 from ..device.spots import DeviceConfig, frame_spots
 from ..sim.virtual_psd import VirtualPSD
 from ..errors import InputError
+from .common import CalibNode
 from .common import (ERROR, OK, PSD1_SPOT, PSD2_SPOT, SIM_TRUE_JOINT_STATES, STREAM, STREAM_IN, WARN, Diagnostics,
                      declare, declared, run, value_problem)
 
@@ -488,7 +489,7 @@ class SerialSource(SpotSource):
 SOURCES: dict[str, Callable[["PSDDriver", Emit], SpotSource]] = {"sim": SimSource, "serial": SerialSource}
 
 
-class PSDDriver(Node):
+class PSDDriver(CalibNode):
     """Publishes psd1/spot and psd2/spot (PointStamped, same stamp per pair) and /diagnostics."""
 
     NODE_NAME = NODE_NAME

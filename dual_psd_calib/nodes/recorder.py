@@ -19,7 +19,6 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from geometry_msgs.msg import PointStamped
 from rclpy.serialization import deserialize_message, serialize_message
@@ -35,6 +34,7 @@ from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
+from .common import CalibNode
 from .common import (CAMPAIGN, ERROR, JOINT_SETS, LATEST, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
                      STREAM, STREAM_IN, TRAJECTORY_COMMANDS, WARN, Diagnostics, RuntimeParameters, declare, run)
 
@@ -65,7 +65,7 @@ RUNTIME = ("spot_tolerance_m", "still_tolerance_rad", "settle_window_s", "spot_m
 PARAMETERS_KEY = "dual_psd_calib.recorder_parameters"
 
 
-class Recorder(Node):
+class Recorder(CalibNode):
     NODE_NAME = "recorder"
 
     def __init__(self, **kwargs):

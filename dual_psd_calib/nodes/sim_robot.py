@@ -15,7 +15,6 @@ import sys
 import time
 
 import numpy as np
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -25,6 +24,7 @@ from ..sim.robot_sim import EncoderModel, JointFollower
 from ..sim.simcell import load_cell
 from ..errors import InputError
 from . import common
+from .common import CalibNode
 from .common import ERROR, OK, WARN, declare, run
 
 # At most this many integration steps per timer callback: if the process
@@ -32,7 +32,7 @@ from .common import ERROR, OK, WARN, declare, run
 MAX_CATCH_UP_STEPS = 50
 
 
-class SimRobot(Node):
+class SimRobot(CalibNode):
     NODE_NAME = "sim_robot"
 
     def __init__(self):
