@@ -88,9 +88,10 @@ def test_acquire_config_is_checked():
         AcquireConfig(radius_m=0.0)
 
 
-def test_acquires_from_sixty_random_rough_poses(cell):
+@pytest.mark.parametrize("seed", [1, 11])
+def test_acquires_from_sixty_random_rough_poses(cell, seed):
     """Across the three placements, offsets up to 29 mm and tilts up to 2.9 deg in every direction: all acquired."""
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     moves = []
     for i in range(60):
         pl = cell.placements[i % 3]

@@ -137,8 +137,9 @@ class Acquirer:
 
     def run(self) -> AcquireReport:
         e = np.asarray(self.aimer._measure(), dtype=float)
-        if np.isfinite(e).all():
-            return AcquireReport(True, 0, "aimed")
+        if np.isfinite(e).all():             # both seen already: near their edges, centre them first
+            shift, tilt = self._centre_both(np.zeros(2), np.zeros(2), e)
+            return AcquireReport(True, self.moves, "psd2", shift, tilt)
         self.log(f"acquire: searching from [{', '.join(f'{v:.4f}' for v in self.q0)}] rad, "
                  f"{'PSD1 sees the beam' if np.isfinite(e[:2]).all() else 'no spot'}")
         try:
@@ -245,7 +246,8 @@ class Acquirer:
                 step = step / 2
             else:
                 break
-        if not np.isfinite(self._try(x[:2], x[2:])).all():
+        last = self._try(x[:2], x[2:])
+        if last is None or not np.isfinite(last).all():
             raise AimingError("the spots were lost while centring them")
         return x[:2], x[2:]
 
