@@ -116,7 +116,7 @@ def test_too_few_sets_and_malformed_messages(ros, tmp_path, cell):
     proc = ros.procs.start("calibration_service", "-p", f"output_dir:={out}")
     client = ros.node.create_client(Trigger, "/calibration/identify")
     r = ros.call(client, Trigger.Request())
-    assert not r.success and "at least 3" in r.message, r.message
+    assert not r.success and r.message.startswith("[too_few_sets] ") and "at least 3" in r.message, r.message
 
     data = exact_sets(cell, np.asarray(cell.offsets_rad), cell.model.laser, placements=1)
     pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)
@@ -142,7 +142,7 @@ def test_too_few_sets_and_malformed_messages(ros, tmp_path, cell):
     pub.publish(joint_set_msg(data.q_rad[2], "other", 3000))
     assert ros.spin_until(lambda: diag.received() == 3, 5)
     r = ros.call(client, Trigger.Request())
-    assert not r.success and "placement 'other'" in r.message, r.message
+    assert not r.success and r.message.startswith("[bad_data] ") and "placement 'other'" in r.message, r.message
 
     # clear forgets them.
     clear = ros.node.create_client(Trigger, "/calibration/clear")

@@ -99,7 +99,7 @@ def test_recorder(ros, tmp_path):
     feeder.velocity[2] = 5e-3
     settle(ros)
     r = record()
-    assert not r.success and "moving" in r.message and "joint_3" in r.message, r.message
+    assert not r.success and r.message.startswith("[moving] ") and "joint_3" in r.message, r.message
 
     # Still, but PSD1 is 20 um off centre.
     feeder.q, feeder.velocity[:] = feeder.truth(), 0.0
@@ -107,14 +107,15 @@ def test_recorder(ros, tmp_path):
     feeder.spot1 = np.array([20e-6, 0.0])
     settle(ros)
     r = record()
-    assert not r.success and "PSD1" in r.message and "off centre" in r.message, r.message
+    assert not r.success and r.message.startswith("[off_centre] ") and "PSD1" in r.message, r.message
 
     # NaN on PSD2.
     feeder.spot1 = np.zeros(2)
     feeder.spot2 = np.array([np.nan, np.nan])
     settle(ros)
     r = record()
-    assert not r.success and "PSD2 spot invalid (NaN)" in r.message, r.message
+    assert not r.success and r.message.startswith("[spot_invalid] ") and "PSD2 spot invalid (NaN)" in r.message, \
+        r.message
 
     # Still and centred: recorded.
     feeder.spot2 = np.array([0.5e-6, 0.0])
@@ -163,7 +164,7 @@ def test_recorder(ros, tmp_path):
     feeder.spots_on = False
     settle(ros, 0.9)
     r = record(tries=1)
-    assert not r.success and "stale" in r.message, r.message
+    assert not r.success and r.message.startswith("[stale] "), r.message
     feeder.spots_on = True
 
     # clear: says how many, keeps the log; the next set starts from 1 in a new run directory.

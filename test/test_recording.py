@@ -151,3 +151,22 @@ def test_placement_labels():
     assert PlacementLabels("stand").next() == "stand_2"
     with pytest.raises(InputError):
         PlacementLabels("  ")
+
+
+def test_refusal_codes_are_one_enumeration_and_parse_back():
+    from dual_psd_calib.core.refusals import TRANSIENT, Refusal, code_of
+    values = [r.value for r in Refusal]
+    assert len(values) == len(set(values)) and all(v.isidentifier() and v == v.lower() for v in values)
+    for r in Refusal:
+        assert code_of(r.message("whatever the text says")) is r
+    assert code_of("joint set 1 (placement_1) recorded") is None and code_of("[nonsense] x") is None
+    assert code_of("") is None and Refusal.MOVING in TRANSIENT and Refusal.OFF_CENTRE not in TRANSIENT
+
+
+def test_verdicts_carry_their_code():
+    from dual_psd_calib.core.recording import SpotMonitor, StillnessDetector
+    from dual_psd_calib.core.refusals import Refusal
+    det = StillnessDetector(0.3, 2e-5, max_age_s=0.2)
+    assert det.still(0.0).code is Refusal.NO_DATA
+    mon = SpotMonitor(5e-6, 0.2, window_s=0.3)
+    assert mon.centred(0.0).code is Refusal.NO_DATA

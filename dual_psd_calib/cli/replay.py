@@ -11,7 +11,6 @@ service published. On a ROS install this is
 from __future__ import annotations
 
 import json
-import re
 import time
 from pathlib import Path
 
@@ -90,11 +89,14 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
             fut = cli.call_async(Trigger.Request())
             spin_until(fut.done, "the answer of /calibration/identify")
             res = fut.result()
-            used = re.match(r"identified (\d+) joint sets", res.message)
-            if not res.success or (used and int(used.group(1)) >= n_sets):
+            # How many sets it used: from the result it published (JSON), not from the answer's prose.
+            if res.success:
+                spin_until(lambda: state["result"] is not None, "the result on /calibration/result")
+            used = json.loads(state["result"])["n_joint_sets"] if res.success else None
+            if not res.success or used >= n_sets:
                 break
             if time.monotonic() > deadline:
-                raise DemoError(f"timed out: the service has {used.group(1) if used else '?'} of {n_sets} joint sets")
+                raise DemoError(f"timed out: the service has {used} of {n_sets} joint sets")
             time.sleep(0.3)
         if not res.success:
             raise DemoError(f"identify failed: {res.message}")

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import DataError, InputError
 from .checks import plain_name
+from .refusals import Refusal
 
 # Reading noise must not count as motion: the spread is taken over the
 # averages of this many consecutive parts of the settle window (a raw
@@ -30,6 +31,7 @@ class Verdict:
 
     ok: bool
     reason: str = ""
+    code: Refusal | None = None        # why not, for callers that branch on it
 
     def __bool__(self) -> bool:
         return self.ok
@@ -119,25 +121,27 @@ class StillnessDetector:
 
     def still(self, now: float) -> Verdict:
         if not self._t:
-            return Verdict(False, "no joint_states yet")
+            return Verdict(False, "no joint_states yet", Refusal.NO_DATA)
         age = now - self._t[-1]
         if age > self.max_age_s:
-            return Verdict(False, f"joint_states stale ({_age(age)} old)")
+            return Verdict(False, f"joint_states stale ({_age(age)} old)", Refusal.STALE)
         covered = min(now, self._t[-1]) - self._t[0]
         if covered < self.window_s - 1e-9:
-            return Verdict(False, f"settle window not full ({covered:.2f} of {self.window_s:.2f} s of joint_states)")
+            return Verdict(False, f"settle window not full ({covered:.2f} of {self.window_s:.2f} s of joint_states)",
+                           Refusal.WINDOW)
         idx = self._window(now)
         if len(idx) < 2:
-            return Verdict(False, f"too few joint_states in the {self.window_s:.2f} s settle window ({len(idx)})")
+            return Verdict(False, f"too few joint_states in the {self.window_s:.2f} s settle window ({len(idx)})",
+                           Refusal.WINDOW)
         Q = np.array([self._q[i] for i in idx])
         if not np.isfinite(Q).all():
             j = int(np.flatnonzero(~np.isfinite(Q).all(axis=0))[0])
-            return Verdict(False, f"{self._name(j)} reading is not finite")
+            return Verdict(False, f"{self._name(j)} reading is not finite", Refusal.BAD_READING)
         spread = self.spread(now)
         j = int(np.argmax(spread / self.tol_rad))
         if spread[j] >= self.tol_rad:
             return Verdict(False, f"robot moving: {self._name(j)} moved {_short(spread[j] * 1e6)} urad within "
-                                  f"{self.window_s:.2f} s (tolerance {self.tol_rad * 1e6:.1f} urad)")
+                                  f"{self.window_s:.2f} s (tolerance {self.tol_rad * 1e6:.1f} urad)", Refusal.MOVING)
         if self.velocity_tol > 0:
             V = [self._v[i] for i in idx if self._v[i] is not None]
             if V:
@@ -145,7 +149,7 @@ class StillnessDetector:
                 j = int(np.argmax(rms))
                 if not rms[j] < self.velocity_tol:
                     return Verdict(False, f"robot moving: {self._name(j)} velocity {rms[j]:.2g} rad/s "
-                                          f"(tolerance {self.velocity_tol:.2g} rad/s)")
+                                          f"(tolerance {self.velocity_tol:.2g} rad/s)", Refusal.MOVING)
         return Verdict(True)
 
     def mean(self, now: float) -> np.ndarray:
@@ -219,16 +223,16 @@ class SpotMonitor:
     def centred(self, now: float) -> Verdict:
         have = [bool(d) for d in self._s]
         if not any(have):
-            return Verdict(False, "no spots yet")
+            return Verdict(False, "no spots yet", Refusal.NO_DATA)
         if not all(have):
-            return Verdict(False, f"no PSD{have.index(False) + 1} spot yet")
+            return Verdict(False, f"no PSD{have.index(False) + 1} spot yet", Refusal.NO_DATA)
         ages = [now - d[-1][0] for d in self._s]
         stale = [a > self.max_age_s for a in ages]
         if all(stale):
-            return Verdict(False, f"spots stale ({_age(min(ages))} old)")
+            return Verdict(False, f"spots stale ({_age(min(ages))} old)", Refusal.STALE)
         if any(stale):
             i = stale.index(True)
-            return Verdict(False, f"PSD{i + 1} spot stale ({_age(ages[i])} old)")
+            return Verdict(False, f"PSD{i + 1} spot stale ({_age(ages[i])} old)", Refusal.STALE)
         reasons = []
         for psd in (1, 2):
             d = self._s[psd - 1]
@@ -237,11 +241,11 @@ class SpotMonitor:
             elif not all(math.isfinite(x) and math.isfinite(y) for _, x, y in self._window(psd, now)):
                 reasons.append(f"PSD{psd} spot invalid (NaN) within the last {self.window_s:.2f} s")
         if reasons:
-            return Verdict(False, "; ".join(reasons))
+            return Verdict(False, "; ".join(reasons), Refusal.SPOT_INVALID)
         for psd, r in zip((1, 2), self.offsets(now)):
             if not r <= self.tol_m:
                 reasons.append(f"PSD{psd} spot {_short(r * 1e6)} um off centre (tolerance {self.tol_m * 1e6:.1f} um)")
-        return Verdict(not reasons, "; ".join(reasons))
+        return Verdict(not reasons, "; ".join(reasons), Refusal.OFF_CENTRE if reasons else None)
 
 
 class PlacementLabels:

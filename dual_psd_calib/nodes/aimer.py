@@ -34,6 +34,7 @@ from ..core.design import AIMER_DESIGN, PoseDesign, check_design, optimise_desig
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.model import load_model
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
+from ..core.refusals import TRANSIENT, Refusal, code_of
 from ..errors import AimingError, CalibError, InputError
 from . import common
 from .common import CalibNode
@@ -397,8 +398,7 @@ class AimerNode(CalibNode):
             res = fut.result()
             if res.success:
                 return
-            transient = any(w in res.message for w in ("moving", "stale", "window", "no joint", "no spots"))
-            if not transient or attempt == 2:
+            if code_of(res.message) not in TRANSIENT or attempt == 2:
                 break
             time.sleep(self.p["record_settle_s"])
         raise AimingError(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
@@ -421,9 +421,9 @@ class AimerNode(CalibNode):
                     break
                 self._cond.wait(0.1)
         if q is None or time.monotonic() - self._joint_t > 1.0:
-            raise Refused("no_joint_states", "no joint_states from the robot: not moving it blindly")
+            raise Refused(Refusal.NO_JOINT_STATES, "no joint_states from the robot: not moving it blindly")
         if not fresh:
-            raise Refused("no_spots", "no spots from the PSD driver: not moving the robot blindly")
+            raise Refused(Refusal.NO_SPOTS, "no spots from the PSD driver: not moving the robot blindly")
         with self._cond:
             # Only spots of the arm as it is now count: someone may have jogged it (or moved the device).
             self._arrived_stamp = self._joint_stamp
@@ -451,18 +451,18 @@ class AimerNode(CalibNode):
     def _run(self, what: str, fn, response):
         """Run a blocking aim/campaign (on a worker thread of the executor); one at a time."""
         if not self._busy.acquire(blocking=False):
-            response.success, response.message = False, f"[busy] {what} refused: the aimer is busy ({self.state})"
+            response.success, response.message = False, Refusal.BUSY.message(f"{what} refused: the aimer is busy ({self.state})")
             return response
         self.state = what
         self._cancel.clear()
         try:
             response.success, response.message = True, fn()
         except Refused as exc:
-            response.success, response.message = False, f"[{exc.code}] {what} refused: {exc}"
+            response.success, response.message = False, exc.code.message(f"{what} refused: {exc}")
         except CampaignCancelled as exc:
-            response.success, response.message = False, f"[cancelled] {what}: {exc}"
+            response.success, response.message = False, Refusal.CANCELLED.message(f"{what}: {exc}")
         except CalibError as exc:
-            response.success, response.message = False, f"[failed] {what} failed: {exc}"
+            response.success, response.message = False, Refusal.FAILED.message(f"{what} failed: {exc}")
         finally:
             self.state = "idle"
             self._busy.release()
@@ -547,7 +547,7 @@ class AimerNode(CalibNode):
 
     def _srv_cancel(self, _req, response):
         if not self._busy.locked():
-            response.success, response.message = False, "[idle] nothing to cancel"
+            response.success, response.message = False, Refusal.IDLE.message("nothing to cancel")
             return response
         self._cancel.set()
         response.success, response.message = True, f"cancelling the {self.state}: the arm stops after this move"
@@ -558,16 +558,17 @@ class AimerNode(CalibNode):
         """Walk the configured design from where the arm is (aimed) on the nominal model, without moving."""
         q = self._reading()
         if q is None:
-            response.success, response.message = False, "[no_joint_states] no joint_states from the robot"
+            response.success, response.message = False, Refusal.NO_JOINT_STATES.message("no joint_states from the robot")
             return response
         try:
             check = check_design(self.model, q, self.design)
         except CalibError as exc:
-            response.success, response.message = False, f"[failed] check_campaign: {exc}"
+            response.success, response.message = False, Refusal.FAILED.message(f"check_campaign: {exc}")
             return response
         ok = check.predicted_std is not None and len(check.reachable) >= self.p["min_poses_per_placement"]
         response.success = ok
-        response.message = ("" if ok else "[unreachable] ") + "check_campaign from the current pose: " + check.summary()
+        text = "check_campaign from the current pose: " + check.summary()
+        response.message = text if ok else Refusal.UNREACHABLE.message(text)
         self._say(response.message)
         return response
 
@@ -593,7 +594,7 @@ class AimerNode(CalibNode):
 class Refused(AimingError):
     """The aimer will not start: a stable code for callers, and the reason."""
 
-    def __init__(self, code: str, text: str):
+    def __init__(self, code: Refusal, text: str):
         super().__init__(text)
         self.code = code
 

@@ -23,6 +23,7 @@ from std_srvs.srv import Trigger
 
 from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify_scope
 from ..core.jointsets import JointSetFilter, JointSets
+from ..core.refusals import Refusal
 from ..core.model import load_model
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
@@ -231,9 +232,9 @@ class CalibrationService(CalibNode):
 
     # ------------------------------------------------------------ services
 
-    def _fail(self, response, message: str):
+    def _fail(self, response, code: Refusal, message: str):
         response.success = False
-        response.message = message
+        response.message = code.message(message)
         self.last_ok = False
         self.last_summary = message
         self.get_logger().warning(f"identify: {message}")
@@ -244,22 +245,24 @@ class CalibrationService(CalibNode):
             return self._identify_inner(response)
         except Exception as exc:  # noqa: BLE001 - the service answers, whatever happens
             self.get_logger().error(f"identify: internal error: {type(exc).__name__}: {exc}")
-            return self._fail(response, f"internal error ({type(exc).__name__}: {exc})")
+            return self._fail(response, Refusal.INTERNAL, f"internal error ({type(exc).__name__}: {exc})")
 
     def _identify_inner(self, response):
         data = self._data()
         n = 0 if data is None else len(data)
         if n < self.min_sets:
-            return self._fail(response, f"{n} joint set{'s' if n != 1 else ''} received on {self.sub.topic_name}; "
-                                        f"at least {self.min_sets} are needed")
+            return self._fail(response, Refusal.TOO_FEW_SETS,
+                              f"{n} joint set{'s' if n != 1 else ''} received on {self.sub.topic_name}; "
+                              f"at least {self.min_sets} are needed")
         try:
             res = identify_scope(self.model, data, self.config, self.model_scope)
         except CalibError as exc:
-            return self._fail(response, str(exc))
+            return self._fail(response, Refusal.BAD_DATA, str(exc))
         doc = result_dict(res, data)
         self.result_pub.publish(String(data=dumps(doc)))
         if not res.ok:
-            return self._fail(response, "not usable: " + "; ".join(res.warnings) + " (" + summary(res) + ")")
+            return self._fail(response, Refusal.NOT_USABLE,
+                              "not usable: " + "; ".join(res.warnings) + " (" + summary(res) + ")")
         try:
             path = self._write(result_yaml(res, model_name=self.model.name,
                                            source=f"topic {self.sub.topic_name} ({n} joint sets)",
@@ -268,7 +271,7 @@ class CalibrationService(CalibNode):
             write_new(path.with_suffix(".urdf"), urdf_fragment(self.model, res))
             write_new(path.with_name(path.stem + "_corrections.csv"), correction_table(res))
         except CalibError as exc:
-            return self._fail(response, f"{summary(res)}; but the result was not saved: {exc}")
+            return self._fail(response, Refusal.NOT_SAVED, f"{summary(res)}; but the result was not saved: {exc}")
         msg = JointState()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.name = list(self.model.joint_names[1:6])

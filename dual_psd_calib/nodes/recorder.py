@@ -30,6 +30,7 @@ from trajectory_msgs.msg import JointTrajectory
 from ..core.checks import plain_name
 from ..core.jointsets import reading_problem
 from ..core.model import load_model
+from ..core.refusals import Refusal
 from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
@@ -360,19 +361,22 @@ class Recorder(CalibNode):
     def _record(self, request, response):
         now = self._now()
         stamp = self.get_clock().now()
-        reasons = []
+        reasons, codes = [], []
         still = self.still.still(now)
         if not still:
             # A message with other joints (a second publisher, e.g. a gripper) does no harm while
             # ours keep coming; when they don't, it is probably why.
             reasons.append(f"{self.name_problem}; {still.reason}" if self.name_problem else still.reason)
+            codes.append(still.code)
         self._sync_spots()
         centred = self.spots.centred(now)
         if not centred:
             reasons.append(centred.reason)
+            codes.append(centred.code)
         if reasons:
+            # The code of the first reason: the arm before the spots (a moving arm explains both).
             response.success = False
-            response.message = "not recorded: " + "; ".join(reasons)
+            response.message = (codes[0] or Refusal.NO_DATA).message("not recorded: " + "; ".join(reasons))
             self.get_logger().info(response.message)
             return response
         with np.errstate(over="ignore", invalid="ignore"):
@@ -381,7 +385,7 @@ class Recorder(CalibNode):
         problem = reading_problem(q, self.joint_names, self.model.lower_rad, self.model.upper_rad)
         if problem:
             response.success = False
-            response.message = f"not recorded: {problem} (averaged over the settle window)"
+            response.message = Refusal.BAD_READING.message(f"not recorded: {problem} (averaged over the settle window)")
             self.get_logger().warning(response.message)
             return response
         s1, s2 = self.spots.mean(now)
@@ -401,7 +405,7 @@ class Recorder(CalibNode):
         except CalibError as exc:
             self._bag_failed(exc)
             response.success = False
-            response.message = f"not recorded: {exc}"
+            response.message = Refusal.BAG.message(f"not recorded: {exc}")
             self.get_logger().error(response.message)
             return response
         self.bag_error = ""
@@ -464,9 +468,10 @@ class Recorder(CalibNode):
             return ERROR, self.bag_error, values
         if not still and self.name_problem:
             return WARN, f"{self.name_problem}; {still.reason}", values
-        if "stale" in still.reason or "no joint_states" in still.reason:
+        # Data missing or late is a warning; an arm moving or a spot off centre is the normal not-yet.
+        if still.code in (Refusal.STALE, Refusal.NO_DATA):
             return WARN, still.reason, values
-        if "stale" in centred.reason or "no spots" in centred.reason or "no PSD" in centred.reason:
+        if centred.code in (Refusal.STALE, Refusal.NO_DATA):
             return WARN, centred.reason, values
         text = f"{len(self.recorded)} joint sets; {self.labels.current}; " + \
             ("ready to record" if still and centred else "not ready: " + "; ".join(
