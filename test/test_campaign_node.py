@@ -110,7 +110,7 @@ def test_campaign_across_joint_6_half_turn_with_best_effort_sensors_and_an_unrea
     assert 0 < float(aim["largest_command_step_rad"]) <= v_limit * (1 + 1e-6), aim
     assert int(aim["joint_states_dropped"]) > 10
     assert ros.procs.procs[3][1].poll() is None                   # the aimer is alive
-    assert "positions; dropped" in ros.procs.log("aimer")
+    assert "5 positions for 6 joint names; dropped" in ros.procs.log("aimer")
 
 
 def test_cancel_mid_campaign_keeps_what_was_recorded_and_services_answer_meanwhile(ros, cell, tmp_path):

@@ -170,3 +170,27 @@ def test_verdicts_carry_their_code():
     assert det.still(0.0).code is Refusal.NO_DATA
     mon = SpotMonitor(5e-6, 0.2, window_s=0.3)
     assert mon.centred(0.0).code is Refusal.NO_DATA
+
+
+def test_joint_state_map_rules():
+    """One set of rules for joint states and joint sets (every node and bag reading use it)."""
+    import pytest
+    from dual_psd_calib.core.joint_state import JointStateError, JointStateMap
+    names = [f"joint_{i}" for i in range(1, 7)]
+    m = JointStateMap(names)
+    q = m.positions(["gripper", *reversed(names)], [9.0, 6, 5, 4, 3, 2, 1])       # extra joint, any order
+    assert q.tolist() == [1, 2, 3, 4, 5, 6]
+    assert m.positions([], [1, 2, 3, 4, 5, 6]).tolist() == [1, 2, 3, 4, 5, 6]   # unnamed, one per joint
+    assert m.velocities(names, []) is None and m.velocities(names, [1.0] * 6).tolist() == [1.0] * 6
+    for bad_names, pos, text in ((names, [0.0] * 5, "5 positions for 6 joint names"),
+                                 (names[:5] + ["joint_1"], [0.0] * 6, "duplicate joint names"),
+                                 (names[:5], [0.0] * 5, "expected"),
+                                 ([], [0.0] * 5, "without joint names"),
+                                 (names, [0.0] * 5 + [float("nan")], "non-finite")):
+        with pytest.raises(JointStateError, match=text):
+            m.positions(bad_names, pos)
+    exact = JointStateMap(names, exact=True)
+    with pytest.raises(JointStateError, match="expected"):
+        exact.positions(["gripper", *names], [0.0] * 7)                          # a joint set names exactly six
+    with pytest.raises(JointStateError):
+        exact.positions([], [0.0] * 6)

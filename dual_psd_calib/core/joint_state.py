@@ -1,9 +1,10 @@
-"""A JointState's names and values in the model's joint order, with one set of rules and messages.
+"""A JointState's names and values in the model's joint order: one set of rules and messages.
 
-Drivers publish joint states in their own order, sometimes with extra joints
-(a gripper), sometimes with fewer velocities than names. A message that does
-not say where every model joint is gets refused with a reason, never half
-used and never an exception other than :class:`JointStateError`.
+Used by every node that reads joint states or joint sets and by bag reading. Drivers publish joint
+states in their own order, sometimes with extra joints (a gripper) and sometimes with fewer
+velocities than names; a joint set (the calibration contract) names exactly the six joints. A
+message that does not say where every joint is gets refused with a reason, never half used and
+never an exception other than :class:`JointStateError`.
 """
 
 from __future__ import annotations
@@ -16,43 +17,57 @@ from ..errors import InputError
 
 
 class JointStateError(InputError):
-    """A joint-state message that cannot be used (its reason says why)."""
+    """A joint-state message that cannot be used (its text says why)."""
 
 
 class JointStateMap:
-    """Maps (name, position, velocity) of a JointState onto a model's joints."""
+    """Maps (name, position, velocity) of a JointState onto ``joint_names``.
 
-    def __init__(self, joint_names: Sequence[str]):
+    ``exact``: the message must name exactly these joints (a joint set); otherwise extra joints
+    are allowed, and a message without names but with exactly one position per joint is taken in
+    this order (some drivers send no names).
+    """
+
+    def __init__(self, joint_names: Sequence[str], *, exact: bool = False):
         self.joint_names = tuple(joint_names)
+        self.exact = exact
         self._cache: tuple[tuple[str, ...], list[int]] | None = None
 
-    def _index(self, names: Sequence[str]) -> list[int]:
-        names = tuple(names)
+    def index(self, names: Sequence[str], n_positions: int) -> list[int]:
+        """Where each of our joints is in a message with ``names`` and ``n_positions`` positions."""
+        names = tuple(str(n) for n in names)
+        n = len(self.joint_names)
+        if not names:
+            if self.exact or n_positions != n:
+                raise JointStateError(f"{n_positions} positions without joint names (need {n} named joints)")
+            return list(range(n))
+        if n_positions != len(names):
+            raise JointStateError(f"{n_positions} positions for {len(names)} joint names")
         if self._cache is not None and self._cache[0] == names:
             return self._cache[1]
         if len(set(names)) != len(names):
-            raise JointStateError("joint_states names a joint twice")
-        where = {n: i for i, n in enumerate(names)}
-        missing = [n for n in self.joint_names if n not in where]
-        if missing:
-            raise JointStateError(f"joint_states without {', '.join(missing)} (has {', '.join(names) or 'no names'})")
-        idx = [where[n] for n in self.joint_names]
+            raise JointStateError(f"duplicate joint names {list(names)}")
+        where = {name: i for i, name in enumerate(names)}
+        missing = [j for j in self.joint_names if j not in where]
+        if missing or (self.exact and len(names) != n):
+            raise JointStateError(f"joint names {list(names)}, expected {list(self.joint_names)}")
+        idx = [where[j] for j in self.joint_names]
         self._cache = (names, idx)
         return idx
 
     def positions(self, names: Sequence[str], position: Sequence[float]) -> np.ndarray:
-        """The model joints' positions [rad]; JointStateError when they are not all there and finite."""
-        if len(position) != len(names):
-            raise JointStateError(f"joint_states with {len(names)} names and {len(position)} positions")
-        idx = self._index(names)
-        q = np.asarray(position, dtype=float)[idx]
+        """Our joints' positions [rad]; JointStateError when they are not all there and finite."""
+        q = np.asarray(position, dtype=float)
+        q = q[self.index(names, q.size)]
         if not np.isfinite(q).all():
-            raise JointStateError("joint_states with a non-finite position")
+            raise JointStateError("a non-finite joint position")
         return q
 
     def velocities(self, names: Sequence[str], velocity: Sequence[float]) -> np.ndarray | None:
-        """The model joints' velocities, or None when the message carries none (or not one per name)."""
-        if len(velocity) != len(names):
+        """Our joints' velocities, or None when the message carries none (or not one per name, or NaN)."""
+        v = np.asarray(velocity, dtype=float)
+        try:
+            v = v[self.index(names, v.size)]
+        except JointStateError:
             return None
-        v = np.asarray(velocity, dtype=float)[self._index(names)]
         return v if np.isfinite(v).all() else None

@@ -22,6 +22,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify_scope
+from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
 from ..core.refusals import Refusal
 from ..core.model import load_model
@@ -137,6 +138,7 @@ class CalibrationService(CalibNode):
         self.labels: list[str] = []
         self.stamps: list[int] = []
         self._filter = JointSetFilter(self.model.joint_names, self.model.lower_rad, self.model.upper_rad)
+        self._joints = JointStateMap(self.model.joint_names, exact=True)
         self.rejected = 0
         self.duplicates = 0
         self.last_summary = "no identification yet"
@@ -190,16 +192,13 @@ class CalibrationService(CalibNode):
 
     def _on_joint_set(self, msg: JointState) -> None:
         try:
-            names = [str(n) for n in msg.name]
-            pos = np.asarray(msg.position, dtype=float)
             label = str(msg.header.frame_id)
             stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-            expected = self.model.joint_names
-            if len(names) != len(expected) or set(names) != set(expected):
-                return self._reject(f"joint names {names}, expected {list(expected)}")
-            if pos.shape != (len(names),):
-                return self._reject(f"{pos.size} positions for {len(names)} joint names")
-            row = pos[[names.index(n) for n in expected]]
+            try:
+                # Non-finite readings are the filter's to judge, with bag reading's words.
+                row = np.asarray(msg.position, dtype=float)[self._joints.index(msg.name, len(msg.position))]
+            except JointStateError as exc:
+                return self._reject(str(exc))
             if not label.strip():
                 return self._reject("empty header.frame_id (the placement label)")
             with self._lock:

@@ -38,6 +38,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
+from ..core.joint_state import JointStateError, JointStateMap
 from ..core.sensors import QuadrantPSD
 from ..sim.simcell import SimCell, load_cell
 from ..device.protocol import CAUSES, FrameError, SequenceTracker, parse_line
@@ -196,7 +197,7 @@ class SimSource(SpotSource):
 
         # Latest usable joint state: (q (6,), monotonic receive time); one reference, swapped atomically.
         self._latest: tuple[np.ndarray, float] | None = None
-        self._index_cache: tuple[tuple, list[int] | None, str] = ((None,), None, "")
+        self._joints = JointStateMap(self.joint_names)
         self.n_rejected = 0
         self.reject_reason = ""
         self._state = "none"          # none | fresh | stale: for one log line per change
@@ -215,33 +216,11 @@ class SimSource(SpotSource):
 
     # -- joint states ----------------------------------------------------
 
-    def _indices(self, names: tuple[str, ...], n_pos: int) -> tuple[list[int] | None, str]:
-        key = (names, n_pos)
-        cached_key, idx, reason = self._index_cache
-        if cached_key == key:
-            return idx, reason
-        if not names:
-            idx, reason = (list(range(6)), "") if n_pos == 6 else (None, f"{n_pos} unnamed positions (need 6)")
-        else:
-            where = {n: i for i, n in enumerate(names)}
-            missing = [n for n in self.joint_names if n not in where]
-            if missing:
-                idx, reason = None, f"joint state without {', '.join(missing)}"
-            else:
-                idx, reason = [where[n] for n in self.joint_names], ""
-        self._index_cache = (key, idx, reason)
-        return idx, reason
-
     def _on_joint_state(self, msg: JointState) -> None:
-        idx, reason = self._indices(tuple(msg.name), len(msg.position))
-        if idx is not None and max(idx) >= len(msg.position):
-            idx, reason = None, f"joint state with {len(msg.name)} names but {len(msg.position)} positions"
-        if idx is None:
-            self._reject(reason)
-            return
-        q = np.asarray(msg.position, dtype=float)[idx]
-        if not np.all(np.isfinite(q)):
-            self._reject("non-finite joint position")
+        try:
+            q = self._joints.positions(msg.name, msg.position)
+        except JointStateError as exc:
+            self._reject(str(exc))
             return
         self._latest = (q, time.monotonic())
 

@@ -28,6 +28,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core.checks import plain_name
+from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import reading_problem
 from ..core.model import load_model
 from ..core.refusals import Refusal
@@ -146,8 +147,7 @@ class Recorder(CalibNode):
         self.recorded: list[str] = []                # placement label of each joint set recorded
         self.name_problem = ""                       # why the last joint_states could not be used
         self.bag_error = ""
-        self._index: list[int] | None = None
-        self._index_key: tuple | None = None
+        self._joints = JointStateMap(self.joint_names)
 
         self.pub = self.create_publisher(JointState, JOINT_SETS, LATCHED)
         self.joint_sets_topic = self.pub.topic_name
@@ -328,28 +328,16 @@ class Recorder(CalibNode):
                 self.spots.add_one(psd, self._time_of(stamp_ns, t_ns), (x, y))
 
     def _on_joint_states(self, msg: JointState, t_ns: int) -> None:
-        names = tuple(msg.name)
-        key = (names, len(msg.position))
-        if key != self._index_key:
-            self._index_key = key
-            self._index = None
-            if len(msg.position) != len(names):
-                self.name_problem = f"joint_states has {len(names)} names but {len(msg.position)} positions"
-            elif len(set(names)) != len(names):
-                self.name_problem = f"joint_states has duplicate joint names {list(names)}"
-            elif not set(self.joint_names) <= set(names):
-                missing = [n for n in self.joint_names if n not in names]
-                self.name_problem = (f"joint names don't match: joint_states has {list(names)}, expected "
-                                     f"{list(self.joint_names)} (missing {', '.join(missing)})")
-            else:
-                self.name_problem = ""
-                self._index = [names.index(n) for n in self.joint_names]
-            if self.name_problem:
-                self.get_logger().warning(self.name_problem, throttle_duration_sec=5.0)
-        if self._index is None:
+        try:
+            q = self._joints.positions(msg.name, msg.position)
+        except JointStateError as exc:
+            problem = f"joint_states: {exc}"
+            if problem != self.name_problem:
+                self.get_logger().warning(problem, throttle_duration_sec=5.0)
+            self.name_problem = problem
             return
-        q = [msg.position[i] for i in self._index]
-        v = [msg.velocity[i] for i in self._index] if len(msg.velocity) == len(names) else None
+        self.name_problem = ""
+        v = self._joints.velocities(msg.name, msg.velocity)
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         self.still.add(self._time_of(stamp_ns, t_ns), q, v)
 

@@ -21,6 +21,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from ..sim.robot_sim import EncoderModel, JointFollower
+from ..core.joint_state import JointStateError, JointStateMap
 from ..sim.simcell import load_cell
 from ..errors import InputError
 from . import common
@@ -43,6 +44,8 @@ class SimRobot(CalibNode):
         self.cell = load_cell(p["cell_file"] or None)
         self.model = self.cell.model
         self.joint_names = list(self.model.joint_names)
+        # A trajectory names exactly the arm's joints (in any order), as ros2_control's controller wants.
+        self._joints = JointStateMap(self.joint_names, exact=True)
         q0 = self._initial_positions(p)
         self.follower = JointFollower.from_model(self.model, q0, velocity_scale=p["velocity_scale"],
                                                  max_acceleration_rad_s2=p["max_acceleration_rad_s2"])
@@ -174,14 +177,12 @@ class SimRobot(CalibNode):
                 return self._reject(f"joint names {names}, expected {self.joint_names}")
             self.follower.stop()            # ros2_control: an empty trajectory means stop and hold
             return
-        if len(set(names)) != len(names) or sorted(names) != sorted(self.joint_names):
-            return self._reject(f"joint names {names}, expected {self.joint_names}")
-        order = [names.index(n) for n in self.joint_names]
-        n = len(names)
         times, points = [], []
         for k, pt in enumerate(msg.points):
-            if len(pt.positions) != n:
-                return self._reject(f"point {k}: {len(pt.positions)} positions for {n} joint names")
+            try:
+                order = self._joints.index(names, len(pt.positions))
+            except JointStateError as exc:
+                return self._reject(f"point {k}: {exc}")
             times.append(pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9)
             points.append([pt.positions[i] for i in order])
         times = np.asarray(times)
