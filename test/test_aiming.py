@@ -251,3 +251,27 @@ def test_cancel_stops_between_moves_and_keeps_what_was_recorded(cell):
     assert fake.moves == stop["moves"]                 # not one move after the cancel
     with pytest.raises(CampaignCancelled):
         aimer.aim()
+
+
+def test_spot_settler_waits_for_agreeing_blocks_and_averages_near_the_centre():
+    """core.settling (the aimer's measurement): drifting blocks are not a result; settled ones are;
+    near the centre three blocks are averaged; NaN counts as lost only once confirmed."""
+    from dual_psd_calib.core.settling import SpotSettler
+    far = SpotSettler(block=5, tolerance_m=4e-6, fine_below_m=2e-5)
+    far.add([np.full(4, 1e-3 + k * 1e-5) for k in range(10)])          # drifting 50 um per block
+    assert far.result(0.0) is None
+    far.add([np.full(4, 1.2e-3)] * 10)
+    assert np.allclose(far.result(0.0), 1.2e-3)
+    rng = np.random.default_rng(3)
+    near = SpotSettler(block=5, tolerance_m=4e-6, fine_below_m=2e-5)
+    samples = [np.full(4, 1e-6) + rng.normal(0, 1e-6, 4) for _ in range(10)]
+    near.add(samples)
+    assert near.result(0.0) is None                                    # two blocks: wait for a third
+    more = [np.full(4, 1e-6) + rng.normal(0, 1e-6, 4) for _ in range(10)]
+    near.add(more)
+    out = near.result(0.0)
+    assert np.allclose(out, np.mean(samples[5:] + more, axis=0))        # blocks 2..4: 15 samples
+    lost = SpotSettler(block=2, tolerance_m=4e-6, fine_below_m=2e-5, nan_confirm_s=0.3)
+    lost.add([np.full(4, np.nan)] * 4)
+    assert lost.result(10.0) is None and lost.result(10.2) is None
+    assert np.isnan(lost.result(10.31)).all()

@@ -35,6 +35,7 @@ from ..core.joint_state import JointStateError, JointStateMap
 from ..core.model import load_model
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..core.refusals import TRANSIENT, Refusal, code_of
+from ..core.settling import SpotSettler
 from ..errors import AimingError, CalibError, InputError
 from . import common
 from .common import CalibNode
@@ -333,21 +334,15 @@ class AimerNode(CalibNode):
                 self._cond.wait(min(left, 0.004, max(0.0, next_hold - time.monotonic())))
 
     def measure(self) -> np.ndarray:
-        """The spots where the arm now is: a mean of spot pairs, once it stops changing.
+        """The spots where the arm now is (core.settling.SpotSettler over fresh pairs).
 
-        Only pairs stamped after the arm was seen still count, and two
-        consecutive blocks of ``spot_samples`` must agree, so a sample the PSD
-        computed from an older joint state (transport latency under load)
-        cannot slip in. Near the centre three blocks are averaged: there the
-        aimed/not-aimed decision is against the sensor noise.
+        Only pairs stamped after the arm was seen still count, so a sample the PSD computed from an
+        older joint state (transport latency under load) cannot slip in.
         """
-        n = self.p["spot_samples"]
-        tol = self.p["stable_tolerance_m"]
+        settler = SpotSettler(self.p["spot_samples"], self.p["stable_tolerance_m"], self.fine_below_m,
+                              NAN_CONFIRM_S)
         deadline = time.monotonic() + self.p["spot_timeout_s"]
-        fresh: list[np.ndarray] = []
         seen = 0.0                                      # receive time of the last pair taken
-        blocks: list[np.ndarray] = []
-        nan_since = None
         while True:
             with self._cond:
                 new = []
@@ -359,25 +354,10 @@ class AimerNode(CalibNode):
                 new.reverse()
             if new:
                 seen = new[-1][0]
-                fresh.extend(pair for _t, pair in new)
-            while len(fresh) >= (len(blocks) + 1) * n:
-                blocks.append(np.mean(fresh[len(blocks) * n:(len(blocks) + 1) * n], axis=0))
-            for k in range(1, len(blocks)):
-                a, b = blocks[k - 1], blocks[k]
-                if not (np.isfinite(a).all() or np.isfinite(b).all()):
-                    # NaN twice running. Lost (the core refuses it) once that lasts NAN_CONFIRM_S: a loaded
-                    # machine can stall the joint states long enough for the driver to blank a few samples.
-                    nan_since = nan_since if nan_since is not None else time.monotonic()
-                    if time.monotonic() - nan_since >= NAN_CONFIRM_S:
-                        return b
-                    continue
-                if np.isfinite(a).all() and np.isfinite(b).all() and \
-                        np.max(np.abs(b - a)) <= max(tol, 0.02 * np.max(np.abs(b))):
-                    if np.max(np.abs(b)) > self.fine_below_m:
-                        return b
-                    if len(blocks) >= k + 3:
-                        return np.mean(blocks[k:k + 3], axis=0)
-                    break                              # settled near the centre: wait for more samples
+                settler.add(pair for _t, pair in new)
+            out = settler.result(time.monotonic())
+            if out is not None:
+                return out
             if self._cancel.is_set() and not self.context.ok():
                 raise CampaignCancelled("the node is shutting down")
             if time.monotonic() > deadline:
