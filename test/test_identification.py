@@ -197,3 +197,31 @@ def test_pure_gauss_newton_on_normal_data(cell):
     res = identify(cell.model, simulate_campaign(cell).joint_sets)
     assert res.lm_steps == 0 and res.iterations <= 5
     assert not any("beyond" in w for w in res.warnings)
+
+
+def test_one_set_of_identification_options_for_cli_and_service():
+    """IdentificationConfig.from_options holds the defaults; the CLI and the service's parameters agree with it."""
+    import argparse
+    from dual_psd_calib.cli.main import _config, build_parser
+    from dual_psd_calib.core.identification import IdentificationConfig
+    from dual_psd_calib.core.model import load_model
+    default = IdentificationConfig.from_options()
+    assert default == IdentificationConfig()
+    args = build_parser().parse_args(["identify", "bag"])
+    assert isinstance(args, argparse.Namespace) and _config(args, load_model()) == default
+    args = build_parser().parse_args(["identify", "bag", "--sigma-psd-um", "3", "--psd1-clearance-m", "0.2",
+                                      "--loss", "huber", "--loss-scale", "2"])
+    cfg = _config(args, load_model())
+    assert cfg == IdentificationConfig.from_options(sigma_psd_m=3e-6, psd1_clearance_m=0.2, loss="huber",
+                                                    loss_scale=2.0)
+    assert cfg.station_offsets_m == pytest.approx((0.2, 0.26))
+    import yaml
+    from pathlib import Path
+    raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml")
+                         .read_text())
+    p = next(iter(raw.values()))["ros__parameters"]
+    assert (p["sigma_psd_m"], p["psd1_clearance_m"], p["loss_scale"]) == \
+        (default.sigma_psd_m, default.station_offsets_m[0], default.loss_scale)
+    assert p["separation_m"] == pytest.approx(default.station_offsets_m[1] - default.station_offsets_m[0])
+    with pytest.raises(Exception, match="separation_m must be a positive number"):
+        IdentificationConfig.from_options(separation_m=0.0)

@@ -19,19 +19,18 @@ from ..errors import CalibError, InputError
 
 
 def _config(args, model):
-    from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig
+    from ..core.identification import IdentificationConfig
     for name in ("sigma_q_deg", "sigma_psd_um", "psd1_clearance_m", "separation_m"):
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
-    return IdentificationConfig(
-        parameters=MOUNT_PARAMETERS if args.estimate_mount else OFFSET_PARAMETERS,
-        method=args.method,
-        sigma_q_rad=None if args.sigma_q_deg is None else np.radians(args.sigma_q_deg),
-        sigma_psd_m=2e-6 if args.sigma_psd_um is None else args.sigma_psd_um * 1e-6,
-        station_offsets_m=(args.psd1_clearance_m or 0.18, (args.psd1_clearance_m or 0.18) + (args.separation_m or 0.06)),
-        loss=args.loss, loss_scale=args.loss_scale,
-    )
+    # Only what was given: the defaults are from_options' (the service's parameters share them).
+    given = {"sigma_q_rad": None if args.sigma_q_deg is None else float(np.radians(args.sigma_q_deg)),
+             "sigma_psd_m": None if args.sigma_psd_um is None else args.sigma_psd_um * 1e-6,
+             "psd1_clearance_m": args.psd1_clearance_m, "separation_m": args.separation_m}
+    return IdentificationConfig.from_options(
+        estimate_mount=args.estimate_mount, method=args.method, loss=args.loss,
+        **{k: v for k, v in {**given, "loss_scale": args.loss_scale}.items() if v is not None})
 
 
 def _with_reference_length(model, args):
@@ -447,7 +446,7 @@ def _identification_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
     p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
                    help="robust loss of each joint set's whitened residual (default linear: least squares)")
-    p.add_argument("--loss-scale", type=float, default=3.0,
+    p.add_argument("--loss-scale", type=float, default=None,
                    help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
     p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
                    help="offsets: the joint zero offsets (default); full: the identifiable base parameters of "

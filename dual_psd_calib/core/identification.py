@@ -106,6 +106,28 @@ class IdentificationConfig:
                 and self.outlier_threshold > 0):
             raise DataError("loss_scale and outlier_threshold must be positive")
 
+    @classmethod
+    def from_options(cls, *, estimate_mount: bool = False, method: str = "symmetric", sigma_q_rad: float | None = None,
+                     sigma_psd_m: float = 2e-6, psd1_clearance_m: float = 0.18, separation_m: float = 0.06,
+                     loss: str = "linear", loss_scale: float = 3.0) -> "IdentificationConfig":
+        """The configuration of the user-facing options: the CLI's identify/validate/report and the
+        calibration_service's parameters build it here (one set of defaults and checks).
+
+        ``sigma_q_rad`` None: the model's encoder noise. The residual's stations are PSD1
+        (``psd1_clearance_m`` beyond the most forward laser position) and PSD2's mirror image
+        ``separation_m`` further on.
+        """
+        for name, v in (("sigma_psd_m", sigma_psd_m), ("psd1_clearance_m", psd1_clearance_m),
+                        ("separation_m", separation_m), ("loss_scale", loss_scale)):
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise DataError(f"{name} must be a positive number, got {v}")
+        if sigma_q_rad is not None and not (np.isfinite(sigma_q_rad) and sigma_q_rad >= 0):
+            raise DataError(f"sigma_q_rad must be a non-negative number, got {sigma_q_rad}")
+        return cls(parameters=MOUNT_PARAMETERS if estimate_mount else OFFSET_PARAMETERS, method=method,
+                   sigma_q_rad=None if sigma_q_rad is None else float(sigma_q_rad), sigma_psd_m=float(sigma_psd_m),
+                   station_offsets_m=(float(psd1_clearance_m), float(psd1_clearance_m) + float(separation_m)),
+                   loss=loss, loss_scale=float(loss_scale))
+
 
 @dataclass
 class IdentificationResult:

@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify_scope
+from ..core.identification import IdentificationConfig, identify_scope
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
 from ..core.refusals import Refusal
@@ -41,21 +41,16 @@ DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/results"
 def identification_config(*, estimate_mount: bool, method: str, sigma_q_rad: float, sigma_psd_m: float,
                           psd1_clearance_m: float, separation_m: float, loss: str = "linear",
                           loss_scale: float = 3.0) -> IdentificationConfig:
-    """The IdentificationConfig of these parameters: the same options as ``dual-psd-calib identify``."""
-    for name, v in (("sigma_psd_m", sigma_psd_m), ("psd1_clearance_m", psd1_clearance_m),
-                    ("separation_m", separation_m)):
-        if not (math.isfinite(v) and v > 0):
-            raise InputError(f"parameter {name} must be a positive number, got {v}")
+    """The IdentificationConfig of these parameters (sigma_q_rad < 0: the model's), as the CLI builds it."""
     if not math.isfinite(sigma_q_rad):
         raise InputError(f"parameter sigma_q_rad must be a number (< 0: the model's), got {sigma_q_rad}")
-    return IdentificationConfig(
-        parameters=MOUNT_PARAMETERS if estimate_mount else OFFSET_PARAMETERS,
-        method=method,
-        sigma_q_rad=None if sigma_q_rad < 0 else float(sigma_q_rad),
-        sigma_psd_m=float(sigma_psd_m),
-        station_offsets_m=(float(psd1_clearance_m), float(psd1_clearance_m) + float(separation_m)),
-        loss=loss, loss_scale=float(loss_scale),
-    )
+    try:
+        return IdentificationConfig.from_options(
+            estimate_mount=estimate_mount, method=method, sigma_q_rad=None if sigma_q_rad < 0 else sigma_q_rad,
+            sigma_psd_m=sigma_psd_m, psd1_clearance_m=psd1_clearance_m, separation_m=separation_m, loss=loss,
+            loss_scale=loss_scale)
+    except CalibError as exc:
+        raise InputError(f"parameters: {exc}") from None
 
 
 def summary(res, path: Path | None = None) -> str:
@@ -107,16 +102,18 @@ class CalibrationService(CalibNode):
                          "residual: symmetric line deviations, or the paper's ratios", choices=("symmetric", "paper"))
         sigma_q = declare(self, "sigma_q_rad", -1.0, "encoder noise per joint [rad] (< 0: the model's)",
                           lo=-1.0, hi=0.1)
-        sigma_psd = declare(self, "sigma_psd_m", 2e-6, "PSD spot noise [m]", lo=1e-9, hi=1e-2)
-        clearance = declare(self, "psd1_clearance_m", 0.18,
+        d = IdentificationConfig.from_options()           # the defaults, shared with the CLI
+        sigma_psd = declare(self, "sigma_psd_m", d.sigma_psd_m, "PSD spot noise [m]", lo=1e-9, hi=1e-2)
+        clearance = declare(self, "psd1_clearance_m", d.station_offsets_m[0],
                             "PSD1 distance beyond the closest laser position [m]", lo=1e-3, hi=10.0)
-        separation = declare(self, "separation_m", 0.06, "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0)
+        separation = declare(self, "separation_m", round(d.station_offsets_m[1] - d.station_offsets_m[0], 12),
+                             "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0)
         out = declare(self, "output_dir", DEFAULT_OUTPUT_DIR,
                       "directory for the result YAML files, one new file per identification (~ expanded; "
                       "created if missing)")
         loss = declare(self, "loss", "linear", "robust loss of each joint set's whitened residual "
                        "(huber/cauchy: one bad aim cannot spoil the fit)", choices=("linear", "huber", "cauchy"))
-        loss_scale = declare(self, "loss_scale", 3.0, "where the robust loss leaves the quadratic, in whitened "
+        loss_scale = declare(self, "loss_scale", d.loss_scale, "where the robust loss leaves the quadratic, in whitened "
                              "units (1 = one noise sigma)", lo=0.1, hi=100.0)
         self.model_scope = declare(self, "model_scope", "offsets",
                                    "offsets: the joint zero offsets; full: the identifiable base parameters of the "
