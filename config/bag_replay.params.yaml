@@ -14,3 +14,5 @@
     exit_at_end: false
     # Wait this long before the first message, so subscribers are connected [s] (0 .. 60).
     start_delay_s: 1.0
+    # Publish /clock from the bag's time, for nodes with use_sim_time:=true.
+    clock: false

@@ -178,3 +178,40 @@ def test_bag_replay_bad_input_exits_2_with_one_line(ros, tmp_path, case):
     assert "Traceback" not in p.stderr + p.stdout
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "fatal" in lines[0], p.stderr
+
+
+def test_replay_with_clock_into_a_service_on_sim_time(ros, tmp_path, cell):
+    """bag_replay --clock publishes the bag's time on /clock; a calibration_service with use_sim_time:=true
+    identifies from the replayed joint sets and stamps its offsets in the bag's time, not the wall clock."""
+    import json
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+    from dual_psd_calib.io.bag import write_joint_sets
+    from dual_psd_calib.sim.simcell import simulate_campaign
+    camp = simulate_campaign(cell)
+    t0 = 1_600_000_000_000_000_000                       # 2020: far from the wall clock
+    sets = camp.joint_sets
+    sets = type(sets)(sets.q_rad, sets.placements, sets.joint_names,
+                      stamps_ns=tuple(t0 + k * 200_000_000 for k in range(len(sets.q_rad))))
+    bag = write_joint_sets(tmp_path / "bag", sets)
+    ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path / 'results'}", "-p", "use_sim_time:=true")
+    ros.procs.start("bag_replay", "-p", f"bag:={bag}", "-p", "clock:=true", "-p", "rate:=4.0")
+    clocks, offsets = [], []
+    ros.node.create_subscription(Clock, "/clock", lambda m: clocks.append(m.clock.sec * 10 ** 9 + m.clock.nanosec), 10)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node.create_subscription(JointState, "/calibration/offsets", offsets.append, latched)
+    results = []
+    ros.node.create_subscription(String, "/calibration/result", lambda m: results.append(json.loads(m.data)), latched)
+    span = (len(sets.q_rad) - 1) * 200_000_000
+    assert ros.spin_until(lambda: clocks and clocks[-1] >= t0 + span, 60.0), clocks[-3:]
+    assert clocks == sorted(clocks) and clocks[0] >= t0
+    cli = ros.node.create_client(Trigger, "/calibration/identify")
+    res = ros.call(cli, Trigger.Request(), 60.0)
+    assert res.success, res.message
+    assert ros.spin_until(lambda: offsets and results, 10.0)
+    stamp = offsets[-1].header.stamp.sec * 10 ** 9 + offsets[-1].header.stamp.nanosec
+    assert t0 <= stamp <= t0 + span + 10 ** 9                # the bag's time
+    assert results[-1]["n_joint_sets"] == len(sets.q_rad)

@@ -75,8 +75,11 @@ def replay(
     stop: threading.Event | None = None,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
+    on_time: Callable[[int], None] | None = None,
 ) -> ReplayStats:
     """Publish the records of ``passes()`` (``(topic, time_ns, data)``, time ordered) with their timing.
+
+    ``on_time(t_ns)`` is told the bag time of each record just before it goes out (for /clock).
 
     ``passes`` is called once per pass (loop: again and again until ``stop``).
     The first record of every pass goes out at once; record k at
@@ -105,6 +108,8 @@ def replay(
                 stats.stopped = True
                 break
             stats.max_lag_s = max(stats.max_lag_s, clock() - due)
+            if on_time is not None:
+                on_time(t_ns)                   # the bag's time, before what was recorded at it
             publish(topic, data)
             stats.messages += 1
             stats.per_topic[topic] = stats.per_topic.get(topic, 0) + 1
@@ -122,7 +127,7 @@ def replay(
 
 
 def replay_bag(path: str | Path, publish: Callable[[str, bytes], None], config: ReplayConfig = ReplayConfig(),
-               *, stop: threading.Event | None = None) -> ReplayStats:
+               *, stop: threading.Event | None = None, on_time: Callable[[int], None] | None = None) -> ReplayStats:
     """Replay the bag at ``path`` (see :func:`replay`); raises BagError for a bad bag."""
     wanted = list(config.topics)
 
@@ -132,4 +137,4 @@ def replay_bag(path: str | Path, publish: Callable[[str, bytes], None], config: 
             for topic, t_ns, data in bag.messages(names):
                 yield topic.name, t_ns, data
 
-    return replay(one_pass, publish, config, stop=stop)
+    return replay(one_pass, publish, config, stop=stop, on_time=on_time)

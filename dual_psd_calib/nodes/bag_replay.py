@@ -49,6 +49,8 @@ def parse_cli(argv: list[str]) -> dict:
     parser.add_argument("--exit-at-end", action="store_true", default=None, dest="exit_at_end",
                         help="exit when the bag has been played (default: keep latched topics up)")
     parser.add_argument("--topics", nargs="+", help="only these topics (default: all)")
+    parser.add_argument("--clock", action="store_true", default=None,
+                        help="publish /clock from the bag's time (for nodes with use_sim_time:=true)")
     args = parser.parse_args(remove_ros_args(argv)[1:])
     return {k: v for k, v in vars(args).items() if v is not None}
 
@@ -66,6 +68,8 @@ class BagReplay(CalibNode):
         topics = declare(self, "topics", [""], "only these topics (['']: all)")
         self.exit_at_end = bool(cli.get("exit_at_end", declare(
             self, "exit_at_end", False, "exit when the bag has been played (false: keep latched topics up)")))
+        clock = declare(self, "clock", False, "publish /clock (rosgraph_msgs/Clock) from the bag's time, at most "
+                        "every 25 ms of bag time and before every message, for nodes with use_sim_time:=true")
         delay = declare(self, "start_delay_s", 1.0,
                         "wait this long before the first message, so subscribers are connected [s]", lo=0.0, hi=60.0)
         # A replay is set up once: every change at run time is refused, with the reason.
@@ -105,6 +109,12 @@ class BagReplay(CalibNode):
         if self.recovered:
             self.get_logger().warning(f"bag {self.path}: {self.recovered}")
 
+        self._clock_pub = None
+        self._clock_ns = None
+        if bool(cli.get("clock", clock)):
+            from rosgraph_msgs.msg import Clock
+            self._clock_msg = Clock
+            self._clock_pub = self.create_publisher(Clock, "/clock", 10)
         self.stats: ReplayStats | None = None
         self.error = ""
         self.exit_code = 0
@@ -120,11 +130,21 @@ class BagReplay(CalibNode):
     def _publish(self, topic: str, data: bytes) -> None:
         self.pubs[topic].publish(data)
 
+    def _on_time(self, t_ns: int) -> None:
+        # Clocks only go forward: a loop starts the bag's time again, so /clock holds until it passes.
+        if self._clock_ns is not None and t_ns < self._clock_ns + 25_000_000:
+            return
+        self._clock_ns = t_ns
+        msg = self._clock_msg()
+        msg.clock.sec, msg.clock.nanosec = divmod(int(t_ns), 1_000_000_000)
+        self._clock_pub.publish(msg)
+
     def _play(self, delay: float) -> None:
         if self._stop.wait(delay):
             return
         try:
-            self.stats = replay_bag(self.path, self._publish, self.config, stop=self._stop)
+            self.stats = replay_bag(self.path, self._publish, self.config, stop=self._stop,
+                                    on_time=self._on_time if self._clock_pub is not None else None)
         except CalibError as exc:
             self.error = str(exc)
             self.exit_code = exc.exit_code
@@ -169,6 +189,10 @@ def main(args: list[str] | None = None) -> int:
         return int(exc.code or 0)
     except RCLError:                  # unparsable ROS arguments: run() says so, in one line, at rclpy.init
         pass
+    except rclpy_implementation.UnknownROSArgsError as exc:     # e.g. the bag given after --ros-args
+        print(f"[bag_replay] fatal: not ROS arguments: {exc} (give the bag before --ros-args, or -p bag:=...)",
+              file=sys.stderr)
+        return 2
     code = run(BagReplay, argv)
     return code
 
