@@ -16,7 +16,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -144,9 +143,8 @@ class CalibrationService(CalibNode):
         self.offsets_pub = self.create_publisher(JointState, OFFSETS, LATEST)
         self.result_pub = self.create_publisher(String, RESULT, LATEST)
         self.sub = self.create_subscription(JointState, JOINT_SETS, self._on_joint_set, LATCHED)
-        work = MutuallyExclusiveCallbackGroup()
-        self.create_service(Trigger, IDENTIFY, self._identify, callback_group=work)
-        self.create_service(Trigger, CLEAR, self._clear, callback_group=work)
+        self.create_service(Trigger, IDENTIFY, self._identify)
+        self.create_service(Trigger, CLEAR, self._clear)
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add("identification", self._diagnose)
         self.get_logger().info(

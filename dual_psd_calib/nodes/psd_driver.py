@@ -33,7 +33,6 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -201,9 +200,7 @@ class SimSource(SpotSource):
         self.n_rejected = 0
         self.reject_reason = ""
         self._state = "none"          # none | fresh | stale: for one log line per change
-        self._group_sub = MutuallyExclusiveCallbackGroup()
-        self._sub = node.create_subscription(JointState, self.topic, self._on_joint_state, STREAM_IN,
-                                             callback_group=self._group_sub)
+        self._sub = node.create_subscription(JointState, self.topic, self._on_joint_state, STREAM_IN)
         self._next: float | None = None   # monotonic time of the next sample due
         self._last_stamp_ns = 0
         self.n_dropped = 0                # samples given up after a stall longer than MAX_BACKLOG_S
