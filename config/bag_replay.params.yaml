@@ -1,18 +1,21 @@
-# Parameters of the bag_replay node, every one at its default.
-# ros2 run dual_psd_calib bag_replay BAG [--rate R] [--loop]   (the command line wins over these)
+# Parameters of the bag_replay node, at their defaults (SI units). Generated from the node's
+# declarations by `python -m dual_psd_calib.nodes.params_files`: edit the node, not this file.
+#   ros2 run dual_psd_calib bag_replay --ros-args --params-file bag_replay.params.yaml
+# Keyed /**/<node>: it applies under any namespace.
 /**/bag_replay:
   ros__parameters:
-    # The bag to replay: a rosbag2 directory, or a .mcap / .db3 file.
+    # the bag to replay (a rosbag2 directory or a .mcap / .db3 file).
     bag: ""
-    # Replay speed, x real time (0.01 .. 1000).
+    # replay speed, x real time. Range 0.01 .. 1000.
     rate: 1.0
-    # Replay again and again until stopped.
+    # replay again and again until stopped.
     loop: false
-    # Only these topics ([""]: all of the bag's).
+    # only these topics (['']: all).
     topics: [""]
-    # Exit when the bag has been played (false: keep the latched topics up until stopped).
+    # exit when the bag has been played (false: keep latched topics up).
     exit_at_end: false
-    # Wait this long before the first message, so subscribers are connected [s] (0 .. 60).
-    start_delay_s: 1.0
-    # Publish /clock from the bag's time, for nodes with use_sim_time:=true.
+    # publish /clock (rosgraph_msgs/Clock) from the bag's time, at most every 25 ms of bag time and before
+    # every message, for nodes with use_sim_time:=true.
     clock: false
+    # wait this long before the first message, so subscribers are connected [s]. Range 0 .. 60.
+    start_delay_s: 1.0

@@ -1,31 +1,62 @@
-# psd_driver: every parameter with its default.
-#   ros2 run dual_psd_calib psd_driver --ros-args --params-file config/psd_driver.params.yaml
+# Parameters of the psd_driver node, at their defaults (SI units). Generated from the node's
+# declarations by `python -m dual_psd_calib.nodes.params_files`: edit the node, not this file.
+#   ros2 run dual_psd_calib psd_driver --ros-args --params-file psd_driver.params.yaml
+# Keyed /**/<node>: it applies under any namespace.
 /**/psd_driver:
   ros__parameters:
-    mode: sim                 # spot source: sim (virtual dual-PSD of the sim cell) | serial (the device)
-    rate_hz: 500.0            # sim: spot publish rate [Hz], 1..5000 (run-time changeable)
-    stale_timeout_s: 0.5      # sim: a joint state older than this gives NaN spots [s] (run-time changeable)
-    # --- sim ---
-    cell_file: ""             # sim cell YAML; "" = the packaged config/sim_cell.yaml
-    saturation_m: 0.0         # sim: readings clip at +-this [m]; 0 = no saturation
-    placement: ""             # device placement label of the cell; "" = the first (run-time changeable)
-    noise_m: -1.0             # PSD noise, 1-sigma per axis [m]; < 0 = the cell's psd_noise_m (run-time changeable)
-    joint_states_topic: sim/true_joint_states   # the arm's true, noise-free joint positions (from sim_robot)
-    joint_names: [joint_1, joint_2, joint_3, joint_4, joint_5, joint_6]   # model order
-    seed: -1                  # seed of the PSD noise; -1 = from the cell's seed
-    # --- serial (the contract's $PSD2 / $PSQ frames) ---
-    port: /dev/ttyUSB0        # serial device path (a /dev/serial/by-id/... link survives replugging)
+    # spot source (one of: sim, serial). Read-only (set at start-up).
+    mode: "sim"
+    # serial device path (mode serial). Read-only (set at start-up).
+    port: "/dev/ttyUSB0"
+    # serial baud rate (mode serial). Range 1 .. 1e+07. Read-only (set at start-up).
     baudrate: 115200
-    frame_format: psd2        # psd2 | quadrant
-    min_intensity: 1.0        # a spot whose sum signal (quadrant: sum of currents) is below this is NaN (run-time changeable)
-    reconnect_period_s: 0.5   # retry opening a lost or missing port this often [s], 0.05..1
-    silence_timeout_s: 0.5    # port open but no valid frame for this long: ERROR in /diagnostics [s] (run-time changeable)
-    # quadrant model per PSD (frame_format quadrant): 1/e^2 spot radius, gap, gains of A B C D, half side
-    psd1_spot_radius_m: 1.0e-3
+    # serial frame format (mode serial) (one of: psd2, quadrant). Read-only (set at start-up).
+    frame_format: "psd2"
+    # a spot whose sum signal (or sum of quadrant currents) is below this is invalid: NaN (mode serial).
+    # Range 0 .. 1e+12.
+    min_intensity: 1.0
+    # retry opening a lost or missing port this often [s] (mode serial). Range 0.05 .. 1. Read-only (set
+    # at start-up).
+    reconnect_period_s: 0.5
+    # port open but no valid frame for this long: ERROR [s] (mode serial). Range 0.01 .. 60.
+    silence_timeout_s: 0.5
+    # quadrant model of PSD1: 1/e^2 spot radius [m] (frame_format quadrant). Range 1e-06 .. 0.05. Read-
+    # only (set at start-up).
+    psd1_spot_radius_m: 0.001
+    # quadrant model of PSD1: gap between quadrants [m]. Range 0 .. 0.01. Read-only (set at start-up).
     psd1_gap_m: 0.0
+    # quadrant model of PSD1: relative gains of quadrants A, B, C, D. Read-only (set at start-up).
     psd1_gains: [1.0, 1.0, 1.0, 1.0]
-    psd1_half_width_m: 5.0e-3
-    psd2_spot_radius_m: 1.0e-3
+    # quadrant model of PSD1: half side of the active area [m]. Range 1e-05 .. 0.1. Read-only (set at
+    # start-up).
+    psd1_half_width_m: 0.005
+    # quadrant model of PSD2: 1/e^2 spot radius [m] (frame_format quadrant). Range 1e-06 .. 0.05. Read-
+    # only (set at start-up).
+    psd2_spot_radius_m: 0.001
+    # quadrant model of PSD2: gap between quadrants [m]. Range 0 .. 0.01. Read-only (set at start-up).
     psd2_gap_m: 0.0
+    # quadrant model of PSD2: relative gains of quadrants A, B, C, D. Read-only (set at start-up).
     psd2_gains: [1.0, 1.0, 1.0, 1.0]
-    psd2_half_width_m: 5.0e-3
+    # quadrant model of PSD2: half side of the active area [m]. Range 1e-05 .. 0.1. Read-only (set at
+    # start-up).
+    psd2_half_width_m: 0.005
+    # sim cell YAML ('' = the packaged config/sim_cell.yaml). Read-only (set at start-up).
+    cell_file: ""
+    # device placement label of the sim cell ('' = the first; may be changed at run time).
+    placement: ""
+    # PSD reading noise, 1-sigma per axis [m] (< 0 = the cell's psd_noise_m). Range -1 .. 0.001.
+    noise_m: -1.0
+    # spot publish rate [Hz]. Range 1 .. 5000.
+    rate_hz: 500.0
+    # a joint state older than this gives NaN spots [s]. Range 0.001 .. 60.
+    stale_timeout_s: 0.5
+    # joint states the virtual PSD sees (sim: the arm's true, noise-free positions). Read-only (set at
+    # start-up).
+    joint_states_topic: "sim/true_joint_states"
+    # seed of the PSD noise (-1 = from the cell's seed). Range -1 .. 2.14748e+09. Read-only (set at start-
+    # up).
+    seed: -1
+    # readings clip at +-this [m] (0 = no saturation). Range 0 .. 0.1. Read-only (set at start-up).
+    saturation_m: 0.0
+    # the six joint names, in model order. Read-only (set at start-up).
+    joint_names: ["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6"]

@@ -1,19 +1,35 @@
-# Parameters of the sim_robot node, with their defaults (SI units).
+# Parameters of the sim_robot node, at their defaults (SI units). Generated from the node's
+# declarations by `python -m dual_psd_calib.nodes.params_files`: edit the node, not this file.
 #   ros2 run dual_psd_calib sim_robot --ros-args --params-file sim_robot.params.yaml
-# All are read at start-up (read-only afterwards).
+# Keyed /**/<node>: it applies under any namespace.
 /**/sim_robot:
   ros__parameters:
-    cell_file: ""                    # sim cell YAML; "" = the packaged config/sim_cell.yaml
-    rate_hz: 250.0                   # simulation and joint_states rate [Hz], 10..2000
-    command_interface: position      # position: forward_position_controller/commands
-                                     # trajectory: joint_trajectory_controller/joint_trajectory
-    max_acceleration_rad_s2: 30.0    # per-joint acceleration limit [rad/s^2], 0.1..1000
-    velocity_scale: 1.0              # fraction of the model's rated joint speeds, 0.01..1
-    encoder_noise_rad: 1.0e-05       # white reading noise std per sample [rad], 0..0.01
-    encoder_bias_rad: 1.7453292519943295e-05   # reading bias std, redrawn at each rest (0.001 deg) [rad], 0..0.01
-    encoder_resolution_rad: 0.0      # reading quantisation step [rad]; 0 = none
-    initial_placement: ""            # start at this placement's start pose; "" = the cell's first placement
-    initial_positions: []            # six start readings [rad]; empty = the placement's start pose
-    seed: 0                          # seed of the encoder noise generator
-    max_command_step_rad: 0.0        # strict mode, like a real driver: reject a position command farther than
-                                     # this from the arm (ERROR in /diagnostics) [rad]; 0 = off
+    # sim cell YAML ('' = the packaged sim cell). Read-only (set at start-up).
+    cell_file: ""
+    # simulation and joint_states publish rate [Hz]. Range 10 .. 2000. Read-only (set at start-up).
+    rate_hz: 250.0
+    # which command topic to follow (one of: position, trajectory). Read-only (set at start-up).
+    command_interface: "position"
+    # acceleration limit of every joint [rad/s^2]. Range 0.1 .. 1000. Read-only (set at start-up).
+    max_acceleration_rad_s2: 30.0
+    # fraction of the model's rated joint speeds. Range 0.01 .. 1. Read-only (set at start-up).
+    velocity_scale: 1.0
+    # white noise std of each joint reading, per sample [rad]. Range 0 .. 0.01. Read-only (set at start-
+    # up).
+    encoder_noise_rad: 1.0e-05
+    # std of the reading bias, redrawn each time the arm comes to rest [rad]. Range 0 .. 0.01. Read-only
+    # (set at start-up).
+    encoder_bias_rad: 1.7453292519943296e-05
+    # reading quantisation step [rad] (0 = none). Range 0 .. 0.01. Read-only (set at start-up).
+    encoder_resolution_rad: 0.0
+    # start at this sim-cell placement's start pose ('' = the first placement). Read-only (set at start-
+    # up).
+    initial_placement: ""
+    # six start joint readings [rad] (empty = the placement's start pose). Read-only (set at start-up).
+    initial_positions: []
+    # seed of the encoder noise generator. Read-only (set at start-up).
+    seed: 0
+    # strict mode, like a real driver: a position command farther than this from where the arm is is
+    # rejected (ERROR in /diagnostics) [rad]; 0 = off, every set point is ramped to. Range 0 .. 10. Read-
+    # only (set at start-up).
+    max_command_step_rad: 0.0

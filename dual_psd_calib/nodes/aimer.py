@@ -48,8 +48,8 @@ NAN_CONFIRM_S = 0.3
 class AimerNode(CalibNode):
     NODE_NAME = "aimer"
 
-    def __init__(self):
-        super().__init__(self.NODE_NAME)
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
         d = AimConfig()
         self.p = p = {
             "model_file": declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True),

@@ -66,6 +66,7 @@ class ParameterSpec:
     hi: float | None = None
     choices: tuple[str, ...] | None = None
     read_only: bool = False
+    description: str = ""
 
 
 def declared(node: Node) -> dict[str, ParameterSpec]:
@@ -128,7 +129,7 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
             d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
         elif isinstance(default, float):
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-    spec = ParameterSpec(default, lo, hi, tuple(choices) if choices is not None else None, read_only)
+    spec = ParameterSpec(default, lo, hi, tuple(choices) if choices is not None else None, read_only, desc)
     declared(node)[name] = spec
     try:
         value = node.declare_parameter(name, default, d).value

@@ -36,8 +36,8 @@ MAX_CATCH_UP_STEPS = 50
 class SimRobot(CalibNode):
     NODE_NAME = "sim_robot"
 
-    def __init__(self):
-        super().__init__(self.NODE_NAME)
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
         self._declare_parameters()         # a bad override raises InputError: one line, exit code 2
         p = self.params
 
