@@ -22,7 +22,7 @@ from ..device.spots import FORMATS
 from ..errors import InputError
 from .common import CalibNode
 from .common import OK, WARN, Diagnostics, declare, run
-from .psd_driver import SimSource
+from .spot_sources import SimSource
 
 
 class FakePSDDevice(CalibNode):
