@@ -21,7 +21,7 @@ setup(
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
     ],
     python_requires=">=3.10",
-    install_requires=["numpy>=1.24", "scipy>=1.10", "PyYAML>=6", "rosbags>=0.10", "pyserial>=3.5",
+    install_requires=["numpy>=1.24", "scipy>=1.10", "PyYAML>=6", "rosbags>=0.11.9,<0.12", "pyserial>=3.5",
                       "matplotlib>=3.6"],
     zip_safe=True,
     maintainer="dual_psd_calib maintainers",

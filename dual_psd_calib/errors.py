@@ -54,3 +54,7 @@ def printable(text: str) -> str:
     """``text`` with control characters (terminal escape sequences, newlines) shown escaped, e.g. ``\\x1b``."""
     return "".join(c if c.isprintable() else (f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}")
                    for c in str(text))
+
+
+class DependencyError(CalibError):
+    """An installed library is not one this package works with (e.g. a rosbags outside the tested range)."""

@@ -27,9 +27,9 @@ from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSetFilter, JointSets
-from ..errors import BagError, DataError, one_line, printable
-from .bagfile import (READ_ERRORS, SQLITE_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem,
-                      typestore, write_chunk_crcs)
+from ..errors import BagError, DataError, DependencyError, one_line, printable
+from . import rosbags_compat as compat
+from .bagfile import READ_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem, typestore
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 
@@ -53,7 +53,7 @@ N_JOINTS = 6
 _WRITE_ERRORS: tuple[type[BaseException], ...] = (
     WriterError,
     SerdeError,
-    *SQLITE_ERRORS,
+    *compat.SQLITE_ERRORS,
     OSError,
     ValueError,
     TypeError,
@@ -241,7 +241,14 @@ def write_joint_sets(
             opened = p.is_dir()       # created by open(), whose storage then failed (a full disk): ours
             raise
         opened = True
-        write_chunk_crcs(writer)
+        try:
+            compat.check_writer(writer)
+        except DependencyError:
+            with contextlib.suppress(*_WRITE_ERRORS):
+                writer.abort()
+            shutil.rmtree(p, ignore_errors=True)        # ours, just made, empty
+            raise
+        compat.write_chunk_crcs(writer)
         for key, value in custom.items():
             writer.set_custom_data(key, value)
         conn = writer.add_connection(

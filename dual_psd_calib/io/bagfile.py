@@ -45,16 +45,10 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from ..errors import BagError, one_line, printable
+from .rosbags_compat import SQLITE_ERRORS
 
-try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through sqlite3
-    import apsw
-
-    SQLITE_ERRORS: tuple[type[BaseException], ...] = (sqlite3.Error, apsw.Error)
-except ImportError:  # pragma: no cover
-    SQLITE_ERRORS = (sqlite3.Error,)
-
-__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "read_problem", "decode_cdr", "open_bag",
-           "typestore", "write_chunk_crcs"]
+__all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "read_problem", "decode_cdr",
+           "open_bag", "typestore"]
 
 # What reading a broken bag can raise inside rosbags. TypeError: rosbags'
 # mcap reader calls ord() on an empty read at end of file. MemoryError and
@@ -429,29 +423,6 @@ def mcap_records(f: Path) -> Iterator[tuple[int, memoryview]]:
                 cpos += 9 + csize
         else:
             yield op, body
-
-
-def write_chunk_crcs(writer) -> None:
-    """Make an open rosbags MCAP ``writer`` write each (uncompressed) chunk's CRC-32, where it writes 0.
-
-    With the CRC a reader (``open_bag``) tells a damaged chunk from a good one; without it a flipped
-    byte reads as another number.
-    """
-    store = getattr(writer, "storage", None)
-    close_chunk = getattr(store, "close_chunk", None)
-    if close_chunk is None or getattr(store, "compression", "") != "":
-        return
-
-    def close_chunk_with_crc() -> None:
-        bio = store.bio
-        start = bio.tell()
-        crc = zlib.crc32(store.chunk.bio.getbuffer())
-        close_chunk()
-        end = bio.tell()
-        bio.seek(start + 9 + 24)          # opcode, length; start, end, uncompressed size: the CRC
-        bio.write(struct.pack("<I", crc))
-        bio.seek(end)
-    store.close_chunk = close_chunk_with_crc
 
 
 def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:

@@ -25,20 +25,20 @@ from pathlib import Path
 
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
-from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.serde import SerdeError
 from ruamel.yaml import YAML
 
 from ..core.checks import plain_name
-from ..errors import BagError, DataError, InputError, one_line
-from .bagfile import SQLITE_ERRORS, typestore, write_chunk_crcs
+from ..errors import BagError, DataError, DependencyError, InputError, one_line
+from . import rosbags_compat as compat
+from .bagfile import typestore
 
 __all__ = ["LiveBag", "STORAGES", "checked_custom_data", "qos"]
 
 STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 VERSION = 9                         # rosbag2 format of ROS 2 Jazzy
 _INFINITE = QosTime(sec=9223372036, nsec=854775807)
-_ERRORS = (WriterError, SerdeError, *SQLITE_ERRORS, OSError, ValueError, TypeError, KeyError)
+_ERRORS = (WriterError, SerdeError, *compat.SQLITE_ERRORS, OSError, ValueError, TypeError, KeyError)
 
 
 def qos(*, latched: bool, depth: int) -> Qos:
@@ -107,12 +107,19 @@ class LiveBag:
                 if path.is_dir():       # made by open(), whose storage then failed (a full disk): ours
                     shutil.rmtree(path, ignore_errors=True)
                 raise BagError(f"bag {path}: cannot create: {one_line(exc)}") from exc
+            try:
+                compat.check_writer(writer)
+            except DependencyError:
+                with contextlib.suppress(*_ERRORS):
+                    writer.abort()
+                shutil.rmtree(path, ignore_errors=True)     # ours, just made, empty
+                raise
             self._writer = writer
             break
         if self._writer is None:
             raise BagError(f"bag {base}/{prefix}_{stamp}: 999 bags of that name exist already")
         self.path: Path = self._writer.path
-        write_chunk_crcs(self._writer)
+        compat.write_chunk_crcs(self._writer)
         for key, value in custom.items():
             self._writer.set_custom_data(key, value)
         self._topics: dict[str, object] = {}
@@ -168,19 +175,16 @@ class LiveBag:
         conn = self._topics.get(topic)
         if conn is None:
             raise BagError(f"bag {self.path}: topic {topic} was not added")
-        w = self._writer
         if self.storage != "sqlite3":
             for t, data in rows:
                 self.write(topic, t, data)
             return
+        if self.closed:
+            raise BagError(f"bag {self.path}: closed")
         try:
-            w.storage.cursor.executemany("INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
-                                         [(conn.id, int(t), data) for t, data in rows])
-        except _ERRORS + (AttributeError,) as exc:
+            compat.insert_many(self._writer, conn.id, rows)
+        except _ERRORS as exc:
             raise BagError(f"bag {self.path}: cannot write to {topic}: {one_line(exc)}") from exc
-        w.counts[conn.id] += len(rows)
-        w.min_timestamp = min(w.min_timestamp, min(t for t, _ in rows))
-        w.max_timestamp = max(w.max_timestamp, max(t for t, _ in rows))
         self._dirty = True
 
     def set_custom_data(self, key: str, value: str) -> None:
@@ -191,8 +195,8 @@ class LiveBag:
 
     @property
     def counts(self) -> dict[str, int]:
-        w = self._writer
-        return {name: w.counts[conn.id] for name, conn in self._topics.items()}
+        counts = compat.counts(self._writer)
+        return {name: counts[conn.id] for name, conn in self._topics.items()}
 
     # ---------------------------------------------------------------- durability
 
@@ -202,16 +206,8 @@ class LiveBag:
             raise BagError(f"bag {self.path}: {'closed' if self.closed else 'a commit failed; it takes no more'}")
         if not self._dirty and (self.path / "metadata.yaml").exists():
             return
-        w = self._writer
         try:
-            store = w.storage
-            if self.storage == "sqlite3":
-                store.conn.commit()       # sqlite3 fsyncs on commit (synchronous=FULL, the default)
-            else:
-                if store.chunk.bio.tell():
-                    store.close_chunk()
-                store.bio.flush()
-                os.fsync(store.bio.fileno())
+            compat.commit_storage(self._writer)
             tmp = self.path / "metadata.yaml.tmp"
             with tmp.open("w", encoding="utf-8") as fh:
                 fh.write(self.metadata_text())
@@ -219,19 +215,19 @@ class LiveBag:
                 os.fsync(fh.fileno())
             tmp.replace(self.path / "metadata.yaml")
             _fsync_dir(self.path)
-        except _ERRORS + (AttributeError,) as exc:
+        except _ERRORS as exc:
             if self.storage == "mcap":
                 self._cut_back()
             raise BagError(f"bag {self.path}: cannot commit: {one_line(exc)}") from exc
         if self.storage == "mcap":
-            self._durable = w.storage.bio.tell()
+            self._durable = compat.storage_offset(self._writer)
         self._dirty = False
 
     def _cut_back(self) -> None:
         """MCAP after a failed commit: the file back to its last commit; nothing more reaches it."""
         self.broken = True
-        with contextlib.suppress(OSError, AttributeError, ValueError):
-            fd = self._writer.storage.bio.fileno()
+        with contextlib.suppress(OSError, ValueError):
+            fd = compat.storage_fd(self._writer)
             with contextlib.suppress(OSError):
                 os.ftruncate(fd, self._durable)
                 os.fsync(fd)
@@ -242,44 +238,7 @@ class LiveBag:
 
     def metadata_text(self) -> str:
         """metadata.yaml as rosbags' Writer.close() writes it, for what is written so far."""
-        w = self._writer
-        storage_file = w.storage.path.name
-        count = sum(w.counts.values())
-        start = w.min_timestamp if count else 0
-        duration = max(0, w.max_timestamp - w.min_timestamp) if count else 0
-        info = {
-            "rosbag2_bagfile_information": {
-                "version": w.version,
-                "storage_identifier": w.storage_plugin.name.lower(),
-                "relative_file_paths": [storage_file],
-                "duration": {"nanoseconds": duration},
-                "starting_time": {"nanoseconds_since_epoch": start},
-                "message_count": count,
-                "topics_with_message_count": [
-                    {
-                        "topic_metadata": {
-                            "name": c.topic,
-                            "type": c.msgtype,
-                            "serialization_format": c.ext.serialization_format,
-                            "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
-                            "type_description_hash": c.digest,
-                        },
-                        "message_count": w.counts[c.id],
-                    }
-                    for c in w.connections
-                ],
-                "compression_format": "",
-                "compression_mode": "",
-                "files": [{
-                    "path": storage_file,
-                    "starting_time": {"nanoseconds_since_epoch": start},
-                    "duration": {"nanoseconds": duration},
-                    "message_count": count,
-                }],
-                "custom_data": w.custom_data or None,
-                "ros_distro": "rosbags",
-            },
-        }
+        info = compat.metadata_info(self._writer)
         yaml = YAML(typ="safe")
         yaml.default_flow_style = False
         out = StringIO()
@@ -296,7 +255,7 @@ class LiveBag:
         self.closed = True
         try:
             self._writer.close()
-        except _ERRORS + (AttributeError,) as exc:
+        except _ERRORS as exc:
             raise BagError(f"bag {self.path}: cannot close: {one_line(exc)}") from exc
 
     def abort(self) -> None:
