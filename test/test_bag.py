@@ -17,6 +17,7 @@ from dual_psd_calib.io.bag import (
     JOINT_STATE_TYPE,
     read_custom_data,
     read_joint_sets,
+    summarize,
     typestore,
     write_joint_sets,
 )
@@ -397,3 +398,88 @@ def test_corrupt_message_payload(tmp_path: Path) -> None:
 def test_bag_errors_are_input_errors() -> None:
     # The CLI maps InputError to exit code 2 (contract: bad input).
     assert issubclass(BagError, InputError) and BagError.exit_code == 2
+
+
+def test_mcap_chunk_with_an_impossible_compression_length_is_a_bag_error(tmp_path: Path) -> None:
+    """A damaged chunk header is named (rosbags reads the chunk through the summary's index and would
+    not notice); the check's parse error once escaped as a BufferError (the mmap could not close)."""
+    import struct
+    bag = write_joint_sets(tmp_path / "bag", make_joint_sets(), storage="mcap")
+    file = storage_file(bag)
+    data = bytearray(file.read_bytes())
+    pos = 8
+    while data[pos] != 0x06:                                  # the first chunk record
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    assert struct.unpack_from("<I", data, pos + 9 + 24)[0] != 0   # it has a CRC (so it is checked)
+    struct.pack_into("<I", data, pos + 9 + 28, 0xFFFFFF00)       # compression name runs past the chunk
+    file.write_bytes(bytes(data))
+    for target in (bag, file):
+        expect_bag_error(lambda: read_joint_sets(target), str(target), f"cannot read: {file.name} is damaged: "
+                         f"the mcap chunk at byte {pos} is damaged: its header gives lengths past its end")
+
+
+def _mcap_records(data: bytes) -> dict[int, int]:
+    """Top-level records of an intact mcap file: start -> opcode."""
+    import struct
+    out, pos = {}, 8
+    while pos + 9 <= len(data) - 8:
+        op, size = struct.unpack_from("<BQ", data, pos)
+        out[pos] = op
+        pos += 9 + size
+    return out
+
+
+def test_mcap_summary_record_with_an_impossible_length_is_named(tmp_path: Path) -> None:
+    """rosbags would allocate what the damaged length says (MemoryError)."""
+    import struct
+    bag = write_joint_sets(tmp_path / "bag", make_joint_sets(), storage="mcap")
+    file = storage_file(bag)
+    data = bytearray(file.read_bytes())
+    (summary,) = struct.unpack_from("<Q", data, len(data) - 37 + 9)
+    assert _mcap_records(bytes(data)).get(summary) is not None
+    struct.pack_into("<Q", data, summary + 1, 1 << 46)
+    file.write_bytes(bytes(data))
+    expect_bag_error(lambda: read_joint_sets(bag), f"{file.name} is damaged: the record at byte {summary} gives "
+                     f"a length ({1 << 46} bytes) past the end of the file")
+
+
+def test_mcap_chunk_index_that_does_not_match_its_chunk_is_named(tmp_path: Path) -> None:
+    """rosbags says only "Chunk size mismatch"; the index is the damaged part."""
+    import struct
+    bag = write_joint_sets(tmp_path / "bag", make_joint_sets(), storage="mcap")
+    file = storage_file(bag)
+    data = bytearray(file.read_bytes())
+    index = next(pos for pos, op in _mcap_records(bytes(data)).items() if op == 0x08)
+    (n,) = struct.unpack_from("<I", data, index + 9 + 32)
+    at = index + 9 + 36 + n + 8                                 # the compression string
+    (c,) = struct.unpack_from("<I", data, at)
+    (uncompressed,) = struct.unpack_from("<Q", data, at + 4 + c + 8)
+    struct.pack_into("<Q", data, at + 4 + c + 8, uncompressed + 100)
+    file.write_bytes(bytes(data))
+    expect_bag_error(lambda: read_joint_sets(bag), f"{file.name} is damaged: the chunk index at byte {index} "
+                     "does not match its chunk")
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("where,value,problem", [
+    (("duration", "nanoseconds"), [1], "duration.nanoseconds is [1] (list), not a whole number >= 0"),
+    (("starting_time", "nanoseconds_since_epoch"), "x", "starting_time.nanoseconds_since_epoch is 'x' (str)"),
+    (("files",), 1.5, "files is 1.5 (float), not a list"),
+    (("topics_with_message_count", 0, "topic_metadata", "name"), None, "topic 1: name is empty, not a text"),
+    (("topics_with_message_count", 0, "message_count"), "x", "topic 1: message_count is 'x' (str)"),
+    (("topics_with_message_count", 0, "topic_metadata", "offered_qos_profiles", 0, "depth"), [3],
+     "topic 1: offered_qos_profiles is"),
+])
+def test_metadata_entries_of_the_wrong_type_are_named(tmp_path: Path, storage: str, where, value, problem) -> None:
+    """rosbags computes with these unchecked (TypeError, or a ValueError from int() of a count)."""
+    import yaml
+    bag = write_joint_sets(tmp_path / "bag", make_joint_sets(), storage=storage)
+    meta = bag / "metadata.yaml"
+    doc = yaml.safe_load(meta.read_text())
+    node = doc["rosbag2_bagfile_information"]
+    for key in where[:-1]:
+        node = node[key]
+    node[where[-1]] = value
+    meta.write_text(yaml.safe_dump(doc))
+    for call in (read_joint_sets, summarize, read_custom_data):
+        expect_bag_error(lambda: call(bag), f"bag {bag}: invalid metadata.yaml: {problem}")

@@ -56,7 +56,6 @@ _WRITE_ERRORS: tuple[type[BaseException], ...] = (
     *compat.SQLITE_ERRORS,
     OSError,
     ValueError,
-    TypeError,
     struct.error,
 )
 _NS = 1_000_000_000
@@ -144,7 +143,7 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
             position = np.asarray(msg.position, dtype=np.float64)
             label = str(msg.header.frame_id)
             stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
-        except (SerdeError, struct.error, IndexError, ValueError, TypeError, AttributeError) as exc:
+        except (SerdeError, struct.error, IndexError, ValueError) as exc:
             raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
         if len(names) != len(set(names)):
             raise BagError(f"{where}: duplicate joint names {names}")

@@ -50,14 +50,15 @@ from .rosbags_compat import SQLITE_ERRORS
 __all__ = ["BagFile", "BagTopic", "READ_ERRORS", "bounded_yaml", "check_bag_path", "read_problem", "decode_cdr",
            "open_bag", "typestore"]
 
-# What reading a broken bag can raise inside rosbags. TypeError: rosbags'
-# mcap reader calls ord() on an empty read at end of file. MemoryError and
-# OverflowError: it allocates whatever a corrupt record length field says.
-# KeyError/IndexError/ValueError: malformed metadata and records
-# (UnicodeDecodeError is a ValueError).
+# What reading a broken bag raises inside rosbags, sqlite3/apsw, PyYAML and our own MCAP and CDR
+# parsing: storage and decoding errors only. KeyError/IndexError/ValueError: malformed records and
+# metadata (UnicodeDecodeError is a ValueError); OverflowError: a length no file can have. Not
+# TypeError, AttributeError or MemoryError, which would hide bugs: the damage that made rosbags raise
+# those (a metadata entry of another type, an MCAP length past the end of the file, a chunk index that
+# does not match its chunk) is checked for before rosbags reads, and named.
 READ_ERRORS: tuple[type[BaseException], ...] = (
     ReaderError, SerdeError, *SQLITE_ERRORS, OSError, EOFError, yaml.YAMLError, KeyError, IndexError,
-    ValueError, TypeError, MemoryError, OverflowError, AttributeError, struct.error,
+    ValueError, OverflowError, struct.error,
 )
 STORAGE_SUFFIXES = (".mcap", ".db3")
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -145,12 +146,61 @@ def _check_storage_paths(p: Path) -> None:
         raise BagError(f"bag {p}: cannot read metadata: {read_problem(exc)}") from exc
     if isinstance(info, dict):
         info = info.get("rosbag2_bagfile_information", info)
+    if isinstance(info, dict):
+        if problem := _metadata_problem(info):
+            raise BagError(f"bag {p}: invalid metadata.yaml: {problem}")
     files = info.get("relative_file_paths") if isinstance(info, dict) else None
     inside = p.resolve()
     for name in files if isinstance(files, list) else []:
         target = (p / str(name)).resolve()
         if Path(str(name)).is_absolute() or inside not in target.parents:
             raise BagError(f"bag {p}: metadata names a storage file outside the bag: {printable(str(name))}")
+
+
+def _kind(value: object) -> str:
+    return "empty" if value is None else f"{printable(repr(value))[:40]} ({type(value).__name__})"
+
+
+def _metadata_problem(info: dict) -> str:
+    """'' if the entries rosbags' Reader reads from metadata.yaml have their types (where present: a
+    missing one is rosbags' KeyError, which it reports); else which one is wrong. rosbags computes
+    with them unchecked (a TypeError, or a number read as a topic name)."""
+    def count(value) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+    for outer, inner in (("duration", "nanoseconds"), ("starting_time", "nanoseconds_since_epoch")):
+        if outer in info:
+            entry = info[outer]
+            if not isinstance(entry, dict):
+                return f"{outer} is {_kind(entry)}, not a mapping"
+            if inner in entry and not count(entry[inner]):
+                return f"{outer}.{inner} is {_kind(entry[inner])}, not a whole number >= 0"
+    for key in ("message_count", "version"):
+        if key in info and not count(info[key]):
+            return f"{key} is {_kind(info[key])}, not a whole number >= 0"
+    for key in ("relative_file_paths", "files", "topics_with_message_count"):
+        if key in info and not isinstance(info[key], list):
+            return f"{key} is {_kind(info[key])}, not a list"
+    for key in ("storage_identifier", "compression_format", "compression_mode"):
+        if info.get(key) is not None and not isinstance(info[key], str):
+            return f"{key} is {_kind(info[key])}, not a text"
+    for k, name in enumerate(info.get("relative_file_paths") or []):
+        if not isinstance(name, str):
+            return f"relative_file_paths entry {k + 1} is {_kind(name)}, not a file name"
+    for k, entry in enumerate(info.get("topics_with_message_count") or [], start=1):
+        meta = entry.get("topic_metadata") if isinstance(entry, dict) else None
+        if not isinstance(meta, dict):
+            return f"topic {k}: no topic_metadata mapping"
+        for key in ("name", "type", "serialization_format", "type_description_hash"):
+            if key in meta and not isinstance(meta[key], str):
+                return f"topic {k}: {key} is {_kind(meta[key])}, not a text"
+        if "message_count" in entry and not count(entry["message_count"]):
+            return f"topic {k}: message_count is {_kind(entry['message_count'])}, not a whole number >= 0"
+        qos = meta.get("offered_qos_profiles", [])
+        if not isinstance(qos, (list, str)) or (isinstance(qos, list) and not all(
+                isinstance(q, dict) and count(q.get("depth", 0)) for q in qos)):
+            return f"topic {k}: offered_qos_profiles is {_kind(qos)}, not a list of QoS profiles"
+    return ""
 
 
 @dataclass(frozen=True)
@@ -282,22 +332,36 @@ class _Damaged(ValueError):
 
 
 def _chunk_crc_problem(body, body_start: int) -> str:
-    """'' if the chunk record ``body`` has no CRC (0) or a matching one; else what is wrong."""
-    (crc,) = struct.unpack_from("<I", body, 24)
-    if not crc:
-        return ""
-    (n,) = struct.unpack_from("<I", body, 28)
+    """'' if the chunk record ``body`` is whole and has no CRC (0) or a matching one; else what is wrong."""
+    where = f"the mcap chunk at byte {body_start - 9}"
+    if len(body) < 40:
+        return f"{where} is shorter than its header"
+    uncompressed, crc, n = struct.unpack_from("<QII", body, 16)
     at = 32 + n
+    if at + 8 > len(body) or at + 8 + struct.unpack_from("<Q", body, at)[0] > len(body):
+        return f"{where} is damaged: its header gives lengths past its end"
     (rec_size,) = struct.unpack_from("<Q", body, at)
     if bytes(body[32:at]):                                   # compressed: the CRC is of what it expands to
         return ""
-    if zlib.crc32(body[at + 8:at + 8 + rec_size]) != crc:
-        return f"the mcap chunk at byte {body_start - 9} fails its CRC check"
+    records = body[at + 8:at + 8 + rec_size]
+    if crc and zlib.crc32(records) != crc:
+        return f"{where} fails its CRC check"
+    if uncompressed != rec_size:
+        return f"{where} is damaged: it gives {uncompressed} bytes of records and holds {rec_size}"
+    cpos = 0                                                 # rosbags reads records up to that size
+    while cpos < rec_size:
+        if cpos + 9 > rec_size or cpos + 9 + struct.unpack_from("<Q", records, cpos + 1)[0] > rec_size:
+            return f"{where} is damaged: a record at byte {cpos} of its records runs past its end"
+        cpos += 9 + struct.unpack_from("<Q", records, cpos + 1)[0]
     return ""
 
 
 def _check_mcap_crcs(f: Path) -> None:
-    """Every chunk of an MCAP file with a CRC matches it (a cut-off last record is the reader's business)."""
+    """Every chunk of an MCAP file is whole and matches its CRC (when it has one); in a closed file
+    (footer magic at the end) the records also run exactly up to the footer, and the footer and the
+    chunk indexes point at records. rosbags allocates whatever length a damaged field gives
+    (MemoryError) and reads on past the end (TypeError); this names the damage instead. A record cut
+    off at the end of an unclosed file is the recovery's business."""
     import mmap
     with f.open("rb") as fh:
         if fh.seek(0, 2) < 17:
@@ -305,19 +369,70 @@ def _check_mcap_crcs(f: Path) -> None:
         with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
             data = memoryview(m)
             try:
+                closed = len(data) >= 8 + 37 and bytes(data[-8:]) == _MCAP_MAGIC
+                records: dict[int, tuple[int, int]] = {}           # start -> (opcode, length)
                 pos = 8
                 while pos + 9 <= len(data):
                     op, size = struct.unpack_from("<BQ", data, pos)
                     start = pos + 9
-                    if start + size > len(data) or op == 0x02:
+                    if start + size > len(data):
+                        if closed:
+                            raise _Damaged(f"the record at byte {pos} gives a length ({size} bytes) past the end "
+                                           "of the file")
                         return
+                    records[pos] = (op, size)
+                    if op == 0x02:
+                        break
                     if op == 0x06:
-                        problem = _chunk_crc_problem(data[start:start + size], start)
+                        body = data[start:start + size]
+                        try:
+                            problem = _chunk_crc_problem(body, start)
+                        finally:
+                            # A struct.error's traceback would hold this view: the mmap could not close
+                            # while it is exported (BufferError).
+                            body.release()
                         if problem:
                             raise _Damaged(problem)
                     pos = start + size
+                if closed:
+                    if pos != len(data) - 37 or records.get(pos, (0,))[0] != 0x02:
+                        raise _Damaged(f"its records do not end at its footer (byte {len(data) - 37})")
+                    _check_mcap_summary(data, pos, records)
             finally:
                 data.release()
+
+
+def _check_mcap_summary(data, footer: int, records: dict[int, tuple[int, int]]) -> None:
+    """The footer points at a record, and each chunk index at its chunk, with the chunk's own sizes."""
+    summary, offsets = struct.unpack_from("<QQ", data, footer + 9)
+    for name, at in (("summary", summary), ("summary offset", offsets)):
+        if at and at not in records:
+            raise _Damaged(f"its footer gives the {name} section at byte {at}, where no record starts")
+    if not summary:
+        return
+    for pos, (op, size) in records.items():
+        if pos < summary or op != 0x08:
+            continue
+        body = data[pos + 9:pos + 9 + size]
+        try:
+            chunk_at, chunk_length = struct.unpack_from("<QQ", body, 16)
+            (n,) = struct.unpack_from("<I", body, 32)
+            at = 36 + n + 8
+            (n,) = struct.unpack_from("<I", body, at)
+            compression = bytes(body[at + 4:at + 4 + n])
+            compressed, uncompressed = struct.unpack_from("<QQ", body, at + 4 + n)
+        except struct.error:
+            raise _Damaged(f"the chunk index at byte {pos} is cut short") from None
+        finally:
+            body.release()
+        chunk = records.get(chunk_at)
+        if chunk is None or chunk[0] != 0x06 or 9 + chunk[1] != chunk_length:
+            raise _Damaged(f"the chunk index at byte {pos} points at no chunk (byte {chunk_at})")
+        c_uncompressed, _, c_n = struct.unpack_from("<QII", data, chunk_at + 9 + 16)
+        (c_compressed,) = struct.unpack_from("<Q", data, chunk_at + 9 + 32 + c_n)
+        if (compression, compressed, uncompressed) != (bytes(data[chunk_at + 9 + 32:chunk_at + 9 + 32 + c_n]),
+                                                       c_compressed, c_uncompressed):
+            raise _Damaged(f"the chunk index at byte {pos} does not match its chunk (byte {chunk_at})")
 
 
 def _check_sqlite_pages(f: Path) -> None:
@@ -458,7 +573,7 @@ def _recovered_mcap(p: Path, f: Path, cause: BaseException) -> BagFile:
                 if cid in channels:
                     rows.append((log_time, cid, bytes(body[22:])))
                     counts[cid] += 1
-    except (ValueError, struct.error, UnicodeDecodeError, OSError, MemoryError) as exc:
+    except (ValueError, struct.error, UnicodeDecodeError, OSError) as exc:
         raise BagError(f"bag {p}: cannot read: {read_problem(exc)}") from exc
     if not channels:
         raise BagError(f"bag {p}: cannot read: {read_problem(cause)} (and an incomplete mcap file with no "

@@ -38,7 +38,7 @@ __all__ = ["LiveBag", "STORAGES", "checked_custom_data", "qos"]
 STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 VERSION = 9                         # rosbag2 format of ROS 2 Jazzy
 _INFINITE = QosTime(sec=9223372036, nsec=854775807)
-_ERRORS = (WriterError, SerdeError, *compat.SQLITE_ERRORS, OSError, ValueError, TypeError, KeyError)
+_ERRORS = (WriterError, SerdeError, *compat.SQLITE_ERRORS, OSError, ValueError, KeyError)
 
 
 def qos(*, latched: bool, depth: int) -> Qos:
