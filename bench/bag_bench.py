@@ -60,6 +60,7 @@ def write_core(n: int = 200_000) -> dict:
     from geometry_msgs.msg import PointStamped
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
+
     from dual_psd_calib.io.bagfile import typestore
     from dual_psd_calib.io.live_bag import LiveBag
     data = serialize_message(PointStamped())
@@ -114,6 +115,7 @@ def _make_replay_bag(directory: Path, seconds: float = 5.0, rate_hz: float = 100
     from geometry_msgs.msg import PointStamped
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
+
     from dual_psd_calib.io.live_bag import LiveBag
     bag = LiveBag(directory)
     for t in ("/psd1/spot", "/psd2/spot"):

@@ -19,6 +19,7 @@ def _spin_for(ex, seconds):
 def psd_rate_and_latency(rate_hz: float, seconds: float = 5.0) -> dict:
     """psd_driver in sim mode publishing at rate_hz; a subscriber in another process measures."""
     from geometry_msgs.msg import PointStamped
+
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.nodes.common import STREAM
     graph = Graph.create()
@@ -28,7 +29,8 @@ def psd_rate_and_latency(rate_hz: float, seconds: float = 5.0) -> dict:
     rx = []
     try:
         node.create_subscription(PointStamped, "/psd1/spot",
-                                 lambda m: rx.append((time.time_ns(), m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec,
+                                 lambda m: rx.append((time.time_ns(),
+                                                      m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec,
                                                       np.isfinite(m.point.x))), STREAM)
         t_end = time.monotonic() + 30
         while not (rx and rx[-1][2]) and time.monotonic() < t_end:
@@ -52,6 +54,7 @@ def aim_over_ros(repeats: int = 3) -> dict:
     """/aimer/aim from the operator's start pose, over topics, with sim_robot and psd_driver."""
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
+
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.core.simcell import load_cell
     cell = load_cell()
@@ -133,8 +136,10 @@ def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
     """One placement's default campaign over ROS: sim_robot (strict, rated speeds x velocity_scale) + psd_driver
     + recorder + aimer at the same velocity_scale. Wall time, moves per recorded pose, largest command step."""
     import re
+
     from diagnostic_msgs.msg import DiagnosticArray
     from std_srvs.srv import Trigger
+
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.core.motion import LEAD_PERIODS
     from dual_psd_calib.core.simcell import load_cell

@@ -99,7 +99,8 @@ def bench_full_scope() -> list[dict]:
         t_sp, sol = median_time(lambda: least_squares(reduced, x0, **opts), 3)
         rows.append({"n_joint_sets": len(sub), "n_parameters": len(res.parameters),
                      "ours_full_scope_s": t_all, "ours_gn_only_s": t_gn, "ours_iterations": res_gn.iterations,
-                     "scipy_fd_s": t_sp, "scipy_fd_nfev": int(sol.nfev) + int(sol.njev) * len(x0), "ratio_vs_gn": t_sp / t_gn,
+                     "scipy_fd_s": t_sp, "scipy_fd_nfev": int(sol.nfev) + int(sol.njev) * len(x0),
+                     "ratio_vs_gn": t_sp / t_gn,
                      "ratio_vs_full_scope": t_sp / t_all,
                      "max_solution_diff_deg": float(np.degrees(np.abs(sol.x[:5] - res_gn.values[:5]).max())),
                      "max_offset_error_deg": float(np.degrees(np.abs(res.offsets_rad - cell.offsets_rad)).max())})
@@ -111,7 +112,8 @@ def _print_full_scope(rows) -> None:
     for r in rows:
         print(f"  N = {r['n_joint_sets']:5d}  ours {r['ours_full_scope_s'] * 1e3:8.1f} ms all in "
               f"({r['ours_gn_only_s'] * 1e3:7.1f} ms GN alone, {r['ours_iterations']} iterations); scipy FD "
-              f"{r['scipy_fd_s'] * 1e3:8.1f} ms ({r['scipy_fd_nfev']} residual evaluations), ratio {r['ratio_vs_gn']:5.1f}x "
+              f"{r['scipy_fd_s'] * 1e3:8.1f} ms ({r['scipy_fd_nfev']} residual evaluations), "
+              f"ratio {r['ratio_vs_gn']:5.1f}x "
               f"vs GN, {r['ratio_vs_full_scope']:5.1f}x vs all in; max |d delta| {r['max_solution_diff_deg']:.1e} deg, "
               f"max error {r['max_offset_error_deg']:.4f} deg")
 
@@ -151,9 +153,11 @@ def main() -> int:
     s = solver
     print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (median)")
     print(f"  ours (analytic GN, lines eliminated)   {s['ours_s'] * 1e3:9.2f} ms  {s['ours_iterations']} iterations")
-    print(f"  scipy FD, lines as unknowns (17 par.)  {s['scipy_fd_full_s'] * 1e3:9.2f} ms  {s['scipy_fd_full_nfev']} evaluations"
+    print(f"  scipy FD, lines as unknowns (17 par.)  {s['scipy_fd_full_s'] * 1e3:9.2f} ms  "
+          f"{s['scipy_fd_full_nfev']} evaluations"
           f"  ratio {s['ratio_vs_full']:6.1f}x  max |dx| {s['max_solution_diff_rad_full']:.1e} rad")
-    print(f"  scipy FD, lines eliminated (5 par.)    {s['scipy_fd_reduced_s'] * 1e3:9.2f} ms  {s['scipy_fd_reduced_nfev']} evaluations"
+    print(f"  scipy FD, lines eliminated (5 par.)    {s['scipy_fd_reduced_s'] * 1e3:9.2f} ms  "
+          f"{s['scipy_fd_reduced_nfev']} evaluations"
           f"  ratio {s['ratio_vs_reduced']:6.1f}x  max |dx| {s['max_solution_diff_rad_reduced']:.1e} rad")
     print(f"  same weights as ours: max |dx| {s['max_solution_diff_rad_same_weights']:.1e} rad")
     print("scaling")
@@ -181,8 +185,8 @@ def main() -> int:
               f"latency median {p['latency_ms_median']:.2f} ms, p99 {p['latency_ms_p99']:.2f} ms")
     print("bag writing in the core, 200 000 PointStamped (LiveBag commits every 10 000)")
     for storage, r in bag_core.items():
-        print(f"  {storage:<8} LiveBag {r['live_msg_s']:9.0f} msg/s, rosbags Writer alone {r['plain_rosbags_msg_s']:9.0f} "
-              f"msg/s (ratio {r['ratio']:.2f})")
+        print(f"  {storage:<8} LiveBag {r['live_msg_s']:9.0f} msg/s, "
+              f"rosbags Writer alone {r['plain_rosbags_msg_s']:9.0f} msg/s (ratio {r['ratio']:.2f})")
     print("recording over ROS: a publisher process -> recorder process (spots on /psd1/spot + /psd2/spot, 5 s)")
     for r in recording:
         print(f"  {r['requested_msg_s']:7.0f} msg/s requested, {r['published_msg_s']:7.0f} published ({r['storage']}): "

@@ -57,6 +57,7 @@ def parser(n: int = 200_000) -> dict:
 
 def driver_rate(rate_hz: float, seconds: float = 5.0) -> dict:
     from diagnostic_msgs.msg import DiagnosticArray
+
     from dual_psd_calib.cli.demo import ros_client
     from dual_psd_calib.cli.graph import Graph
     graph = Graph.create()

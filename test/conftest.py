@@ -1,8 +1,14 @@
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from dual_psd_calib.core.model import load_model
 from dual_psd_calib.core.simcell import load_cell
+
+sys.path.insert(0, str(Path(__file__).parent))      # test helpers (rostest) importable
+pytest_plugins = ["rostest"]                        # the `ros` fixture for tests over rclpy
 
 
 @pytest.fixture(scope="session")
@@ -19,9 +25,3 @@ def cell():
 def rng():
     return np.random.default_rng(12345)
 
-
-import sys as _sys
-from pathlib import Path as _Path
-
-_sys.path.insert(0, str(_Path(__file__).parent))      # test helpers (rostest) importable
-pytest_plugins = ["rostest"]                          # the `ros` fixture for tests over rclpy

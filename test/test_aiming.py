@@ -37,7 +37,8 @@ class FakeCell:
 
 
 def make(cell, placement=None, **kw):
-    fake = FakeCell(cell, placement or cell.placements[0], **{k: v for k, v in kw.items() if k in ("noise_m", "seed", "q0")})
+    fake = FakeCell(cell, placement or cell.placements[0],
+                    **{k: v for k, v in kw.items() if k in ("noise_m", "seed", "q0")})
     cfg = AimConfig(**{k: v for k, v in kw.items() if k in AimConfig.__dataclass_fields__})
     return fake, Aimer(cell.model, cfg, fake.move, fake.measure, fake.q)
 

@@ -8,15 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
 from test_identification import exact_sets
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
-
-from dual_psd_calib.nodes.common import LATCHED  # noqa: E402
+from dual_psd_calib.nodes.common import LATCHED
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml"
 BUILTIN = {"use_sim_time", "start_type_description_service"}
@@ -159,6 +157,7 @@ def test_too_few_sets_and_malformed_messages(ros, tmp_path, cell):
 
 def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
     from rclpy.parameter import Parameter
+
     from dual_psd_calib.nodes.calibration_service import CalibrationService
 
     node = CalibrationService(context=ros.context,

@@ -2,12 +2,9 @@
 best-effort sensor publishers, bad joint states on the wire, an unreachable design point, a cancel."""
 
 import json
-import threading
 import time
 
 import numpy as np
-import pytest
-
 from cells import cell_around_pose
 
 STRICT = "0.05"          # sim_robot's max_command_step_rad: the aimer at velocity_scale 0.2 leads by <= 0.025 rad
@@ -47,9 +44,9 @@ def _best_effort_relay(ros):
 
 def _listen(ros):
     from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     seen = {"progress": [], "diag": {}, "sets": [], "campaign": None}
     latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     ros.node.create_subscription(String, "/aimer/progress", lambda m: seen["progress"].append(m.data), 50)
@@ -59,7 +56,7 @@ def _listen(ros):
 
     from geometry_msgs.msg import PointStamped
     seen["spot"] = False
-    from rclpy.qos import qos_profile_sensor_data          # hears best-effort and reliable publishers
+    from rclpy.qos import qos_profile_sensor_data  # hears best-effort and reliable publishers
     ros.node.create_subscription(PointStamped, "/psd2/spot",
                                  lambda m: seen.update(spot=seen["spot"] or bool(np.isfinite(m.point.x))),
                                  qos_profile_sensor_data)
@@ -154,6 +151,7 @@ def test_cancel_mid_campaign_keeps_what_was_recorded_and_services_answer_meanwhi
 def test_params_file_applies_under_a_namespace_and_unknown_names_are_warned(ros, tmp_path):
     """The packaged params files are keyed /**/<node>: they apply to a namespaced node; a misspelt name is told."""
     from pathlib import Path
+
     import yaml
     from rcl_interfaces.srv import GetParameters
     raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "config" / "aimer.params.yaml").read_text())
@@ -174,6 +172,7 @@ def test_params_file_applies_under_a_namespace_and_unknown_names_are_warned(ros,
 def test_abb_ros2_params_file_is_known_to_every_node_it_names(ros, tmp_path):
     """config/abb_ros2.params.yaml: every name in it is a parameter of its node (no 'not one of' warning)."""
     from pathlib import Path
+
     import yaml
     path = Path(__file__).resolve().parent.parent / "config" / "abb_ros2.params.yaml"
     raw = yaml.safe_load(path.read_text())
@@ -197,8 +196,8 @@ def test_abb_ros2_params_file_is_known_to_every_node_it_names(ros, tmp_path):
 def test_trajectory_interface_times_its_points_from_the_limits(ros, cell):
     """command_interface trajectory: /aimer/aim through sim_robot's trajectory interface; every point's
     time_from_start keeps every joint within velocity_scale x its rated speed."""
-    from trajectory_msgs.msg import JointTrajectory
     from std_srvs.srv import Trigger
+    from trajectory_msgs.msg import JointTrajectory
     ros.procs.start("sim_robot", "-p", "command_interface:=trajectory", "-p", "max_acceleration_rad_s2:=60.0")
     ros.procs.start("psd_driver", "-p", "rate_hz:=250.0")
     ros.procs.start("aimer", "-p", "command_interface:=trajectory", "-p", "velocity_scale:=0.2",

@@ -153,7 +153,8 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, campaign, capsys):
     two = write_bag_with_rosbags(tmp_path / "two", c.q_rad[:2], c.placements[:2])
     assert "at least 3" in _bad(two, capsys)
     # wrong joint count
-    five = write_bag_with_rosbags(tmp_path / "five", c.q_rad[:, :5], c.placements, names=[f"joint_{i}" for i in range(1, 6)])
+    five = write_bag_with_rosbags(tmp_path / "five", c.q_rad[:, :5], c.placements,
+                                  names=[f"joint_{i}" for i in range(1, 6)])
     _bad(five, capsys)
     # wrong names
     wrong = write_bag_with_rosbags(tmp_path / "names", c.q_rad, c.placements, names=[f"j{i}" for i in range(6)])

@@ -102,6 +102,7 @@ def test_optimised_design_is_reachable_and_beats_or_equals_the_default(cell):
 
 def test_cli_design_json(capsys):
     import json
+
     from dual_psd_calib.cli.main import main
     from dual_psd_calib.resources import config_path
     assert main(["design", "--cell", str(config_path("sim_cell.yaml")), "--placement", "front", "--json"]) == 0
@@ -174,6 +175,7 @@ def test_design_check_offline_matches_the_walk(capsys):
     """design --check: reachable/unreachable points and the predicted 1-sigma, without optimising; exit 3
     when the reachable points cannot identify the offsets."""
     import json
+
     from dual_psd_calib.cli.main import main
     q = ["0.17", "0.09", "0.35", "0", "1.05", "-3.05"]             # joint 6 at -175 deg
     assert main(["design", "--first-pose", *q, "--check", "--s-m", "-0.05", "0", "0.05", "-0.4",

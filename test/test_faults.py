@@ -8,7 +8,6 @@ import pytest
 
 from dual_psd_calib.errors import InputError
 
-
 # -- 1. fake-device --link never replaces or deletes what it did not create ------------------------------
 
 def test_item01_fake_device_link_refuses_an_existing_file_and_never_deletes_it(tmp_path):
@@ -83,6 +82,7 @@ def test_item03_write_new_keeps_a_foreign_temporary_and_writes(tmp_path):
 def _raw_bag(path, cell, rows, *, storage="sqlite3"):
     """A bag of the given (label, stamp_ns, q) rows, written with rosbags directly (no checks)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
+
     from dual_psd_calib.io.bag import JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore
     ts = typestore()
     t = ts.types
@@ -153,6 +153,7 @@ def test_item04_bad_sets_that_leave_too_few_exit_3(tmp_path, cell, campaign_rows
 
 def test_item08_duplicated_joint_sets_are_counted_once_and_reported(tmp_path, cell, campaign_rows):
     import json
+
     from dual_psd_calib.io.bag import read_joint_sets
     bag = _raw_bag(tmp_path / "bag", cell, list(campaign_rows) + list(campaign_rows))
     once = _raw_bag(tmp_path / "once", cell, list(campaign_rows))
@@ -172,9 +173,10 @@ def test_item08_duplicated_joint_sets_are_counted_once_and_reported(tmp_path, ce
 
 def test_item08_replay_of_a_bag_with_duplicates_identifies_each_set_once(tmp_path, cell, campaign_rows):
     import json
+
     from dual_psd_calib.cli.replay import replay_identify
-    from dual_psd_calib.io.bag import write_joint_sets
     from dual_psd_calib.core.jointsets import JointSets
+    from dual_psd_calib.io.bag import write_joint_sets
     rows = list(campaign_rows[:8])
     # rows twice, on a latched topic (write_joint_sets offers transient-local): 16 messages, 8 joint sets
     js = JointSets(np.array([q for _, _, q in rows * 2]), tuple(r[0] for r in rows * 2),
@@ -189,6 +191,7 @@ def test_item08_replay_of_a_bag_with_duplicates_identifies_each_set_once(tmp_pat
 def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros, tmp_path):
     from std_srvs.srv import Trigger
     from test_recorder_node import Feeder, settle
+
     from dual_psd_calib.io.bag import read_joint_sets
     out = tmp_path / "runs"
     ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", "spot_max_age_s:=0.6",
@@ -254,11 +257,11 @@ def small_fs(tmp_path):
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_item05_live_bag_set_refused_on_a_full_disk_is_not_in_the_bag(small_fs, storage):
-    from dual_psd_calib.errors import BagError
-    from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets
-    from dual_psd_calib.io.live_bag import LiveBag
     from test_bag import joint_state
-    from dual_psd_calib.io.bag import typestore
+
+    from dual_psd_calib.errors import BagError
+    from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets, typestore
+    from dual_psd_calib.io.live_bag import LiveBag
     mnt, fill = small_fs
     ts = typestore()
 
@@ -311,6 +314,7 @@ def test_item06_a_db3_cut_short_is_an_error(tmp_path, cell, campaign_rows):
 @pytest.mark.parametrize("writer", ["live", "offline"])
 def test_item06_a_flipped_byte_in_an_mcap_chunk_is_an_error(tmp_path, cell, campaign_rows, writer):
     import struct
+
     from dual_psd_calib.core.jointsets import JointSets
     from dual_psd_calib.errors import BagError
     from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets, typestore, write_joint_sets
@@ -375,10 +379,12 @@ def test_item14_identical_joint_sets_exit_3_for_identify_validate_and_report(tmp
 
 def test_item11_spot_outside_the_active_area_is_nan_and_counted(ros, tmp_path):
     import math
+
     from test_psd_serial_node import SerialDriver
+
+    from dual_psd_calib.device.fake import sample_line
     from dual_psd_calib.device.protocol import checksum, parse_line
     from dual_psd_calib.device.spots import DeviceConfig, frame_spots
-    from dual_psd_calib.device.fake import sample_line
 
     def line(body):                                    # positions in um, written as a device might
         return b"$" + body + b"*%02X\r\n" % checksum(body)
@@ -487,7 +493,9 @@ def test_item13_unparsable_ros_arguments_give_one_line_and_exit_2(tmp_path, node
 ])
 def test_item14_cell_yaml_with_wrong_types_exits_2_with_one_line(tmp_path, change, fragment):
     import shutil
+
     import yaml
+
     from dual_psd_calib.resources import config_path
     doc = yaml.safe_load(config_path("sim_cell.yaml").read_text())
     exec(change)
@@ -525,6 +533,7 @@ def test_item14_report_on_a_full_disk_exits_2_and_leaves_nothing(small_fs, cell,
 
 def test_item15_replay_of_a_bag_without_qos_metadata_gets_every_set(tmp_path, cell, campaign_rows):
     import json
+
     from dual_psd_calib.cli import replay
     from dual_psd_calib.io.bagfile import open_bag
     bag = _raw_bag(tmp_path / "bag", cell, campaign_rows[:9])         # rosbags' default: no offered QoS
@@ -619,6 +628,7 @@ def test_item18_live_bag_prefix_is_a_plain_name(tmp_path):
 
 def test_item18_storage_paths_outside_the_bag_are_refused(tmp_path, cell, campaign_rows):
     import yaml
+
     from dual_psd_calib.errors import BagError
     from dual_psd_calib.io.bag import read_joint_sets
     outside = _raw_bag(tmp_path / "other", cell, campaign_rows)
@@ -675,7 +685,9 @@ def test_item19_a_huge_spot_offset_is_printed_short():
 
 def test_item19_zero_incident_direction_is_one_clear_error(tmp_path):
     import shutil
+
     import yaml
+
     from dual_psd_calib.resources import config_path
     doc = yaml.safe_load(config_path("sim_cell.yaml").read_text())
     doc["placements"][0]["incident_direction"] = [0, 0, 0]
@@ -689,6 +701,7 @@ def test_item19_zero_incident_direction_is_one_clear_error(tmp_path):
 def test_item19_demo_dead_node_error_is_one_line(tmp_path):
     import subprocess
     import sys
+
     from dual_psd_calib.cli.demo import DemoError, GraphClient
     from dual_psd_calib.cli.graph import Graph
     g = Graph.create(tmp_path / "g")
@@ -725,6 +738,7 @@ def test_item19_cr_only_line_endings_are_lines_too():
 
 def test_item19_serial_driver_reads_a_cr_only_device(ros, tmp_path):
     from test_psd_serial_node import SerialDriver
+
     from dual_psd_calib.device.fake import sample_line
     drv = SerialDriver(ros, tmp_path)
     drv.wait_open()
@@ -738,7 +752,7 @@ def test_item19_serial_driver_reads_a_cr_only_device(ros, tmp_path):
 # -- 9. every run-time parameter change is validated and applied, or refused with a reason ------------------
 
 def _param_clients(ros, node):
-    from rcl_interfaces.srv import ListParameters, SetParameters, DescribeParameters
+    from rcl_interfaces.srv import DescribeParameters, ListParameters, SetParameters
     c = {k: ros.node.create_client(t, f"/{node}/{k}") for k, t in
          (("list_parameters", ListParameters), ("set_parameters", SetParameters),
           ("describe_parameters", DescribeParameters))}
@@ -773,11 +787,13 @@ SERVICE_CHANGES = {        # name: (a valid new value, an invalid one)
 def test_item09_calibration_service_parameters_at_run_time(ros, tmp_path, cell):
     import json
     import time
+
+    from sensor_msgs.msg import JointState
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
     from test_calibration_service_node import joint_set_msg
     from test_identification import exact_sets
-    from sensor_msgs.msg import JointState
+
     from dual_psd_calib.nodes.common import LATCHED
     out, new_out = tmp_path / "results", tmp_path / "elsewhere"
     ros.procs.start("calibration_service", "-p", f"output_dir:={out}")
@@ -878,6 +894,7 @@ def test_item09_psd_driver_refuses_what_its_mode_does_not_apply(ros, tmp_path):
 def test_item05_recorder_on_a_full_disk_acknowledges_exactly_what_is_in_its_bags(ros, small_fs):
     from std_srvs.srv import Trigger
     from test_recorder_node import Feeder, settle
+
     from dual_psd_calib.io.bag import read_joint_sets
     mnt, fill = small_fs
     out = mnt / "bags"

@@ -14,8 +14,13 @@ from scipy.stats import chi2
 
 from dual_psd_calib.cli.main import main
 from dual_psd_calib.core.design import PoseDesign, aimed_configurations, predicted_std
-from dual_psd_calib.core.identification import (ADEQUACY_LEVEL, IdentificationConfig, identify, identify_scope,
-                                                select_base_parameters)
+from dual_psd_calib.core.identification import (
+    ADEQUACY_LEVEL,
+    IdentificationConfig,
+    identify,
+    identify_scope,
+    select_base_parameters,
+)
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.kinematics import beam, fk, ik, refine_ik
 from dual_psd_calib.core.model import RobotModel, load_model

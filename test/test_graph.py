@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import yaml
 
-
 ROOT = Path(__file__).resolve().parent.parent
 EXECUTABLES = ("psd_driver", "sim_robot", "aimer", "recorder", "calibration_service", "bag_replay")
 
@@ -79,7 +78,8 @@ def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
             os.environ["AMENT_PREFIX_PATH"] = old
     assert prefix == colcon_install / "dual_psd_calib"
     assert (share / "package.xml").is_file() and (share / "config" / "irb120.yaml").is_file()
-    assert (share / "launch" / "calibration_cell.launch.py").is_file() and (share / "launch" / "replay.launch.py").is_file()
+    assert (share / "launch" / "calibration_cell.launch.py").is_file()
+    assert (share / "launch" / "replay.launch.py").is_file()
     site = next((prefix / "lib").glob("python3*/site-packages"))
     env = dict(os.environ, ROS_DOMAIN_ID=str(np.random.default_rng().integers(101, 200)),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_LOG_DIR=str(tmp_path / "log"),

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from dual_psd_calib.core.design import PoseDesign, aimed_configurations
-from dual_psd_calib.core.identification import (MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig,
-                                                identify)
+from dual_psd_calib.core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.model import LaserMount
 from dual_psd_calib.core.simcell import simulate_campaign

@@ -9,11 +9,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dual_psd_calib.core.geometry import matrix_to_rpy, rpy
-from dual_psd_calib.core.identification import IdentificationConfig, MOUNT_PARAMETERS, identify
+from dual_psd_calib.core.identification import MOUNT_PARAMETERS, IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam, fk, urdf_origins
 from dual_psd_calib.core.simcell import simulate_campaign
 from dual_psd_calib.core.validation import validate
-from dual_psd_calib.io.outputs import correction_table, corrected_readings, urdf_fragment
+from dual_psd_calib.io.outputs import corrected_readings, correction_table, urdf_fragment
 
 
 @pytest.fixture(scope="module")
@@ -31,15 +31,15 @@ def test_rpy_round_trip(rng):
 
 def test_urdf_origins_chain_is_the_dh_model_with_offsets(cell, rng):
     delta = np.radians([0.0, 1.2, 0.8, -1.4, -0.6, -1.0])
-    O = urdf_origins(cell.model, delta, cell.mount)
+    origins = urdf_origins(cell.model, delta, cell.mount)
     for q in rng.uniform(-2, 2, (20, 6)):
-        T = O[0]
+        T = origins[0]
         for i in range(6):
             Rz = np.eye(4)
             Rz[:2, :2] = [[np.cos(q[i]), -np.sin(q[i])], [np.sin(q[i]), np.cos(q[i])]]
-            T = T @ Rz @ O[i + 1]
+            T = T @ Rz @ origins[i + 1]
         assert np.allclose(T, fk(cell.model, q, delta), atol=1e-12)
-        laser = T @ O[7]
+        laser = T @ origins[7]
         o, d = beam(cell.model, q, delta, cell.mount)
         assert np.allclose(laser[:3, 3], o, atol=1e-12) and np.allclose(laser[:3, 0], d, atol=1e-12)
 

@@ -1,4 +1,5 @@
-"""device.protocol and device.spots: frames, every cause of a dropped line, a fuzz test against an independent checker."""
+"""device.protocol and device.spots: frames, every cause of a dropped line, a fuzz test against an independent
+checker."""
 
 import functools
 import math
@@ -10,8 +11,18 @@ import pytest
 
 from dual_psd_calib.core.sensors import QuadrantPSD
 from dual_psd_calib.device.fake import corrupt, sample_line
-from dual_psd_calib.device.protocol import (CAUSES, FrameError, LineSplitter, PositionFrame, QuadrantFrame,
-                                            SequenceTracker, checksum, format_psd2, format_psq, parse_line)
+from dual_psd_calib.device.protocol import (
+    CAUSES,
+    FrameError,
+    LineSplitter,
+    PositionFrame,
+    QuadrantFrame,
+    SequenceTracker,
+    checksum,
+    format_psd2,
+    format_psq,
+    parse_line,
+)
 from dual_psd_calib.device.spots import DeviceConfig, frame_spots
 
 

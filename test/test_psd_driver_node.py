@@ -4,17 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
 
-
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from geometry_msgs.msg import PointStamped  # noqa: E402
-from rcl_interfaces.srv import SetParameters  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-
-from dual_psd_calib.core.virtual_psd import VirtualPSD  # noqa: E402
-from dual_psd_calib.nodes.common import STREAM  # noqa: E402
+from dual_psd_calib.core.virtual_psd import VirtualPSD
+from dual_psd_calib.nodes.common import STREAM
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 # The test reads with a deep queue so that a busy test process loses nothing (compatible with STREAM).

@@ -8,10 +8,9 @@ import time
 
 import numpy as np
 import pytest
-
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from geometry_msgs.msg import PointStamped  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from dual_psd_calib.core.sensors import QuadrantPSD
 from dual_psd_calib.device.fake import PtyDevice, corrupt, sample_line
@@ -210,7 +209,9 @@ def test_fake_device_drives_the_serial_driver_like_mode_sim(ros, tmp_path, cell,
     import signal
     import subprocess
     import sys
+
     from sensor_msgs.msg import JointState
+
     from dual_psd_calib.core.virtual_psd import VirtualPSD
     from dual_psd_calib.nodes.common import STREAM
     link = tmp_path / "psd_port"

@@ -7,15 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
 from dual_psd_calib.io.bag import read_custom_data, read_joint_sets, summarize
-
-from geometry_msgs.msg import PointStamped  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
-
-from dual_psd_calib.nodes.common import LATCHED, STREAM  # noqa: E402
+from dual_psd_calib.nodes.common import LATCHED, STREAM
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 Q0 = np.array([0.05, 0.3, -0.2, 0.4, 0.6, -0.5])
@@ -196,6 +193,7 @@ def test_recorder(ros, tmp_path):
 def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
     """The packaged params file has every parameter of the node, at the node's default."""
     from rclpy.parameter import Parameter
+
     from dual_psd_calib.nodes.recorder import Recorder
 
     node = Recorder(context=ros.context, parameter_overrides=[Parameter("output_dir", value=str(tmp_path))])

@@ -126,6 +126,7 @@ def make_bag(directory, n_spots=100, period_ms=10):
 def test_bag_replay_node_timing_and_latched_joint_sets(ros, tmp_path):
     from geometry_msgs.msg import PointStamped
     from sensor_msgs.msg import JointState
+
     from dual_psd_calib.nodes.common import LATCHED, STREAM
     bag = make_bag(tmp_path)                                  # 100 spots over 0.99 s, 4 joint sets
     spots = []
@@ -157,6 +158,7 @@ def test_bag_replay_cli_form_loop_and_exit_at_end(ros, tmp_path):
     assert p.returncode == 0, p.stderr
     assert "replayed 21 messages" in p.stdout + p.stderr
     from geometry_msgs.msg import PointStamped
+
     from dual_psd_calib.nodes.common import STREAM
     got = []
     ros.node.create_subscription(PointStamped, "/psd1/spot", got.append, STREAM)

@@ -55,7 +55,8 @@ def test_two_bad_aims_spoil_least_squares_but_not_the_robust_fit(cell, campaign)
         assert r.outliers == sorted(BAD), (loss, r.outliers)        # exactly the corrupted ones
         assert np.all(r.robust_weights[sorted(BAD)] < (0.25 if loss == "huber" else 0.05))
         limit = 1.5 if loss == "cauchy" else 3.0
-        assert np.all(np.abs(r.values - clean.values) < limit * clean.std), (loss, (r.values - clean.values) / clean.std)
+        deviation = (r.values - clean.values) / clean.std
+        assert np.all(np.abs(deviation) < limit), (loss, deviation)
         report = r.outlier_report(bad)
         assert [o["joint_set"] for o in report] == [j + 1 for j in sorted(BAD)]
         assert report[0]["placement"] == bad.placements[4] and report[0]["whitened_residual"] > 10

@@ -90,8 +90,9 @@ def test_a_missing_storage_attribute_is_named(tmp_path, storage, attr):
     else:
         setattr(w.storage, attr, None)
     try:
-        with pytest.raises(DependencyError, match=rf"rosbags {compat.ROSBAGS_VERSION} .*Writer\.storage "
-                                                   rf"\({STORAGE_CLASS[storage].__name__}\)\.{attr} (does not exist|is)"):
+        owner = rf"Writer\.storage \({STORAGE_CLASS[storage].__name__}\)"
+        expected = rf"rosbags {compat.ROSBAGS_VERSION} .*{owner}\.{attr} (does not exist|is)"
+        with pytest.raises(DependencyError, match=expected):
             compat.check_writer(w)
     finally:
         if own:

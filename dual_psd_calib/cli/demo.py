@@ -91,11 +91,12 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
     calibration_service's; with ``full`` the document also holds what the offsets-only fit of the same
     joint sets would have reported (``offsets_only``).
     """
-    from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
-    from rcl_interfaces.srv import SetParameters
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PointStamped
+    from rcl_interfaces.msg import Parameter as ParamMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
     from std_srvs.srv import Trigger

@@ -29,7 +29,8 @@ def _config(args, model):
         method=args.method,
         sigma_q_rad=None if args.sigma_q_deg is None else np.radians(args.sigma_q_deg),
         sigma_psd_m=2e-6 if args.sigma_psd_um is None else args.sigma_psd_um * 1e-6,
-        station_offsets_m=(args.psd1_clearance_m or 0.18, (args.psd1_clearance_m or 0.18) + (args.separation_m or 0.06)),
+        station_offsets_m=(args.psd1_clearance_m or 0.18,
+                           (args.psd1_clearance_m or 0.18) + (args.separation_m or 0.06)),
         loss=args.loss, loss_scale=args.loss_scale,
     )
 
@@ -40,7 +41,8 @@ def _with_reference_length(model, args):
     if ref is None:
         return model
     if not (np.isfinite(ref) and 0.5 * abs(model.a_m[1]) < ref < 1.5 * abs(model.a_m[1])):
-        raise InputError(f"--reference-length-m must be a measured a_2 near the model's {model.a_m[1]:.4f} m, got {ref}")
+        raise InputError(f"--reference-length-m must be a measured a_2 near the model's {model.a_m[1]:.4f} m, "
+                         f"got {ref}")
     import dataclasses
     a = model.a_m.copy()
     a[1] = ref
@@ -63,7 +65,7 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
         line = f"{names[i]:<9}{val:>14.5f}{sd:>15}"
         if truth_rad is not None:
             err = val - np.degrees(truth_rad[i])
-            line += f"{np.degrees(truth_rad[i]):>12.5f}{err:>+13.5f}" if i else f"{np.degrees(truth_rad[i]):>12.5f}{'':>13}"
+            line += f"{np.degrees(truth_rad[i]):>12.5f}" + (f"{err:>+13.5f}" if i else f"{'':>13}")
         if predicted is not None:
             line += f"{np.degrees(predicted[p]):>12.5f}" if p in predicted else f"{'':>12}"
         print(line, file=out)
@@ -295,7 +297,8 @@ def cmd_design(args) -> int:
         base_std = {k: v for k, v in base_std.items() if k.startswith("delta_")}
     s_list = [round(float(v), 6) for v in choice.design.s_m]
     phi_list = [round(float(v), 6) for v in choice.design.phi_rad]
-    doc = {"criterion": choice.criterion, "model_scope": args.model_scope, "design_s_m": s_list, "design_phi_rad": phi_list,
+    doc = {"criterion": choice.criterion, "model_scope": args.model_scope, "design_s_m": s_list,
+           "design_phi_rad": phi_list,
            "predicted_std_deg": {k: float(np.degrees(v)) for k, v in choice.predicted_std.items()},
            "default_design_predicted_std_deg": None if base_std is None else
            {k: float(np.degrees(v)) for k, v in base_std.items()},
@@ -358,7 +361,8 @@ def cmd_bag_info(args) -> int:
     for k, v in info.custom_data.items():
         lines = v.splitlines() or [""]
         shown = lines[0] if len(lines[0]) <= 100 else lines[0][:97] + "..."
-        print(f"custom data {printable(k)}: {printable(shown)}" + (f" ... ({len(lines)} lines)" if len(lines) > 1 else ""))
+        more = f" ... ({len(lines)} lines)" if len(lines) > 1 else ""
+        print(f"custom data {printable(k)}: {printable(shown)}{more}")
     if info.recovered:
         print(f"note: {info.recovered} (the recorder was not shut down cleanly)")
     return 0
@@ -414,20 +418,22 @@ def cmd_simulate(args) -> int:
                          custom_data={"source": "dual-psd-calib simulate", "software_version": __version__,
                                       "robot_model": cell.model.name})
     wall = time.monotonic() - t0
-    errors = {cell.model.joint_names[i]: float(np.degrees(res.offsets_rad[i] - cell.offsets_rad[i])) for i in range(1, 6)}
+    names = cell.model.joint_names
+    errors = {names[i]: float(np.degrees(res.offsets_rad[i] - cell.offsets_rad[i])) for i in range(1, 6)}
     if args.json:
         doc = {
-            "truth_offsets_deg": {cell.model.joint_names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
+            "truth_offsets_deg": {names[i]: float(np.degrees(cell.offsets_rad[i])) for i in range(1, 6)},
             "result": result_dict(res, campaign.joint_sets),
             "errors_deg": errors,
-            "predicted_std_deg": {cell.model.joint_names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
+            "predicted_std_deg": {names[i]: float(np.degrees(pred[f"delta_{i + 1}"])) for i in range(1, 6)},
             "skipped_design_points": {k: len(v) for k, v in campaign.skipped.items()},
             "wall_s": wall,
         }
         print(dumps(doc))
     else:
         print(f"simulated cell {cell.path}: {len(cell.placements)} placements, {len(campaign.joint_sets)} aimed joint "
-              f"sets, encoder noise {np.degrees(cell.encoder_noise_rad):.4f} deg, PSD noise {cell.psd_noise_m * 1e6:.1f} um")
+              f"sets, encoder noise {np.degrees(cell.encoder_noise_rad):.4f} deg, "
+              f"PSD noise {cell.psd_noise_m * 1e6:.1f} um")
         _print_result_table(res, truth_rad=cell.offsets_rad, predicted=pred)
         print(f"max |error| {max(abs(v) for v in errors.values()):.5f} deg; wall {wall:.2f} s")
         if args.bag:
@@ -443,7 +449,8 @@ def _identification_options(p: argparse.ArgumentParser) -> None:
                    help="residual: symmetric line deviations (default) or the paper's ratios")
     p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
     p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
-    p.add_argument("--psd1-clearance-m", type=float, help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
+    p.add_argument("--psd1-clearance-m", type=float,
+                   help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
     p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
     p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
                    help="robust loss of each joint set's whitened residual (default linear: least squares)")
@@ -524,7 +531,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the numbers as JSON")
     p.set_defaults(func=cmd_paper)
 
-    p = sub.add_parser("demo", help="the simulated cell end to end: every node its own process, on a private ROS domain")
+    p = sub.add_parser("demo",
+                       help="the simulated cell end to end: every node its own process, on a private ROS domain")
     p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
     p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
     p.add_argument("--psd", choices=("sim", "serial"), default="sim",
@@ -587,7 +595,7 @@ def main(argv: list[str] | None = None) -> int:
         signum = getattr(exc, "signum", 2)          # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
         print(f"dual-psd-calib {args.command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
         return 128 + signum
-    except Exception as exc:  # noqa: BLE001 - the one edge where a bug must not become a traceback
+    except Exception as exc:  # the one edge where a bug must not become a traceback (BLE001: it re-raises)
         if os.environ.get("DUAL_PSD_CALIB_DEBUG"):
             raise
         print(f"dual-psd-calib {args.command}: internal error ({type(exc).__name__}: {exc}); "

@@ -21,7 +21,8 @@ def run(args) -> int:
     print("Paper Section III: IRB120, synthetic offsets of Table 3 (deg):",
           "  ".join(f"d{i + 2} {v:+.2f}" for i, v in enumerate(TABLE3_OFFSETS_DEG[1:])))
     print()
-    hdr = f"{'data':<40}{'method':<10}{'N':>2}{'iter':>5}{'cond':>9}   " + "".join(f"{'d' + str(i) + ' [deg]':>11}" for i in range(2, 7))
+    hdr = f"{'data':<40}{'method':<10}{'N':>2}{'iter':>5}{'cond':>9}   " + \
+        "".join(f"{'d' + str(i) + ' [deg]':>11}" for i in range(2, 7))
     print(hdr)
     print("-" * len(hdr))
     for c in cases:

@@ -21,7 +21,6 @@ from ..io.bag import read_screened
 from .demo import DemoError, GraphClient
 from .graph import Graph
 
-
 # Beyond the bag's own span (at the replay rate): start-up, discovery, the identification itself.
 MARGIN_S = 60.0
 

@@ -36,7 +36,7 @@ class LinkStatus:
 
 
 def _serial_open(port: str, baudrate: int):
-    import serial                                    # pyserial: only needed for a real port
+    import serial  # pyserial: only needed for a real port
     return serial.Serial(port, baudrate, timeout=0.05, exclusive=True)
 
 

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 

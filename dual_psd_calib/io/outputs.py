@@ -56,7 +56,7 @@ def urdf_fragment(model: RobotModel, result: IdentificationResult, *, prefix: st
     Joint values are the controller's readings; the offsets are in the
     origins, so a robot_state_publisher fed /joint_states shows the true pose.
     """
-    O = urdf_origins(model, result.offsets_rad, result.mount)
+    origins = urdf_origins(model, result.offsets_rad, result.mount)
     links = [f"{prefix}base_link"] + [f"{prefix}link_{i}" for i in range(1, 7)] + [f"{prefix}flange",
                                                                                       f"{prefix}laser"]
     out = [
@@ -76,13 +76,13 @@ def urdf_fragment(model: RobotModel, result: IdentificationResult, *, prefix: st
     for i, name in enumerate(model.joint_names):
         out += [f"  <joint name=\"{prefix}{name}\" type=\"revolute\">",
                 f"    <parent link=\"{links[i]}\"/>", f"    <child link=\"{links[i + 1]}\"/>",
-                f"    {origin(O[i])}", "    <axis xyz=\"0 0 1\"/>",
+                f"    {origin(origins[i])}", "    <axis xyz=\"0 0 1\"/>",
                 f"    <limit lower=\"{model.lower_rad[i]:.12g}\" upper=\"{model.upper_rad[i]:.12g}\" "
                 f"effort=\"0\" velocity=\"{model.max_velocity_rad_s[i]:.12g}\"/>",
                 "  </joint>"]
     for k, (parent, child) in enumerate(((links[6], links[7]), (links[7], links[8]))):
         out += [f"  <joint name=\"{prefix}{'flange' if k == 0 else 'laser'}_joint\" type=\"fixed\">",
                 f"    <parent link=\"{parent}\"/>", f"    <child link=\"{child}\"/>",
-                f"    {origin(O[6 + k])}", "  </joint>"]
+                f"    {origin(origins[6 + k])}", "  </joint>"]
     out.append("</robot>")
     return "\n".join(out) + "\n"

@@ -149,7 +149,8 @@ def result_yaml(res: IdentificationResult, *, model_name: str, source: str, mode
             per[label] = per.get(label, 0) + 1
         provenance["joint_sets_per_placement"] = per
         if data.stamps_ns:
-            provenance["first_stamp_ns"], provenance["last_stamp_ns"] = int(min(data.stamps_ns)), int(max(data.stamps_ns))
+            provenance["first_stamp_ns"] = int(min(data.stamps_ns))
+            provenance["last_stamp_ns"] = int(max(data.stamps_ns))
     if custom_data:
         provenance["recording"] = {k: _bounded(v) for k, v in list(custom_data.items())[:MAX_COPIED_ENTRIES]
                                    if not k.endswith((".robot_model", ".cell", ".campaign", "parameters"))}

@@ -23,8 +23,14 @@ import numpy as np
 from .. import __version__
 from ..core.identification import IdentificationConfig, bias_budget, identify_screened
 from ..core.model import RobotModel
-from ..core.validation import (cross_validate, cross_validation_problem, cross_validation_problem_of_k,
-                               design_coverage, per_configuration, validate)
+from ..core.validation import (
+    cross_validate,
+    cross_validation_problem,
+    cross_validation_problem_of_k,
+    design_coverage,
+    per_configuration,
+    validate,
+)
 from ..errors import InputError, one_line
 from ..io.bag import read_custom_data, read_screened
 from ..io.outputs import Z95
