@@ -22,14 +22,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSetFilter, JointSets
-from ..errors import BagError, DataError, one_line, printable
-from .bagfile import (READ_ERRORS, SQLITE_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem,
-                      typestore, write_chunk_crcs)
+from ..errors import BagError, DataError, DependencyError, one_line, printable
+from . import rosbags_compat as compat
+from .bagfile import READ_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem, typestore
 from .cdr import CdrError, point_stamped
 from .live_bag import STORAGES, checked_custom_data, qos
 
@@ -53,10 +52,9 @@ N_JOINTS = 6
 _WRITE_ERRORS: tuple[type[BaseException], ...] = (
     WriterError,
     SerdeError,
-    *SQLITE_ERRORS,
+    *compat.SQLITE_ERRORS,
     OSError,
     ValueError,
-    TypeError,
     struct.error,
 )
 _NS = 1_000_000_000
@@ -144,7 +142,7 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
             position = np.asarray(msg.position, dtype=np.float64)
             label = str(msg.header.frame_id)
             stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
-        except (SerdeError, struct.error, IndexError, ValueError, TypeError, AttributeError) as exc:
+        except (SerdeError, struct.error, IndexError, ValueError) as exc:
             raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
         if len(names) != len(set(names)):
             raise BagError(f"{where}: duplicate joint names {names}")
@@ -241,7 +239,14 @@ def write_joint_sets(
             opened = p.is_dir()       # created by open(), whose storage then failed (a full disk): ours
             raise
         opened = True
-        write_chunk_crcs(writer)
+        try:
+            compat.check_writer(writer)
+        except DependencyError:
+            with contextlib.suppress(*_WRITE_ERRORS):
+                writer.abort()
+            shutil.rmtree(p, ignore_errors=True)        # ours, just made, empty
+            raise
+        compat.write_chunk_crcs(writer)
         for key, value in custom.items():
             writer.set_custom_data(key, value)
         conn = writer.add_connection(
