@@ -16,9 +16,9 @@ $(STAMP): setup.py setup.cfg package.xml requirements-ros.txt requirements-dev.t
 demo: $(STAMP)
 	HOME=$${HOME:-$(CURDIR)} $(VENV)/bin/dual-psd-calib demo
 
-# ruff first (ruff.toml). nodes/ and core/ are excluded until their findings are fixed (issue 12).
+# ruff first (ruff.toml), over the whole tree.
 test: $(STAMP) browser
-	$(VENV)/bin/ruff check . --extend-exclude dual_psd_calib/nodes,dual_psd_calib/core
+	$(VENV)/bin/ruff check .
 	HOME=$${HOME:-$(CURDIR)} $(PY) -m pytest -q test
 
 # Debian's chromium, for the test that opens the HTML report in a real headless browser. Without root

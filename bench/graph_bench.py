@@ -197,6 +197,7 @@ def acquire_offline(n: int = 60) -> dict:
     from dual_psd_calib.core.aiming import AimConfig, Aimer
     from dual_psd_calib.core.kinematics import beam
     from dual_psd_calib.core.optics import spots
+    from dual_psd_calib.errors import CalibError
     from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
     rng = np.random.default_rng(11)
@@ -217,7 +218,7 @@ def acquire_offline(n: int = 60) -> dict:
 
         try:
             rep = Aimer(cell.model, AimConfig(), move, measure, q0).acquire()
-        except Exception:                      # counted as not found
+        except CalibError:                     # counted as not found
             continue
         found += 1
         moves.append(rep.moves)
@@ -227,7 +228,9 @@ def acquire_offline(n: int = 60) -> dict:
 def acquire_over_ros(velocity_scale: float = 0.1, cases=((0, 0.02, 2.0), (1, 0.013, 1.1), (2, 0.028, 2.6))) -> dict:
     """/aimer/acquire from rough poses over ROS at velocity_scale: search moves and wall time to aimed."""
     import re
+
     from std_srvs.srv import Trigger
+
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()

@@ -16,8 +16,8 @@ def _graph(ros, cell, placement, q0, *aimer_args):
 
 
 def _joints(ros):
-    from sensor_msgs.msg import JointState
     from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
     state = {"q": None}
     ros.node.create_subscription(JointState, "/joint_states", lambda m: state.update(q=np.array(m.position)),
                                  qos_profile_sensor_data)

@@ -7,8 +7,8 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from dual_psd_calib.cli.main import main
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.io.bag import summarize, typestore, write_joint_sets
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 def _bag_with_spots(path, joint_sets, spots, storage=StoragePlugin.SQLITE3):

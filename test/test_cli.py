@@ -12,8 +12,8 @@ from rosbags.rosbag2 import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from dual_psd_calib.cli.main import main
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.io.bag import write_joint_sets
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 CLI = Path(sys.executable).parent / "dual-psd-calib"
 KEYS = {"converged", "iterations", "n_joint_sets", "n_placements", "parameters", "offsets_rad", "offsets_deg",

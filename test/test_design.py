@@ -9,8 +9,8 @@ from dual_psd_calib.core.design import PoseDesign, aimed_configurations, predict
 from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.core.optics import spots
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.errors import InputError
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 def test_designed_poses_are_aimed(cell):

@@ -46,9 +46,9 @@ def test_item01_fake_device_link_replaces_a_stale_pty_link(tmp_path):
 # -- 2. report --output never deletes a .DIR.partial it did not create ------------------------------------
 
 def test_item02_report_leaves_an_existing_partial_directory_alone(tmp_path, cell):
-    from dual_psd_calib.sim.simcell import simulate_campaign
     from dual_psd_calib.io.bag import write_joint_sets
     from dual_psd_calib.report.html import build_report
+    from dual_psd_calib.sim.simcell import simulate_campaign
     bag = write_joint_sets(tmp_path / "bag", simulate_campaign(cell, np.random.default_rng(2)).joint_sets)
     partial = tmp_path / ".out.partial"
     partial.mkdir()
@@ -949,7 +949,9 @@ AIMER_FIXED = {"model_file": "/etc/passwd", "command_interface": "trajectory", "
 def test_item09_aimer_parameters_at_run_time(ros):
     """Every aimer parameter is read-only or checked when set; an accepted one is used (the campaign JSON)."""
     import json
+
     from std_msgs.msg import String
+
     from dual_psd_calib.nodes.common import LATEST
     ros.procs.start("aimer")
     clients = _param_clients(ros, "aimer")
@@ -976,6 +978,7 @@ def test_item09_aimer_parameters_at_run_time(ros):
 def test_item13_aimer_bad_overrides_exit_2_with_one_line(tmp_path, override):
     import subprocess
     import sys
+
     from rostest import ros_env
     p = subprocess.run([sys.executable, "-m", "dual_psd_calib.nodes.aimer", "--ros-args", "-p", override],
                        env=ros_env(tmp_path), capture_output=True, text=True, timeout=60)

@@ -24,10 +24,10 @@ from dual_psd_calib.core.identification import (
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.kinematics import beam, fk, ik, refine_ik
 from dual_psd_calib.core.model import RobotModel, load_model
-from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
 from dual_psd_calib.errors import DataError
 from dual_psd_calib.io.bag import write_joint_sets
 from dual_psd_calib.resources import config_path
+from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
 
 MODEL = load_model()
 DEG = np.pi / 180

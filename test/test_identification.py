@@ -9,8 +9,8 @@ from dual_psd_calib.core.design import PoseDesign, aimed_configurations
 from dual_psd_calib.core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.model import LaserMount
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.errors import DataError
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 TRUE_DEG = np.array([0.0, 1.2, 0.8, -1.4, -0.6, -1.0])
 
@@ -201,6 +201,7 @@ def test_pure_gauss_newton_on_normal_data(cell):
 def test_one_set_of_identification_options_for_cli_and_service():
     """IdentificationConfig.from_options holds the defaults; the CLI and the service's parameters agree with it."""
     import argparse
+
     from dual_psd_calib.cli.main import _config, build_parser
     from dual_psd_calib.core.identification import IdentificationConfig
     from dual_psd_calib.core.model import load_model
@@ -214,8 +215,9 @@ def test_one_set_of_identification_options_for_cli_and_service():
     assert cfg == IdentificationConfig.from_options(sigma_psd_m=3e-6, psd1_clearance_m=0.2, loss="huber",
                                                     loss_scale=2.0)
     assert cfg.station_offsets_m == pytest.approx((0.2, 0.26))
-    import yaml
     from pathlib import Path
+
+    import yaml
     raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml")
                          .read_text())
     p = next(iter(raw.values()))["ros__parameters"]

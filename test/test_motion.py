@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from dual_psd_calib.core.motion import LEAD_PERIODS, CommandStreamer, JointMove, MotionLimits
-from dual_psd_calib.sim.robot_sim import JointFollower, bang_bang_time
 from dual_psd_calib.errors import InputError
+from dual_psd_calib.sim.robot_sim import JointFollower, bang_bang_time
 
 
 def test_single_joint_move_is_the_minimum_time_profile(model):

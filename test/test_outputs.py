@@ -11,9 +11,9 @@ from scipy.spatial.transform import Rotation
 from dual_psd_calib.core.geometry import matrix_to_rpy, rpy
 from dual_psd_calib.core.identification import MOUNT_PARAMETERS, IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam, fk, urdf_origins
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.core.validation import validate
 from dual_psd_calib.io.outputs import corrected_readings, correction_table, urdf_fragment
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from dual_psd_calib.sim.virtual_psd import VirtualPSD
 from dual_psd_calib.nodes.common import STREAM
+from dual_psd_calib.sim.virtual_psd import VirtualPSD
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 # The test reads with a deep queue so that a busy test process loses nothing (compatible with STREAM).

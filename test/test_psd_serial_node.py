@@ -212,8 +212,8 @@ def test_fake_device_drives_the_serial_driver_like_mode_sim(ros, tmp_path, cell,
 
     from sensor_msgs.msg import JointState
 
-    from dual_psd_calib.sim.virtual_psd import VirtualPSD
     from dual_psd_calib.nodes.common import STREAM
+    from dual_psd_calib.sim.virtual_psd import VirtualPSD
     link = tmp_path / "psd_port"
     fake = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", "fake-device", "--link", str(link),
                              "--format", frame_format, "--rate", "200", "--ros-args", "-p", "noise_m:=0.0"],

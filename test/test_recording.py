@@ -175,6 +175,7 @@ def test_verdicts_carry_their_code():
 def test_joint_state_map_rules():
     """One set of rules for joint states and joint sets (every node and bag reading use it)."""
     import pytest
+
     from dual_psd_calib.core.joint_state import JointStateError, JointStateMap
     names = [f"joint_{i}" for i in range(1, 7)]
     m = JointStateMap(names)

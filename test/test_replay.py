@@ -186,11 +186,13 @@ def test_replay_with_clock_into_a_service_on_sim_time(ros, tmp_path, cell):
     """bag_replay --clock publishes the bag's time on /clock; a calibration_service with use_sim_time:=true
     identifies from the replayed joint sets and stamps its offsets in the bag's time, not the wall clock."""
     import json
+
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
+
     from dual_psd_calib.io.bag import write_joint_sets
     from dual_psd_calib.sim.simcell import simulate_campaign
     camp = simulate_campaign(cell)

@@ -7,10 +7,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.errors import InputError
 from dual_psd_calib.io.bag import write_joint_sets
 from dual_psd_calib.report.html import STEPS, build_report
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 FIGURES = {"spread.png", "residuals.png", "parameters.png", "coverage.png", "cv.png"}
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from dual_psd_calib.sim.robot_sim import EncoderModel, JointFollower, bang_bang_time
 from dual_psd_calib.errors import InputError
+from dual_psd_calib.sim.robot_sim import EncoderModel, JointFollower, bang_bang_time
 
 DT = 1.0 / 250.0
 

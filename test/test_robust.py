@@ -7,8 +7,8 @@ import pytest
 
 from dual_psd_calib.core.identification import IdentificationConfig, identify, robust_weights
 from dual_psd_calib.core.jointsets import JointSets
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.errors import DataError
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 BAD = {4: (2, 0.05), 15: (4, -0.08)}         # joint set index -> (joint index, error [deg])
 

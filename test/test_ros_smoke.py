@@ -13,9 +13,10 @@ def test_context_and_node(ros):
 def test_a_failing_callback_drops_its_message_and_is_counted(ros):
     """common.CalibNode: an exception in a subscription callback never kills the node; diagnostics count it."""
     from diagnostic_msgs.msg import DiagnosticArray
-    from std_msgs.msg import String
     from rclpy.executors import SingleThreadedExecutor
-    from dual_psd_calib.nodes.common import CalibNode, Diagnostics, OK
+    from std_msgs.msg import String
+
+    from dual_psd_calib.nodes.common import OK, CalibNode, Diagnostics
 
     class Fragile(CalibNode):
         def __init__(self):

@@ -9,9 +9,9 @@ import pytest
 from dual_psd_calib.cli.progress import Progress
 from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.kinematics import beam
-from dual_psd_calib.sim.simcell import simulate_campaign
 from dual_psd_calib.core.validation import cross_validate, folds_of, per_configuration, projected_spread, validate
 from dual_psd_calib.errors import DataError
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 @pytest.fixture(scope="module")

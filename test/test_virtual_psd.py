@@ -5,8 +5,8 @@ import pytest
 
 from dual_psd_calib.core.kinematics import beam, fk
 from dual_psd_calib.core.optics import spots
-from dual_psd_calib.sim.virtual_psd import VirtualPSD
 from dual_psd_calib.errors import InputError
+from dual_psd_calib.sim.virtual_psd import VirtualPSD
 
 
 def _by_hand(cell, placement, q):

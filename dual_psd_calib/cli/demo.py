@@ -19,8 +19,8 @@ from ..core.design import predicted_std
 from ..core.identification import IdentificationConfig
 from ..core.jointsets import JointSets
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
-from ..sim.simcell import SimCell, load_cell
 from ..errors import CalibError, one_line
+from ..sim.simcell import SimCell, load_cell
 from .graph import Graph
 
 

@@ -397,8 +397,8 @@ def cmd_demo(args) -> int:
 def cmd_simulate(args) -> int:
     from ..core.design import predicted_std
     from ..core.identification import IdentificationConfig, identify_scope
-    from ..sim.simcell import load_cell, simulate_campaign
     from ..io.results import dumps, result_dict
+    from ..sim.simcell import load_cell, simulate_campaign
 
     t0 = time.monotonic()
     if args.seed is not None and args.seed < 0:

@@ -627,10 +627,11 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
         if not adequacy["passed"]:
             warnings.append(
                 f"model inadequate: chi-square {adequacy['statistic']:.1f} > {adequacy['threshold']:.1f} (99.9 % for "
-                f"{adequacy['dof']} degrees of freedom, variance factor {adequacy['statistic'] / adequacy['dof']:.2f}): "
+                f"{adequacy['dof']} degrees of freedom, variance factor "
+                f"{adequacy['statistic'] / adequacy['dof']:.2f}): "
                 "the model does not explain the data (unmodelled geometry such as DH errors, joint compliance, "
-                "or a wrong noise level); the 1-sigma understates the error. Try the full model scope (--model-scope full), "
-                "--estimate-mount, or check --sigma-q-deg / --sigma-psd-um")
+                "or a wrong noise level); the 1-sigma understates the error. Try the full model scope "
+                "(--model-scope full), --estimate-mount, or check --sigma-q-deg / --sigma-psd-um")
     return IdentificationResult(
         method=config.method, parameters=names, values=x.copy(), offsets_rad=p[:6].copy(),
         mount=LaserMount.from_params(*p[6:_N_CORE]), mount_estimated=mount_est,
@@ -653,7 +654,7 @@ def adequacy_test(whitened_norms: np.ndarray, n_parameters: int, n_placements: i
     dof = 4 N - n_parameters - 4 per placement (the lines). With a robust loss the joint sets it
     flagged as outliers (``exclude``) are left out, with their 4 equations each: they are already named.
     """
-    from scipy.special import chdtri     # the chi-square quantile; scipy.stats' ppf costs 40x more
+    from scipy.special import chdtri  # the chi-square quantile; scipy.stats' ppf costs 40x more
     z = np.asarray(whitened_norms, dtype=float)
     keep = np.ones(len(z), dtype=bool)
     keep[list(exclude)] = False
@@ -846,9 +847,9 @@ def full_scope_parameters(model: RobotModel, data: JointSets, config: Identifica
     base = select_base_parameters(model, data, config, unobservable=never)
     if ref is not None and base.rank < ref.rank:
         missing = [n for n in ref.names if n not in base.names]
-        raise DataError(f"--model-scope full: these joint sets identify {base.rank} of the {ref.rank} base parameters "
-                        f"(not separable: {', '.join(missing) or 'a combination'}); the design needs poses spread along "
-                        "and rolled about the beam (e.g. a 3 x 3 (s, roll) grid per placement)")
+        raise DataError(f"--model-scope full: these joint sets identify {base.rank} of the {ref.rank} base "
+                        f"parameters (not separable: {', '.join(missing) or 'a combination'}); the design needs "
+                        "poses spread along and rolled about the beam (e.g. a 3 x 3 (s, roll) grid per placement)")
     n_unknown = base.rank + 4 * len(data.placement_labels)
     if 4 * len(data) <= n_unknown:
         raise DataError(f"--model-scope full: {len(data)} joint sets give {4 * len(data)} equations for {n_unknown} "

@@ -345,9 +345,9 @@ def urdf_origins(model: RobotModel, delta: np.ndarray | None = None,
     delta = np.zeros(6) if delta is None else np.asarray(delta, dtype=float)
     mount = model.laser if mount is None else mount
     fixed = dh_transforms(model, model.theta_home_rad + model.zero_offsets_rad + delta)   # Rz(home + delta) F_i
-    O = np.empty((8, 4, 4))
-    O[0] = np.eye(4)
-    O[1:7] = fixed
+    origins = np.empty((8, 4, 4))
+    origins[0] = np.eye(4)
+    origins[1:7] = fixed
     L = np.eye(4)
     x = mount.direction / np.linalg.norm(mount.direction)
     helper = np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -355,5 +355,5 @@ def urdf_origins(model: RobotModel, delta: np.ndarray | None = None,
     y /= np.linalg.norm(y)
     L[:3, :3] = np.column_stack([x, y, np.cross(x, y)])
     L[:3, 3] = mount.origin_m
-    O[7] = L
-    return O
+    origins[7] = L
+    return origins

@@ -18,7 +18,8 @@ class SpotSettler:
     def __init__(self, block: int, tolerance_m: float, fine_below_m: float, nan_confirm_s: float = 0.3):
         if block < 1:
             raise ValueError("block must be >= 1")
-        self.block, self.tol, self.fine, self.nan_confirm_s = int(block), float(tolerance_m), fine_below_m, nan_confirm_s
+        self.block, self.tol = int(block), float(tolerance_m)
+        self.fine, self.nan_confirm_s = fine_below_m, nan_confirm_s
         self._fresh: list[np.ndarray] = []
         self._blocks: list[np.ndarray] = []
         self._nan_since: float | None = None

@@ -38,8 +38,7 @@ from ..core.refusals import TRANSIENT, Refusal, code_of
 from ..core.settling import SpotSettler
 from ..errors import AimingError, CalibError, InputError
 from . import common
-from .common import CalibNode
-from .common import ERROR, OK, WARN, declare, run
+from .common import ERROR, OK, WARN, CalibNode, declare, run
 
 # Spots NaN for this long (not just a blanked sample or two) mean the beam is off a sensor.
 NAN_CONFIRM_S = 0.3
@@ -52,7 +51,8 @@ class AimerNode(CalibNode):
         super().__init__(self.NODE_NAME, **kwargs)
         d = AimConfig()
         self.p = p = {
-            "model_file": declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True),
+            "model_file": declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)",
+                                  read_only=True),
             "command_interface": declare(self, "command_interface", "position", "command topic to drive",
                                          choices=("position", "trajectory"), read_only=True),
             "position_command_topic": declare(self, "position_command_topic", common.POSITION_COMMANDS,
@@ -431,7 +431,8 @@ class AimerNode(CalibNode):
     def _run(self, what: str, fn, response):
         """Run a blocking aim/campaign (on a worker thread of the executor); one at a time."""
         if not self._busy.acquire(blocking=False):
-            response.success, response.message = False, Refusal.BUSY.message(f"{what} refused: the aimer is busy ({self.state})")
+            response.success = False
+            response.message = Refusal.BUSY.message(f"{what} refused: the aimer is busy ({self.state})")
             return response
         self.state = what
         self._cancel.clear()
@@ -538,7 +539,8 @@ class AimerNode(CalibNode):
         """Walk the configured design from where the arm is (aimed) on the nominal model, without moving."""
         q = self._reading()
         if q is None:
-            response.success, response.message = False, Refusal.NO_JOINT_STATES.message("no joint_states from the robot")
+            response.success = False
+            response.message = Refusal.NO_JOINT_STATES.message("no joint_states from the robot")
             return response
         try:
             check = check_design(self.model, q, self.design)

@@ -27,8 +27,7 @@ from rclpy.utilities import remove_ros_args
 from ..errors import CalibError, InputError
 from ..io.bagfile import open_bag
 from ..io.replay import ReplayConfig, ReplayStats, replay_bag, topics_to_replay
-from .common import CalibNode
-from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, Diagnostics, RuntimeParameters, declare, run
+from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, CalibNode, Diagnostics, RuntimeParameters, declare, run
 
 
 def message_class(msgtype: str):

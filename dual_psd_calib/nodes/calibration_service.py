@@ -23,14 +23,25 @@ from std_srvs.srv import Trigger
 from ..core.identification import IdentificationConfig, identify_scope
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
-from ..core.refusals import Refusal
 from ..core.model import load_model
+from ..core.refusals import Refusal
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
-from .common import CalibNode
-from .common import (IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, RuntimeParameters, declare,
-                     run)
+from .common import (
+    IDENTIFY,
+    JOINT_SETS,
+    LATCHED,
+    LATEST,
+    OFFSETS,
+    OK,
+    WARN,
+    CalibNode,
+    Diagnostics,
+    RuntimeParameters,
+    declare,
+    run,
+)
 
 RESULT = "calibration/result"
 CLEAR = "calibration/clear"
@@ -112,7 +123,8 @@ class CalibrationService(CalibNode):
                       "created if missing)")
         loss = declare(self, "loss", "linear", "robust loss of each joint set's whitened residual "
                        "(huber/cauchy: one bad aim cannot spoil the fit)", choices=("linear", "huber", "cauchy"))
-        loss_scale = declare(self, "loss_scale", d.loss_scale, "where the robust loss leaves the quadratic, in whitened "
+        loss_scale = declare(self, "loss_scale", d.loss_scale,
+                             "where the robust loss leaves the quadratic, in whitened "
                              "units (1 = one noise sigma)", lo=0.1, hi=100.0)
         self.model_scope = declare(self, "model_scope", "offsets",
                                    "offsets: the joint zero offsets; full: the identifiable base parameters of the "

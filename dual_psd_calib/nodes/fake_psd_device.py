@@ -20,8 +20,7 @@ from ..core.sensors import QuadrantPSD
 from ..device.fake import PtyDevice, corrupt, sample_line
 from ..device.spots import FORMATS
 from ..errors import InputError
-from .common import CalibNode
-from .common import OK, WARN, Diagnostics, declare, run
+from .common import OK, WARN, CalibNode, Diagnostics, declare, run
 from .spot_sources import SimSource
 
 

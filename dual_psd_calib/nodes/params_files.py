@@ -78,6 +78,7 @@ def node_specs(name: str, context, workdir: Path) -> dict[str, ParameterSpec]:
     overrides = []
     if name == "bag_replay":                        # it needs a bag to start: a small one
         import numpy as np
+
         from ..core.jointsets import JointSets
         from ..io.bag import write_joint_sets
         bag = workdir / "bag"

@@ -29,10 +29,8 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
 
-from .common import CalibNode
+from .common import OK, PSD1_SPOT, PSD2_SPOT, STREAM, WARN, CalibNode, Diagnostics, declare, run
 from .spot_sources import SOURCES, SpotSource
-from .common import (OK, PSD1_SPOT, PSD2_SPOT, STREAM, WARN, Diagnostics,
-                     declare, run)
 
 NODE_NAME = "psd_driver"
 FRAME_IDS = ("psd1", "psd2")

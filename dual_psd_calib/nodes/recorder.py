@@ -19,8 +19,8 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-from rclpy.qos import QoSProfile
 from geometry_msgs.msg import PointStamped
+from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -31,14 +31,32 @@ from ..core.checks import plain_name
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import reading_problem
 from ..core.model import load_model
-from ..core.refusals import Refusal
 from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
+from ..core.refusals import Refusal
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
 from ..io.live_bag import STORAGES, LiveBag, experiment_metadata
-from .common import CalibNode
-from .common import (CAMPAIGN, ERROR, JOINT_SETS, LATEST, JOINT_STATES, LATCHED, OK, POSITION_COMMANDS, PSD1_SPOT, PSD2_SPOT,
-                     STREAM, STREAM_IN, TRAJECTORY_COMMANDS, WARN, Diagnostics, RuntimeParameters, declare, run)
+from .common import (
+    CAMPAIGN,
+    ERROR,
+    JOINT_SETS,
+    JOINT_STATES,
+    LATCHED,
+    LATEST,
+    OK,
+    POSITION_COMMANDS,
+    PSD1_SPOT,
+    PSD2_SPOT,
+    STREAM,
+    STREAM_IN,
+    TRAJECTORY_COMMANDS,
+    WARN,
+    CalibNode,
+    Diagnostics,
+    RuntimeParameters,
+    declare,
+    run,
+)
 
 DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/bags"
 # The raw streams recorded with record_streams: (topic, type, type name in the bag).

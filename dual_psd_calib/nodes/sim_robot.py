@@ -20,13 +20,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
-from ..sim.robot_sim import EncoderModel, JointFollower
 from ..core.joint_state import JointStateError, JointStateMap
-from ..sim.simcell import load_cell
 from ..errors import InputError
+from ..sim.robot_sim import EncoderModel, JointFollower
+from ..sim.simcell import load_cell
 from . import common
-from .common import CalibNode
-from .common import ERROR, OK, WARN, declare, run
+from .common import ERROR, OK, WARN, CalibNode, declare, run
 
 # At most this many integration steps per timer callback: if the process
 # stalls for longer, the simulation drops the backlog instead of racing.

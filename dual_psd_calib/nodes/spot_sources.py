@@ -23,13 +23,13 @@ from sensor_msgs.msg import JointState
 
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.sensors import QuadrantPSD
-from ..sim.simcell import SimCell, load_cell
 from ..device.protocol import CAUSES, FrameError, SequenceTracker, parse_line
 from ..device.serial_link import SerialLink
 from ..device.spots import DeviceConfig, frame_spots
-from ..sim.virtual_psd import VirtualPSD
 from ..errors import InputError
-from .common import (ERROR, OK, SIM_TRUE_JOINT_STATES, STREAM_IN, declare, declared, value_problem)
+from ..sim.simcell import SimCell, load_cell
+from ..sim.virtual_psd import VirtualPSD
+from .common import ERROR, OK, SIM_TRUE_JOINT_STATES, STREAM_IN, declare, declared, value_problem
 
 _NAN2 = np.array([math.nan, math.nan])
 

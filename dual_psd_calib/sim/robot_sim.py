@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
 from ..core.checks import non_negative, vector
+from ..errors import InputError
 
 __all__ = ["JointFollower", "EncoderModel", "bang_bang_time"]
 

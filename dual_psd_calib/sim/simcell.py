@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, ModelError
 from ..core.design import PoseDesign, _align, aim_pose, trace_design
+from ..core.geometry import perpendicular_basis, rotation
 from ..core.jointsets import JointSets
 from ..core.kinematics import beam_jacobians, fk, ik, nearest_equivalent
 from ..core.model import LaserMount, RobotModel, load_model, load_yaml, read_vector
 from ..core.optics import DualPSD, image_jacobian, pose_from_incident_line, spots
-from ..core.geometry import perpendicular_basis, rotation
+from ..errors import InputError, ModelError
 
 
 @dataclass(frozen=True)
@@ -264,7 +264,8 @@ def _true_model(model: RobotModel, truth: dict, where: str) -> RobotModel | None
                                name=f"{model.name} (true geometry)")
 
 
-def aim_with_error(cell: SimCell, device: DualPSD, q: np.ndarray, target: np.ndarray, iterations: int = 3) -> np.ndarray:
+def aim_with_error(cell: SimCell, device: DualPSD, q: np.ndarray, target: np.ndarray,
+                   iterations: int = 3) -> np.ndarray:
     """True-robot readings whose spots sit at ``target`` (N, 4) [m]: Newton on the true image Jacobian."""
     q = np.array(q, dtype=float)
     for _ in range(iterations):

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
 from ..core.kinematics import beam
 from ..core.optics import DualPSD, spots
 from ..core.sensors import LateralPSD
+from ..errors import InputError
 from .simcell import Placement, SimCell
 
 __all__ = ["VirtualPSD"]
