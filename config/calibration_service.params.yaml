@@ -26,3 +26,5 @@
     loss: "linear"
     # Where the robust loss leaves the quadratic, in whitened units (noise sigmas) (0.1 .. 100).
     loss_scale: 3.0
+    # Frame id of calibration/markers: the robot's base frame (the URDF on robot_description's root).
+    base_frame: "base_link"

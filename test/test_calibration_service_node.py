@@ -89,7 +89,7 @@ def test_identify_from_latched_sets(ros, tmp_path, cell):
     assert abs(doc["offsets_rad"]["joint_4"] - truth[3]) < 1e-9
 
     # The result YAML, in a new file of its own; a second identify writes another one.
-    files = sorted(out.glob("*.yaml"))
+    files = sorted(out.glob("calibration_*[0-9].yaml"))
     assert len(files) == 1 and str(files[0]) in r.message
     y = yaml.safe_load(files[0].read_text())
     assert abs(y["offsets_rad"]["joint_2"] - truth[1]) < 1e-9 and y["n_joint_sets"] == 9
@@ -102,7 +102,7 @@ def test_identify_from_latched_sets(ros, tmp_path, cell):
     first = files[0].read_text()
     r2 = ros.call(client, Trigger.Request())
     assert r2.success, r2.message
-    files = sorted(out.glob("*.yaml"))
+    files = sorted(out.glob("calibration_*[0-9].yaml"))
     assert len(files) == 2 and files[0].read_text() == first
 
     codes = ros.procs.stop_all()          # SIGINT

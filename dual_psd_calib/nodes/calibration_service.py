@@ -3,7 +3,9 @@
 ``calibration/identify`` (Trigger) runs the core identification on every
 joint set received so far; on success the offsets go out latched on
 ``calibration/offsets``, the full result JSON on ``calibration/result`` and
-the result YAML into a new file in ``output_dir``.
+the result YAML into a new file in ``output_dir`` (with the URDF fragment, the
+correction table and the kinematics YAML beside it). ``calibration/markers``
+and ``robot_description`` show the cell and the arm (nodes/markers.py).
 """
 
 from __future__ import annotations
@@ -25,10 +27,13 @@ from std_srvs.srv import Trigger
 from ..core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
 from ..core.jointsets import JointSets
 from ..core.model import load_model
+from ..core.scene import calibrated_geometry
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
+from ..io.urdf import kinematics_yaml
 from .common import IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, declare, run
+from .markers import CellView
 
 RESULT = "calibration/result"
 CLEAR = "calibration/clear"
@@ -128,6 +133,8 @@ class CalibrationService(Node):
         work = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, IDENTIFY, self._identify, callback_group=work)
         self.create_service(Trigger, CLEAR, self._clear, callback_group=work)
+        self.view = CellView(self, self.model, declare(self, "base_frame", "base_link", "frame id of the markers "
+                                                       "(the robot's base frame)"), separation, self._data)
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add("identification", self._diagnose)
         self.get_logger().info(
@@ -170,6 +177,7 @@ class CalibrationService(Node):
                 self.stamps.append(stamp)
                 n = len(self.rows)
             self.get_logger().info(f"joint set {n} received ({label})")
+            self.view.joint_sets_changed()
         except Exception as exc:  # noqa: BLE001 - a bad message must never take the node down
             self._reject(f"cannot use it ({type(exc).__name__}: {exc})")
         return None
@@ -219,6 +227,8 @@ class CalibrationService(Node):
             # What a controller takes, beside it: the calibrated URDF origins and the correction table.
             write_new(path.with_suffix(".urdf"), urdf_fragment(self.model, res))
             write_new(path.with_name(path.stem + "_corrections.csv"), correction_table(res))
+            write_new(path.with_name(path.stem + "_kinematics.yaml"),
+                      kinematics_yaml(self.model, *calibrated_geometry(self.model, res), note=f"result {path.name}"))
         except CalibError as exc:
             return self._fail(response, f"{summary(res)}; but the result was not saved: {exc}")
         msg = JointState()
@@ -226,6 +236,7 @@ class CalibrationService(Node):
         msg.name = list(self.model.joint_names[1:6])
         msg.position = [float(v) for v in res.offsets_rad[1:6]]
         self.offsets_pub.publish(msg)
+        self.view.set_result(res, data)
         response.success = True
         response.message = summary(res, path)
         self.last_ok = True
@@ -255,6 +266,7 @@ class CalibrationService(Node):
             self.stamps.clear()
             # Keep _seen: the latched history of a publisher must not bring the forgotten sets back.
         response.success = True
+        self.view.joint_sets_changed()
         response.message = f"forgot {n} joint set{'s' if n != 1 else ''}"
         self.get_logger().info(response.message)
         return response

@@ -1,0 +1,164 @@
+"""calibration_service's markers and robot_description over ROS, decoded and checked against the core."""
+
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from test_calibration_service_node import joint_set_msg
+
+from geometry_msgs.msg import PointStamped  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
+
+from dual_psd_calib.core.geometry import distance_to_line, perpendicular_basis, unit
+from dual_psd_calib.core.identification import IdentificationConfig, identify
+from dual_psd_calib.core.kinematics import beam
+from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.nodes.common import LATCHED, LATEST
+
+NAMES = [f"joint_{i}" for i in range(1, 7)]
+
+
+def _pts(m):
+    return np.array([[p.x, p.y, p.z] for p in m.points])
+
+
+def _by_key(msg):
+    return {(m.ns, m.id): m for m in msg.markers if m.action == Marker.ADD}
+
+
+def urdf_chain(text, q):
+    """Every link's pose from a URDF by urdfdom-py and scipy: origins and axis rotations composed here."""
+    from urdf_parser_py.urdf import URDF
+    robot = URDF.from_xml_string(text.encode())
+    poses = {robot.get_root(): np.eye(4)}
+    qmap = dict(zip(NAMES, q))
+    pending = list(robot.joints)
+    while pending:
+        j = pending.pop(0)
+        if j.parent not in poses:
+            pending.append(j)
+            continue
+        M = np.eye(4)
+        M[:3, :3] = Rotation.from_euler("xyz", j.origin.rpy).as_matrix()
+        M[:3, 3] = j.origin.xyz
+        if j.type == "revolute":
+            R = np.eye(4)
+            R[:3, :3] = Rotation.from_rotvec(np.asarray(j.axis) * qmap[j.name]).as_matrix()
+            M = M @ R
+        poses[j.child] = poses[j.parent] @ M
+    return poses
+
+
+def test_markers_and_robot_description(ros, tmp_path, cell):
+    t_start = time.monotonic()
+    data = simulate_campaign(cell, np.random.default_rng(5)).joint_sets
+    config = IdentificationConfig()              # the service's defaults (params file)
+    expected = identify(cell.model, data, config)
+    assert expected.ok
+
+    pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)
+    for j, (q, label) in enumerate(zip(data.q_rad, data.placements)):
+        pub.publish(joint_set_msg(q, label, 1_700_000_000_000_000_000 + j * 10_000_000))
+    joints = ros.node.create_publisher(JointState, "/joint_states", qos_profile_sensor_data)   # best effort
+    spot1 = ros.node.create_publisher(PointStamped, "/psd1/spot", qos_profile_sensor_data)
+    spot2 = ros.node.create_publisher(PointStamped, "/psd2/spot", qos_profile_sensor_data)
+    markers, descriptions = [], []
+    ros.node.create_subscription(MarkerArray, "/calibration/markers", markers.append, LATEST)
+    ros.node.create_subscription(String, "/robot_description", descriptions.append, LATEST)
+
+    ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path / 'out'}", "-p", "base_frame:=cell_base")
+    q_now = data.q_rad[-1] + 0.01
+    order = [3, 1, 0, 5, 4, 2]                                             # any name order, extra joints
+    msg = JointState(name=[NAMES[i] for i in order] + ["gripper"], position=[*map(float, q_now[order]), 0.3])
+    s1 = PointStamped()
+    s1.point.x, s1.point.y = 1e-3, -2e-3
+    s2 = PointStamped()
+    s2.point.x = s2.point.y = float("nan")                                 # no spot on PSD2
+
+    def beam_now_seen():
+        joints.publish(msg)
+        spot1.publish(s1)
+        spot2.publish(s2)
+        return markers and (("beam_now", 0) in _by_key(markers[-1]))
+    assert ros.spin_until(beam_now_seen, 15), ros.procs.log("calibration_service")
+
+    # Before identification: the nominal arm, the nominal beam now, every joint set's nominal beam.
+    assert ros.spin_until(lambda: descriptions, 5)
+    assert "nominal geometry" in descriptions[-1].data
+    got = _by_key(markers[-1])
+    assert all(m.header.frame_id == "cell_base" for m in got.values())
+    o, d = beam(cell.model, q_now)
+    seg = _pts(got[("beam_now", 0)])
+    assert np.allclose(seg[0], o, atol=1e-9) and np.allclose(unit(seg[1] - seg[0]), d, atol=1e-9)
+    assert ("beam_now", 1) not in got and not any(k[0] == "fitted_lines" for k in got)
+    assert ros.spin_until(lambda: len(_pts(_by_key(markers[-1])[("joint_set_beams", 0)])) == 2 * len(data), 10)
+
+    r = ros.call(ros.node.create_client(Trigger, "/calibration/identify"), Trigger.Request())
+    assert r.success, r.message
+    assert ros.spin_until(lambda: "calibrated geometry" in descriptions[-1].data, 10)
+    assert ros.spin_until(lambda: ("residuals", 0) in _by_key(markers[-1]), 10)
+    joints.publish(msg)
+    spot1.publish(s1)
+    ros.spin_until(lambda: False, 0.5)
+    got = _by_key(markers[-1])
+
+    # The calibrated beam now and the recorded beams: kinematics.beam with the identified offsets.
+    o, d = beam(cell.model, q_now, expected.offsets_rad, expected.mount)
+    seg = _pts(got[("beam_now", 1)])
+    assert np.allclose(seg[0], o, atol=1e-9) and np.allclose(unit(seg[1] - seg[0]), d, atol=1e-9)
+    segs = _pts(got[("joint_set_beams", 0)]).reshape(-1, 2, 3)
+    o, d = beam(cell.model, data.q_rad, expected.offsets_rad, expected.mount)
+    assert np.allclose(segs[:, 0], o, atol=1e-9) and np.allclose(unit(segs[:, 1] - segs[:, 0]), d, atol=1e-9)
+
+    # Each placement's fitted line: the identification's line, in the order of first appearance.
+    for k, label in enumerate(data.placement_labels):
+        a, u = expected.lines[label]
+        seg = _pts(got[("fitted_lines", k)])
+        assert distance_to_line(seg, a, u).max() < 1e-9 and abs(unit(seg[1] - seg[0]) @ unit(u)) > 1 - 1e-12
+        assert got[("labels", k)].text == label
+        # PSD1's square: centred on the line at its first station, normal to it, 10 mm a side.
+        sq = _pts(got[("device", 2 * k)])
+        assert np.allclose(sq[:4].mean(axis=0), a, atol=1e-9)
+        assert np.abs((sq - a) @ unit(u)).max() < 1e-9
+        assert np.allclose(np.linalg.norm(np.diff(sq, axis=0), axis=1), 0.01, atol=1e-9)
+
+    # Residual arrows, two per joint set, 1000x: their lengths are the identification's residuals.
+    n = len(data)
+    arrows = np.array([_pts(got[("residuals", i)]) for i in range(2 * n)]).reshape(n, 2, 2, 3)
+    lengths = np.linalg.norm(arrows[:, :, 1] - arrows[:, :, 0], axis=-1) / 1000.0
+    want = np.linalg.norm(expected.residuals_m.reshape(n, 2, 2), axis=-1)
+    assert want.max() > 1e-6                          # noisy data: arrows to see
+    assert np.allclose(lengths, want, rtol=1e-6, atol=1e-12)
+    # ... each starting on its placement's line.
+    for j, label in enumerate(data.placements):
+        a, u = expected.lines[label]
+        assert distance_to_line(arrows[j, :, 0], a, u).max() < 1e-9
+
+    # The PSD1 spot (1, -2) mm in the square of the last placement; PSD2's NaN spot is not drawn.
+    spots = _pts(got[("spots", 0)])
+    a, u = expected.lines[data.placements[-1]]
+    assert spots.shape == (1, 3)
+    assert np.allclose(perpendicular_basis(unit(u)).T @ (spots[0] - a), [1e-3, -2e-3], atol=1e-9)
+
+    # robot_description: FK through the URDF is the calibrated model's.
+    poses = urdf_chain(descriptions[-1].data, q_now)
+    o, d = beam(cell.model, q_now, expected.offsets_rad, expected.mount)
+    assert np.allclose(poses["laser"][:3, 3], o, atol=1e-9) and np.allclose(poses["laser"][:3, 0], d, atol=1e-9)
+
+    # The kinematics YAML beside the result YAML.
+    out = tmp_path / "out"
+    assert len(list(out.glob("calibration_*_kinematics.yaml"))) == 1
+    codes = ros.procs.stop_all()
+    assert codes == {"calibration_service": 0}, ros.procs.log("calibration_service")
+    assert time.monotonic() - t_start < 60
+
+
+@pytest.fixture(autouse=True)
+def _need_urdfdom():
+    pytest.importorskip("urdf_parser_py.urdf", reason="urdfdom-py (requirements-dev.txt) is not installed")
