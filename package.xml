@@ -15,6 +15,7 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
@@ -27,6 +28,7 @@
   <exec_depend>rosbags</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>liburdfdom-tools</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

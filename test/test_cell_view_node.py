@@ -162,3 +162,24 @@ def test_markers_and_robot_description(ros, tmp_path, cell):
 @pytest.fixture(autouse=True)
 def _need_urdfdom():
     pytest.importorskip("urdf_parser_py.urdf", reason="urdfdom-py (requirements-dev.txt) is not installed")
+
+
+def test_rviz_config_is_installed_and_shows_what_is_published():
+    """config/*.rviz goes to share/ (setup.py) and names the topics and namespaces the service publishes."""
+    from pathlib import Path
+
+    import yaml
+
+    from dual_psd_calib.nodes import markers
+
+    root = Path(__file__).resolve().parent.parent
+    assert 'glob("config/*.rviz")' in (root / "setup.py").read_text()
+    doc = yaml.safe_load((root / "config" / "dual_psd_calib.rviz").read_text())
+    displays = {d["Class"]: d for d in doc["Visualization Manager"]["Displays"]}
+    assert {"rviz_default_plugins/RobotModel", "rviz_default_plugins/TF",
+            "rviz_default_plugins/MarkerArray"} <= set(displays)
+    assert displays["rviz_default_plugins/RobotModel"]["Description Topic"]["Value"] == "/" + markers.ROBOT_DESCRIPTION
+    shown = displays["rviz_default_plugins/MarkerArray"]
+    assert shown["Topic"]["Value"] == "/" + markers.MARKERS
+    assert shown["Topic"]["Durability Policy"] == "Transient Local"
+    assert set(shown["Namespaces"]) == {v for k, v in vars(markers).items() if k.startswith("NS_")}

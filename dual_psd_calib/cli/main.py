@@ -68,10 +68,10 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
 def cmd_identify(args) -> int:
     from ..io.results import dumps, result_dict, result_yaml, write_new
 
-    for opt in ("output", "urdf", "corrections"):      # refuse before any work is done
+    for opt in ("output", "urdf", "corrections", "kinematics_yaml", "robot_urdf"):   # refuse before any work
         path = getattr(args, opt)
         if path and Path(path).exists():
-            raise InputError(f"{path} exists already; not overwriting (choose another --{opt})")
+            raise InputError(f"{path} exists already; not overwriting (choose another --{opt.replace('_', '-')})")
     model, config, data, res = _identify_bag(args)
     if args.output:
         from ..io.bag import read_custom_data
@@ -81,16 +81,23 @@ def cmd_identify(args) -> int:
         print(dumps(result_dict(res, data)))
     else:
         _print_result_table(res)
-    if args.urdf or args.corrections:
+    if args.urdf or args.corrections or args.kinematics_yaml or args.robot_urdf:
+        from ..core.scene import calibrated_geometry
         from ..io.outputs import correction_table, urdf_fragment
+        from ..io.urdf import kinematics_yaml, robot_urdf
         if not res.ok:       # a result that is not usable is not written where a controller would take it
-            print("dual-psd-calib identify: not writing --urdf / --corrections: the result is not usable",
-                  file=sys.stderr)
+            print("dual-psd-calib identify: not writing --urdf / --corrections / --kinematics-yaml / --robot-urdf: "
+                  "the result is not usable", file=sys.stderr)
         else:
             if args.urdf:
                 write_new(args.urdf, urdf_fragment(model, res))
             if args.corrections:
                 write_new(args.corrections, correction_table(res))
+            note = f"identified from {Path(args.bag).name}"
+            if args.kinematics_yaml:
+                write_new(args.kinematics_yaml, kinematics_yaml(model, *calibrated_geometry(model, res), note=note))
+            if args.robot_urdf:
+                write_new(args.robot_urdf, robot_urdf(model, *calibrated_geometry(model, res), note=note))
     return 0 if res.ok else 3
 
 
@@ -378,6 +385,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", help="write the result YAML to this new file")
     p.add_argument("--urdf", help="write a URDF fragment with the calibrated joint origins to this new file")
     p.add_argument("--corrections", help="write the per-joint correction table (CSV) to this new file")
+    p.add_argument("--kinematics-yaml", dest="kinematics_yaml",
+                   help="write the calibrated joint origins (x y z roll pitch yaw per joint, for a xacro) to this new file")
+    p.add_argument("--robot-urdf", dest="robot_urdf",
+                   help="write the whole calibrated arm as a URDF (what /robot_description carries) to this new file")
     _identification_options(p)
     p.set_defaults(func=cmd_identify)
 
