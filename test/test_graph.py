@@ -209,6 +209,9 @@ def test_end_to_end_small_cell(tmp_path, cell):
     assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
     json.dumps(doc, allow_nan=False)
     live = doc["result"]
+    # The demo subscribed to the markers and robot_description: the cell and the calibrated arm (10 joints: 6 revolute, 4 fixed).
+    assert doc["markers"]["residuals"] == 2 * 6 and doc["markers"]["fitted_lines"] == 1, doc["markers"]
+    assert doc["markers"]["beam_now"] == 2 and doc["robot_description_joints"] == 10
 
     # The recorder's bag holds the experiment: identify offline gives the live result ...
     from dual_psd_calib.cli.main import main

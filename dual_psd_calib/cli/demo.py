@@ -133,6 +133,11 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
                                  lambda m: state.update(q=np.array(m.position), qd=np.array(m.velocity)), 10)
         node.create_subscription(String, "/calibration/result", lambda m: state.update(result=m.data), latched)
         node.create_subscription(String, "/aimer/progress", lambda m: say(f"  {m.data}"), 10)
+        # What RViz would show: calibration_service's markers and robot_description (latched).
+        from visualization_msgs.msg import MarkerArray
+        view = {"markers": None, "description": ""}
+        node.create_subscription(MarkerArray, "/calibration/markers", lambda m: view.update(markers=m), latched)
+        node.create_subscription(String, "/robot_description", lambda m: view.update(description=m.data), latched)
         # What the driver and the aimer say of the motion: rejected set points, the largest step sent.
         motion = {"rejected": None, "largest_step": None}
 
@@ -188,6 +193,15 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         say(f"identify: {res.message}")
         spin_until(lambda: state["result"] is not None, "the result on /calibration/result", 10.0)
         result = json.loads(state["result"])
+        spin_until(lambda: "calibrated geometry" in view["description"] and view["markers"] is not None
+                   and any(m.ns == "residuals" for m in view["markers"].markers),
+                   "the calibrated robot_description and markers", 10.0)
+        shown: dict[str, int] = {}
+        for m in view["markers"].markers:
+            if m.ns:
+                shown[m.ns] = shown.get(m.ns, 0) + 1
+        say("markers on /calibration/markers: " + ", ".join(f"{k} {v}" for k, v in shown.items())
+            + f"; /robot_description: the calibrated URDF ({view['description'].count('<joint ')} joints)")
         # One more round of diagnostics (1 Hz), so the figures cover the whole run.
         seen = time.monotonic()
         spin_until(lambda: time.monotonic() - seen > 1.2 and motion["rejected"] is not None
@@ -213,6 +227,8 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         "largest_command_step_rad": motion["largest_step"],
         "command_step_limit_rad": float(np.max(limits.velocity_rad_s)) / 250.0,
         "psd": psd,
+        "markers": shown,
+        "robot_description_joints": view["description"].count("<joint "),
         "workdir": str(graph.workdir),
         "exit_codes": codes,
     }
