@@ -85,6 +85,33 @@ def test_fk_through_the_urdf_is_the_models(model, rng, case):
             assert np.linalg.norm(np.cross(P[f"link_{i}"][:3, 3] - F[i - 1][:3, 3], F[i - 1][:3, 2])) < 1e-9
 
 
+# ROS-Industrial's abb_irb120_support/urdf/irb120_3_58_macro.xacro (github.com/ros-industrial/abb): every joint's
+# origin (rpy 0 0 0 except tool0's) and axis. Its joint_6 origin is 0.072 m; the paper's d6 (our model) is 0.075 m.
+ROS_INDUSTRIAL_IRB120 = {
+    "joint_1": ((0, 0, 0), (0, 0, 1)), "joint_2": ((0, 0, 0.29), (0, 1, 0)), "joint_3": ((0, 0, 0.27), (0, 1, 0)),
+    "joint_4": ((0, 0, 0.07), (1, 0, 0)), "joint_5": ((0.302, 0, 0), (0, 1, 0)), "joint_6": ((0.072, 0, 0), (1, 0, 0)),
+    "base_link-base": ((0, 0, 0), None), "joint_6-flange": ((0, 0, 0), None), "link_6-tool0": ((0, 0, 0), None),
+}
+
+
+def test_nominal_urdf_is_ros_industrials_irb120(model):
+    """Same links, joints, origins and axes as ROS-Industrial's IRB120 (its meshes would sit on our links)."""
+    robot = urdf_mod.URDF.from_xml_string(robot_urdf(model).encode())
+    joints = robot.joint_map
+    assert set(ROS_INDUSTRIAL_IRB120) <= set(joints)
+    for name, (xyz, axis) in ROS_INDUSTRIAL_IRB120.items():
+        want = np.array(xyz, dtype=float)
+        if name == "joint_6":
+            want[0] = model.d_m[5]
+        assert np.allclose(joints[name].origin.xyz, want, atol=1e-12), name
+        if name != "link_6-tool0":
+            assert np.allclose(joints[name].origin.rpy, 0, atol=1e-12), name
+        if axis is not None:
+            assert np.allclose(joints[name].axis, axis, atol=1e-12), name
+    assert np.allclose(joints["link_6-tool0"].origin.rpy, [0, np.pi / 2, 0], atol=1e-12)
+    assert (joints["link_6-tool0"].parent, joints["joint_6-flange"].parent) == ("flange", "link_6")
+
+
 def test_nominal_links_are_base_aligned_at_zero(model):
     """ROS-Industrial's layout: at zero readings every nominal link frame is aligned with base_link."""
     P = urdf_chain(robot_urdf(model), np.zeros(6))

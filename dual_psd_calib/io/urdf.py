@@ -9,7 +9,8 @@ the beam, X along it). Joint values are the controller's readings q.
 Link frames follow ROS-Industrial's layout rather than the DH frames: with
 the *nominal* model at zero readings every link frame is aligned with
 ``base_link`` and sits on its joint's axis (link_i at the origin of DH frame
-i-1), so a mesh made for the nominal arm stays on its link. A calibration
+i-1, link_6 at the flange), as in ROS-Industrial's abb_irb120_support, so a
+mesh made for the nominal arm stays on its link. A calibration
 moves the links as the calibrated model does; where it moves a joint axis
 sideways (a full-model result) the link origin is put back on the axis
 (URDF turns a child about its own origin): the kinematics stay exact, a
@@ -61,9 +62,10 @@ def link_frames(nominal: RobotModel, calibrated: RobotModel | None = None, delta
     T = _chain(O)
     out: dict[str, np.ndarray] = {"base_link": np.eye(4), "base": np.eye(4)}
     for i in range(1, 7):
-        # Rigid with DH frame i: nominally base-aligned at the origin of DH frame i-1.
+        # Rigid with DH frame i: nominally base-aligned at the origin of DH frame i-1 (the last link at the
+        # flange, where ROS-Industrial puts it and its flange frame).
         W = np.eye(4)
-        W[:3, 3] = N[i - 1][:3, 3]
+        W[:3, 3] = N[i - 1 if i < 6 else 6][:3, 3]
         L = T[i] @ np.linalg.solve(N[i], W)
         # Onto the calibrated joint axis (through T_(i-1)'s origin along its z).
         p, z = T[i - 1][:3, 3], T[i - 1][:3, 2]
@@ -101,7 +103,8 @@ def _joints(nominal, calibrated, delta, mount) -> list[dict]:
         axis = child[:3, :3].T @ F[f"axis_{i}"]
         joints.append({"name": calibrated.joint_names[i - 1], "type": "revolute", "parent": URDF_LINKS[i - 1],
                        "child": URDF_LINKS[i], "origin": np.linalg.solve(parent, child), "axis": axis, "index": i - 1})
-    for name, parent, child in (("joint_6-flange", "link_6", "flange"), ("flange-tool0", "flange", "tool0"),
+    # ROS-Industrial's names, "link_6-tool0" (whose parent is the flange) included.
+    for name, parent, child in (("joint_6-flange", "link_6", "flange"), ("link_6-tool0", "flange", "tool0"),
                                 ("flange-laser", "flange", "laser")):
         joints.append({"name": name, "type": "fixed", "parent": parent, "child": child,
                        "origin": np.linalg.solve(F[parent], F[child])})
