@@ -151,9 +151,10 @@ def test_markers_and_robot_description(ros, tmp_path, cell):
     o, d = beam(cell.model, q_now, expected.offsets_rad, expected.mount)
     assert np.allclose(poses["laser"][:3, 3], o, atol=1e-9) and np.allclose(poses["laser"][:3, 0], d, atol=1e-9)
 
-    # The kinematics YAML beside the result YAML.
+    # The kinematics YAML and the whole URDF (what robot_description carries) beside the result YAML.
     out = tmp_path / "out"
     assert len(list(out.glob("calibration_*_kinematics.yaml"))) == 1
+    assert [p.read_text() for p in out.glob("calibration_*_robot.urdf")] == [descriptions[-1].data]
     codes = ros.procs.stop_all()
     assert codes == {"calibration_service": 0}, ros.procs.log("calibration_service")
     assert time.monotonic() - t_start < 60

@@ -31,7 +31,7 @@ from ..core.scene import calibrated_geometry
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
-from ..io.urdf import kinematics_yaml
+from ..io.urdf import kinematics_yaml, robot_urdf
 from .common import IDENTIFY, JOINT_SETS, LATCHED, LATEST, OFFSETS, OK, WARN, Diagnostics, declare, run
 from .markers import CellView
 
@@ -227,8 +227,9 @@ class CalibrationService(Node):
             # What a controller takes, beside it: the calibrated URDF origins and the correction table.
             write_new(path.with_suffix(".urdf"), urdf_fragment(self.model, res))
             write_new(path.with_name(path.stem + "_corrections.csv"), correction_table(res))
-            write_new(path.with_name(path.stem + "_kinematics.yaml"),
-                      kinematics_yaml(self.model, *calibrated_geometry(self.model, res), note=f"result {path.name}"))
+            geometry, note = calibrated_geometry(self.model, res), f"result {path.name}"
+            write_new(path.with_name(path.stem + "_kinematics.yaml"), kinematics_yaml(self.model, *geometry, note=note))
+            write_new(path.with_name(path.stem + "_robot.urdf"), robot_urdf(self.model, *geometry, note=note))
         except CalibError as exc:
             return self._fail(response, f"{summary(res)}; but the result was not saved: {exc}")
         msg = JointState()
@@ -236,7 +237,7 @@ class CalibrationService(Node):
         msg.name = list(self.model.joint_names[1:6])
         msg.position = [float(v) for v in res.offsets_rad[1:6]]
         self.offsets_pub.publish(msg)
-        self.view.set_result(res, data)
+        self.view.set_result(res, data, note)
         response.success = True
         response.message = summary(res, path)
         self.last_ok = True

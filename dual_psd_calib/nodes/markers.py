@@ -101,6 +101,7 @@ class CellView:
         self._spots = np.full((2, 2), np.nan)
         self._result = None
         self._result_data: JointSets | None = None
+        self._note = ""
         self._dirty = True
         self.markers_pub = node.create_publisher(MarkerArray, MARKERS, LATEST)
         self.description_pub = node.create_publisher(String, ROBOT_DESCRIPTION, LATEST)
@@ -128,17 +129,18 @@ class CellView:
         with self._lock:
             self._dirty = True
 
-    def set_result(self, result, data: JointSets) -> None:
-        """A usable identification: the markers and robot_description show its geometry from now on."""
+    def set_result(self, result, data: JointSets, note: str = "") -> None:
+        """A usable identification: the markers and robot_description show its geometry from now on.
+
+        ``note`` goes into the URDF's comment (which result it is)."""
         with self._lock:
-            self._result, self._result_data, self._dirty = result, data, True
+            self._result, self._result_data, self._note, self._dirty = result, data, note, True
         self.publish_description()
 
     def publish_description(self) -> None:
         with self._lock:
-            result = self._result
+            result, note = self._result, self._note
         calibrated, delta, mount = calibrated_geometry(self.model, result)
-        note = "" if result is None else f"Identified from {result.n_joint_sets} joint sets."
         self.description_pub.publish(String(data=robot_urdf(
             self.model, calibrated if result is not None else None, delta, mount, note=note)))
 
