@@ -287,6 +287,10 @@ class CalibrationService(Node):
         return OK, f"{n} joint sets, {placements} placement(s); {self.last_summary}", values
 
 
+    def shutdown(self) -> None:
+        self.view.close()
+
+
 def main(args: list[str] | None = None) -> int:
     return run(CalibrationService, args)
 

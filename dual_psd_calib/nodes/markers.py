@@ -4,6 +4,12 @@
 states and the spots, and publishes (latched) ``calibration/markers`` at most
 ``rate_hz`` times a second when something changed, and ``robot_description``
 (the nominal arm, then the calibrated one after each identification).
+
+The streams come at hundreds of hertz and a picture needs a few: their
+subscriptions live on a side node that no executor spins (depth 1, so the
+middleware keeps the newest message), and each redraw takes what is there.
+A callback per message would cost the service a tenth of a core for
+nothing (measured: 6 s of CPU in a 50 s demo at 250 Hz).
 """
 
 from __future__ import annotations
@@ -11,8 +17,10 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import rclpy
 from geometry_msgs.msg import Point, PointStamped, Vector3
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, String
 from visualization_msgs.msg import Marker, MarkerArray
@@ -22,7 +30,11 @@ from ..core.jointsets import JointSets
 from ..core.model import RobotModel
 from ..core.scene import Scene, build_scene, calibrated_geometry
 from ..io.urdf import robot_urdf
-from .common import JOINT_STATES, LATEST, PSD1_SPOT, PSD2_SPOT, STREAM_IN
+from .common import JOINT_STATES, LATEST, PSD1_SPOT, PSD2_SPOT
+
+# Best effort (hears reliable and best-effort publishers, like common.STREAM_IN), newest message only.
+NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+                    durability=DurabilityPolicy.VOLATILE)
 
 MARKERS = "calibration/markers"
 ROBOT_DESCRIPTION = "robot_description"
@@ -105,25 +117,44 @@ class CellView:
         self._dirty = True
         self.markers_pub = node.create_publisher(MarkerArray, MARKERS, LATEST)
         self.description_pub = node.create_publisher(String, ROBOT_DESCRIPTION, LATEST)
-        node.create_subscription(JointState, JOINT_STATES, self._on_joints, STREAM_IN)
-        node.create_subscription(PointStamped, PSD1_SPOT, lambda m: self._on_spot(0, m), STREAM_IN)
-        node.create_subscription(PointStamped, PSD2_SPOT, lambda m: self._on_spot(1, m), STREAM_IN)
+        self._side = rclpy.create_node(f"{node.get_name()}_view", context=node.context,
+                                       namespace=node.get_namespace(), start_parameter_services=False,
+                                       enable_rosout=False)
+        ignore = lambda _msg: None  # noqa: E731 - never called: nothing spins the side node
+        self._streams = [self._side.create_subscription(t, topic, ignore, NEWEST) for t, topic in (
+            (JointState, JOINT_STATES), (PointStamped, PSD1_SPOT), (PointStamped, PSD2_SPOT))]
         node.create_timer(1.0 / rate_hz, self.publish)
         self.publish_description()
 
-    def _on_joints(self, msg: JointState) -> None:
-        try:
-            q = self._map.positions(msg.name, msg.position)
-        except JointStateError as exc:
-            self.node.get_logger().warning(f"markers: {exc}", throttle_duration_sec=10.0)
-            return
-        with self._lock:
-            self._q, self._dirty = q, True
+    @staticmethod
+    def _newest(sub):
+        """The newest message waiting on a stream's subscription, or None."""
+        msg = None
+        with sub.handle:
+            while (got := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                msg = got[0]
+        return msg
 
-    def _on_spot(self, k: int, msg: PointStamped) -> None:
-        with self._lock:
-            self._spots[k] = (msg.point.x, msg.point.y)
-            self._dirty = True
+    def _take_streams(self) -> None:
+        joints, spot1, spot2 = (self._newest(s) for s in self._streams)
+        if joints is not None:
+            try:
+                q = self._map.positions(joints.name, joints.position)
+            except JointStateError as exc:
+                self.node.get_logger().warning(f"markers: {exc}", throttle_duration_sec=10.0)
+            else:
+                with self._lock:
+                    self._dirty |= self._q is None or not np.array_equal(q, self._q)
+                    self._q = q
+        for k, msg in enumerate((spot1, spot2)):
+            if msg is not None:
+                xy = np.array([msg.point.x, msg.point.y], dtype=float)
+                with self._lock:
+                    self._dirty |= not np.array_equal(xy, self._spots[k], equal_nan=True)
+                    self._spots[k] = xy
+
+    def close(self) -> None:
+        self._side.destroy_node()
 
     def joint_sets_changed(self) -> None:
         with self._lock:
@@ -145,6 +176,7 @@ class CellView:
             self.model, calibrated if result is not None else None, delta, mount, note=note)))
 
     def publish(self) -> None:
+        self._take_streams()
         with self._lock:
             if not self._dirty:
                 return
