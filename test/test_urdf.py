@@ -66,7 +66,8 @@ def test_fk_through_the_urdf_is_the_models(model, rng, case):
         assert j.limit.lower == pytest.approx(model.lower_rad[i], abs=1e-12)
         assert j.limit.upper == pytest.approx(model.upper_rad[i], abs=1e-12)
         assert j.limit.velocity == pytest.approx(model.max_velocity_rad_s[i], abs=1e-12)
-        assert np.linalg.norm(j.axis) == pytest.approx(1.0, abs=1e-12)
+        # The calibration is all in the origins: every axis is the nominal (ROS-Industrial's) x, y or z.
+        assert np.allclose(j.axis, ROS_INDUSTRIAL_IRB120[j.name][1], atol=1e-12), (j.name, j.axis)
     for q in np.vstack([np.zeros(6), rng.uniform(model.lower_rad, model.upper_rad, (25, 6))]):
         P = urdf_chain(text, q)
         T = fk(m, q, delta)
@@ -203,3 +204,23 @@ def test_identify_writes_kinematics_yaml_and_robot_urdf_never_over_a_file(tmp_pa
     capsys.readouterr()
     assert main(["identify", str(bag), "--kinematics-yaml", str(kin)]) == 2          # never overwritten
     assert "exists already" in capsys.readouterr().err and kin.read_bytes() == before
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_roboticstoolbox_urdf_loader_agrees(model, rng, tmp_path, case):
+    """A second, independent URDF reader: Robotics Toolbox's loader and its own fkine.
+
+    (Its loader takes an axis other than +-x, +-y, +-z wrongly: it turns the joint frame by 1 rad about it;
+    ours are principal, so it can read every case.)"""
+    rtb = pytest.importorskip("roboticstoolbox")
+    calibrated, delta, mount = geometry(case, model, rng)
+    m = model if calibrated is None else calibrated
+    path = tmp_path / "arm.urdf"
+    path.write_text(robot_urdf(model, calibrated, delta, mount))
+    robot = rtb.Robot.URDF(str(path))
+    assert robot.n == 6
+    for q in rng.uniform(-2, 2, (10, 6)):
+        assert np.allclose(robot.fkine(q, end="tool0").A, fk(m, q, delta), atol=1e-9)
+        o, d = beam(m, q, delta, mount)
+        L = robot.fkine(q, end="laser").A
+        assert np.allclose(L[:3, 3], o, atol=1e-9) and np.allclose(L[:3, 0], d, atol=1e-9)

@@ -11,10 +11,14 @@ the *nominal* model at zero readings every link frame is aligned with
 ``base_link`` and sits on its joint's axis (link_i at the origin of DH frame
 i-1, link_6 at the flange), as in ROS-Industrial's abb_irb120_support, so a
 mesh made for the nominal arm stays on its link. A calibration
-moves the links as the calibrated model does; where it moves a joint axis
-sideways (a full-model result) the link origin is put back on the axis
-(URDF turns a child about its own origin): the kinematics stay exact, a
-mesh would shift by that correction (sub-millimetre).
+moves the links as the calibrated model does, and every joint keeps its
+nominal axis in its child link (x, y or z here): all of the calibration is
+in the joints' origins, as in UR's calibrated URDFs, so a xacro that takes
+only the origins from the kinematics YAML is right, and so are tools that
+expect principal axes. Where a full-model result tilts a joint axis or moves
+it sideways, the link frame is turned by that tilt and its origin put back
+on the axis (URDF turns a child about its own origin): the kinematics stay
+exact, a mesh would be off by that correction (sub-millimetre, sub-mrad).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import math
 import numpy as np
 import yaml
 
-from ..core.geometry import matrix_to_rpy
+from ..core.geometry import matrix_to_rpy, rotation
 from ..core.kinematics import urdf_origins
 from ..core.model import LaserMount, RobotModel
 from ..core.scene import calibrated_geometry
@@ -67,8 +71,14 @@ def link_frames(nominal: RobotModel, calibrated: RobotModel | None = None, delta
         W = np.eye(4)
         W[:3, 3] = N[i - 1 if i < 6 else 6][:3, 3]
         L = T[i] @ np.linalg.solve(N[i], W)
-        # Onto the calibrated joint axis (through T_(i-1)'s origin along its z).
+        # The nominal axis in the child (W's frame); turn the link so the calibrated axis is that one.
+        nominal_axis = W[:3, :3].T @ N[i - 1][:3, 2]
         p, z = T[i - 1][:3, 3], T[i - 1][:3, 2]
+        axis = L[:3, :3].T @ z
+        c = np.cross(nominal_axis, axis)
+        if np.linalg.norm(c) > 1e-15:
+            L[:3, :3] = L[:3, :3] @ rotation(c, float(np.arctan2(np.linalg.norm(c), nominal_axis @ axis)))
+        # Onto the calibrated joint axis (through T_(i-1)'s origin along its z).
         L[:3, 3] = p + z * float((L[:3, 3] - p) @ z)
         out[URDF_LINKS[i]] = L
         out[f"axis_{i}"] = z.copy()
