@@ -97,7 +97,11 @@ def test_markers_and_robot_description(ros, tmp_path, cell):
     seg = _pts(got[("beam_now", 0)])
     assert np.allclose(seg[0], o, atol=1e-9) and np.allclose(unit(seg[1] - seg[0]), d, atol=1e-9)
     assert ("beam_now", 1) not in got and not any(k[0] == "fitted_lines" for k in got)
-    assert ros.spin_until(lambda: len(_pts(_by_key(markers[-1])[("joint_set_beams", 0)])) == 2 * len(data), 10)
+    # The latched joint sets may come after the first joint states: the beams are drawn once they are there.
+    def all_beams():
+        m = _by_key(markers[-1]).get(("joint_set_beams", 0))
+        return m is not None and len(m.points) == 2 * len(data)
+    assert ros.spin_until(all_beams, 10)
 
     r = ros.call(ros.node.create_client(Trigger, "/calibration/identify"), Trigger.Request())
     assert r.success, r.message
