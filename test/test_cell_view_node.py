@@ -58,7 +58,7 @@ def urdf_chain(text, q):
 def test_markers_and_robot_description(ros, tmp_path, cell):
     t_start = time.monotonic()
     data = simulate_campaign(cell, np.random.default_rng(5)).joint_sets
-    config = IdentificationConfig()              # the service's defaults (params file)
+    config = IdentificationConfig(station_offsets_m=(0.18, 0.26))     # the service below: separation_m 0.08
     expected = identify(cell.model, data, config)
     assert expected.ok
 
@@ -72,7 +72,8 @@ def test_markers_and_robot_description(ros, tmp_path, cell):
     ros.node.create_subscription(MarkerArray, "/calibration/markers", markers.append, LATEST)
     ros.node.create_subscription(String, "/robot_description", descriptions.append, LATEST)
 
-    ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path / 'out'}", "-p", "base_frame:=cell_base")
+    ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path / 'out'}", "-p", "base_frame:=cell_base",
+                    "-p", "separation_m:=0.08")
     q_now = data.q_rad[-1] + 0.01
     order = [3, 1, 0, 5, 4, 2]                                             # any name order, extra joints
     msg = JointState(name=[NAMES[i] for i in order] + ["gripper"], position=[*map(float, q_now[order]), 0.3])
@@ -131,6 +132,8 @@ def test_markers_and_robot_description(ros, tmp_path, cell):
         assert np.allclose(sq[:4].mean(axis=0), a, atol=1e-9)
         assert np.abs((sq - a) @ unit(u)).max() < 1e-9
         assert np.allclose(np.linalg.norm(np.diff(sq, axis=0), axis=1), 0.01, atol=1e-9)
+        # PSD2's, unfolded: the separation further along the line.
+        assert np.allclose(_pts(got[("device", 2 * k + 1)])[:4].mean(axis=0), a + 0.08 * unit(u), atol=1e-9)
 
     # Residual arrows, two per joint set, 1000x: their lengths are the identification's residuals.
     n = len(data)

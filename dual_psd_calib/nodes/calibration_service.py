@@ -134,7 +134,7 @@ class CalibrationService(Node):
         self.create_service(Trigger, IDENTIFY, self._identify, callback_group=work)
         self.create_service(Trigger, CLEAR, self._clear, callback_group=work)
         self.view = CellView(self, self.model, declare(self, "base_frame", "base_link", "frame id of the markers "
-                                                       "(the robot's base frame)"), separation, self._data)
+                                                       "(the robot's base frame)"), self._data)
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add("identification", self._diagnose)
         self.get_logger().info(
@@ -237,7 +237,7 @@ class CalibrationService(Node):
         msg.name = list(self.model.joint_names[1:6])
         msg.position = [float(v) for v in res.offsets_rad[1:6]]
         self.offsets_pub.publish(msg)
-        self.view.set_result(res, data, note)
+        self.view.set_result(res, data, self.config.station_offsets_m, note)
         response.success = True
         response.message = summary(res, path)
         self.last_ok = True

@@ -103,9 +103,9 @@ def scene_markers(scene: Scene, frame_id: str, stamp=None) -> MarkerArray:
 class CellView:
     """Markers and robot_description of a calibration_service node (see the module doc)."""
 
-    def __init__(self, node: Node, model: RobotModel, base_frame: str, separation_m: float,
-                 joint_sets, rate_hz: float = 5.0):
-        self.node, self.model, self.base_frame, self.separation_m = node, model, base_frame, separation_m
+    def __init__(self, node: Node, model: RobotModel, base_frame: str, joint_sets, rate_hz: float = 5.0):
+        self.node, self.model, self.base_frame = node, model, base_frame
+        self.separation_m = 0.06        # set with each result: the stations its identification measured at
         self._joint_sets = joint_sets          # callable -> JointSets | None (the service's received sets)
         self._map = JointStateMap(model.joint_names)
         self._lock = threading.Lock()
@@ -160,12 +160,13 @@ class CellView:
         with self._lock:
             self._dirty = True
 
-    def set_result(self, result, data: JointSets, note: str = "") -> None:
+    def set_result(self, result, data: JointSets, station_offsets_m: tuple[float, float], note: str = "") -> None:
         """A usable identification: the markers and robot_description show its geometry from now on.
 
-        ``note`` goes into the URDF's comment (which result it is)."""
+        ``station_offsets_m``: the identification's (its config's); ``note`` goes into the URDF's comment."""
         with self._lock:
             self._result, self._result_data, self._note, self._dirty = result, data, note, True
+            self.separation_m = float(station_offsets_m[1] - station_offsets_m[0])
         self.publish_description()
 
     def publish_description(self) -> None:
@@ -181,12 +182,12 @@ class CellView:
             if not self._dirty:
                 return
             self._dirty = False
-            q, spots, result, rdata = self._q, self._spots.copy(), self._result, self._result_data
+            q, spots, result, rdata, sep = self._q, self._spots.copy(), self._result, self._result_data, self.separation_m
         data = self._joint_sets()
         current = data.placements[-1] if data is not None and len(data) else None
         try:
             scene = build_scene(self.model, q_now=q, data=data, result=result, result_data=rdata,
-                                separation_m=self.separation_m, spots_m=spots, current_placement=current)
+                                separation_m=sep, spots_m=spots, current_placement=current)
         except Exception as exc:  # noqa: BLE001 - a picture must never take the service down
             self.node.get_logger().warning(f"markers: cannot draw the scene ({type(exc).__name__}: {exc})",
                                            throttle_duration_sec=10.0)
