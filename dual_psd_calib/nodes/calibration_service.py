@@ -106,6 +106,8 @@ class CalibrationService(Node):
                              "units (1 = one noise sigma)", lo=0.1, hi=100.0)
         self.min_sets = declare(self, "min_joint_sets", 3, "identify refuses with fewer joint sets than this",
                                 lo=3, hi=1_000_000)
+        self.base_frame = declare(self, "base_frame", "base_link", "frame id of calibration/markers (the robot's "
+                                  "base frame, robot_description's root)", read_only=True)
 
         self.model = load_model(model_file or None)
         self.config = identification_config(estimate_mount=estimate_mount, method=method, sigma_q_rad=sigma_q,
@@ -133,8 +135,7 @@ class CalibrationService(Node):
         work = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, IDENTIFY, self._identify, callback_group=work)
         self.create_service(Trigger, CLEAR, self._clear, callback_group=work)
-        self.view = CellView(self, self.model, declare(self, "base_frame", "base_link", "frame id of the markers "
-                                                       "(the robot's base frame)"), self._data)
+        self.view = CellView(self, self.model, self.base_frame, self._data)
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add("identification", self._diagnose)
         self.get_logger().info(
