@@ -32,10 +32,8 @@ import yaml
 from ..core.geometry import matrix_to_rpy, rotation
 from ..core.kinematics import urdf_origins
 from ..core.model import LaserMount, RobotModel
-from ..core.scene import calibrated_geometry
 
-__all__ = ["URDF_LINKS", "calibrated_geometry", "link_frames", "robot_urdf", "kinematics_yaml",
-           "FLANGE_FROM_TOOL0"]
+__all__ = ["URDF_LINKS", "link_frames", "robot_urdf", "kinematics_yaml", "FLANGE_FROM_TOOL0"]
 
 URDF_LINKS = ("base_link", "link_1", "link_2", "link_3", "link_4", "link_5", "link_6")
 # flange = tool0 * Ry(-90 deg): X of the flange is Z of tool0 (REP-199; ROS-Industrial's ABB packages

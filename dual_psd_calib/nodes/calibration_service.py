@@ -287,7 +287,6 @@ class CalibrationService(Node):
             return WARN, f"{n} joint sets; {rej} malformed joint-set message(s) rejected", values
         return OK, f"{n} joint sets, {placements} placement(s); {self.last_summary}", values
 
-
     def shutdown(self) -> None:
         self.view.close()
 
