@@ -32,3 +32,6 @@
     model_scope: "offsets"
     # identify refuses with fewer joint sets than this. Range 3 .. 1e+06.
     min_joint_sets: 3
+    # frame id of calibration/markers (the robot's base frame, robot_description's root). Read-only (set
+    # at start-up).
+    base_frame: "base_link"

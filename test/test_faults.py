@@ -799,9 +799,10 @@ def test_item09_calibration_service_parameters_at_run_time(ros, tmp_path, cell):
     ros.procs.start("calibration_service", "-p", f"output_dir:={out}")
     clients = _param_clients(ros, "calibration_service")
     declared = _declared(ros, clients)
-    assert set(declared) == set(SERVICE_CHANGES) | {"model_file"}, sorted(declared)
-    r = _set(ros, clients, "model_file", "/etc/passwd")
-    assert not r.successful and "read-only" in r.reason.lower(), r.reason
+    assert set(declared) == set(SERVICE_CHANGES) | {"model_file", "base_frame"}, sorted(declared)
+    for name, value in (("model_file", "/etc/passwd"), ("base_frame", "world")):
+        r = _set(ros, clients, name, value)
+        assert not r.successful and "read-only" in r.reason.lower(), (name, r.reason)
     for name, (good, bad) in SERVICE_CHANGES.items():
         r = _set(ros, clients, name, bad)
         assert not r.successful and r.reason, (name, bad)

@@ -98,7 +98,7 @@ def _print_result_table(res, truth_rad=None, predicted=None, out=None) -> None:
 def cmd_identify(args) -> int:
     from ..io.results import dumps, result_dict, result_yaml, write_new
 
-    for opt in ("output", "urdf", "corrections", "output_model"):      # refuse before any work is done
+    for opt in ("output", "urdf", "corrections", "output_model", "kinematics_yaml", "robot_urdf"):   # refuse first
         path = getattr(args, opt)
         if path and Path(path).exists():
             raise InputError(f"{path} exists already; not overwriting (choose another --{opt.replace('_', '-')})")
@@ -111,17 +111,19 @@ def cmd_identify(args) -> int:
         print(dumps(result_dict(res, data)))
     else:
         _print_result_table(res)
-    if args.urdf or args.corrections or args.output_model:
+    if args.urdf or args.corrections or args.output_model or args.kinematics_yaml or args.robot_urdf:
+        from ..core.scene import calibrated_geometry
         from ..io.outputs import correction_table, urdf_fragment
         from ..io.results import model_yaml
+        from ..io.urdf import kinematics_yaml, robot_urdf
         # A result that is not usable is not written where a controller would take it; --force
         # overrides the adequacy test only (never a fit that did not converge or is not identifiable).
         usable = res.ok or (args.force and res.solved)
         if not usable:
             why = "the result is not usable" if not res.solved else \
                 "the model does not explain the data (adequacy test failed; --force writes anyway)"
-            print(f"dual-psd-calib identify: not writing --urdf / --corrections / --output-model: {why}",
-                  file=sys.stderr)
+            print("dual-psd-calib identify: not writing --urdf / --corrections / --output-model / --kinematics-yaml / "
+                  f"--robot-urdf: {why}", file=sys.stderr)
         else:
             if not res.ok:
                 print("dual-psd-calib identify: --force: writing although the adequacy test failed", file=sys.stderr)
@@ -131,6 +133,11 @@ def cmd_identify(args) -> int:
                 write_new(args.corrections, correction_table(res))
             if args.output_model:
                 write_new(args.output_model, model_yaml(res.calibrated_model()))
+            note = f"identified from {Path(args.bag).name}"
+            if args.kinematics_yaml:
+                write_new(args.kinematics_yaml, kinematics_yaml(model, *calibrated_geometry(model, res), note=note))
+            if args.robot_urdf:
+                write_new(args.robot_urdf, robot_urdf(model, *calibrated_geometry(model, res), note=note))
     return 0 if res.ok else 3
 
 
@@ -476,6 +483,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the calibrated robot model (schema of config/irb120.yaml) to this new file")
     p.add_argument("--force", action="store_true",
                    help="write --urdf / --corrections / --output-model even when the adequacy test fails")
+    p.add_argument("--kinematics-yaml", dest="kinematics_yaml",
+                   help="write the calibrated joint origins (x y z roll pitch yaw per joint, for a xacro) to this "
+                        "new file")
+    p.add_argument("--robot-urdf", dest="robot_urdf",
+                   help="write the whole calibrated arm as a URDF (what /robot_description carries) to this new file")
     _identification_options(p)
     p.set_defaults(func=cmd_identify)
 

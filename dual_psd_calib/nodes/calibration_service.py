@@ -3,7 +3,9 @@
 ``calibration/identify`` (Trigger) runs the core identification on every
 joint set received so far; on success the offsets go out latched on
 ``calibration/offsets``, the full result JSON on ``calibration/result`` and
-the result YAML into a new file in ``output_dir``.
+the result YAML into a new file in ``output_dir`` (with the URDF fragment, the
+correction table and the kinematics YAML beside it). ``calibration/markers``
+and ``robot_description`` show the cell and the arm (nodes/markers.py).
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
 from ..core.model import load_model
 from ..core.refusals import Refusal
+from ..core.scene import calibrated_geometry
 from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
+from ..io.urdf import kinematics_yaml, robot_urdf
 from .common import (
     IDENTIFY,
     JOINT_SETS,
@@ -42,6 +46,7 @@ from .common import (
     declare,
     run,
 )
+from .markers import CellView
 
 RESULT = "calibration/result"
 CLEAR = "calibration/clear"
@@ -131,6 +136,8 @@ class CalibrationService(CalibNode):
                                    "geometric model and the laser mount", choices=("offsets", "full"))
         self.min_sets = declare(self, "min_joint_sets", 3, "identify refuses with fewer joint sets than this",
                                 lo=3, hi=1_000_000)
+        self.base_frame = declare(self, "base_frame", "base_link", "frame id of calibration/markers (the robot's "
+                                  "base frame, robot_description's root)", read_only=True)
 
         self.model = load_model(model_file or None)
         self.config = identification_config(estimate_mount=estimate_mount, method=method, sigma_q_rad=sigma_q,
@@ -157,6 +164,7 @@ class CalibrationService(CalibNode):
         self.sub = self.create_subscription(JointState, JOINT_SETS, self._on_joint_set, LATCHED)
         self.create_service(Trigger, IDENTIFY, self._identify)
         self.create_service(Trigger, CLEAR, self._clear)
+        self.view = CellView(self, self.model, self.base_frame, self._data)
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add("identification", self._diagnose)
         self.get_logger().info(
@@ -225,6 +233,7 @@ class CalibrationService(CalibNode):
                 self.stamps.append(stamp)
                 n = len(self.rows)
             self.get_logger().info(f"joint set {n} received ({label})")
+            self.view.joint_sets_changed()
         except Exception as exc:  # noqa: BLE001 - a bad message must never take the node down
             self._reject(f"cannot use it ({type(exc).__name__}: {exc})")
         return None
@@ -276,6 +285,9 @@ class CalibrationService(CalibNode):
             # What a controller takes, beside it: the calibrated URDF origins and the correction table.
             write_new(path.with_suffix(".urdf"), urdf_fragment(self.model, res))
             write_new(path.with_name(path.stem + "_corrections.csv"), correction_table(res))
+            geometry, note = calibrated_geometry(self.model, res), f"result {path.name}"
+            write_new(path.with_name(path.stem + "_kinematics.yaml"), kinematics_yaml(self.model, *geometry, note=note))
+            write_new(path.with_name(path.stem + "_robot.urdf"), robot_urdf(self.model, *geometry, note=note))
         except CalibError as exc:
             return self._fail(response, Refusal.NOT_SAVED, f"{summary(res)}; but the result was not saved: {exc}")
         msg = JointState()
@@ -283,6 +295,7 @@ class CalibrationService(CalibNode):
         msg.name = list(self.model.joint_names[1:6])
         msg.position = [float(v) for v in res.offsets_rad[1:6]]
         self.offsets_pub.publish(msg)
+        self.view.set_result(res, data, self.config.station_offsets_m, note)
         response.success = True
         response.message = summary(res, path)
         self.last_ok = True
@@ -312,6 +325,7 @@ class CalibrationService(CalibNode):
             self.stamps.clear()
             # Keep the filter's memory: a publisher's latched history must not bring forgotten sets back.
         response.success = True
+        self.view.joint_sets_changed()
         response.message = f"forgot {n} joint set{'s' if n != 1 else ''}"
         self.get_logger().info(response.message)
         return response
@@ -329,6 +343,9 @@ class CalibrationService(CalibNode):
         if rej:
             return WARN, f"{n} joint sets; {rej} malformed joint-set message(s) rejected", values
         return OK, f"{n} joint sets, {placements} placement(s); {self.last_summary}", values
+
+    def shutdown(self) -> None:
+        self.view.close()
 
 
 def main(args: list[str] | None = None) -> int:
