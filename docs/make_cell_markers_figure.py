@@ -9,8 +9,8 @@ import numpy as np
 
 from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.scene import build_scene
-from dual_psd_calib.core.simcell import load_cell, simulate_campaign
 from dual_psd_calib.report.scene_figure import scene_figure
+from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
 
 cell = load_cell()
 data = simulate_campaign(cell, np.random.default_rng(5)).joint_sets

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from dual_psd_calib.core.identification import identify
-from dual_psd_calib.core.simcell import simulate_campaign
 from dual_psd_calib.core.validation import validate
 from dual_psd_calib.io.urdf import robot_urdf
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 urdf_mod = pytest.importorskip("urdf_parser_py.urdf", reason="urdfdom-py (requirements-dev.txt) is not installed")
 

@@ -16,8 +16,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 from dual_psd_calib.core.geometry import distance_to_line, perpendicular_basis, unit
 from dual_psd_calib.core.identification import IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam
-from dual_psd_calib.core.simcell import simulate_campaign
 from dual_psd_calib.nodes.common import LATCHED, LATEST
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 

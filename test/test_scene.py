@@ -7,7 +7,7 @@ from dual_psd_calib.core.geometry import unit
 from dual_psd_calib.core.identification import IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.core.scene import DEFAULT_BEAM_LENGTH_M, build_scene
-from dual_psd_calib.core.simcell import simulate_campaign
+from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 @pytest.fixture(scope="module")

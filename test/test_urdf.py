@@ -186,8 +186,8 @@ def test_xacro_reads_the_kinematics_yaml(model, tmp_path):
 def test_identify_writes_kinematics_yaml_and_robot_urdf_never_over_a_file(tmp_path, cell, capsys):
     from dual_psd_calib.cli.main import main
     from dual_psd_calib.core.identification import IdentificationConfig, identify
-    from dual_psd_calib.core.simcell import simulate_campaign
     from dual_psd_calib.io.bag import write_joint_sets
+    from dual_psd_calib.sim.simcell import simulate_campaign
 
     data = simulate_campaign(cell, np.random.default_rng(3)).joint_sets
     bag = write_joint_sets(tmp_path / "bag", data)
