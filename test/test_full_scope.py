@@ -325,3 +325,19 @@ def test_bias_budget_predicts_the_offsets_fit_bias(name, index, size):
     predicted = bias_budget(MODEL, data, res)[name]
     assert np.abs(bias).max() > 1e-5                        # a real bias, the budget's size
     np.testing.assert_allclose(predicted, bias, atol=0.03 * np.abs(bias).max())
+
+
+def test_design_for_the_full_scope_predicts_the_base_parameters_bound(capsys):
+    """design --model-scope full: the optimised grid's CRLB of the offsets with the geometry estimated too,
+    larger than the offsets-only bound of the same design (more parameters from the same poses)."""
+    import json
+    from pathlib import Path
+    from dual_psd_calib.cli.main import main
+    cell = str(Path(__file__).resolve().parent.parent / "config" / "sim_cell.yaml")
+    assert main(["design", "--cell", cell, "--model-scope", "full", "--json"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert full["model_scope"] == "full" and set(full["predicted_std_deg"]) == {f"delta_{i}" for i in range(2, 7)}
+    assert main(["design", "--cell", cell, "--json"]) == 0
+    offsets = json.loads(capsys.readouterr().out)
+    assert all(0 < offsets["default_design_predicted_std_deg"][k] < full["default_design_predicted_std_deg"][k]
+               for k in offsets["default_design_predicted_std_deg"])
