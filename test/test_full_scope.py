@@ -332,6 +332,7 @@ def test_design_for_the_full_scope_predicts_the_base_parameters_bound(capsys):
     larger than the offsets-only bound of the same design (more parameters from the same poses)."""
     import json
     from pathlib import Path
+
     from dual_psd_calib.cli.main import main
     cell = str(Path(__file__).resolve().parent.parent / "config" / "sim_cell.yaml")
     assert main(["design", "--cell", cell, "--model-scope", "full", "--json"]) == 0
