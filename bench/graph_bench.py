@@ -132,13 +132,27 @@ def demo_wall() -> dict:
             "std_over_crlb": {j: doc["result"]["std_deg"][j] / doc["predicted_std_deg"][j] for j in doc["errors_deg"]}}
 
 
+def _timed_trigger(node, ex, service: str, limit_s: float = 900.0):
+    """Call a Trigger service once it is up (and the graph has settled 3 s): (answer or None, wall time)."""
+    from std_srvs.srv import Trigger
+    cli = node.create_client(Trigger, service)
+    t_end = time.monotonic() + 30
+    while not cli.service_is_ready() and time.monotonic() < t_end:
+        ex.spin_once(timeout_sec=0.05)
+    _spin_for(ex, 3.0)
+    t = time.monotonic()
+    fut = cli.call_async(Trigger.Request())
+    while not fut.done() and time.monotonic() - t < limit_s:
+        ex.spin_once(timeout_sec=0.01)
+    return fut.result(), time.monotonic() - t
+
+
 def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
     """One placement's default campaign over ROS: sim_robot (strict, rated speeds x velocity_scale) + psd_driver
     + recorder + aimer at the same velocity_scale. Wall time, moves per recorded pose, largest command step."""
     import re
 
     from diagnostic_msgs.msg import DiagnosticArray
-    from std_srvs.srv import Trigger
 
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.core.motion import LEAD_PERIODS
@@ -163,17 +177,7 @@ def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
             diag[st.name] = {v.key: v.value for v in st.values}
     try:
         node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
-        cli = node.create_client(Trigger, "/aimer/run_campaign")
-        t_end = time.monotonic() + 30
-        while not cli.service_is_ready() and time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.05)
-        _spin_for(ex, 3.0)
-        t = time.monotonic()
-        fut = cli.call_async(Trigger.Request())
-        while not fut.done() and time.monotonic() - t < 900:
-            ex.spin_once(timeout_sec=0.01)
-        wall = time.monotonic() - t
-        res = fut.result()
+        res, wall = _timed_trigger(node, ex, "/aimer/run_campaign")
         _spin_for(ex, 2.2)
     finally:
         ex.shutdown()
@@ -229,8 +233,6 @@ def acquire_over_ros(velocity_scale: float = 0.1, cases=((0, 0.02, 2.0), (1, 0.0
     """/aimer/acquire from rough poses over ROS at velocity_scale: search moves and wall time to aimed."""
     import re
 
-    from std_srvs.srv import Trigger
-
     from dual_psd_calib.cli.graph import Graph
     from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
@@ -246,17 +248,7 @@ def acquire_over_ros(velocity_scale: float = 0.1, cases=((0, 0.02, 2.0), (1, 0.0
                               "move_timeout_s": 60.0})
         rclpy, ctx, node, ex = ros_client(graph)
         try:
-            cli = node.create_client(Trigger, "/aimer/acquire")
-            t_end = time.monotonic() + 30
-            while not cli.service_is_ready() and time.monotonic() < t_end:
-                ex.spin_once(timeout_sec=0.05)
-            _spin_for(ex, 3.0)
-            t = time.monotonic()
-            fut = cli.call_async(Trigger.Request())
-            while not fut.done() and time.monotonic() - t < 900:
-                ex.spin_once(timeout_sec=0.01)
-            res = fut.result()
-            wall = time.monotonic() - t
+            res, wall = _timed_trigger(node, ex, "/aimer/acquire")
         finally:
             ex.shutdown()
             node.destroy_node()

@@ -253,12 +253,16 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     theta = np.array(sols)
     q = _wrap(theta - model.theta_home_rad - model.zero_offsets_rad - delta)
     ok = np.linalg.norm((fk(model, q, delta) - T).reshape(len(q), -1), axis=1) < tol
-    q = q[ok]
+    return _branches(model, q[ok], near, within_limits)
+
+
+def _branches(model: RobotModel, q: np.ndarray, near: np.ndarray | None, within_limits: bool) -> np.ndarray:
+    """IK solutions as the caller asked for them: multi-turn joints nearest ``near``, within the limits, each
+    branch once (singular cases produce the same branch twice)."""
     if near is not None:
         q = nearest_equivalent(model, q, near)
     if within_limits:
         q = q[model.within_limits(q)]
-    # Drop duplicates (singular cases produce the same branch twice).
     if len(q) > 1:
         same = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1) <= 1e-9
         first = np.argmax(same, axis=1)           # index of the first copy of each row
@@ -319,16 +323,7 @@ def _ik_refined(model, T, delta, *, within_limits, tol, near=None):
         return np.zeros((0, 6))
     q = np.array([refine_ik(model, T, s, delta) for s in start])
     ok = np.linalg.norm((fk(model, q, delta) - T).reshape(len(q), -1), axis=1) < tol
-    q = _wrap(q[ok])
-    if near is not None:
-        q = nearest_equivalent(model, q, near)
-    if within_limits:
-        q = q[model.within_limits(q)]
-    if len(q) > 1:
-        same = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1) <= 1e-9
-        first = np.argmax(same, axis=1)
-        q = q[first == np.arange(len(q))]
-    return q
+    return _branches(model, _wrap(q[ok]), near, within_limits)
 
 
 def urdf_origins(model: RobotModel, delta: np.ndarray | None = None,
