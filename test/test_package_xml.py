@@ -19,9 +19,9 @@ ROSDEP_KEY = {
     "launch": "launch",
     "launch_ros": "launch_ros",
     "ament_index_python": "ament_index_python",
-    **{m: m for m in ("builtin_interfaces", "diagnostic_msgs", "geometry_msgs", "rcl_interfaces", "rosgraph_msgs",
-                      "sensor_msgs",
-                      "std_msgs", "std_srvs", "trajectory_msgs")},
+    **{m: m for m in ("builtin_interfaces", "diagnostic_msgs", "geometry_msgs", "rcl_interfaces",
+                      "rosgraph_msgs", "visualization_msgs", "sensor_msgs", "std_msgs", "std_srvs",
+                      "trajectory_msgs")},
 }
 # Names that look like keys but that rosdep does not resolve (it stops at them): the PyPI name
 # of rosbags, the build type named as a build tool, and the setup.py spellings.

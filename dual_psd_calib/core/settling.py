@@ -32,6 +32,11 @@ class SpotSettler:
             k = len(self._blocks)
             self._blocks.append(np.mean(self._fresh[k * n:(k + 1) * n], axis=0))
 
+    @property
+    def seen(self) -> tuple[int, int]:
+        """(spot pairs taken, blocks made): what a timeout message reports."""
+        return len(self._fresh), len(self._blocks)
+
     def result(self, now_s: float) -> np.ndarray | None:
         """The settled spots (NaN where lost), or None while they are still settling."""
         blocks = self._blocks

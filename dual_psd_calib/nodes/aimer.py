@@ -20,9 +20,11 @@ import time
 from collections import deque
 
 import numpy as np
+import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -160,9 +162,23 @@ class AimerNode(CalibNode):
         self._runs: list[dict] = []                        # campaign reports, for the bag's custom data
         self._design_used = (self.design, False)
 
-        self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM_IN)
-        self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM_IN)
-        self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM_IN)
+        # The 250 Hz streams (750 messages/s) on a hidden helper node ('_' names are not listed by
+        # `ros2 node list`) spun by a single-threaded executor of its own: rclpy's multi-threaded
+        # executor, which the blocking services need, falls behind them (measured: 15 of 500 spot pairs
+        # in 2 s, the rest a growing backlog). Global remaps (-r joint_states:=...) apply to it too.
+        self._streams = rclpy.create_node(f"_{self.get_name()}_streams", context=self.context,
+                                          namespace=self.get_namespace())
+        guard = self._guarded
+        self._streams.create_subscription(JointState, common.JOINT_STATES, guard(common.JOINT_STATES, self._on_joints),
+                                          common.STREAM_IN)
+        self._streams.create_subscription(PointStamped, common.PSD1_SPOT,
+                                          guard(common.PSD1_SPOT, lambda m: self._on_spot(0, m)), common.STREAM_IN)
+        self._streams.create_subscription(PointStamped, common.PSD2_SPOT,
+                                          guard(common.PSD2_SPOT, lambda m: self._on_spot(1, m)), common.STREAM_IN)
+        self._streams_executor = SingleThreadedExecutor(context=self.context)
+        self._streams_executor.add_node(self._streams)
+        self._streams_thread = threading.Thread(target=self._spin_streams, name="aimer-streams", daemon=True)
+        self._streams_thread.start()
         if p["command_interface"] == "position":
             self._cmd = self.create_publisher(Float64MultiArray, p["position_command_topic"], 10)
         else:
@@ -361,7 +377,9 @@ class AimerNode(CalibNode):
             if self._cancel.is_set() and not self.context.ok():
                 raise CampaignCancelled("the node is shutting down")
             if time.monotonic() > deadline:
-                raise AimingError(f"no settled spots from the PSD driver within {self.p['spot_timeout_s']} s")
+                pairs, blocks = settler.seen
+                raise AimingError(f"no settled spots from the PSD driver within {self.p['spot_timeout_s']} s "
+                                  f"({pairs} spot pairs of the arm at rest, {blocks} blocks)")
             time.sleep(0.004)
 
     def _record_now(self, point: tuple[float, float]) -> None:
@@ -554,9 +572,17 @@ class AimerNode(CalibNode):
         self._say(response.message)
         return response
 
+    def _spin_streams(self) -> None:
+        try:
+            self._streams_executor.spin()
+        except (ExternalShutdownException, KeyboardInterrupt):
+            pass
+
     def shutdown(self) -> None:
         """At node shutdown: a running aim or campaign stops at its next move."""
         self._cancel.set()
+        self._streams_executor.shutdown(timeout_sec=1.0)
+        self._streams.destroy_node()
 
     def _check(self):
         with self._cond:

@@ -49,7 +49,9 @@ STREAM = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=Relia
 # What stream subscriptions (joint states, spots) ask for: best effort matches best-effort publishers
 # (SensorDataQoS, what most sensor drivers use) and reliable ones alike; a RELIABLE subscription hears
 # only reliable publishers.
-STREAM_IN = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
+# Deep: best effort drops what a busy reader has not taken when its queue is full, and a lost half of a
+# spot pair (PSD1 and PSD2 arrive as two messages) loses the pair. 1000 is 4 s at 250 Hz.
+STREAM_IN = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE)
 
 OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR, DiagnosticStatus.STALE)
