@@ -26,7 +26,7 @@ from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
 from ..core.jointsets import JointSetFilter, JointSets
-from ..errors import BagError, DataError, DependencyError, one_line, printable
+from ..errors import BagError, DataError, one_line, printable
 from . import rosbags_compat as compat
 from .bagfile import READ_ERRORS, bounded_yaml, check_bag_path, decode_cdr, open_bag, read_problem, typestore
 from .cdr import CdrError, point_stamped
@@ -239,13 +239,7 @@ def write_joint_sets(
             opened = p.is_dir()       # created by open(), whose storage then failed (a full disk): ours
             raise
         opened = True
-        try:
-            compat.check_writer(writer)
-        except DependencyError:
-            with contextlib.suppress(*_WRITE_ERRORS):
-                writer.abort()
-            shutil.rmtree(p, ignore_errors=True)        # ours, just made, empty
-            raise
+        compat.check_new_writer(writer, p, _WRITE_ERRORS)
         compat.write_chunk_crcs(writer)
         for key, value in custom.items():
             writer.set_custom_data(key, value)

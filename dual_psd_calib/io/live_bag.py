@@ -29,7 +29,7 @@ from rosbags.serde import SerdeError
 from ruamel.yaml import YAML
 
 from ..core.checks import plain_name
-from ..errors import BagError, DataError, DependencyError, InputError, one_line
+from ..errors import BagError, DataError, InputError, one_line
 from . import rosbags_compat as compat
 from .bagfile import typestore
 
@@ -107,13 +107,7 @@ class LiveBag:
                 if path.is_dir():       # made by open(), whose storage then failed (a full disk): ours
                     shutil.rmtree(path, ignore_errors=True)
                 raise BagError(f"bag {path}: cannot create: {one_line(exc)}") from exc
-            try:
-                compat.check_writer(writer)
-            except DependencyError:
-                with contextlib.suppress(*_ERRORS):
-                    writer.abort()
-                shutil.rmtree(path, ignore_errors=True)     # ours, just made, empty
-                raise
+            compat.check_new_writer(writer, path, _ERRORS)
             self._writer = writer
             break
         if self._writer is None:

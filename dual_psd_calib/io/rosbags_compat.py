@@ -16,8 +16,10 @@ instead of a bag that silently loses its counts. :data:`TESTED` is the range
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
+import shutil
 import sqlite3
 import struct
 import zlib
@@ -114,6 +116,18 @@ def check_writer(writer: Writer) -> None:
     if specs is None:
         raise _fail("Writer.storage_plugin", f"is {writer.storage_plugin!r} (expected SQLITE3 or MCAP)")
     _check(store, f"Writer.storage ({type(store).__name__})", specs)
+
+
+def check_new_writer(writer: Writer, path: Path, errors: tuple[type[BaseException], ...]) -> None:
+    """:func:`check_writer` on a writer just opened at ``path`` (ours, empty): on DependencyError it is
+    aborted (ignoring ``errors`` of its storage) and the bag directory removed before the error goes on."""
+    try:
+        check_writer(writer)
+    except DependencyError:
+        with contextlib.suppress(*errors):
+            writer.abort()
+        shutil.rmtree(path, ignore_errors=True)
+        raise
 
 
 # ------------------------------------------------------------------ the uses
