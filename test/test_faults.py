@@ -188,6 +188,20 @@ def test_item08_replay_of_a_bag_with_duplicates_identifies_each_set_once(tmp_pat
     assert rep["result"]["offsets_rad"] == pytest.approx(ref["offsets_rad"], abs=1e-12)
 
 
+def _record_when_ready(ros, rec, settle):
+    """/recorder/record, asked again (up to 5 times) while it refuses only because its data are late or its
+    settle window is not full yet (the codes, not the prose)."""
+    from std_srvs.srv import Trigger
+
+    from dual_psd_calib.core.refusals import Refusal, code_of
+    for _ in range(5):
+        settle(ros, 0.35)
+        r = ros.call(rec, Trigger.Request())
+        if code_of(r.message) not in (Refusal.STALE, Refusal.WINDOW):
+            return r
+    return r
+
+
 def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros, tmp_path):
     from std_srvs.srv import Trigger
     from test_recorder_node import Feeder, settle
@@ -203,12 +217,7 @@ def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros,
 
     def record(q):
         feeder.q = np.asarray(q, dtype=float)
-        for _ in range(5):
-            settle(ros, 0.35)
-            r = ros.call(rec, Trigger.Request())
-            if not any(w in r.message for w in ("stale", "not full", "too few joint_states")):
-                return r
-        return r
+        return _record_when_ready(ros, rec, settle)
     q0 = feeder.q.copy()
     r = record(np.where(np.arange(6) == 2, 1e308, q0))
     assert not r.success and "joint_3" in r.message and "not finite" in r.message, r.message
@@ -861,12 +870,7 @@ def test_item09_recorder_parameters_at_run_time(ros, tmp_path):
     assert rec.wait_for_service(timeout_sec=10)
 
     def record():
-        for _ in range(5):
-            settle(ros, 0.35)
-            r = ros.call(rec, Trigger.Request())
-            if not any(w in r.message for w in ("stale", "not full", "too few joint_states")):
-                return r
-        return r
+        return _record_when_ready(ros, rec, settle)
     r = record()
     assert r.success, r.message
     for name, (good, bad) in RECORDER_CHANGES.items():
