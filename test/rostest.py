@@ -7,7 +7,6 @@ ROS_LOG_DIR in its temp dir; one rclpy Context per test, always shut down.
 from __future__ import annotations
 
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -20,10 +19,12 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
+from dual_psd_calib.cli.graph import pick_domain_id  # noqa: E402
+
 
 def ros_env(tmp_path: Path) -> dict:
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
+    env["ROS_DOMAIN_ID"] = str(pick_domain_id())
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
     env.setdefault("HOME", str(tmp_path))

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import yaml
 
+from dual_psd_calib.cli.graph import pick_domain_id
+
 ROOT = Path(__file__).resolve().parent.parent
 EXECUTABLES = ("psd_driver", "sim_robot", "aimer", "recorder", "calibration_service", "bag_replay")
 
@@ -81,7 +83,7 @@ def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
     assert (share / "launch" / "calibration_cell.launch.py").is_file()
     assert (share / "launch" / "replay.launch.py").is_file()
     site = next((prefix / "lib").glob("python3*/site-packages"))
-    env = dict(os.environ, ROS_DOMAIN_ID=str(np.random.default_rng().integers(101, 200)),
+    env = dict(os.environ, ROS_DOMAIN_ID=str(pick_domain_id()),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_LOG_DIR=str(tmp_path / "log"),
                PYTHONPATH=str(site), HOME=str(tmp_path))
     for exe in EXECUTABLES + ("dual-psd-calib",):

@@ -3,10 +3,12 @@ every node's callbacks go through."""
 
 import time
 
+import pytest
+
 
 def test_context_and_node(ros):
     assert ros.node.get_name() == "test_client"
-    assert 1 <= int(ros.env["ROS_DOMAIN_ID"]) <= 100
+    assert 0 <= int(ros.env["ROS_DOMAIN_ID"]) <= 232
     assert ros.env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
 
 
@@ -58,3 +60,17 @@ def test_a_failing_callback_drops_its_message_and_is_counted(ros):
         ex.remove_node(ros.node)
         ex.shutdown()
         node.destroy_node()
+
+
+def test_domain_range_from_the_environment(monkeypatch):
+    from dual_psd_calib.cli.graph import DOMAIN_RANGE_ENV, pick_domain_id
+    monkeypatch.setenv(DOMAIN_RANGE_ENV, "31-33")
+    assert {pick_domain_id() for _ in range(200)} == {31, 32, 33}
+    monkeypatch.setenv(DOMAIN_RANGE_ENV, "7-7")
+    assert pick_domain_id() == 7
+    for bad in ("31", "a-b", "50-40", "200-300"):
+        monkeypatch.setenv(DOMAIN_RANGE_ENV, bad)
+        with pytest.raises(ValueError, match=DOMAIN_RANGE_ENV):
+            pick_domain_id()
+    monkeypatch.delenv(DOMAIN_RANGE_ENV)
+    assert 1 <= pick_domain_id() <= 100

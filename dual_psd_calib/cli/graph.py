@@ -42,9 +42,28 @@ def stop_on_termination() -> None:
         signal.signal(sig, terminated)
 
 
+DOMAIN_RANGE_ENV = "DUAL_PSD_CALIB_DOMAINS"
+
+
+def pick_domain_id() -> int:
+    """A random ROS_DOMAIN_ID, from ``$DUAL_PSD_CALIB_DOMAINS`` ("lo-hi") when set, else 1-100.
+
+    Two test runs on one machine given disjoint ranges cannot hear each other's graphs."""
+    lo, hi = 1, 100
+    spec = os.environ.get(DOMAIN_RANGE_ENV, "").strip()
+    if spec:
+        try:
+            lo, hi = (int(x) for x in spec.split("-"))
+        except ValueError:
+            raise ValueError(f"{DOMAIN_RANGE_ENV}={spec!r}: expected 'lo-hi', e.g. 31-60") from None
+        if not 0 <= lo <= hi <= 232:
+            raise ValueError(f"{DOMAIN_RANGE_ENV}={spec!r}: domain ids go from 0 to 232 on localhost")
+    return random.SystemRandom().randint(lo, hi)
+
+
 def private_ros_env(log_dir: Path, domain_id: int | None = None) -> dict:
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else random.SystemRandom().randint(1, 100))
+    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else pick_domain_id())
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_LOG_DIR"] = str(log_dir)
     env.setdefault("HOME", str(log_dir))
