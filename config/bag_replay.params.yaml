@@ -19,3 +19,6 @@
     clock: false
     # wait this long before the first message, so subscribers are connected [s]. Range 0 .. 60.
     start_delay_s: 1.0
+    # before the start delay, wait until every replayed topic has at least this many subscribers, /clock
+    # too (0: do not wait): on a loaded machine discovery can take longer than any delay. Range 0 .. 100.
+    wait_for_subscribers: 0

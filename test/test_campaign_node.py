@@ -68,6 +68,12 @@ def _listen(ros):
     return seen
 
 
+def _hears_streams(seen) -> bool:
+    """The recorder's status is OK: it warns while it has no joint_states/spots or they are stale."""
+    st = seen["diag"].get("recorder: recording")
+    return st is not None and st[0] in (b"\x00", 0)
+
+
 def test_campaign_across_joint_6_half_turn_with_best_effort_sensors_and_an_unreachable_point(ros, cell, tmp_path):
     from sensor_msgs.msg import JointState
     from std_srvs.srv import Trigger
@@ -83,6 +89,9 @@ def test_campaign_across_joint_6_half_turn_with_best_effort_sensors_and_an_unrea
                                                               position=[0.1] * 5)))
     run = ros.node.create_client(Trigger, "/aimer/run_campaign")
     assert ros.spin_until(lambda: seen["spot"], 60.0)           # discovery done, the beam on the device
+    # The recorder hears the relay too (its diagnostics no longer say no_data/stale), as an operator
+    # would check before a campaign; on a loaded machine its discovery of the relay can take seconds.
+    assert ros.spin_until(lambda: _hears_streams(seen), 60.0), seen["diag"].get("recorder: recording")
     res = ros.call(run, Trigger.Request(), 240.0)
     assert res.success, res.message
     assert "9 of 12 poses recorded, 3 skipped" in res.message, res.message

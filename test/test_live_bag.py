@@ -5,6 +5,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -229,3 +230,51 @@ def test_a_writer_killed_inside_a_transaction_leaves_the_last_commit_readable(tm
     assert len(data) == 3 and np.allclose(data.q_rad[:, 0], [0.0, 0.1, 0.2])
     assert summarize(bag.path).recovered
     assert (db.read_bytes(), journal.read_bytes()) == before          # the bag itself untouched
+
+
+BUSY_WRITER = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    sys.path.insert(0, {test_dir!r})
+    from test_live_bag import joint_state_cdr, spot_cdr
+    from dual_psd_calib.io.live_bag import LiveBag
+    bag = LiveBag({out!r}, storage="sqlite3")
+    bag.add_topic("/calibration/joint_sets", "sensor_msgs/msg/JointState", latched=True, depth=1000)
+    bag.add_topic("/psd1/spot", "geometry_msgs/msg/PointStamped")
+    bag.commit()
+    print(bag.path, flush=True)
+    k = 0
+    while not sys.stdin.closed and k < 4000:
+        for i in range(200):
+            bag.write("/psd1/spot", k * 10**9 + i * 10**6, spot_cdr(i * 1e-9, k * 1e-9))
+        bag.write("/calibration/joint_sets", k * 10**9 + 600 * 10**6,
+                  joint_state_cdr(np.full(6, 0.001 * k), "placement_1", k * 10**9 + 600 * 10**6))
+        bag.commit()
+        k += 1
+        time.sleep(0.005)
+""")
+
+
+def test_a_bag_read_while_it_is_written_gives_a_committed_prefix_every_time(tmp_path):
+    """rosbags reads sqlite3 without locks: in place, a read during a commit saw a malformed database.
+    Every read here, while a writer commits every few ms, gives the sets of some commit, in order."""
+    script = BUSY_WRITER.format(test_dir=str(Path(__file__).parent), out=str(tmp_path))
+    p = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        path = Path(p.stdout.readline().strip())
+        seen = []
+        deadline = time.monotonic() + 60
+        while len(seen) < 40 and time.monotonic() < deadline and p.poll() is None:
+            try:
+                data = read_joint_sets(path)
+            except BagError as exc:      # before the first joint set is committed: none in the bag yet
+                assert not seen and "no joint sets" in str(exc), exc
+                continue
+            k = np.rint(data.q_rad[:, 0] / 0.001).astype(int)
+            assert np.array_equal(k, np.arange(len(k))), k          # a prefix of what was written, whole
+            seen.append(len(k))
+        assert len(seen) == 40 and seen == sorted(seen) and seen[-1] > seen[0], seen
+    finally:
+        p.stdin.close()
+        p.kill()
+        p.wait(10)

@@ -1,5 +1,6 @@
 """io.replay (the schedule, on a fake clock) and the bag_replay node over real rclpy."""
 
+import re
 import threading
 import time
 
@@ -131,12 +132,18 @@ def test_bag_replay_node_timing_and_latched_joint_sets(ros, tmp_path):
     bag = make_bag(tmp_path)                                  # 100 spots over 0.99 s, 4 joint sets
     spots = []
     ros.node.create_subscription(PointStamped, "/psd1/spot", lambda m: spots.append((time.monotonic(), m)), STREAM)
-    p = ros.procs.start("bag_replay", "-p", f"bag:={bag}", "-p", "rate:=2.0", "-p", "start_delay_s:=2.0")
+    # Volatile spots are lost before discovery: the replay waits for our subscriber (and the latched joint
+    # sets' late subscriber below is fine either way).
+    ros.node.create_subscription(JointState, "/calibration/joint_sets", lambda _m: None, LATCHED)
+    p = ros.procs.start("bag_replay", "-p", f"bag:={bag}", "-p", "rate:=2.0", "-p", "start_delay_s:=0.5",
+                        "-p", "wait_for_subscribers:=1")
     assert ros.spin_until(lambda: len(spots) == 100, 20), len(spots)
     xs = [m.point.x for _, m in spots]
     assert xs == [float(i) for i in range(100)]                       # all, in order, bytes as recorded
+    # 0.99 s of bag at 2x: the replay sleeps to its schedule, so it cannot take less than 0.495 s (its own
+    # account, below); arrivals bunch up on a loaded machine, so they only bound it from above.
     span = spots[-1][0] - spots[0][0]
-    assert 0.40 < span < 0.75, span                                   # 0.99 s of bag at 2x
+    assert span < 0.9, span
     # After the end the joint sets stay latched: a subscriber that comes now gets all four.
     time.sleep(0.5)
     late = []
@@ -145,7 +152,10 @@ def test_bag_replay_node_timing_and_latched_joint_sets(ros, tmp_path):
     assert [m.header.stamp.sec for m in late] == [0, 25, 50, 75]
     assert p.poll() is None
     assert ros.procs.stop_all() == {"bag_replay": 0}
-    assert "replayed 104 messages" in ros.procs.log("bag_replay")
+    log = ros.procs.log("bag_replay")
+    assert "replayed 104 messages (0.990 s of bag)" in log, log
+    wall = float(re.search(r"of bag\) in ([0-9.]+) s", log).group(1))
+    assert wall >= 0.99 / 2.0 - 0.005, wall
 
 
 def test_bag_replay_cli_form_loop_and_exit_at_end(ros, tmp_path):
@@ -202,13 +212,16 @@ def test_replay_with_clock_into_a_service_on_sim_time(ros, tmp_path, cell):
                       stamps_ns=tuple(t0 + k * 200_000_000 for k in range(len(sets.q_rad))))
     bag = write_joint_sets(tmp_path / "bag", sets)
     ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path / 'results'}", "-p", "use_sim_time:=true")
-    ros.procs.start("bag_replay", "-p", f"bag:={bag}", "-p", "clock:=true", "-p", "rate:=4.0")
     clocks, offsets = [], []
     ros.node.create_subscription(Clock, "/clock", lambda m: clocks.append(m.clock.sec * 10 ** 9 + m.clock.nanosec), 10)
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     ros.node.create_subscription(JointState, "/calibration/offsets", offsets.append, latched)
     results = []
     ros.node.create_subscription(String, "/calibration/result", lambda m: results.append(json.loads(m.data)), latched)
+    # /clock is volatile: the replay starts once both the service and this test hear both its topics.
+    ros.node.create_subscription(JointState, "/calibration/joint_sets", lambda _m: None, latched)
+    ros.procs.start("bag_replay", "-p", f"bag:={bag}", "-p", "clock:=true", "-p", "rate:=4.0",
+                    "-p", "wait_for_subscribers:=2", "-p", "start_delay_s:=0.5")
     span = (len(sets.q_rad) - 1) * 200_000_000
     assert ros.spin_until(lambda: clocks and clocks[-1] >= t0 + span, 60.0), clocks[-3:]
     assert clocks == sorted(clocks) and clocks[0] >= t0

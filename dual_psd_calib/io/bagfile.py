@@ -5,10 +5,13 @@ QoS, count) and an iterator over the raw records ``(topic, time_ns, data)``
 in time order. It reads through rosbags, with two recovery paths:
 
 - a sqlite3 bag with a ``-journal`` or ``-wal`` file beside its database
-  (the writer was killed inside a transaction): the storage files are copied
-  to a temporary directory and opened there with sqlite3, which rolls the
-  journal back (or applies the WAL) to the last commit; the bag itself is
-  never modified;
+  (the writer was killed inside a transaction), or one written to in the last
+  few seconds (a recorder may be writing it now): the storage files are copied
+  to a temporary directory, the copy kept only if no file changed while it was
+  taken, and opened there with sqlite3, which rolls the journal back (or
+  applies the WAL) to the last commit; the bag itself is never modified.
+  rosbags opens sqlite3 bags ``immutable`` (without locks), so reading a bag
+  in place while it is written can see a commit half done;
 - an MCAP file without its summary section (the writer was killed before
   close): its records are read sequentially up to the last complete one.
 
@@ -32,6 +35,7 @@ import shutil
 import sqlite3
 import struct
 import tempfile
+import time
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -275,15 +279,18 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
     p = Path(path)
     check_bag_path(p)
     storage = _storage_of(p)
-    _check_storage_integrity(p, storage)
     with contextlib.ExitStack() as stack:
-        if storage == "sqlite3" and p.is_dir() and _has_journal(p):
+        if storage == "sqlite3" and p.is_dir() and (_has_journal(p) or _written_lately(p)):
             tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dual_psd_calib_recover_")))
-            source = _recover_sqlite(p, tmp / p.name)
-            recovered = "a write was interrupted; read the last committed state"
+            source = _snapshot_sqlite(p, tmp / p.name) or _recover_sqlite(p, tmp / p.name)
+            recovered = ""
+            if _has_journal(source):
+                recovered = "a write was interrupted; read the last committed state"
+                _roll_back(p, source)
         else:
             source = p
             recovered = ""
+        _check_storage_integrity(source, storage, p)
         try:
             reader = stack.enter_context(Reader(source))
         except READ_ERRORS as exc:
@@ -311,7 +318,7 @@ def open_bag(path: str | Path) -> Iterator[BagFile]:
 
 # ------------------------------------------------------------ integrity
 
-def _check_storage_integrity(p: Path, storage: str) -> None:
+def _check_storage_integrity(p: Path, storage: str, name: Path) -> None:
     """Damage the storage layer itself would not notice: a torn sqlite3 page, an MCAP chunk whose CRC fails."""
     files = [p] if p.is_file() else sorted(p.glob("*.db3" if storage == "sqlite3" else "*.mcap"))
     for f in files:
@@ -322,7 +329,7 @@ def _check_storage_integrity(p: Path, storage: str) -> None:
             else:
                 _check_mcap_crcs(f)
         except _Damaged as exc:
-            raise BagError(f"bag {p}: cannot read: {f.name} is damaged: {exc}") from exc
+            raise BagError(f"bag {name}: cannot read: {f.name} is damaged: {exc}") from exc
         except (OSError, ValueError, struct.error):
             pass                                             # reported by the reader below, as before
 
@@ -458,19 +465,90 @@ def _has_journal(p: Path) -> bool:
     return any(f.stat().st_size > 0 for pat in ("*.db3-journal", "*.db3-wal") for f in p.glob(pat))
 
 
-def _recover_sqlite(p: Path, dst: Path) -> Path:
-    """Copy the bag to ``dst`` and let sqlite3 roll back / apply its journal there."""
+LIVE_S = 5.0            # a sqlite3 bag written to this recently may have a writer: read a stable copy
+_QUIET_S = 0.02         # > the file system's timestamp granularity: a later write gets a later mtime
+_COPY_ATTEMPTS = 100
+
+
+def _storage_files(p: Path) -> list[Path]:
+    return sorted(f for pat in ("*.db3", "*.db3-journal", "*.db3-wal", "*.db3-shm") for f in p.glob(pat))
+
+
+def _signature(p: Path) -> tuple:
+    out = []
+    for f in _storage_files(p):
+        try:
+            st = f.stat()
+        except FileNotFoundError:            # a journal deleted at a commit
+            continue
+        out.append((f.name, st.st_size, st.st_mtime_ns))
+    return tuple(out)
+
+
+def _written_lately(p: Path) -> bool:
+    newest = max((m for _, _, m in _signature(p)), default=0)
+    return time.time_ns() - newest < LIVE_S * 1e9
+
+
+def _snapshot_sqlite(p: Path, dst: Path) -> Path | None:
+    """The bag's files copied to ``dst`` as of its last commit: the copy is taken holding a shared lock,
+    which no writer can commit through (its commit waits; Python's sqlite3 waits up to 5 s). Byte for byte,
+    so the integrity checks see the file as it is. None when a read-only connection cannot open it (a hot
+    journal left by a killed writer needs a rollback, a damaged file): see _recover_sqlite."""
     try:
-        shutil.copytree(p, dst)
-        for db in dst.glob("*.db3"):
+        dst.mkdir(parents=True)
+        if (p / "metadata.yaml").is_file():           # replaced atomically by a live writer's commit
+            shutil.copy2(p / "metadata.yaml", dst / "metadata.yaml")
+        for db in sorted(p.glob("*.db3")):
+            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0, isolation_level=None)
+            try:
+                con.execute("BEGIN")
+                con.execute("SELECT count(*) FROM sqlite_master").fetchone()     # the shared lock, held
+                shutil.copy2(db, dst / db.name)
+                con.execute("COMMIT")
+            finally:
+                con.close()
+    except (OSError, sqlite3.Error):
+        shutil.rmtree(dst, ignore_errors=True)
+        return None
+    return dst
+
+
+def _recover_sqlite(p: Path, dst: Path) -> Path:
+    """Copy the bag's storage to ``dst``, a copy during which no file of it changed.
+
+    The copy starts only when the files have been quiet for longer than the timestamp granularity, so a
+    write during the copy shows as a changed size or mtime; then it is taken again."""
+    problem = "it is being written without a pause; try again when the recorder is idle"
+    for _ in range(_COPY_ATTEMPTS):
+        before = _signature(p)
+        if time.time_ns() - max((m for _, _, m in before), default=0) < _QUIET_S * 1e9:
+            time.sleep(_QUIET_S)
+            continue
+        shutil.rmtree(dst, ignore_errors=True)
+        try:
+            shutil.copytree(p, dst)
+        except shutil.Error as exc:          # a journal deleted by a commit while we copied
+            problem = one_line(exc)
+            continue
+        except OSError as exc:
+            raise BagError(f"bag {p}: cannot copy it to read: {one_line(exc)}") from exc
+        if _signature(p) == before:
+            return dst
+    raise BagError(f"bag {p}: cannot take a consistent copy to read: {problem}")
+
+
+def _roll_back(p: Path, copy: Path) -> None:
+    """Let sqlite3 roll back (or apply) the copy's journal to the last commit."""
+    try:
+        for db in copy.glob("*.db3"):
             con = sqlite3.connect(str(db))
             try:
                 con.execute("SELECT count(*) FROM sqlite_master").fetchone()
             finally:
                 con.close()
-    except (OSError, sqlite3.Error) as exc:
+    except sqlite3.Error as exc:
         raise BagError(f"bag {p}: cannot recover an interrupted write: {one_line(exc)}") from exc
-    return dst
 
 
 # ------------------------------------------------------------------- mcap

@@ -71,6 +71,11 @@ class BagReplay(CalibNode):
                         "every 25 ms of bag time and before every message, for nodes with use_sim_time:=true")
         delay = declare(self, "start_delay_s", 1.0,
                         "wait this long before the first message, so subscribers are connected [s]", lo=0.0, hi=60.0)
+        self.wait_for_subscribers = declare(
+            self, "wait_for_subscribers", 0, "before the start delay, wait until every replayed topic has at least "
+            "this many subscribers, /clock too (0: do not wait): on a loaded machine discovery can take "
+            "longer than any delay",
+            lo=0, hi=100)
         # A replay is set up once: every change at run time is refused, with the reason.
         self.parameters = RuntimeParameters(self, (), apply=lambda _changes: None)
         bag = cli.get("bag", bag)
@@ -138,7 +143,16 @@ class BagReplay(CalibNode):
         msg.clock.sec, msg.clock.nanosec = divmod(int(t_ns), 1_000_000_000)
         self._clock_pub.publish(msg)
 
+    def _subscribed(self) -> bool:
+        pubs = [*self.pubs.values(), *([self._clock_pub] if self._clock_pub is not None else [])]
+        return all(pub.get_subscription_count() >= self.wait_for_subscribers for pub in pubs)
+
     def _play(self, delay: float) -> None:
+        if self.wait_for_subscribers and not self._subscribed():
+            self.get_logger().info(f"waiting for {self.wait_for_subscribers} subscriber(s) on every replayed topic")
+            while not self._subscribed():
+                if self._stop.wait(0.05):
+                    return
         if self._stop.wait(delay):
             return
         try:
