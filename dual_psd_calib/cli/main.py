@@ -391,6 +391,51 @@ def cmd_replay(args) -> int:
     return run(args)
 
 
+def cmd_watch(args) -> int:
+    from .watch import Loop, Screen, Watcher, glyphs_for, live, once
+    for name in ("rate", "stale_s", "timeout_s"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v > 0):
+            raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+    if args.rate > 50:
+        raise InputError(f"--rate {args.rate:g}: at most 50 frames per second")
+    if args.cell and args.half_width_m:
+        raise InputError("--half-width-m or --cell, not both")
+    if args.cell:
+        from ..sim.simcell import load_cell
+        device = load_cell(args.cell).device
+        half_widths = (device.psd1.half_width_m, device.psd2.half_width_m)
+    else:
+        given = args.half_width_m or [5e-3]             # psd_driver's default active area
+        if len(given) > 2 or not all(np.isfinite(v) and 0 < v < 1 for v in given):
+            raise InputError("--half-width-m: one or two half sides (PSD1, PSD2) in metres, each in (0, 1)")
+        half_widths = (given[0], given[-1])
+    from ..core.model import load_model
+    model = load_model(args.model)
+    try:
+        from ..nodes.watch_feed import DEFAULT_TOPICS, WatchFeed
+    except ImportError as exc:
+        raise InputError(f"watch needs ROS 2 (rclpy and the common interfaces): {exc}") from None
+    from .graph import stop_on_termination
+    topics = {**DEFAULT_TOPICS, "joint_states": args.joint_states, "psd1": args.psd1_spot, "psd2": args.psd2_spot,
+              "progress": f"{args.aimer}/progress", "diagnostics": args.diagnostics}
+    stop_on_termination()                          # SIGTERM / SIGHUP unwind as Ctrl-C: the terminal is restored
+    feed = WatchFeed(args.namespace, topics, args.ros_args[1:])
+    try:
+        watcher = Watcher(model.joint_names, half_widths, topics=feed.topic_names(), aimer_node=args.aimer,
+                          namespace=feed.node.get_namespace(), period_s=1.0 / args.rate, stale_s=args.stale_s)
+        loop = Loop(watcher, lambda: feed.poll(watcher), glyphs_for(sys.stdout, args.ascii))
+        if args.once:
+            return once(loop, args.timeout_s)
+        try:
+            return live(loop, Screen())
+        except KeyboardInterrupt as exc:       # Ctrl-C is how one leaves a live view; a signal is not
+            signum = getattr(exc, "signum", 2)
+            return 0 if signum == 2 else 128 + signum
+    finally:
+        feed.close()
+
+
 def cmd_paper(args) -> int:
     from ..cli.paper_report import run
     return run(args)
@@ -575,6 +620,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
     p.set_defaults(func=cmd_replay)
 
+    p = sub.add_parser("watch", help="the cell live in the terminal: both spots in their squares, the aimer's state "
+                                     "and progress, the joint readings, /diagnostics (q or Ctrl-C quits)")
+    p.add_argument("--namespace", default="/", help="namespace the graph runs in (default /); relative topic "
+                                                     "names below resolve in it")
+    p.add_argument("--joint-states", default="joint_states", dest="joint_states",
+                   help="sensor_msgs/JointState topic (default joint_states)")
+    p.add_argument("--psd1-spot", default="psd1/spot", dest="psd1_spot", help="PSD1 spot topic (default psd1/spot)")
+    p.add_argument("--psd2-spot", default="psd2/spot", dest="psd2_spot", help="PSD2 spot topic (default psd2/spot)")
+    p.add_argument("--aimer", default="aimer", help="the aimer's node name: its <name>/progress topic and its "
+                                                     "'<name>: servo' diagnostics (default aimer)")
+    p.add_argument("--diagnostics", default="/diagnostics", help="diagnostics topic (default /diagnostics)")
+    p.add_argument("--model", help="robot model YAML, for the joint names (default: the packaged IRB120)")
+    p.add_argument("--half-width-m", type=float, nargs="+", dest="half_width_m", metavar="M",
+                   help="half side of the PSDs' square active areas [m], one for both or PSD1 PSD2 "
+                        "(default 0.005, psd_driver's psd1/2_half_width_m)")
+    p.add_argument("--cell", help="or: the sensor size of a sim cell YAML's device")
+    p.add_argument("--rate", type=float, default=5.0, help="frames per second (default 5)")
+    p.add_argument("--stale-s", type=float, default=1.0, dest="stale_s",
+                   help="a stream whose newest message is older than this is flagged STALE [s] (default 1)")
+    p.add_argument("--once", action="store_true",
+                   help="print one frame (once every stream and the aimer were heard, or after --timeout-s) and "
+                        "exit: 0 when joint states and both spots are fresh, 3 when not")
+    p.add_argument("--timeout-s", type=float, default=5.0, dest="timeout_s",
+                   help="with --once: the longest wait for data [s] (default 5)")
+    p.add_argument("--ascii", action="store_true", help="plain ASCII instead of box-drawing characters")
+    p.set_defaults(func=cmd_watch)
+
     p = sub.add_parser("simulate", help="offline simulation + identification of a sim cell")
     p.add_argument("--cell", help="sim cell YAML (default: the packaged config/sim_cell.yaml)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -589,12 +661,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    # fake-device runs a node: everything from --ros-args on is for rclpy (argparse would refuse it).
+    # fake-device and watch run a node: everything from --ros-args on is for rclpy (argparse would refuse it).
     ros_args = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
     parser = build_parser()
     args = parser.parse_args(argv[:len(argv) - len(ros_args)])
-    if ros_args and args.command != "fake-device":
-        parser.error(f"--ros-args: only for fake-device, not {args.command}")
+    if ros_args and args.command not in ("fake-device", "watch"):
+        parser.error(f"--ros-args: only for fake-device and watch, not {args.command}")
     args.ros_args = ros_args
     try:
         return args.func(args)
