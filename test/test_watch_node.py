@@ -77,12 +77,12 @@ class Terminal:
         os.close(self.slave)
 
 
-def _publishers(ros):
+def _publishers(ros, ns="", joint_states="/joint_states"):
     n = ros.node
-    joints = n.create_publisher(JointState, "/joint_states", 10)                # reliable
-    spot1 = n.create_publisher(PointStamped, "/psd1/spot", qos_profile_sensor_data)   # best effort, as drivers do
-    spot2 = n.create_publisher(PointStamped, "/psd2/spot", qos_profile_sensor_data)
-    progress = n.create_publisher(String, "/aimer/progress", 10)
+    joints = n.create_publisher(JointState, joint_states, 10)                  # reliable
+    spot1 = n.create_publisher(PointStamped, f"{ns}/psd1/spot", qos_profile_sensor_data)   # best effort, as drivers
+    spot2 = n.create_publisher(PointStamped, f"{ns}/psd2/spot", qos_profile_sensor_data)
+    progress = n.create_publisher(String, f"{ns}/aimer/progress", 10)
     diag = n.create_publisher(DiagnosticArray, "/diagnostics", 10)
     order = [2, 0, 5, 4, 1, 3]                     # the driver's order, not the model's
 
@@ -133,7 +133,7 @@ def _shows_everything(term):
 @pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
 def test_watch_draws_what_is_published_and_gives_the_terminal_back(ros, stop):
     _publishers(ros)
-    argv = [sys.executable, "-m", "dual_psd_calib.cli.main", "watch", "--rate", "10"]
+    argv = [sys.executable, "-m", "dual_psd_calib.cli.main", "watch", "--rate", "10", "--stale-s", "5"]
     term = Terminal(argv, ros.env)
     try:
         assert _wait_screen(ros, term, lambda: _shows_everything(term), 60.0), term.raw[-3000:].decode(errors="replace")
@@ -194,12 +194,35 @@ def test_once_without_a_graph_says_what_is_missing(ros):
 
 def test_once_prints_the_published_state(ros):
     _publishers(ros)
-    proc = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", "watch", "--once"], env=ros.env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert ros.spin_until(lambda: proc.poll() is not None, 60.0)
+    # --once prints as soon as everything was heard: the long timeout only covers a slow discovery.
+    proc = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", "watch", "--once", "--timeout-s", "60"],
+                            env=ros.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert ros.spin_until(lambda: proc.poll() is not None, 90.0)
     out, err = proc.communicate()
     assert proc.returncode == 0, out + err
     lines = out.splitlines()
     assert marks(squares(lines)[0], UNICODE.spot) == [(*expected_cell(*SPOT1, 5e-3, 21, 11), UNICODE.spot)]
     shown = dict(re.findall(r"(joint_\d)\s+([+-]\d+\.\d{4})", out))
     assert np.allclose([float(shown[n]) for n in NAMES], np.degrees(Q), atol=0.6e-4)
+
+
+def test_namespace_and_remaps(ros):
+    _publishers(ros, ns="/cell_a", joint_states="/robot/joint_states")
+    proc = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", "watch", "--once", "--timeout-s", "60",
+                             "--namespace", "/cell_a", "--ros-args", "-r", "joint_states:=/robot/joint_states"],
+                            env=ros.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert ros.spin_until(lambda: proc.poll() is not None, 90.0)
+    out, err = proc.communicate()
+    assert proc.returncode == 0, out + err
+    assert "namespace /cell_a" in out and "PSD1 /cell_a/psd1/spot" in out and "joints /robot/joint_states" in out
+    assert "progress /cell_a/aimer/progress" in out      # (its events may come after the frame: not checked)
+    shown = dict(re.findall(r"(joint_\d)\s+([+-]\d+\.\d{4})", out))
+    assert np.allclose([float(shown[n]) for n in NAMES], np.degrees(Q), atol=0.6e-4)
+
+
+@pytest.mark.parametrize("argv", [["--namespace", "bad ns"], ["--joint-states", "bad topic!"], ["--aimer", "9x"]])
+def test_bad_names_are_one_line_and_exit_2(ros, argv):
+    out = subprocess.run([sys.executable, "-m", "dual_psd_calib.cli.main", "watch", "--once", *argv], env=ros.env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stdout == ""
+    assert len(out.stderr.strip().splitlines()) == 1 and "Invalid" in out.stderr, out.stderr

@@ -282,7 +282,7 @@ def _joints_block(j: JointsView, stale_s: float) -> list[str]:
 def _aimer_block(a: AimerView, stale_s: float, width: int, g: Glyphs) -> list[str]:
     s = a.status
     if s is None:
-        lines = [f"aimer {printable(a.node)}: not heard (no '{printable(a.node)}: servo' on /diagnostics yet)"]
+        lines = [f"{printable(a.node)}: not heard (no '{printable(a.node)}: servo' status on /diagnostics yet)"]
     else:
         state = s.value("state", "?")
         stale = "  STALE" if s.age_s > max(stale_s, DIAGNOSTICS_STALE_S) else ""

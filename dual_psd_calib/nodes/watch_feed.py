@@ -11,11 +11,13 @@ reception time of each message (this machine's clock), not from the senders' sta
 from __future__ import annotations
 
 import os
+import re
 import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
+from rclpy.exceptions import NameValidationException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -55,9 +57,10 @@ class WatchFeed:
                 "diagnostics": self.node.create_subscription(DiagnosticArray, topics["diagnostics"], _never,
                                                              EVENTS),
             }
-        except (_rclpy.RCLError, ValueError, TypeError) as exc:     # an invalid namespace or topic name
+        except (NameValidationException, _rclpy.RCLError, ValueError, TypeError) as exc:   # a bad namespace or name
             self.close()
-            raise InputError(_rcl_text(exc)) from None
+            # rclpy's text points at the bad character on a line of its own: one line, without the caret.
+            raise InputError(re.sub(r"\s*\^\s*$", "", _rcl_text(exc))) from None
         except Exception:
             self.close()
             raise
