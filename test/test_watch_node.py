@@ -27,7 +27,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from test_watch import expected_cell, marks, squares
 
-from dual_psd_calib.cli.watch import UNICODE
+from dual_psd_calib.cli.watch import UNICODE, Screen
 
 COLS, ROWS = 110, 45
 NAMES = [f"joint_{i}" for i in range(1, 7)]
@@ -152,6 +152,17 @@ def test_watch_draws_what_is_published_and_gives_the_terminal_back(ros, stop):
         # While it runs: its own screen, no cursor, no echo of keys.
         assert term.screen.cursor.hidden
         assert not termios.tcgetattr(term.slave)[3] & termios.ECHO
+        if stop == "ctrl-c":
+            # Ctrl-Z gives the terminal back, then takes it again. (The child is alone in its session, an
+            # orphaned process group, so the kernel does not really stop it: it resumes at once.)
+            mark = len(term.raw)
+            os.write(term.master, b"\x1a")
+            back = Screen.LEAVE.encode() + Screen.ENTER.encode()
+            assert _wait_screen(ros, term, lambda: back in term.raw[mark:], 20.0), term.raw[mark:][-500:]
+            frames = term.raw.count(b"\x1b[H")
+            assert _wait_screen(ros, term, lambda: term.raw.count(b"\x1b[H") >= frames + 2, 20.0)
+            assert term.screen.cursor.hidden and not termios.tcgetattr(term.slave)[3] & termios.ECHO
+            assert marks(squares(term.lines())[0], UNICODE.spot) == marks(s1, UNICODE.spot)
         if stop == "ctrl-c":
             os.write(term.master, b"\x03")        # the terminal's interrupt key: SIGINT from the line discipline
             want = 0

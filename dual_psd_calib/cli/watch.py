@@ -20,7 +20,9 @@ import math
 import os
 import re
 import select
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -363,7 +365,8 @@ def render(state: WatchState, width: int = 100, height: int | None = None, *, gl
 # -- the terminal ------------------------------------------------------------------------------
 
 class Screen:
-    """The terminal while watching: alternate screen, cursor hidden, keys not echoed; given back on exit.
+    """The terminal while watching: alternate screen, cursor hidden, keys not echoed; given back on exit
+    and while suspended (Ctrl-Z).
 
     Plain ANSI (any VT100-like terminal). Not a terminal (a pipe, a file): frames are printed one
     after the other, nothing else is written.
@@ -377,8 +380,31 @@ class Screen:
         self.inp = inp if inp is not None else sys.stdin
         self.tty = self.out.isatty()
         self._saved = None
+        self._old_tstp = None
 
     def __enter__(self) -> "Screen":
+        self._take()
+        if self.tty and hasattr(signal, "SIGTSTP") and threading.current_thread() is threading.main_thread():
+            self._old_tstp = signal.signal(signal.SIGTSTP, self._suspend)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old_tstp is not None:
+            signal.signal(signal.SIGTSTP, self._old_tstp)
+            self._old_tstp = None
+        self.restore()
+
+    def _suspend(self, _signum, _frame) -> None:
+        """Ctrl-Z: the terminal goes back to the shell while stopped, and is taken again on fg."""
+        self.restore()
+        signal.signal(signal.SIGTSTP, signal.SIG_DFL)
+        try:
+            os.kill(os.getpid(), signal.SIGTSTP)       # stops here until SIGCONT
+        finally:
+            signal.signal(signal.SIGTSTP, self._suspend)
+        self._take()
+
+    def _take(self) -> None:
         if self.tty:
             try:
                 import termios
@@ -391,10 +417,6 @@ class Screen:
                 self._saved = None
             self.out.write(self.ENTER)
             self.out.flush()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.restore()
 
     def restore(self) -> None:
         if self.tty:
