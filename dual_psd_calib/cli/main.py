@@ -28,9 +28,44 @@ def _config(args, model):
     given = {"sigma_q_rad": None if args.sigma_q_deg is None else float(np.radians(args.sigma_q_deg)),
              "sigma_psd_m": None if args.sigma_psd_um is None else args.sigma_psd_um * 1e-6,
              "psd1_clearance_m": args.psd1_clearance_m, "separation_m": args.separation_m}
+    args.noise_measured = None
+    if getattr(args, "noise_from_bag", False):
+        if args.sigma_q_deg is not None or args.sigma_psd_um is not None:
+            raise InputError("--noise-from-bag measures sigma_q and sigma_psd: give it or --sigma-q-deg / "
+                             "--sigma-psd-um, not both")
+        measured = _noise_parameters(args.bag)
+        given.update(sigma_q_rad=measured.estimate.sigma_q_rad, sigma_psd_m=measured.estimate.sigma_psd_m)
+        args.noise_measured = measured
     return IdentificationConfig.from_options(
         estimate_mount=args.estimate_mount, method=args.method, loss=args.loss,
         **{k: v for k, v in {**given, "loss_scale": args.loss_scale}.items() if v is not None})
+
+
+def _noise_parameters(bag):
+    """The bag's measured noise, for --noise-from-bag: both parameters, or a DataError saying why not."""
+    from ..errors import DataError
+    from ..io.streams import measure_noise
+    measured = measure_noise(bag)
+    est = measured.estimate
+    missing = [n for n, v in (("sigma_psd_m", est.sigma_psd_m), ("sigma_q_rad", est.sigma_q_rad)) if v is None]
+    if missing:
+        why = "; ".join(n for n in est.notes if not n.startswith("errors constant")) or "too few samples"
+        raise DataError(f"--noise-from-bag: the still windows of {bag} do not give {' and '.join(missing)} ({why})")
+    return measured
+
+
+def _noise_used(measured) -> dict:
+    """What --noise-from-bag put into the fit, for the JSON."""
+    est = measured.estimate
+    return {"sigma_psd_m": est.sigma_psd_m, "sigma_q_rad": est.sigma_q_rad, "settle_windows": est.windows,
+            "settle_window_s": measured.settle_window_s}
+
+
+def _noise_line(measured) -> str:
+    est = measured.estimate
+    return (f"noise from the bag ({est.windows} settle windows of {measured.settle_window_s:.2f} s): "
+            f"sigma_psd_m = {est.sigma_psd_m:.3g} m ({est.sigma_psd_m * 1e6:.3f} um), sigma_q_rad = "
+            f"{est.sigma_q_rad:.3g} rad ({np.degrees(est.sigma_q_rad):.3g} deg)")
 
 
 def _with_reference_length(model, args):
@@ -108,8 +143,13 @@ def cmd_identify(args) -> int:
         write_new(args.output, result_yaml(res, model_name=model.name, source=str(Path(args.bag).resolve()),
                                            model=model, data=data, custom_data=read_custom_data(args.bag)))
     if args.json:
-        print(dumps(result_dict(res, data)))
+        doc = result_dict(res, data)
+        if args.noise_measured is not None:
+            doc["noise_from_bag"] = _noise_used(args.noise_measured)
+        print(dumps(doc))
     else:
+        if args.noise_measured is not None:
+            print(_noise_line(args.noise_measured))
         _print_result_table(res)
     if args.urdf or args.corrections or args.output_model or args.kinematics_yaml or args.robot_urdf:
         from ..core.scene import calibrated_geometry
@@ -184,6 +224,7 @@ def cmd_validate(args) -> int:
         return {n: float(np.degrees(x) if d else x) for n, x, d in zip(names, v, deg)}
     doc = {
         "result": result_dict(res, data),
+        **({"noise_from_bag": _noise_used(args.noise_measured)} if args.noise_measured is not None else {}),
         "spread_um": {label: {"before": rep.before[label].std_radius_m * 1e6,
                               "after": rep.after[label].std_radius_m * 1e6,
                               "max_after": rep.after[label].max_radius_m * 1e6} for label in rep.after},
@@ -209,6 +250,8 @@ def cmd_validate(args) -> int:
     if args.json:
         print(dumps(doc))
         return 0 if res.ok else 3
+    if args.noise_measured is not None:
+        print(_noise_line(args.noise_measured))
     _print_result_table(res)
     print("\nprojected beam spread (std of the radius around each placement's line) [um]")
     print(f"{'placement':<16}{'before':>12}{'after':>10}{'max after':>11}")
@@ -373,6 +416,59 @@ def cmd_bag_info(args) -> int:
     return 0
 
 
+def cmd_noise(args) -> int:
+    from ..io.results import dumps
+    from ..io.streams import measure_noise
+    measured = measure_noise(args.bag, args.window_s)
+    est = measured.estimate
+    missing = [n for n, v in (("sigma_psd_m", est.sigma_psd_m), ("sigma_q_rad", est.sigma_q_rad)) if v is None]
+    if args.json:
+        print(dumps(measured.to_dict()))
+    else:
+        print(_noise_text(measured))
+    if missing:
+        print(f"dual-psd-calib noise: {' and '.join(missing)} not measurable from this bag (see the notes)",
+              file=sys.stderr)
+        return 3
+    return 0
+
+
+def _noise_text(measured) -> str:
+    """The noise command's tables."""
+    from ..errors import printable
+    est = measured.estimate
+    src = "the recorder's settle_window_s" if measured.window_source == "bag" else "--window-s"
+    out = [f"noise of {printable(measured.bag)}: {est.windows} of {measured.joint_sets} joint sets' settle windows "
+           f"({measured.settle_window_s:.3g} s, {src}); per sample, 1-sigma"]
+
+    def um(v):
+        return "-" if v is None else f"{v * 1e6:.3f}"
+    if est.spots:
+        out.append(f"{'spots':<8}{'rate [Hz]':>10}{'samples':>9}{'x [um]':>9}{'x flat':>9}{'y [um]':>9}"
+                   f"{'y flat':>9}{'density [um/rtHz]':>19}{'aim offset rms [um]':>21}")
+        for sp in est.spots:
+            rate = "-" if sp.rate_hz is None else f"{sp.rate_hz:.1f}"
+            out.append(f"{sp.name:<8}{rate:>10}{sp.samples:>9}{um(sp.x.sigma):>9}{um(sp.x.flat_sigma):>9}"
+                       f"{um(sp.y.sigma):>9}{um(sp.y.flat_sigma):>9}{um(sp.density_m_per_rt_hz):>19}"
+                       f"{um(sp.aim_offset_rms_m):>21}")
+    if est.joints:
+        out.append(f"{'joint':<10}{'rate [Hz]':>10}{'samples':>9}{'sigma [urad]':>14}{'[deg]':>11}  resolution")
+        for j in est.joints:
+            rate = "-" if j.rate_hz is None else f"{j.rate_hz:.1f}"
+            sig = "-" if j.sigma_rad is None else f"{j.sigma_rad * 1e6:.3f}"
+            deg = "-" if j.sigma_rad is None else f"{np.degrees(j.sigma_rad):.3g}"
+            res = (f"{j.resolution_rad:.4g} rad ({np.degrees(j.resolution_rad):.3g} deg), {j.resolution_note}"
+                   if j.resolution_rad is not None else j.resolution_note)
+            out.append(f"{printable(j.name):<10}{rate:>10}{j.samples:>9}{sig:>14}{deg:>11}  {res}")
+    if est.sigma_psd_m is not None and est.sigma_q_rad is not None:
+        out.append(f"parameters to use: sigma_psd_m = {est.sigma_psd_m:.3g} m, sigma_q_rad = {est.sigma_q_rad:.3g} rad "
+                   f"(identify --noise-from-bag, or --sigma-psd-um {est.sigma_psd_m * 1e6:.3g} --sigma-q-deg "
+                   f"{np.degrees(est.sigma_q_rad):.3g}; calibration_service -p sigma_psd_m:={est.sigma_psd_m:.3g} "
+                   f"-p sigma_q_rad:={est.sigma_q_rad:.3g})")
+    out += [f"note: {n}" for n in est.notes]
+    return "\n".join(out)
+
+
 def cmd_fake_device(args) -> int:
     from ..nodes.fake_psd_device import main as node_main
     ros = ["--ros-args", "-p", f"frame_format:={args.format}", "-p", f"rate_hz:={float(args.rate)!r}",
@@ -454,6 +550,8 @@ def _identification_options(p: argparse.ArgumentParser) -> None:
                    help="residual: symmetric line deviations (default) or the paper's ratios")
     p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
     p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
+    p.add_argument("--noise-from-bag", action="store_true", dest="noise_from_bag",
+                   help="sigma_q and sigma_psd as measured in the bag's still windows (see the noise command)")
     p.add_argument("--psd1-clearance-m", type=float,
                    help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
     p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
@@ -536,6 +634,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", help="robot model YAML whose joint limits screen the joint sets "
                                    "(default: the packaged IRB120)")
     b.set_defaults(func=cmd_bag_info)
+
+    p = sub.add_parser("noise", help="measure the spot and joint reading noise (and the joints' resolution) in the "
+                                     "raw streams of a recorder's bag, over the settle windows where the arm was still")
+    p.add_argument("bag", help="the bag (a rosbag2 directory or a .mcap / .db3 file), recorded with record_streams")
+    p.add_argument("--json", action="store_true", help="print one JSON object (nothing else on stdout)")
+    p.add_argument("--window-s", type=float, dest="window_s",
+                   help="settle window [s] before each joint set's stamp (default: the recorder's, from the bag)")
+    p.set_defaults(func=cmd_noise)
 
     p = sub.add_parser("paper", help="reproduce the paper's simulation (Section III, Tables 2 and 3)")
     p.add_argument("--json", action="store_true", help="print the numbers as JSON")

@@ -23,6 +23,20 @@ from .refusals import Refusal
 # peak-to-peak of 60 samples is ~4.6 sigma of the encoder noise).
 STILL_BINS = 3
 _MAX_SAMPLES = 200_000          # a bound on memory whatever the rates and windows
+# A header.stamp within this much before the receiver's clock is taken as the sample time.
+STAMP_WINDOW_S = 2.0
+
+
+def sample_time_s(stamp_ns: int, arrival_ns: int) -> float:
+    """When a sample was taken [s]: its header.stamp if that is on the receiver's clock, else its arrival.
+
+    A receiver that falls behind (a loaded machine) must not take queued old samples for fresh
+    ones; a driver stamping with another clock (or zero) falls back to the arrival time. The
+    recorder times its monitors so, and reading a bag's still windows back does the same.
+    """
+    now = arrival_ns * 1e-9
+    t = stamp_ns * 1e-9
+    return t if now - STAMP_WINDOW_S <= t <= now + 0.05 else now
 
 
 @dataclass(frozen=True)

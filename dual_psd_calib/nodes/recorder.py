@@ -31,7 +31,7 @@ from ..core.checks import plain_name
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import reading_problem
 from ..core.model import load_model
-from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector
+from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector, sample_time_s
 from ..core.refusals import Refusal
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
@@ -69,8 +69,6 @@ JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 CAMPAIGN_KEY = "dual_psd_calib.campaign"
 RAW_SPOTS_KEPT = 200_000        # per PSD, between two looks (record / diagnostics at 1 Hz): 10 s at 20 kHz
 CALIBRATION_CLEAR = "calibration/clear"
-# A header.stamp within this much before our clock is taken as the sample time.
-STAMP_WINDOW_S = 2.0
 
 
 def _joint_names_default() -> list[str]:
@@ -233,18 +231,6 @@ class Recorder(CalibNode):
             return lambda: clock.now().nanoseconds
         return time.time_ns
 
-    @staticmethod
-    def _time_of(stamp_ns: int, arrival_ns: int) -> float:
-        """When a sample was taken [s]: its header.stamp if that is on our clock, else its arrival.
-
-        A node that falls behind (a loaded machine) must not take queued old
-        samples for fresh ones; a driver stamping with another clock (or
-        zero) falls back to the arrival time.
-        """
-        now = arrival_ns * 1e-9
-        t = stamp_ns * 1e-9
-        return t if now - STAMP_WINDOW_S <= t <= now + 0.05 else now
-
     def _raw_handler(self, topic: str, handler):
         record = self.record_streams
         pending = self._pending.setdefault(topic, [])
@@ -343,7 +329,7 @@ class Recorder(CalibNode):
                     self.get_logger().warning(f"PSD{psd} spot: undecodable message dropped",
                                               throttle_duration_sec=5.0)
                     continue
-                self.spots.add_one(psd, self._time_of(stamp_ns, t_ns), (x, y))
+                self.spots.add_one(psd, sample_time_s(stamp_ns, t_ns), (x, y))
 
     def _on_joint_states(self, msg: JointState, t_ns: int) -> None:
         try:
@@ -357,7 +343,7 @@ class Recorder(CalibNode):
         self.name_problem = ""
         v = self._joints.velocities(msg.name, msg.velocity)
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.still.add(self._time_of(stamp_ns, t_ns), q, v)
+        self.still.add(sample_time_s(stamp_ns, t_ns), q, v)
 
     # ----------------------------------------------------------- services
 
