@@ -324,3 +324,62 @@ def test_identify_noise_from_a_bag_without_streams(tmp_path, cell, capsys):
     assert main(["identify", str(bag), "--noise-from-bag"]) == 2
     err = capsys.readouterr().err
     assert "no raw streams" in err and err.count("\n") == 1
+
+
+def test_report_shows_the_measured_noise(sim_bag, tmp_path, cell, capsys):
+    assert main(["noise", str(sim_bag), "--json"]) == 0
+    measured = json.loads(capsys.readouterr().out)
+    main(["report", str(sim_bag), "--output", str(tmp_path / "r"), "--noise-from-bag"])
+    page = (tmp_path / "r" / "index.html").read_text()
+    assert "<h2>Measured noise</h2>" in page and "over 9 settle windows of 0.3 s" in page
+    assert f"sigma_psd_m = {measured['sigma_psd_m']:.3g} m, sigma_q_rad = {measured['sigma_q_rad']:.3g} rad" in page
+    # ... and that the fit used them.
+    assert f"This fit assumed sigma_psd_m = {measured['sigma_psd_m']:.3g} m" in page
+    for name in ("psd1", "psd2"):
+        assert f"<td>{name}</td>" in page
+    # A bag of joint sets alone: the report says why there is nothing to measure.
+    from dual_psd_calib.sim.simcell import simulate_campaign
+    bag = write_joint_sets(tmp_path / "b", simulate_campaign(cell, np.random.default_rng(1)).joint_sets)
+    main(["report", str(bag), "--output", str(tmp_path / "r2")])
+    page = (tmp_path / "r2" / "index.html").read_text()
+    assert "not measurable from this bag" in page and "no raw streams" in page
+
+
+def test_noise_of_a_bag_the_recorder_node_wrote(ros, tmp_path):
+    """The real recorder over rclpy, fed joint states (2 urad, 200 Hz) and spots (0.5 um, 500 Hz) of known noise
+    by test_recorder_node's Feeder, the arm jumping between four poses: the noise of its bag comes back."""
+    from std_srvs.srv import Trigger
+    from test_recorder_node import CONFIG, TRANSIENT, Feeder, settle
+
+    out = tmp_path / "runs"
+    ros.procs.start("recorder", "--params-file", str(CONFIG), "-p", f"output_dir:={out}",
+                    "-p", "spot_max_age_s:=0.6", "-p", "joint_states_max_age_s:=0.6")
+    feeder = Feeder(ros.node, np.random.default_rng(21))
+    client = ros.node.create_client(Trigger, "/recorder/record")
+    assert client.wait_for_service(timeout_sec=20)
+    recorded = 0
+    for k in range(4):
+        feeder.q = feeder.q + 0.05 * (k + 1)          # a jump: the recorder must see it settle
+        settle(ros, 0.4)
+        for _ in range(8):                           # a loaded machine can stall a node: retry, as the aimer does
+            r = ros.call(client, Trigger.Request())
+            if r.success or not any(w in r.message for w in (*TRANSIENT, "moving")):
+                break
+            settle(ros, 0.3)
+        assert r.success, r.message
+        recorded += 1
+    codes = ros.procs.stop_all()                     # the bag closed, then read
+    assert codes == {"recorder": 0}, ros.procs.log("recorder")
+    (bag,) = sorted(out.glob("calib_*"))
+    m = measure_noise(bag)
+    est = m.estimate
+    assert m.window_source == "bag" and m.joint_sets == recorded == est.windows
+    for j in est.joints:
+        assert j.samples > 4 * 30                    # ~60 per window at 200 Hz
+        assert abs(j.sigma_rad - feeder.noise) < sigma_tolerance(feeder.noise, j.dof), j
+        assert "continuous" in j.resolution_note
+    for sp in est.spots:
+        for axis in (sp.x, sp.y):
+            assert abs(axis.sigma - 0.5e-6) < sigma_tolerance(0.5e-6, axis.dof), (sp.name, axis)
+            if axis.flat_sigma is not None:
+                assert abs(axis.flat_sigma - 0.5e-6) < flat_tolerance(0.5e-6, axis), (sp.name, axis)

@@ -287,7 +287,7 @@ def cmd_report(args) -> int:
     config = _config(args, model)
     with Progress("report", STEPS) as bar:
         index, res = write_report(args.bag, args.output, model, config, folds=args.folds,
-                                  progress=lambda done, _n: bar.update(done))
+                                  progress=lambda done, _n: bar.update(done), noise=args.noise_measured)
     print(f"report written: {index}")
     if not res.ok:                # as identify: the report says why the result is not usable
         print(f"dual-psd-calib report: the result is not usable: {'; '.join(res.warnings)}", file=sys.stderr)

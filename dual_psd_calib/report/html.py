@@ -31,9 +31,10 @@ from ..core.validation import (
     per_configuration,
     validate,
 )
-from ..errors import InputError, one_line
+from ..errors import CalibError, InputError, one_line
 from ..io.bag import read_custom_data, read_screened
 from ..io.outputs import Z95
+from ..io.streams import measure_noise
 from . import figures
 
 __all__ = ["build_report", "write_report"]
@@ -54,8 +55,12 @@ def build_report(bag: str | Path, output: str | Path, model: RobotModel, config:
 
 
 def write_report(bag: str | Path, output: str | Path, model: RobotModel, config: IdentificationConfig | None = None,
-                 *, folds: int = 3, progress: Callable[[int, int], None] | None = None):
-    """:func:`build_report`, returning (index.html's path, the identification result) for the exit code."""
+                 *, folds: int = 3, progress: Callable[[int, int], None] | None = None, noise=None):
+    """:func:`build_report`, returning (index.html's path, the identification result) for the exit code.
+
+    ``noise``: the bag's measured noise (io.streams.BagNoise) if the caller has it; else it is measured
+    here, and the report says why when the bag does not allow it.
+    """
     out = Path(output)
     if folds < 2:                         # the user's argument, refused as validate refuses it
         raise InputError(cross_validation_problem_of_k(folds))
@@ -73,6 +78,11 @@ def write_report(bag: str | Path, output: str | Path, model: RobotModel, config:
 
     data, skipped = read_screened(bag, model)
     custom = read_custom_data(bag)
+    if noise is None:
+        try:
+            noise = measure_noise(bag)
+        except CalibError as exc:             # a bag without raw streams is still a bag to report on
+            noise = str(exc)
     res = identify_screened(model, data, skipped, config)
     tick()
     rep = validate(model, data, res)
@@ -116,7 +126,8 @@ def write_report(bag: str | Path, output: str | Path, model: RobotModel, config:
             figures.cross_validation(cv.held_out_before_m, cv.held_out_after_m, tmp / "figures" / "cv.png")
             figs.append(("cv.png", f"{cv.k}-fold cross-validation: spread of the held-out joint sets"))
         tick()
-        page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget)
+        page = _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget,
+                     _noise_html(noise, config, model))
         (tmp / "index.html").write_text(page, encoding="utf-8")
         if out.exists() or out.is_symlink():  # rename would replace an empty directory made meanwhile
             raise InputError(f"{out} exists already; not overwriting (choose another --output)")
@@ -131,7 +142,37 @@ def write_report(bag: str | Path, output: str | Path, model: RobotModel, config:
     return out / "index.html", res
 
 
-def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget=None) -> str:
+def _um(v) -> str:
+    return "—" if v is None else f"{v * 1e6:.3f}"
+
+
+def _noise_html(noise, config: IdentificationConfig, model: RobotModel) -> str:
+    """The measured noise of the bag's still windows, beside what the fit assumed."""
+    sq = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
+    used = (f"<p>This fit assumed sigma_psd_m = {config.sigma_psd_m:.3g} m ({config.sigma_psd_m * 1e6:.3f} µm) and "
+            f"sigma_q_rad = {sq:.3g} rad ({math.degrees(sq):.3g} deg).</p>")
+    if isinstance(noise, str):
+        return f"<h2>Measured noise</h2><p>not measurable from this bag: {html.escape(noise)}</p>{used}"
+    est = noise.estimate
+    spots = [[s.name, "—" if s.rate_hz is None else f"{s.rate_hz:.1f}", str(s.samples), _um(s.x.sigma),
+              _um(s.x.flat_sigma), _um(s.y.sigma), _um(s.y.flat_sigma), _um(s.aim_offset_rms_m)] for s in est.spots]
+    joints = [[html.escape(j.name), "—" if j.rate_hz is None else f"{j.rate_hz:.1f}", str(j.samples),
+               "—" if j.sigma_rad is None else f"{j.sigma_rad * 1e6:.3f}",
+               html.escape(f"{j.resolution_rad:.4g} rad" if j.resolution_rad is not None else j.resolution_note)]
+              for j in est.joints]
+    params = "" if est.sigma_psd_m is None or est.sigma_q_rad is None else (
+        f"<p>Measured parameters: sigma_psd_m = {est.sigma_psd_m:.3g} m, sigma_q_rad = {est.sigma_q_rad:.3g} rad "
+        "(<code>identify --noise-from-bag</code> uses them).</p>")
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in est.notes)
+    return (f"<h2>Measured noise</h2><p>Per sample, 1-sigma, over {est.windows} settle windows of "
+            f"{noise.settle_window_s:.3g} s (the arm still); 'flat': from the flat part of the spectrum.</p>"
+            + (_table(["PSD", "rate [Hz]", "samples", "x [µm]", "x flat [µm]", "y [µm]", "y flat [µm]",
+                       "aim offset rms [µm]"], spots) if spots else "")
+            + (_table(["joint", "rate [Hz]", "samples", "sigma [µrad]", "resolution"], joints) if joints else "")
+            + params + used + f"<ul>{notes}</ul>")
+
+
+def _page(bag, model, data, res, rep, rows, cv, cv_problem, figs, custom, budget=None, noise_html="") -> str:
     names = model.joint_names
     offsets = []
     for i in range(6):
@@ -203,6 +244,7 @@ figure {{ margin: 1em 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
 <h2>Model adequacy</h2>
 {adequacy_html}
 {budget_html}
+{noise_html}
 <h2>Warnings</h2><ul>{warn}</ul>
 {cv_html}
 <h2>Figures</h2>
