@@ -54,7 +54,7 @@ def _point(t_s, frame, xy):
 
 def recorded_bag(directory, poses, read_joints, read_spots, *, rng, names=tuple(f"joint_{i}" for i in range(1, 7)),
                  joint_hz=250.0, spot_hz=1000.0, move_s=0.6, still_s=0.5, window_s=WINDOW_S, label="placement_1",
-                 custom=True, gap_s=0.0):
+                 custom=True, gap_s=0.0, storage="sqlite3"):
     """A recorder-like bag: the arm moves to each pose (``move_s``), stays ``still_s``, and a joint set (the
     mean of the readings over the last ``window_s``) is recorded. ``read_joints(q_true (n, 6), t (n,), moving)``
     -> readings; ``read_spots(q_true, t, moving)`` -> (spot1 (n, 2), spot2 (n, 2)). Messages arrive 0.2-3 ms
@@ -62,7 +62,7 @@ def recorded_bag(directory, poses, read_joints, read_spots, *, rng, names=tuple(
     before a joint set."""
     store = typestore()
     meta = {"dual_psd_calib.recorder_parameters": json.dumps({"settle_window_s": window_s})} if custom else {}
-    bag = LiveBag(directory, custom_data=meta)
+    bag = LiveBag(directory, custom_data=meta, storage=storage)
     bag.add_topic("/calibration/joint_sets", "sensor_msgs/msg/JointState", latched=True, depth=1000)
     bag.add_topic("/joint_states", "sensor_msgs/msg/JointState")
     for k in (1, 2):
@@ -215,6 +215,16 @@ def test_sim_cell_known_sigmas(tmp_path, cell, rng):
             assert abs(axis.flat_sigma - cell.psd_noise_m) < flat_tolerance(cell.psd_noise_m, axis)
     assert est.sigma_q_rad == pytest.approx(truth_q, rel=0.05)
     assert est.sigma_psd_m == pytest.approx(cell.psd_noise_m, rel=0.05)
+
+
+def test_the_same_recording_in_mcap_and_sqlite3_gives_the_same_noise(tmp_path):
+    def bag(storage):
+        rng = np.random.default_rng(31)
+        return recorded_bag(tmp_path / storage, poses_of(rng, 4), encoder_reader(1e-5, seed=2),
+                            white_spots(((2e-6, 1e-6),) * 2, rng), rng=rng, storage=storage)
+    a, b = (measure_noise(bag(s)).to_dict() for s in ("sqlite3", "mcap"))
+    a.pop("bag"), b.pop("bag")
+    assert a == b and a["windows"] == 4
 
 
 def test_a_quantised_reading_steadier_than_its_quantum(tmp_path, rng):

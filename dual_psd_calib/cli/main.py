@@ -466,6 +466,11 @@ def _noise_text(measured) -> str:
                    f"{np.degrees(est.sigma_q_rad):.3g}; calibration_service -p sigma_psd_m:={est.sigma_psd_m:.3g} "
                    f"-p sigma_q_rad:={est.sigma_q_rad:.3g})")
     out += [f"note: {n}" for n in est.notes]
+    if measured.skipped_joint_states:
+        out.append(f"note: {measured.skipped_joint_states} joint_states messages in the windows without the six "
+                   "joints (another publisher's?) left out")
+    if measured.recovered:
+        out.append(f"note: {measured.recovered} (the recorder was not shut down cleanly)")
     return "\n".join(out)
 
 

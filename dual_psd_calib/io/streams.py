@@ -43,11 +43,12 @@ class BagNoise:
     joint_sets: int
     estimate: NoiseEstimate
     skipped_joint_states: int = 0      # messages without the joint sets' six joints
+    recovered: str = ""                # how an interrupted recording was read ("" if it was closed)
 
     def to_dict(self) -> dict:
         return {"bag": self.bag, "settle_window_s": self.settle_window_s, "settle_window_from": self.window_source,
                 "joint_sets": self.joint_sets, "skipped_joint_states": self.skipped_joint_states,
-                **self.estimate.to_dict()}
+                "recovered": self.recovered, **self.estimate.to_dict()}
 
 
 def settle_window_of(path: str | Path) -> float | None:
@@ -68,7 +69,7 @@ def settle_window_of(path: str | Path) -> float | None:
 
 def read_still_windows(path: str | Path, window_s: float | None = None) -> tuple[list[StillWindow], dict]:
     """The samples of the settle windows of every joint set in the bag, and what was read (a dict:
-    settle_window_s, window_source, joint_sets, joint_names, skipped_joint_states).
+    settle_window_s, window_source, joint_sets, joint_names, skipped_joint_states, recovered).
 
     Raises:
         BagError: the bag is missing or corrupt, has no joint sets, no raw streams, or a message on
@@ -78,7 +79,8 @@ def read_still_windows(path: str | Path, window_s: float | None = None) -> tuple
     p = Path(path)
     if window_s is not None and not (math.isfinite(window_s) and window_s > 0):
         raise InputError(f"--window-s must be a positive number of seconds, got {window_s}")
-    sets = read_joint_sets(p)
+    recovered: list[str] = []
+    sets = read_joint_sets(p, notes=recovered)
     if not len(sets):
         raise DataError(f"bag {p}: no usable joint sets, so no still windows")
     ends = np.array(sorted(sets.stamps_ns), dtype=np.int64)
@@ -157,7 +159,7 @@ def read_still_windows(path: str | Path, window_s: float | None = None) -> tuple
             joint_t_s=np.asarray(joint_t[k], float)[jorder],
             q_rad=np.asarray(joint_q[k], float).reshape(-1, len(names))[jorder]))
     return windows, {"settle_window_s": float(window_s), "window_source": source, "joint_sets": len(sets),
-                     "joint_names": names, "skipped_joint_states": skipped}
+                     "joint_names": names, "skipped_joint_states": skipped, "recovered": "; ".join(recovered)}
 
 
 def measure_noise(path: str | Path, window_s: float | None = None) -> BagNoise:
@@ -169,4 +171,4 @@ def measure_noise(path: str | Path, window_s: float | None = None) -> BagNoise:
     windows, info = read_still_windows(path, window_s)
     est = estimate(windows, info["joint_names"])
     return BagNoise(str(path), info["settle_window_s"], info["window_source"], info["joint_sets"], est,
-                    info["skipped_joint_states"])
+                    info["skipped_joint_states"], info["recovered"])
