@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -247,8 +248,11 @@ def test_drift_and_a_vibration_line_do_not_inflate_the_flat_sigma(tmp_path, rng)
     for sp in est.spots:
         for axis in (sp.x, sp.y):
             assert axis.sigma > 1.4 * sigma               # the raw sigma sees the drift and the line
-            # The line lifts 2-3 of the band's bins, which moves the median a little: 2 % more allowed.
-            assert abs(axis.flat_sigma - sigma) < flat_tolerance(sigma, axis) + 0.02 * sigma, axis
+            # The line lifts the bins of a Hann main lobe (5) above the noise: the median becomes the
+            # noise's (1/2 + 5/2/bins) quantile; each bin is sigma^2 chi^2_nu / nu, nu = 2 x segments.
+            z = NormalDist().inv_cdf(0.5 + 5 / (2 * axis.band_bins))
+            lifted = sigma * (math.sqrt(1 + z * math.sqrt(2 / (2 * axis.segments))) - 1)
+            assert abs(axis.flat_sigma - sigma - lifted) < flat_tolerance(sigma, axis), (axis, lifted)
     assert est.sigma_psd_m == pytest.approx(sigma, rel=0.08)
     assert any("drift or vibration" in n for n in est.notes)
 
