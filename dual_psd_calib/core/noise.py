@@ -31,8 +31,8 @@ from ..errors import DataError
 __all__ = ["AxisNoise", "JointNoise", "NoiseEstimate", "SpotNoise", "StillWindow", "estimate", "flat_sigma",
            "joint_noise", "quantum", "spot_noise"]
 
-# Welch segments: at most this long (a short window still gives a few), at least MIN (fewer bins
-# in the upper band than that give no usable median).
+# Welch segments: at most this long (a longer window gives several), at least MIN (fewer bins in the
+# upper band than a quarter of that give no usable median).
 SEGMENT = 64
 MIN_SEGMENT = 16
 # Distinct readings below this apart are one reading (float noise of a driver's unit conversion);
@@ -186,7 +186,8 @@ def flat_sigma(series: Sequence[np.ndarray], segment: int = SEGMENT) -> tuple[fl
     """The white-noise sigma of the flat (upper-band) part of the spectrum of ``series`` (1-D arrays, one
     per still window, uniformly sampled), and (segments, band bins, segment length).
 
-    Each window is cut into non-overlapping segments (linearly detrended, Hann); the periodograms of all
+    Each window is cut into non-overlapping segments (linearly detrended, Hann; the length a typical
+    window allows, up to ``segment``); the periodograms of all
     segments are averaged, normalised bin by bin to the variance of white noise, and the median over
     the bins from a quarter of the sample rate to below Nyquist is taken, corrected for the median of
     a chi-square (each bin is the mean of 2 x segments chi-square-1 terms).
@@ -194,7 +195,9 @@ def flat_sigma(series: Sequence[np.ndarray], segment: int = SEGMENT) -> tuple[fl
     lengths = [len(s) for s in series if len(s)]
     if not lengths:
         return None, 0, 0, 0
-    n = min(segment, 1 << int(math.floor(math.log2(max(lengths)))))
+    # As long as a typical window allows (all of a short one is used), even, at most ``segment``.
+    n = min(segment, int(np.median(lengths)))
+    n -= n % 2
     if n < MIN_SEGMENT:
         return None, 0, 0, n
     segs = [np.asarray(s, dtype=float)[:len(s) // n * n].reshape(-1, n) for s in series if len(s) >= n]
