@@ -192,7 +192,11 @@ def test_fake_device_spot_noise_per_psd_and_axis(tmp_path, rng):
             assert abs(axis.sigma - s) < sigma_tolerance(s, axis.dof), (sp.name, axis)
             assert abs(axis.flat_sigma - s) < flat_tolerance(s, axis), (sp.name, axis)
     rms = math.sqrt(sum(s * s for pair in sigmas for s in pair) / 4)
-    assert m.estimate.sigma_psd_m == pytest.approx(rms, rel=0.1)
+    assert m.estimate.sigma_psd_sample_m == pytest.approx(rms, rel=0.1)
+    # Per joint set, what the fit weights: the aim offsets, each the mean of ~300 samples about the centre.
+    set_rms = math.sqrt(sum(sp.aim_offset_rms_m ** 2 / 2 for sp in m.estimate.spots) / 2)
+    assert m.estimate.sigma_psd_m == pytest.approx(set_rms, rel=1e-12)
+    assert m.estimate.sigma_psd_m < Z * rms / math.sqrt(300)
 
 
 def test_sim_cell_known_sigmas(tmp_path, cell, rng):
@@ -214,8 +218,11 @@ def test_sim_cell_known_sigmas(tmp_path, cell, rng):
         for axis in (sp.x, sp.y):
             assert abs(axis.sigma - cell.psd_noise_m) < sigma_tolerance(cell.psd_noise_m, axis.dof)
             assert abs(axis.flat_sigma - cell.psd_noise_m) < flat_tolerance(cell.psd_noise_m, axis)
-    assert est.sigma_q_rad == pytest.approx(truth_q, rel=0.05)
-    assert est.sigma_psd_m == pytest.approx(cell.psd_noise_m, rel=0.05)
+    assert est.sigma_q_sample_rad == pytest.approx(truth_q, rel=0.05)
+    assert est.sigma_psd_sample_m == pytest.approx(cell.psd_noise_m, rel=0.05)
+    # Per joint set: a window's mean reading, sigma / sqrt(samples per window).
+    per_window = np.mean([j.samples / j.windows for j in est.joints])
+    assert est.sigma_q_rad == pytest.approx(truth_q / math.sqrt(per_window), rel=0.05)
 
 
 def test_the_same_recording_in_mcap_and_sqlite3_gives_the_same_noise(tmp_path):
@@ -234,8 +241,10 @@ def test_a_quantised_reading_steadier_than_its_quantum(tmp_path, rng):
                        white_spots(((2e-6, 2e-6),) * 2, rng), rng=rng)
     for j in measure_noise(bag).estimate.joints:
         assert j.resolution_rad == pytest.approx(q, rel=1e-6), j
-        # Readings are steady within a window, but only known to within the quantum.
+        # Readings are steady within a window, but only known to within the quantum; averaging steady
+        # readings does not make them finer.
         assert j.sigma_used_rad == pytest.approx(q / math.sqrt(12), rel=0.2)
+        assert j.sigma_set_rad == pytest.approx(q / math.sqrt(12), rel=1e-12)
 
 
 def test_drift_and_a_vibration_line_do_not_inflate_the_flat_sigma(tmp_path, rng):
@@ -253,7 +262,7 @@ def test_drift_and_a_vibration_line_do_not_inflate_the_flat_sigma(tmp_path, rng)
             z = NormalDist().inv_cdf(0.5 + 5 / (2 * axis.band_bins))
             lifted = sigma * (math.sqrt(1 + z * math.sqrt(2 / (2 * axis.segments))) - 1)
             assert abs(axis.flat_sigma - sigma - lifted) < flat_tolerance(sigma, axis), (axis, lifted)
-    assert est.sigma_psd_m == pytest.approx(sigma, rel=0.08)
+    assert est.sigma_psd_sample_m == pytest.approx(sigma, rel=0.08)
     assert any("drift or vibration" in n for n in est.notes)
 
 
@@ -276,8 +285,12 @@ def test_cli_noise_json_and_text(sim_bag, cell, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["settle_window_s"] == WINDOW_S and doc["settle_window_from"] == "bag" and doc["windows"] == 9
     assert set(doc["psds"]) == {"psd1", "psd2"} and set(doc["joints"]) == {f"joint_{i}" for i in range(1, 7)}
-    assert doc["sigma_psd_m"] == pytest.approx(cell.psd_noise_m, rel=0.05)
-    assert doc["sigma_q_rad"] == pytest.approx(cell.encoder_noise_rad, rel=0.05)
+    assert doc["sigma_psd_sample_m"] == pytest.approx(cell.psd_noise_m, rel=0.05)
+    assert doc["sigma_q_sample_rad"] == pytest.approx(cell.encoder_noise_rad, rel=0.05)
+    per_window = np.mean([j["samples"] / j["windows"] for j in doc["joints"].values()])
+    assert doc["sigma_q_rad"] == pytest.approx(cell.encoder_noise_rad / math.sqrt(per_window), rel=0.05)
+    assert doc["sigma_psd_m"] == pytest.approx(
+        math.sqrt(sum(p["aim_offset_rms_m"] ** 2 / 2 for p in doc["psds"].values()) / 2), rel=1e-12)
     assert doc["joints"]["joint_2"]["resolution_rad"] is None
     assert "continuous" in doc["joints"]["joint_2"]["resolution"]
     assert main(["noise", str(sim_bag)]) == 0
@@ -346,7 +359,8 @@ def test_report_shows_the_measured_noise(sim_bag, tmp_path, cell, capsys):
     main(["report", str(sim_bag), "--output", str(tmp_path / "r"), "--noise-from-bag"])
     page = (tmp_path / "r" / "index.html").read_text()
     assert "<h2>Measured noise</h2>" in page and "over 9 settle windows of 0.3 s" in page
-    assert f"sigma_psd_m = {measured['sigma_psd_m']:.3g} m, sigma_q_rad = {measured['sigma_q_rad']:.3g} rad" in page
+    assert f"per joint set: sigma_psd_m = {measured['sigma_psd_m']:.3g} m" in page
+    assert f"sigma_q_rad = {measured['sigma_q_rad']:.3g} rad (a window mean" in page
     # ... and that the fit used them.
     assert f"This fit assumed sigma_psd_m = {measured['sigma_psd_m']:.3g} m" in page
     for name in ("psd1", "psd2"):

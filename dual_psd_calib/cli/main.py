@@ -452,16 +452,21 @@ def _noise_text(measured) -> str:
                        f"{um(sp.y.sigma):>9}{um(sp.y.flat_sigma):>9}{um(sp.density_m_per_rt_hz):>19}"
                        f"{um(sp.aim_offset_rms_m):>21}")
     if est.joints:
-        out.append(f"{'joint':<10}{'rate [Hz]':>10}{'samples':>9}{'sigma [urad]':>14}{'[deg]':>11}  resolution")
+        out.append(f"{'joint':<10}{'rate [Hz]':>10}{'samples':>9}{'sigma [urad]':>14}{'[deg]':>11}"
+                   f"{'per set [urad]':>16}  resolution")
         for j in est.joints:
             rate = "-" if j.rate_hz is None else f"{j.rate_hz:.1f}"
             sig = "-" if j.sigma_rad is None else f"{j.sigma_rad * 1e6:.3f}"
             deg = "-" if j.sigma_rad is None else f"{np.degrees(j.sigma_rad):.3g}"
+            per_set = "-" if j.sigma_set_rad is None else f"{j.sigma_set_rad * 1e6:.3f}"
             res = (f"{j.resolution_rad:.4g} rad ({np.degrees(j.resolution_rad):.3g} deg), {j.resolution_note}"
                    if j.resolution_rad is not None else j.resolution_note)
-            out.append(f"{printable(j.name):<10}{rate:>10}{j.samples:>9}{sig:>14}{deg:>11}  {res}")
+            out.append(f"{printable(j.name):<10}{rate:>10}{j.samples:>9}{sig:>14}{deg:>11}{per_set:>16}  {res}")
+    if est.sigma_psd_sample_m is not None and est.sigma_q_sample_rad is not None:
+        out.append(f"per sample: {est.sigma_psd_sample_m:.3g} m (spots), {est.sigma_q_sample_rad:.3g} rad (joints)")
     if est.sigma_psd_m is not None and est.sigma_q_rad is not None:
-        out.append(f"parameters to use: sigma_psd_m = {est.sigma_psd_m:.3g} m, sigma_q_rad = {est.sigma_q_rad:.3g} rad "
+        out.append("parameters to use, per joint set (the spots' aim offsets; the window mean's reading noise): "
+                   f"sigma_psd_m = {est.sigma_psd_m:.3g} m, sigma_q_rad = {est.sigma_q_rad:.3g} rad "
                    f"(identify --noise-from-bag, or --sigma-psd-um {est.sigma_psd_m * 1e6:.3g} --sigma-q-deg "
                    f"{np.degrees(est.sigma_q_rad):.3g}; calibration_service -p sigma_psd_m:={est.sigma_psd_m:.3g} "
                    f"-p sigma_q_rad:={est.sigma_q_rad:.3g})")

@@ -12,10 +12,17 @@ them out of a bag). Only those windows count: the recorder checked that the arm 
   **resolution**: the quantum all readings are integer multiples of (a float gcd of the steps
   between distinct readings), or why it cannot be told.
 
-The parameters for identification (IdentificationConfig ``sigma_psd_m``, ``sigma_q_rad``) are
-per-sample reading noise, the meaning they have in the model (``encoder_noise_rad``) and the sim
-cell. What is constant over a window (a reading bias at each pose, repeatability) is not in
-still-window data and is not measured here.
+The parameters for identification (IdentificationConfig ``sigma_psd_m``, ``sigma_q_rad``) are the
+1-sigma of one *joint set*, what the fit weights (the offline campaign draws them once per set):
+
+- ``sigma_psd_m``: how far, per axis, the window means of the spots sat from the centres (the aim
+  offsets: the fit takes the beam through the centres), RMS over both PSDs;
+- ``sigma_q_rad``: the noise of a window's mean reading, sigma / sqrt(samples per window), or the
+  quantisation q / sqrt(12) when the readings are steadier than their quantum (averaging does not
+  help then), RMS over the joints. A floor: a reading error that is constant over a window (a bias at
+  each pose, repeatability) is not in still-window data and is not measured here.
+
+The per-sample values (``sigma_psd_sample_m``, ``sigma_q_sample_rad``) are given too.
 """
 
 from __future__ import annotations
@@ -94,6 +101,11 @@ class SpotNoise:
         return None if any(s is None for s in v) else float(math.sqrt((v[0] ** 2 + v[1] ** 2) / 2))
 
     @property
+    def sigma_set_m(self) -> float | None:
+        """Per axis, the error of one joint set: the aim offsets' RMS (2-D distance / sqrt(2))."""
+        return None if self.aim_offset_rms_m is None else self.aim_offset_rms_m / math.sqrt(2.0)
+
+    @property
     def density_m_per_rt_hz(self) -> float | None:
         """Noise density of the flat part (one-sided) [m/sqrt(Hz)]."""
         s = self.sigma_m
@@ -102,6 +114,7 @@ class SpotNoise:
     def to_dict(self) -> dict:
         return {"samples": self.samples, "windows": self.windows, "rate_hz": self.rate_hz,
                 "x": self.x.to_dict("m"), "y": self.y.to_dict("m"), "sigma_m": self.sigma_m,
+                "sigma_set_m": self.sigma_set_m,
                 "density_m_per_rt_hz": self.density_m_per_rt_hz, "aim_offset_rms_m": self.aim_offset_rms_m}
 
 
@@ -124,9 +137,22 @@ class JointNoise:
                              self.resolution_rad / math.sqrt(12.0)) if s is not None]
         return max(parts) if parts else None
 
+    @property
+    def sigma_set_rad(self) -> float | None:
+        """The error of one joint set's reading, a window's mean: sigma / sqrt(samples per window), but not
+        below q / sqrt(12) when the readings are steadier than their quantum (the mean of equal readings
+        is as coarse as one)."""
+        if self.sigma_rad is None or not self.windows or not self.samples:
+            return None if self.resolution_rad is None else self.resolution_rad / math.sqrt(12.0)
+        mean = self.sigma_rad / math.sqrt(self.samples / self.windows)
+        if self.resolution_rad is not None and self.sigma_rad < self.resolution_rad / 2:
+            mean = max(mean, self.resolution_rad / math.sqrt(12.0))
+        return mean
+
     def to_dict(self) -> dict:
         return {"sigma_rad": self.sigma_rad, "dof": self.dof, "resolution_rad": self.resolution_rad,
                 "resolution": self.resolution_note, "sigma_used_rad": self.sigma_used_rad,
+                "sigma_set_rad": self.sigma_set_rad,
                 "samples": self.samples, "windows": self.windows, "rate_hz": self.rate_hz}
 
 
@@ -135,12 +161,16 @@ class NoiseEstimate:
     spots: tuple[SpotNoise, ...]
     joints: tuple[JointNoise, ...]
     windows: int                       # settle windows with any samples
-    sigma_psd_m: float | None          # for IdentificationConfig: RMS over the PSD axes
-    sigma_q_rad: float | None          # for IdentificationConfig: RMS over the joints of sigma_used_rad
+    sigma_psd_m: float | None          # for IdentificationConfig, per joint set: RMS of the PSDs' sigma_set_m
+    sigma_q_rad: float | None          # for IdentificationConfig, per joint set: RMS of the joints' sigma_set_rad
     notes: tuple[str, ...] = ()
+    sigma_psd_sample_m: float | None = None     # per sample: RMS over the PSD axes of the flat-spectrum sigma
+    sigma_q_sample_rad: float | None = None     # per sample: RMS over the joints of sigma_used_rad
 
     def to_dict(self) -> dict:
-        return {"sigma_psd_m": self.sigma_psd_m, "sigma_q_rad": self.sigma_q_rad, "windows": self.windows,
+        return {"sigma_psd_m": self.sigma_psd_m, "sigma_q_rad": self.sigma_q_rad,
+                "sigma_psd_sample_m": self.sigma_psd_sample_m, "sigma_q_sample_rad": self.sigma_q_sample_rad,
+                "windows": self.windows,
                 "psds": {s.name: s.to_dict() for s in self.spots},
                 "joints": {j.name: j.to_dict() for j in self.joints}, "notes": list(self.notes)}
 
@@ -351,12 +381,14 @@ def estimate(windows: Sequence[StillWindow], joint_names: Sequence[str]) -> Nois
     for j in joints:
         if j.sigma_used_rad is None:
             notes.append(f"{j.name}: no reading noise measurable ({j.resolution_note})")
-    sig_psd = _rms([s.sigma_m for s in spots]) if len(spots) == 2 else None
-    sig_q = _rms([j.sigma_used_rad for j in joints]) if joints else None
+    sample_psd = _rms([s.sigma_m for s in spots]) if len(spots) == 2 else None
+    sample_q = _rms([j.sigma_used_rad for j in joints]) if joints else None
+    sig_psd = _rms([s.sigma_set_m for s in spots]) if len(spots) == 2 else None
+    sig_q = _rms([j.sigma_set_rad for j in joints]) if joints else None
     used_q = [j.sigma_used_rad for j in joints if j.sigma_used_rad]
     if used_q and max(used_q) > 2 * min(used_q):
         notes.append("the joints' reading noise differs by more than 2x; identification takes one sigma for "
                      "all joints (their RMS)")
     notes.append("errors constant over a settle window (a reading bias at each pose, repeatability) are not "
-                 "in still-window data: not included")
-    return NoiseEstimate(tuple(spots), joints, len(used), sig_psd, sig_q, tuple(notes))
+                 "in still-window data: sigma_q_rad is a floor; the fit's chi-square test tells if they dominate")
+    return NoiseEstimate(tuple(spots), joints, len(used), sig_psd, sig_q, tuple(notes), sample_psd, sample_q)

@@ -161,7 +161,8 @@ def _noise_html(noise, config: IdentificationConfig, model: RobotModel) -> str:
                html.escape(f"{j.resolution_rad:.4g} rad" if j.resolution_rad is not None else j.resolution_note)]
               for j in est.joints]
     params = "" if est.sigma_psd_m is None or est.sigma_q_rad is None else (
-        f"<p>Measured parameters: sigma_psd_m = {est.sigma_psd_m:.3g} m, sigma_q_rad = {est.sigma_q_rad:.3g} rad "
+        f"<p>Measured parameters, per joint set: sigma_psd_m = {est.sigma_psd_m:.3g} m (the spots' aim offsets), "
+        f"sigma_q_rad = {est.sigma_q_rad:.3g} rad (a window mean's reading noise; a floor) "
         "(<code>identify --noise-from-bag</code> uses them).</p>")
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in est.notes)
     return (f"<h2>Measured noise</h2><p>Per sample, 1-sigma, over {est.windows} settle windows of "
