@@ -93,17 +93,27 @@ def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, P
     (N, 4, k) Jacobian, dh = (I - d u^T / (d.u)) (do + t dd). This is the
     residual of the identification and the sensor model of the aimer.
     """
-    du = np.einsum("ni,ni->n", d, U)
-    f = np.empty((len(o), 4))
+    cm = [np.moveaxis(np.asarray(a, dtype=float), 0, -1) for a in (o, d, U, E, Pa, Pb)]
+    jac = None if Jo is None else (np.moveaxis(Jo, 0, -1), np.moveaxis(Jd, 0, -1))
+    f, Jf = line_deviation_cm(*cm, *(jac or (None, None)))
+    return f.T, (None if Jf is None else np.moveaxis(Jf, -1, 0))
+
+
+def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None):
+    """:func:`line_deviation` component-major, the batch last: o, d, U, Pa, Pb (3, N), E (3, 2, N),
+    Jo, Jd (3, k, N) -> f (4, N) and Jf (4, k, N) (None without Jo)."""
+    du = (d * U).sum(axis=0)
     want_jac = Jo is not None
-    Jf = np.empty((len(o), 4, Jo.shape[-1])) if want_jac else None
+    f = np.empty((4,) + du.shape)
+    Jf = np.empty((4,) + Jo.shape[1:]) if want_jac else None
     if want_jac:
         # (I - d u^T / (d.u)) projected on the plane axes: E^T - (E^T d) u^T / (d.u)
-        Ed = np.einsum("nik,ni->nk", E, d)
-        PE = np.swapaxes(E, 1, 2) - Ed[:, :, None] * (U / du[:, None])[:, None, :]
+        Ed = (E * d[:, None]).sum(axis=0)
+        PE = E.swapaxes(0, 1) - Ed[:, None] * (U / du)[None]        # (2, 3, N)
     for s, Ps in ((0, Pa), (2, Pb)):
-        t = np.einsum("ni,ni->n", Ps - o, U) / du
-        f[:, s:s + 2] = np.einsum("ni,nik->nk", o + t[:, None] * d - Ps, E)
+        t = ((Ps - o) * U).sum(axis=0) / du
+        h = o + t * d - Ps
+        f[s:s + 2] = (E * h[:, None]).sum(axis=0)
         if want_jac:
-            Jf[:, s:s + 2, :] = PE @ (Jo + t[:, None, None] * Jd)
+            np.einsum("cin,ikn->ckn", PE, Jo + t * Jd, out=Jf[s:s + 2])
     return f, Jf

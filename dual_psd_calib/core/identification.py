@@ -22,9 +22,10 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..errors import CalibError, DataError, IdentificationError
-from .geometry import line_deviation, perpendicular_basis, unit
+from . import kinematics
+from .geometry import line_deviation_cm, perpendicular_basis, unit
 from .jointsets import JointSets
-from .kinematics import beam, beam_jacobians, beam_parameter_jacobians, corrected_model
+from .kinematics import beam, corrected_model
 from .model import LaserMount, RobotModel
 
 # The geometry (full model scope): additive corrections to the model's a, alpha, d and Hayati beta of
@@ -217,8 +218,19 @@ class IdentificationResult:
 # ---------------------------------------------------------------- residuals
 
 
+class _Frames(tuple):
+    """Per placement: line direction U (K, 3), in-plane bases E (K, 3, 2), station points Pa, Pb (K, 3);
+    ``per_set`` holds the same gathered to each joint set, component-major (what the residual uses)."""
+
+    per_set: tuple
+
+
 class _Problem:
-    """Residual r(x) and Jacobian of one formulation, over the estimated parameters."""
+    """Residual r(x) and Jacobian of one formulation, over the estimated parameters.
+
+    Beams and their Jacobians are component-major (the joint sets last, see kinematics): o, d (3, N),
+    Jacobians (3, k, N).
+    """
 
     def __init__(self, model: RobotModel, data: JointSets, config: IdentificationConfig):
         self.model = model
@@ -239,7 +251,12 @@ class _Problem:
         # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
         # offsets/mount only keep the fast path.
         self.geometric = bool((self.est >= _N_CORE).any())
-        self._cache = None
+        self._fk = None            # (x, frames of the chain, o, d) of the last x
+        self._jac = None           # (joint Jacobians, other parameters' Jacobians) at that x
+        # The estimated parameters that are no joint offset, and each estimated parameter's column in
+        # [6 joints | those].
+        self._extra = [int(e) for e in self.est if e >= 6]
+        self._colmap = np.array([e if e < 6 else 6 + self._extra.index(e) for e in self.est])
         self._mount_cache = None
 
     def full(self, x: np.ndarray) -> np.ndarray:
@@ -254,48 +271,84 @@ class _Problem:
             self._mount_cache = (key, LaserMount.from_params(*key))
         return self._mount_cache[1]
 
-    def beams(self, x: np.ndarray, jac: bool = True):
-        """Beam o, d and (if jac) their derivatives w.r.t. joints and w.r.t. x.
+    def _model_at(self, p: np.ndarray) -> RobotModel:
+        return corrected_model(self.model, np.r_[np.zeros(6), p[_N_CORE:]]) if self.geometric else self.model
 
-        The last evaluation is cached: frame, weights and residual of one
-        iteration all need the beams at the same x.
+    def beams(self, x: np.ndarray, jac: bool = True):
+        """Beam o, d (3, N) and (if jac) their Jacobians w.r.t. the joints, J_q = (J_o, J_d) (3, 6, N),
+        and w.r.t. x, J_x = (J_o, J_d) (3, n_x, N).
+
+        The forward kinematics of the last x is kept (a line search's trial point is the next
+        iteration's linearisation point), and its Jacobians are derived from it when asked for.
         """
-        key = (x.tobytes(), jac)
-        if self._cache is not None and (self._cache[0] == key or (not jac and self._cache[0] == (key[0], True))):
-            return self._cache[1]
-        p = self.full(x)
-        b1, b2, oy, oz = p[6:_N_CORE]
-        mount = self._mount(b1, b2, oy, oz)
-        model = corrected_model(self.model, np.r_[np.zeros(6), p[_N_CORE:]]) if self.geometric else self.model
+        key = x.tobytes()
+        p = None
+        if self._fk is None or self._fk[0] != key:
+            p = self.full(x)
+            F = kinematics._chain(self._model_at(p), self.q, p[:6])
+            o, d = kinematics._beam_of(F, self._mount(*p[6:_N_CORE]))
+            self._fk, self._jac = (key, F, o, d), None
+        _, F, o, d = self._fk
         if not jac:
-            o, d = beam(model, self.q, p[:6], mount)
-            out = (o, d, None, None, None)
-            self._cache = (key, out)
-            return out
-        n = len(self.q)
-        width = len(ALL_PARAMETERS) if self.geometric else _N_CORE
-        Jo_x = np.zeros((n, 3, width))
-        Jd_x = np.zeros((n, 3, width))
+            return o, d, None, None
+        Jq, Jx = self._jacobians_at(x, p)
+        return o, d, Jq, tuple(np.concatenate([a, b], axis=1)[:, self._colmap] for a, b in zip(Jq, Jx))
+
+    def _jacobians_at(self, x, p=None):
+        """The Jacobians of the last beams (at x): w.r.t. the joints (J_o, J_d) (3, 6, N), and w.r.t. the
+        estimated parameters that are not joint offsets (3, n, N); a joint offset's column is its joint's."""
+        if self._jac is None:
+            p = self.full(x) if p is None else p
+            self._jac = self._jacobians(p, *self._fk[1:])
+        return self._jac
+
+    def _jacobians(self, p, F, o, d):
+        n = F.shape[-1]
+        Xo = np.zeros((3, len(self._extra), n))
+        Xd = np.zeros((3, len(self._extra), n))
         if self.geometric:
-            o, d, Jo30, Jd30, R = beam_parameter_jacobians(model, self.q, p[:6], mount)
-            J_o, J_d = Jo30[:, :, :6], Jd30[:, :, :6]
-            Jo_x[:, :, _N_CORE:] = Jo30[:, :, 6:]
-            Jd_x[:, :, _N_CORE:] = Jd30[:, :, 6:]
+            Jo30, Jd30 = kinematics._beam_parameter_jacobians(self._model_at(p), F, o, d)
+            J_o, J_d = Jo30[:, :6], Jd30[:, :6]
         else:
-            o, d, J_o, J_d, R = beam_jacobians(model, self.q, p[:6], mount)
-        # d/d(parameters): delta_i acts like q_i; b and o act through the mount.
-        Jo_x[:, :, :6] = J_o
-        Jd_x[:, :, :6] = J_d
-        v = np.array([1.0, b1, b2])
-        nv = np.linalg.norm(v)
-        df = (np.eye(3) - np.outer(v, v) / nv ** 2) / nv     # d(v/|v|)/dv
-        Jd_x[:, :, 6] = R @ df[:, 1]
-        Jd_x[:, :, 7] = R @ df[:, 2]
-        Jo_x[:, :, 8] = R[:, :, 1]
-        Jo_x[:, :, 9] = R[:, :, 2]
-        out = (o, d, J_o, J_d, (Jo_x[:, :, self.est], Jd_x[:, :, self.est]))
-        self._cache = (key, out)
-        return out
+            J_o, J_d = kinematics._beam_joint_jacobians(F, o, d)
+        # b and o act through the mount (the flange axes R), the geometry through the DH parameters.
+        R = F[6, :3].reshape(3, -1)                           # (column, coordinate x N)
+        for j, e in enumerate(self._extra):
+            if e in (6, 7):
+                v = np.array([1.0, p[6], p[7]])
+                nv = np.linalg.norm(v)
+                df = (np.eye(3) - np.outer(v, v) / nv ** 2) / nv     # d(v/|v|)/dv
+                Xd[:, j] = (df[:, e - 5] @ R).reshape(3, n)
+            elif e in (8, 9):
+                Xo[:, j] = F[6, e - 7]
+            else:
+                Xo[:, j] = Jo30[:, e - _N_CORE + 6]
+                Xd[:, j] = Jd30[:, e - _N_CORE + 6]
+        return (J_o, J_d), (Xo, Xd)
+
+    def beams_batch_first(self, x: np.ndarray, jac: bool = True):
+        """:meth:`beams` with the joint sets first: o, d (N, 3), J_x (N, 3, n_x) each."""
+        o, d, _, Jx = self.beams(x, jac)
+        return o.T, d.T, None if Jx is None else tuple(np.moveaxis(a, -1, 0) for a in Jx)
+
+
+def _whitening(C: np.ndarray) -> np.ndarray:
+    """The lower-triangular W with W C W^T = I of symmetric positive definite C (m, m, N): the inverse
+    of its Cholesky factor, column by column over all N at once (numpy's batched cholesky and inv
+    take ten times longer at 10 000 joint sets)."""
+    m = C.shape[0]
+    L = np.zeros_like(C)
+    for j in range(m):
+        L[j, j] = np.sqrt(C[j, j] - (L[j, :j] ** 2).sum(axis=0))
+        for i in range(j + 1, m):
+            L[i, j] = (C[i, j] - (L[i, :j] * L[j, :j]).sum(axis=0)) / L[j, j]
+    W = np.zeros_like(C)
+    inv = 1.0 / L[np.arange(m), np.arange(m)]
+    for i in range(m):
+        W[i, i] = inv[i]
+        for j in range(i):
+            W[i, j] = -(L[i, j:i] * W[j:i, j]).sum(axis=0) * inv[i]
+    return W
 
 
 class _Symmetric(_Problem):
@@ -305,54 +358,80 @@ class _Symmetric(_Problem):
         super().__init__(model, data, config)
         self.gi = data.placement_index()
         self.onehot = np.eye(len(self.groups))[self.gi]          # (N, K): sums over each placement
-        self.onehotT = np.ascontiguousarray(self.onehot.T)
-        self.member = self.onehotT.astype(bool)
         self.counts = self.onehot.sum(axis=0)
+        self._dev = None
 
     def _group_sum(self, A: np.ndarray) -> np.ndarray:
-        return (self.onehotT @ A.reshape(len(A), -1)).reshape((self.onehotT.shape[0],) + A.shape[1:])
+        """Sums over each placement of a component-major array (..., N) -> (..., K)."""
+        return (A.reshape(-1, A.shape[-1]) @ self.onehot).reshape(A.shape[:-1] + (len(self.counts),))
 
     def frame(self, x: np.ndarray):
         """Per placement: line direction u, in-plane basis E and the two station points."""
         o, d, *_ = self.beams(x, jac=False)
         a_off, b_off = self.config.station_offsets_m
-        U = unit(self._group_sum(d))
-        c0 = self._group_sum(o) / self.counts[:, None]
-        s = np.einsum("ni,ni->n", o - c0[self.gi], U[self.gi])
-        s_max = np.where(self.member, s[None, :], -np.inf).max(axis=1)
+        U = unit(self._group_sum(d).T)                               # (K, 3)
+        c0 = (self._group_sum(o) / self.counts).T
+        s = ((o - c0.T[:, self.gi]) * U.T[:, self.gi]).sum(axis=0)
+        s_max = np.full(len(U), -np.inf)
+        np.maximum.at(s_max, self.gi, s)
         E = np.stack([perpendicular_basis(u) for u in U])
         Pa = c0 + (s_max + a_off)[:, None] * U
         Pb = c0 + (s_max + b_off)[:, None] * U
-        return U, E, Pa, Pb
+        fr = _Frames((U, E, Pa, Pb))
+        fr.per_set = (U.T[:, self.gi], E.transpose(1, 2, 0)[:, :, self.gi], Pa.T[:, self.gi], Pb.T[:, self.gi])
+        return fr
 
-    def _deviation(self, o, d, Jo, Jd, fr, want_jac):
-        """Beam deviations f (N, 4) from the stations of each row's placement, and their Jacobian."""
-        return line_deviation(o, d, *(a[self.gi] for a in fr), Jo if want_jac else None, Jd if want_jac else None)
+    def _per_set(self, fr):
+        if not isinstance(fr, _Frames):
+            U, E, Pa, Pb = fr
+            fr = _Frames(fr)
+            fr.per_set = (U.T[:, self.gi], E.transpose(1, 2, 0)[:, :, self.gi], Pa.T[:, self.gi], Pb.T[:, self.gi])
+        return fr.per_set
+
+    def _deviations(self, x, fr, want_jac):
+        """Beam deviations f (4, N) from the stations of each row's placement and, with want_jac, their
+        Jacobians w.r.t. the joints (4, 6, N) and w.r.t. x (4, n_x, N); the last ones are kept."""
+        key = x.tobytes()
+        if self._dev is not None and self._dev[0] == key and self._dev[1] is fr \
+                and (self._dev[3] is not None or not want_jac):
+            return self._dev[2:]
+        o, d, *_ = self.beams(x, jac=False)
+        if not want_jac:
+            f, _ = line_deviation_cm(o, d, *self._per_set(fr))
+            self._dev = (key, fr, f, None, None)
+            return self._dev[2:]
+        Jq, Jx = self._jacobians_at(x)
+        # One pass for both: the joint columns (the noise weights, and the offsets) and the others.
+        if Jx[0].shape[1]:
+            Jq = tuple(np.concatenate([a, b], axis=1) for a, b in zip(Jq, Jx))
+        f, Jf = line_deviation_cm(o, d, *self._per_set(fr), *Jq)
+        self._dev = (key, fr, f, Jf[:, :6], Jf[:, self._colmap])
+        return self._dev[2:]
 
     def weights(self, x: np.ndarray, frames):
-        """Per joint-set information matrices C_j^-1 and whitening W_j (N, 4, 4)."""
-        n = len(self.q)
-        C = np.broadcast_to(self.config.sigma_psd_m ** 2 * np.eye(4), (n, 4, 4)).copy()
+        """Per joint-set information matrices C_j^-1 and whitening W_j, component-major (4, 4, N)."""
+        C = np.zeros((4, 4, len(self.q)))
         if self.config.weighted and self.sigma_q > 0:
-            o, d, J_o, J_d, _ = self.beams(x)
-            _, Jq = self._deviation(o, d, J_o, J_d, frames, True)
-            C += self.sigma_q ** 2 * Jq @ np.swapaxes(Jq, 1, 2)
-        W = np.linalg.inv(np.linalg.cholesky(C))
-        return np.swapaxes(W, 1, 2) @ W, W
+            _, Jq, _ = self._deviations(x, frames, True)
+            C += self.sigma_q ** 2 * np.einsum("ikn,jkn->ijn", Jq, Jq)
+        C[[0, 1, 2, 3], [0, 1, 2, 3]] += self.config.sigma_psd_m ** 2
+        W = _whitening(C)
+        return np.einsum("kin,kjn->ijn", W, W), W
 
     def evaluate(self, x, frames, weights, want_jac=True):
+        """Whitened residual r (4 N,), its Jacobian (4 N, n_x), the deviations e (N, 4) from the
+        eliminated lines and those lines (K x (4,)); rows ordered joint set by joint set."""
         Lam, W = weights
-        o, d, _, _, Jx = self.beams(x, jac=want_jac)
-        f, F = self._deviation(o, d, *(Jx if want_jac else (None, None)), frames, want_jac)
-        S = np.linalg.inv(self._group_sum(Lam))                      # (K, 4, 4)
-        ell = np.einsum("kij,kj->ki", S, self._group_sum(np.einsum("nij,nj->ni", Lam, f)))
-        e = f - ell[self.gi]
-        r = np.einsum("nij,nj->ni", W, e)
+        f, _, F = self._deviations(x, frames, want_jac)
+        S = np.linalg.inv(self._group_sum(Lam).transpose(2, 0, 1))            # (K, 4, 4)
+        ell = np.einsum("kij,jk->ki", S, self._group_sum(np.einsum("ijn,jn->in", Lam, f)))
+        e = f - ell.T[:, self.gi]
+        r = np.einsum("ijn,jn->ni", W, e)
         J = None
         if want_jac:
-            M = S @ self._group_sum(Lam @ F)                          # (K, 4, p)
-            J = (W @ (F - M[self.gi])).reshape(-1, len(x))
-        return r.reshape(-1), J, e, list(ell)
+            M = S @ self._group_sum(np.einsum("ijn,jpn->ipn", Lam, F)).transpose(2, 0, 1)   # (K, 4, p)
+            J = np.einsum("ijn,jpn->nip", W, F - M.transpose(1, 2, 0)[:, :, self.gi]).reshape(-1, len(x))
+        return r.reshape(-1), J, e.T, list(ell)
 
     def line_of(self, fr, ell):
         u, E, Pa, Pb = fr
@@ -378,7 +457,7 @@ class _Paper(_Problem):
         return None
 
     def evaluate(self, x, frames, weights, want_jac=True):
-        o, d, _, _, Jx = self.beams(x, jac=want_jac)
+        o, d, Jx = self.beams_batch_first(x, jac=want_jac)
         rs, Js = [], []
         for label, g in zip(self.labels, self.groups):
             i1, js = g[0], g[1:]
@@ -534,14 +613,13 @@ def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
 def _reweighted(problem: _Problem, x, frames, weights, config):
     """The noise model's weights times the loss's IRLS weights at x (symmetric method)."""
     Lam, W = weights
-    w = np.ones(len(Lam))
+    w = np.ones(Lam.shape[-1])
     # A few fixed-point passes: the eliminated lines move with the weights.
     for _ in range(3):
-        r = problem.evaluate(x, frames, (Lam * w[:, None, None], W * np.sqrt(w)[:, None, None]),
-                             want_jac=False)[0].reshape(-1, 4)
+        r = problem.evaluate(x, frames, (Lam * w, W * np.sqrt(w)), want_jac=False)[0].reshape(-1, 4)
         z = np.linalg.norm(r, axis=1) / np.sqrt(np.maximum(w, 1e-300))   # whitened by the noise model alone
         w = robust_weights(z, config.loss, config.loss_scale)
-    return Lam * w[:, None, None], W * np.sqrt(w)[:, None, None]
+    return Lam * w, W * np.sqrt(w)
 
 
 def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps) -> IdentificationResult:
@@ -606,7 +684,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     if config.method == "symmetric" and e is not None:
         # Whitened by the noise model alone (not the loss's weights): comparable across losses.
         W = noise_weights[1]
-        norms = np.linalg.norm(np.einsum("nij,nj->ni", W, e), axis=1)
+        norms = np.linalg.norm(np.einsum("ijn,nj->ni", W, e), axis=1)
         rweights = robust_weights(norms, config.loss, config.loss_scale)
         outliers = [int(j) for j in np.flatnonzero(norms > config.outlier_threshold)]
         if outliers and config.weighted:
@@ -708,10 +786,9 @@ def residual_functions(model: RobotModel, data: JointSets, config: Identificatio
 
     def full(z):
         z = np.asarray(z, dtype=float)
-        o, d, *_ = problem.beams(z[:n], jac=False)
-        f, _ = problem._deviation(o, d, None, None, frames, False)
+        f = problem._deviations(z[:n], frames, False)[0]
         ell = z[n:].reshape(-1, 4)
-        return np.einsum("nij,nj->ni", W, f - ell[problem.gi]).reshape(-1)
+        return np.einsum("ijn,jn->ni", W, f - ell.T[:, problem.gi]).reshape(-1)
 
     return reduced, full, 4 * len(problem.groups)
 

@@ -14,11 +14,15 @@ from ..errors import KinematicsError
 from .model import LaserMount, RobotModel
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis; np.cross spends most of its time on axis bookkeeping."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+def _cross0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the first axis (component-major arrays (3, ...)); written into one array, since
+    np.stack and np.cross cost more than the products at small batches."""
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    out = np.empty(shape)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        np.multiply(a[j], b[k], out=out[i])
+        out[i] -= a[k] * b[j]
+    return out
 
 
 def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
@@ -26,67 +30,115 @@ def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.nda
     return theta if delta is None else theta + np.asarray(delta, dtype=float)
 
 
+# The kinematics is computed component-major: the batch is the last, contiguous axis, so every numpy
+# operation runs over all configurations at once (with the batch first, operations over the 3- and
+# 4-long inner axes of millions of tiny matrices are several times slower at 10 000 configurations).
+
+
+def _dh_columns(model: RobotModel, theta_t: np.ndarray) -> np.ndarray:
+    """Link transforms of joint angles theta_t (6, N), component-major: (6, 4 rows, 4 columns, N)."""
+    ct, st = np.cos(theta_t), np.sin(theta_t)
+    ca, sa = np.cos(model.alpha_rad)[:, None], np.sin(model.alpha_rad)[:, None]
+    a = model.a_m[:, None]
+    A = np.zeros((6, 4, 4, theta_t.shape[-1]))
+    A[:, 0, 0] = ct
+    A[:, 0, 1] = -st * ca
+    A[:, 0, 2] = st * sa
+    A[:, 0, 3] = a * ct
+    A[:, 1, 0] = st
+    A[:, 1, 1] = ct * ca
+    A[:, 1, 2] = -ct * sa
+    A[:, 1, 3] = a * st
+    A[:, 2, 1] = sa
+    A[:, 2, 2] = ca
+    A[:, 2, 3] = model.d_m[:, None]
+    A[:, 3, 3] = 1.0
+    if model.has_beta:
+        # Hayati: A_i <- A_i Ry(beta_i); only the rotation columns x and z change.
+        cb, sb = np.cos(model.beta_rad)[:, None, None], np.sin(model.beta_rad)[:, None, None]
+        x, z = A[:, :3, 0].copy(), A[:, :3, 2].copy()
+        A[:, :3, 0] = x * cb - z * sb
+        A[:, :3, 2] = x * sb + z * cb
+    return A
+
+
 def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
     """Link transforms A_1..A_6 for joint angles theta (..., 6) -> (..., 6, 4, 4)."""
     theta = np.asarray(theta, dtype=float)
-    ct, st = np.cos(theta), np.sin(theta)
-    ca, sa = np.cos(model.alpha_rad), np.sin(model.alpha_rad)
-    A = np.zeros(theta.shape + (4, 4))
-    A[..., 0, 0] = ct
-    A[..., 0, 1] = -st * ca
-    A[..., 0, 2] = st * sa
-    A[..., 0, 3] = model.a_m * ct
-    A[..., 1, 0] = st
-    A[..., 1, 1] = ct * ca
-    A[..., 1, 2] = -ct * sa
-    A[..., 1, 3] = model.a_m * st
-    A[..., 2, 1] = sa
-    A[..., 2, 2] = ca
-    A[..., 2, 3] = model.d_m
-    A[..., 3, 3] = 1.0
-    if model.has_beta:
-        # Hayati: A_i <- A_i Ry(beta_i); only the rotation columns x and z change.
-        cb, sb = np.cos(model.beta_rad), np.sin(model.beta_rad)
-        x, z = A[..., :3, 0].copy(), A[..., :3, 2].copy()
-        A[..., :3, 0] = x * cb[:, None] - z * sb[:, None]
-        A[..., :3, 2] = x * sb[:, None] + z * cb[:, None]
-    return A
+    A = _dh_columns(model, theta.reshape(-1, 6).T)
+    return np.moveaxis(A, -1, 0).reshape(theta.shape + (4, 4))
+
+
+def _chain(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+    """Frames T_0 (identity) .. T_6 (flange) of configurations q (..., 6), component-major:
+    (7, 4, 3, N) = frame, column (x, y, z axes and origin), coordinate, configuration."""
+    A = _dh_columns(model, _theta(model, q, delta).reshape(-1, 6).T)
+    n = A.shape[-1]
+    F = np.empty((7, 4, 3, n))
+    F[0] = np.eye(4, 3)[:, :, None]
+    for i in range(6):
+        # T_(i+1) = T_i A_i: column j of it is sum_k (column k of T_i) A_i[k, j], plus T_i's origin for j = 3.
+        np.einsum("kcn,kjn->jcn", F[i, :3], A[i, :3], out=F[i + 1])
+        F[i + 1, 3] += F[i, 3]
+    return F
+
+
+def _to_matrices(F: np.ndarray, lead: tuple) -> np.ndarray:
+    """Component-major frames (k, 4, 3, N) as homogeneous matrices (lead..., k, 4, 4)."""
+    T = np.empty((F.shape[-1], F.shape[0], 4, 4))
+    T[:, :, :3, :] = F.transpose(3, 0, 2, 1)
+    T[:, :, 3, :3] = 0.0
+    T[:, :, 3, 3] = 1.0
+    return T.reshape(lead + (F.shape[0], 4, 4))
 
 
 def frames(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
     """Base-to-frame transforms T_0 (identity) .. T_6 (flange): (..., 7, 4, 4)."""
-    A = dh_transforms(model, _theta(model, q, delta))
-    T = np.empty(A.shape[:-3] + (7, 4, 4))
-    T[..., 0, :, :] = np.eye(4)
-    for i in range(6):
-        T[..., i + 1, :, :] = T[..., i, :, :] @ A[..., i, :, :]
-    return T
+    q = np.asarray(q, dtype=float)
+    return _to_matrices(_chain(model, q, delta), q.shape[:-1])
 
 
 def fk(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
     """Flange pose {E} in the base frame: (..., 4, 4)."""
-    return frames(model, q, delta)[..., 6, :, :]
+    q = np.asarray(q, dtype=float)
+    return _to_matrices(_chain(model, q, delta)[6:], q.shape[:-1])[..., 0, :, :]
 
 
 def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
     """Flange Jacobian [v; w] (base frame) w.r.t. the six joint angles: (..., 6, 6)."""
-    T = frames(model, q, delta)
-    z = T[..., :6, :3, 2]                     # joint axes z_0..z_5
-    p = T[..., :6, :3, 3]                     # their origins
-    pe = T[..., 6, :3, 3][..., None, :]
-    J = np.empty(T.shape[:-3] + (6, 6))
-    J[..., :3, :] = np.swapaxes(_cross(z, pe - p), -1, -2)
-    J[..., 3:, :] = np.swapaxes(z, -1, -2)
-    return J
+    q = np.asarray(q, dtype=float)
+    F = _chain(model, q, delta)
+    z = F[:6, 2].transpose(1, 0, 2)                       # joint axes z_0..z_5: (3, 6, N)
+    J = np.concatenate([_cross0(z, F[6, 3][:, None] - F[:6, 3].transpose(1, 0, 2)), z])
+    return np.moveaxis(J, -1, 0).reshape(q.shape[:-1] + (6, 6))
+
+
+def _beam_of(F: np.ndarray, mount: LaserMount) -> tuple[np.ndarray, np.ndarray]:
+    """Beam origin and direction (3, N) of component-major frames F (from _chain)."""
+    R = F[6, :3].reshape(3, -1)                           # flange axes (3 columns, 3 x N)
+    n = F.shape[-1]
+    return F[6, 3] + (mount.origin_m @ R).reshape(3, n), (mount.direction @ R).reshape(3, n)
+
+
+def _beam_joint_jacobians(F: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d o / d q and d d / d q, component-major (3, 6, N): joint i turns everything beyond it about
+    z_(i-1) through p_(i-1): do = z x (o - p), dd = z x d."""
+    z = F[:6, 2].transpose(1, 0, 2)
+    p = F[:6, 3].transpose(1, 0, 2)
+    return _cross0(z, o[:, None] - p), _cross0(z, d[:, None])
+
+
+def _batch_first(a: np.ndarray, lead: tuple) -> np.ndarray:
+    """A component-major array (..., N) as (lead..., ...)."""
+    return np.ascontiguousarray(a.transpose((a.ndim - 1,) + tuple(range(a.ndim - 1)))).reshape(lead + a.shape[:-1])
 
 
 def beam(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
          mount: LaserMount | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World beam origin and unit direction, each (..., 3)."""
-    mount = model.laser if mount is None else mount
-    T = fk(model, q, delta)
-    R, p = T[..., :3, :3], T[..., :3, 3]
-    return p + R @ mount.origin_m, R @ mount.direction
+    q = np.asarray(q, dtype=float)
+    o, d = _beam_of(_chain(model, q, delta), model.laser if mount is None else mount)
+    return _batch_first(o, q.shape[:-1]), _batch_first(d, q.shape[:-1])
 
 
 def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
@@ -98,21 +150,46 @@ def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = 
     Joint i turns everything beyond it about z_{i-1} through p_{i-1}:
     do = z x (o - p), dd = z x d.
     """
-    mount = model.laser if mount is None else mount
-    T = frames(model, q, delta)
-    R, pe = T[..., 6, :3, :3], T[..., 6, :3, 3]
-    o = pe + R @ mount.origin_m
-    d = R @ mount.direction
-    z = T[..., :6, :3, 2]
-    p = T[..., :6, :3, 3]
-    J_o = np.swapaxes(_cross(z, o[..., None, :] - p), -1, -2)
-    J_d = np.swapaxes(_cross(z, d[..., None, :]), -1, -2)
-    return o, d, J_o, J_d, R
+    q = np.asarray(q, dtype=float)
+    lead = q.shape[:-1]
+    F = _chain(model, q, delta)
+    o, d = _beam_of(F, model.laser if mount is None else mount)
+    J_o, J_d = _beam_joint_jacobians(F, o, d)
+    R = F[6, :3].transpose(1, 0, 2)                      # (row, column, N)
+    return tuple(_batch_first(a, lead) for a in (o, d, J_o, J_d, R))
 
 
 # The geometric parameters the full model scope can estimate, in the column order of
 # ``beam_parameter_jacobians``: corrections to the model's theta (= the zero offsets), a, alpha, d, beta.
 GEOMETRY_KINDS = ("delta", "a", "alpha", "d", "beta")
+
+
+def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d: np.ndarray):
+    """d o / d p and d d / d p for the 30 DH parameters, component-major (3, 30, N); see
+    :func:`beam_parameter_jacobians`."""
+    z_prev = F[:6, 2].transpose(1, 0, 2)                  # (3, 6, N)
+    p_prev = F[:6, 3].transpose(1, 0, 2)
+    xT, yF, zT = (F[1:, k].transpose(1, 0, 2) for k in range(3))
+    if model.has_beta:
+        cb, sb = np.cos(model.beta_rad)[:, None], np.sin(model.beta_rad)[:, None]
+        xF = xT * cb + zT * sb                            # x of T_i Ry(-beta_i)
+    else:
+        xF = xT
+    pF = F[1:, 3].transpose(1, 0, 2)
+    n = F.shape[-1]
+    J_o = np.zeros((3, 30, n))
+    J_d = np.zeros((3, 30, n))
+    dd_ = d[:, None]
+    dof = o[:, None] - pF
+    J_o[:, 0:6] = _cross0(z_prev, o[:, None] - p_prev)
+    J_d[:, 0:6] = _cross0(z_prev, dd_)
+    J_o[:, 6:12] = xF
+    J_o[:, 12:18] = _cross0(xF, dof)
+    J_d[:, 12:18] = _cross0(xF, dd_)
+    J_o[:, 18:24] = z_prev
+    J_o[:, 24:30] = _cross0(yF, dof)
+    J_d[:, 24:30] = _cross0(yF, dd_)
+    return J_o, J_d
 
 
 def beam_parameter_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
@@ -125,37 +202,12 @@ def beam_parameter_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray
     d_i slides along it, a_i slides along x of the link's DH frame F_i = T_i Ry(-beta_i), alpha_i
     and beta_i turn about x and y of F_i through its origin.
     """
-    mount = model.laser if mount is None else mount
     q = np.atleast_2d(np.asarray(q, dtype=float))
-    T = frames(model, q, delta)
-    R, pe = T[:, 6, :3, :3], T[:, 6, :3, 3]
-    o = pe + R @ mount.origin_m
-    d = R @ mount.direction
-    z_prev = T[:, :6, :3, 2]
-    p_prev = T[:, :6, :3, 3]
-    RF = T[:, 1:, :3, :3]
-    if model.has_beta:
-        cb, sb = np.cos(model.beta_rad), np.sin(model.beta_rad)
-        xT, zT = RF[..., :, 0], RF[..., :, 2]
-        xF = xT * cb[:, None] + zT * sb[:, None]        # columns of T_i Ry(-beta_i)
-    else:
-        xF = RF[..., :, 0]
-    yF = RF[..., :, 1]
-    pF = T[:, 1:, :3, 3]
-    n = len(q)
-    J_o = np.zeros((n, 3, 30))
-    J_d = np.zeros((n, 3, 30))
-    dop, dd_ = o[:, None, :] - p_prev, d[:, None, :]
-    J_o[:, :, 0:6] = np.swapaxes(_cross(z_prev, dop), 1, 2)
-    J_d[:, :, 0:6] = np.swapaxes(_cross(z_prev, dd_), 1, 2)
-    J_o[:, :, 6:12] = np.swapaxes(xF, 1, 2)
-    dof = o[:, None, :] - pF
-    J_o[:, :, 12:18] = np.swapaxes(_cross(xF, dof), 1, 2)
-    J_d[:, :, 12:18] = np.swapaxes(_cross(xF, dd_), 1, 2)
-    J_o[:, :, 18:24] = np.swapaxes(z_prev, 1, 2)
-    J_o[:, :, 24:30] = np.swapaxes(_cross(yF, dof), 1, 2)
-    J_d[:, :, 24:30] = np.swapaxes(_cross(yF, dd_), 1, 2)
-    return o, d, J_o, J_d, R
+    F = _chain(model, q, delta)
+    o, d = _beam_of(F, model.laser if mount is None else mount)
+    J_o, J_d = _beam_parameter_jacobians(model, F, o, d)
+    R = F[6, :3].transpose(1, 0, 2)
+    return tuple(_batch_first(a, (len(q),)) for a in (o, d, J_o, J_d, R))
 
 
 def corrected_model(model: RobotModel, corrections: np.ndarray) -> RobotModel:
