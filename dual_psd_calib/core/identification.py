@@ -245,7 +245,8 @@ class _Problem:
         for k, v in config.initial.items():
             base[_INDEX[k]] = float(v)
         self.base = base
-        self.groups = [np.flatnonzero(data.placement_index() == k) for k in range(len(data.placement_labels))]
+        self.gi = data.placement_index()
+        self.groups = [np.flatnonzero(self.gi == k) for k in range(len(data.placement_labels))]
         self.labels = data.placement_labels
         self.sigma_q = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
         # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
@@ -312,13 +313,12 @@ class _Problem:
         else:
             J_o, J_d = kinematics._beam_joint_jacobians(F, o, d)
         # b and o act through the mount (the flange axes R), the geometry through the DH parameters.
-        R = F[6, :3].reshape(3, -1)                           # (column, coordinate x N)
         for j, e in enumerate(self._extra):
             if e in (6, 7):
                 v = np.array([1.0, p[6], p[7]])
                 nv = np.linalg.norm(v)
                 df = (np.eye(3) - np.outer(v, v) / nv ** 2) / nv     # d(v/|v|)/dv
-                Xd[:, j] = (df[:, e - 5] @ R).reshape(3, n)
+                Xd[:, j] = kinematics._combine(df[:, e - 5], F[6, :3])
             elif e in (8, 9):
                 Xo[:, j] = F[6, e - 7]
             else:
@@ -356,14 +356,18 @@ class _Symmetric(_Problem):
 
     def __init__(self, model, data, config):
         super().__init__(model, data, config)
-        self.gi = data.placement_index()
-        self.onehot = np.eye(len(self.groups))[self.gi]          # (N, K): sums over each placement
-        self.counts = self.onehot.sum(axis=0)
+        self.counts = np.array([len(g) for g in self.groups], dtype=float)
+        # Sums over each placement: np.add.reduceat over the joint sets ordered by placement.
+        self._order = None if (np.diff(self.gi) >= 0).all() else np.argsort(self.gi, kind="stable")
+        self._starts = np.r_[0, np.cumsum([len(g) for g in self.groups])[:-1]]
         self._dev = None
 
     def _group_sum(self, A: np.ndarray) -> np.ndarray:
         """Sums over each placement of a component-major array (..., N) -> (..., K)."""
-        return (A.reshape(-1, A.shape[-1]) @ self.onehot).reshape(A.shape[:-1] + (len(self.counts),))
+        A2 = A.reshape(-1, A.shape[-1])
+        if self._order is not None:
+            A2 = A2[:, self._order]
+        return np.add.reduceat(A2, self._starts, axis=1).reshape(A.shape[:-1] + (len(self.counts),))
 
     def frame(self, x: np.ndarray):
         """Per placement: line direction u, in-plane basis E and the two station points."""
@@ -494,26 +498,76 @@ class _Paper(_Problem):
 # ------------------------------------------------------------------- solver
 
 
-def _scaled_svd(J: np.ndarray):
+# OpenBLAS runs a product on several threads above m n k = 262 144 (and a matrix-vector product above
+# m n = 9 216), and its threads then spin-wait: on a loaded 2-core machine that made the whole fit 3-6x
+# slower at 10 000 joint sets. The products over all joint sets stay below that: in row blocks, or einsum.
+_BLAS_SINGLE_THREAD = 262_144
+
+
+def _gram(J: np.ndarray) -> np.ndarray:
+    """J^T J of a tall J, summed over row blocks that each run on one BLAS thread."""
+    m, p = J.shape
+    rows = max(_BLAS_SINGLE_THREAD // max(p * p, 1) - 1, 1)
+    if m <= rows:
+        return J.T @ J
+    H = np.zeros((p, p))
+    for a in range(0, m, rows):
+        B = J[a:a + rows]
+        H += B.T @ B
+    return H
+
+
+def _sumsq(r: np.ndarray) -> float:
+    """r . r without BLAS (its dot product runs threaded above 10 000 elements, see _gram)."""
+    return float(np.einsum("i,i->", r, r))
+
+
+def _tdot(J: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """J^T r without BLAS (see _gram)."""
+    return np.einsum("ij,i->j", J, r)
+
+
+# Below this ratio of the smallest to the largest singular value of the column-scaled Jacobian the SVD of J
+# itself is taken; above it, the eigen-decomposition of J^T J gives the same to ~1e-8 relative (its error is
+# eps times the condition number squared) at a fraction of the cost for thousands of joint sets.
+_NORMAL_EQUATIONS_MIN_SV = 1e-4
+
+
+def _scaled_decomposition(J: np.ndarray, r: np.ndarray):
+    """The column-scaled J / scale = U diag(s) Vt: returns s, Vt, scale and U^T r."""
     # Jacobi column scaling (parameters have different units), floored so that
     # a column that is ~0 (an unobservable parameter) is not blown up to 1.
-    scale = np.linalg.norm(J, axis=0)
+    H = _gram(J)
+    scale = np.sqrt(np.diag(H))
     scale = np.maximum(scale, 1e-6 * scale.max() if scale.max() > 0 else 1.0)
+    w, V = np.linalg.eigh(H / np.outer(scale, scale))
+    w, V = w[::-1], V[:, ::-1]
+    if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
+        s = np.sqrt(w)
+        return s, V.T, scale, (V.T @ (_tdot(J, r) / scale)) / s      # U = (J / scale) V / s
     U, s, Vt = np.linalg.svd(J / scale, full_matrices=False)
-    return U, s, Vt, scale
+    return s, Vt, scale, U.T @ r
+
+
+def _singular_values(J: np.ndarray) -> np.ndarray:
+    """Singular values of J, descending (from J^T J where that is accurate, see above)."""
+    w = np.linalg.eigvalsh(_gram(J))[::-1]
+    if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
+        return np.sqrt(w)
+    return np.linalg.svd(J, compute_uv=False)
 
 
 def _gn_step(J, r, rank_tol):
-    U, s, Vt, scale = _scaled_svd(J)
+    s, Vt, scale, Utr = _scaled_decomposition(J, r)
     keep = s > rank_tol * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
-    y = (U[:, keep].T @ r) / s[keep]
+    y = Utr[keep] / s[keep]
     return -(Vt[keep].T @ y) / scale
 
 
 def _lm_step(J, r, mu):
-    H = J.T @ J
+    H = _gram(J)
     D = np.diag(np.diag(H)) + 1e-300
-    return -np.linalg.solve(H + mu * D, J.T @ r)
+    return -np.linalg.solve(H + mu * D, _tdot(J, r))
 
 
 def _describe(v: np.ndarray, names: tuple[str, ...]) -> str:
@@ -570,7 +624,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         if config.loss != "linear":
             weights = _reweighted(problem, x, frames, weights, config)
         r, J, e, ells = problem.evaluate(x, frames, weights)
-        cost = float(r @ r)
+        cost = _sumsq(r)
         history.append(cost)
         if not np.isfinite(cost):
             raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
@@ -583,7 +637,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         else:
             for _ in range(30):
                 r_try = problem.evaluate(x + step, frames, weights, want_jac=False)[0]
-                c_try = float(r_try @ r_try)
+                c_try = _sumsq(r_try)
                 if np.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
                     mu = 0.0 if mu < 1e-6 else mu / 10
                     break
@@ -630,22 +684,22 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     x[is_delta] = (x[is_delta] + np.pi) % (2 * np.pi) - np.pi
     frames, weights, r, J, e, ells, noise_weights = lin
     names = config.parameters
-    U, s, Vt, scale = _scaled_svd(J)
+    s, Vt, scale, _ = _scaled_decomposition(J, r)
     rank = int((s > config.rank_tolerance * s[0]).sum()) if s[0] > 0 else 0
     unobservable = [_describe(Vt[i] / scale, names) for i in range(rank, len(s))]
-    H = J.T @ J
+    H = _gram(J)
     cov = np.linalg.pinv(H, rcond=config.rank_tolerance ** 2)
     if problem.config.method == "paper":
         # Unweighted ratio residuals: scale by the a-posteriori variance.
         dof = max(len(r) - len(x), 1)
-        cov = cov * float(r @ r) / dof
+        cov = cov * _sumsq(r) / dof
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     if rank < len(names):
         for i in range(rank, len(s)):
             std[np.abs(Vt[i] / scale) > 1e-3 * np.abs(Vt[i] / scale).max()] = np.inf
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)
-    sv = np.linalg.svd(J, compute_uv=False)
+    sv = _singular_values(J)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     m = J.shape[0]
     observability = {
@@ -678,7 +732,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     else:
         rms = float(np.sqrt(np.mean(r ** 2)))
         lines = {}
-    vf = float(r @ r) / dof
+    vf = _sumsq(r) / dof
     norms = rweights = None
     outliers: list[int] = []
     if config.method == "symmetric" and e is not None:

@@ -36,11 +36,12 @@ def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.nda
 
 
 def _dh_columns(model: RobotModel, theta_t: np.ndarray) -> np.ndarray:
-    """Link transforms of joint angles theta_t (6, N), component-major: (6, 4 rows, 4 columns, N)."""
+    """Link transforms of joint angles theta_t (6, N), component-major, without the constant last row
+    (0, 0, 0, 1): (6, 3 rows, 4 columns, N)."""
     ct, st = np.cos(theta_t), np.sin(theta_t)
     ca, sa = np.cos(model.alpha_rad)[:, None], np.sin(model.alpha_rad)[:, None]
     a = model.a_m[:, None]
-    A = np.zeros((6, 4, 4, theta_t.shape[-1]))
+    A = np.empty((6, 3, 4, theta_t.shape[-1]))
     A[:, 0, 0] = ct
     A[:, 0, 1] = -st * ca
     A[:, 0, 2] = st * sa
@@ -49,16 +50,16 @@ def _dh_columns(model: RobotModel, theta_t: np.ndarray) -> np.ndarray:
     A[:, 1, 1] = ct * ca
     A[:, 1, 2] = -ct * sa
     A[:, 1, 3] = a * st
+    A[:, 2, 0] = 0.0
     A[:, 2, 1] = sa
     A[:, 2, 2] = ca
     A[:, 2, 3] = model.d_m[:, None]
-    A[:, 3, 3] = 1.0
     if model.has_beta:
         # Hayati: A_i <- A_i Ry(beta_i); only the rotation columns x and z change.
         cb, sb = np.cos(model.beta_rad)[:, None, None], np.sin(model.beta_rad)[:, None, None]
-        x, z = A[:, :3, 0].copy(), A[:, :3, 2].copy()
-        A[:, :3, 0] = x * cb - z * sb
-        A[:, :3, 2] = x * sb + z * cb
+        x, z = A[:, :, 0].copy(), A[:, :, 2].copy()
+        A[:, :, 0] = x * cb - z * sb
+        A[:, :, 2] = x * sb + z * cb
     return A
 
 
@@ -66,7 +67,10 @@ def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
     """Link transforms A_1..A_6 for joint angles theta (..., 6) -> (..., 6, 4, 4)."""
     theta = np.asarray(theta, dtype=float)
     A = _dh_columns(model, theta.reshape(-1, 6).T)
-    return np.moveaxis(A, -1, 0).reshape(theta.shape + (4, 4))
+    out = np.zeros((A.shape[-1], 6, 4, 4))
+    out[:, :, :3, :] = np.moveaxis(A, -1, 0)
+    out[:, :, 3, 3] = 1.0
+    return out.reshape(theta.shape + (4, 4))
 
 
 def _chain(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
@@ -78,7 +82,7 @@ def _chain(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) ->
     F[0] = np.eye(4, 3)[:, :, None]
     for i in range(6):
         # T_(i+1) = T_i A_i: column j of it is sum_k (column k of T_i) A_i[k, j], plus T_i's origin for j = 3.
-        np.einsum("kcn,kjn->jcn", F[i, :3], A[i, :3], out=F[i + 1])
+        np.einsum("kcn,kjn->jcn", F[i, :3], A[i], out=F[i + 1])
         F[i + 1, 3] += F[i, 3]
     return F
 
@@ -115,9 +119,20 @@ def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | Non
 
 def _beam_of(F: np.ndarray, mount: LaserMount) -> tuple[np.ndarray, np.ndarray]:
     """Beam origin and direction (3, N) of component-major frames F (from _chain)."""
-    R = F[6, :3].reshape(3, -1)                           # flange axes (3 columns, 3 x N)
-    n = F.shape[-1]
-    return F[6, 3] + (mount.origin_m @ R).reshape(3, n), (mount.direction @ R).reshape(3, n)
+    R = F[6, :3]                                          # flange axes (3 columns, 3, N)
+    return F[6, 3] + _combine(mount.origin_m, R), _combine(mount.direction, R)
+
+
+def _combine(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """sum_c v[c] R[c] of component-major axes R (3, 3, N): a rotation applied to a fixed vector.
+
+    Written out rather than v @ R: at thousands of configurations OpenBLAS would run that on several
+    threads, which spin-wait afterwards and slow everything else on a loaded machine."""
+    out = v[0] * R[0]
+    for c in (1, 2):
+        if v[c] != 0.0:
+            out += v[c] * R[c]
+    return out
 
 
 def _beam_joint_jacobians(F: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
