@@ -333,21 +333,30 @@ class _Problem:
 
 
 def _whitening(C: np.ndarray) -> np.ndarray:
-    """The lower-triangular W with W C W^T = I of symmetric positive definite C (m, m, N): the inverse
-    of its Cholesky factor, column by column over all N at once (numpy's batched cholesky and inv
-    take ten times longer at 10 000 joint sets)."""
-    m = C.shape[0]
-    L = np.zeros_like(C)
-    for j in range(m):
-        L[j, j] = np.sqrt(C[j, j] - (L[j, :j] ** 2).sum(axis=0))
-        for i in range(j + 1, m):
-            L[i, j] = (C[i, j] - (L[i, :j] * L[j, :j]).sum(axis=0)) / L[j, j]
+    """The lower-triangular W with W C W^T = I of symmetric positive definite C (4, 4, N): the inverse
+    of its Cholesky factor, written out over all N at once (numpy's batched cholesky and inv take ten
+    times longer at 10 000 joint sets)."""
+    # Cholesky factor L, column by column.
+    l00 = np.sqrt(C[0, 0])
+    l10, l20, l30 = C[1, 0] / l00, C[2, 0] / l00, C[3, 0] / l00
+    l11 = np.sqrt(C[1, 1] - l10 * l10)
+    l21 = (C[2, 1] - l20 * l10) / l11
+    l31 = (C[3, 1] - l30 * l10) / l11
+    l22 = np.sqrt(C[2, 2] - l20 * l20 - l21 * l21)
+    l32 = (C[3, 2] - l30 * l20 - l31 * l21) / l22
+    l33 = np.sqrt(C[3, 3] - l30 * l30 - l31 * l31 - l32 * l32)
+    # Its inverse by forward substitution.
     W = np.zeros_like(C)
-    inv = 1.0 / L[np.arange(m), np.arange(m)]
-    for i in range(m):
-        W[i, i] = inv[i]
-        for j in range(i):
-            W[i, j] = -(L[i, j:i] * W[j:i, j]).sum(axis=0) * inv[i]
+    W[0, 0] = w00 = 1.0 / l00
+    W[1, 1] = w11 = 1.0 / l11
+    W[2, 2] = w22 = 1.0 / l22
+    W[3, 3] = w33 = 1.0 / l33
+    W[1, 0] = w10 = -l10 * w00 * w11
+    W[2, 1] = w21 = -l21 * w11 * w22
+    W[2, 0] = w20 = -(l20 * w00 + l21 * w10) * w22
+    W[3, 2] = w32 = -l32 * w22 * w33
+    W[3, 1] = -(l31 * w11 + l32 * w21) * w33
+    W[3, 0] = -(l30 * w00 + l31 * w10 + l32 * w20) * w33
     return W
 
 
