@@ -354,7 +354,7 @@ def _whitening(C: np.ndarray) -> np.ndarray:
     W[1, 0] = w10 = -l10 * w00 * w11
     W[2, 1] = w21 = -l21 * w11 * w22
     W[2, 0] = w20 = -(l20 * w00 + l21 * w10) * w22
-    W[3, 2] = w32 = -l32 * w22 * w33
+    W[3, 2] = -l32 * w22 * w33
     W[3, 1] = -(l31 * w11 + l32 * w21) * w33
     W[3, 0] = -(l30 * w00 + l31 * w10 + l32 * w20) * w33
     return W
