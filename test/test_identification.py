@@ -226,3 +226,57 @@ def test_one_set_of_identification_options_for_cli_and_service():
     assert p["separation_m"] == pytest.approx(default.station_offsets_m[1] - default.station_offsets_m[0])
     with pytest.raises(Exception, match="separation_m must be a positive number"):
         IdentificationConfig.from_options(separation_m=0.0)
+
+
+# ---------------------------------------------------------------- the fast paths against plain numpy
+
+
+def test_whitening_equals_inverse_cholesky():
+    from dual_psd_calib.core.identification import _whitening
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(4, 6, 50)) * 1e-3
+    C = 4e-12 * np.eye(4)[:, :, None] + 3e-10 * np.einsum("ikn,jkn->ijn", J, J)
+    W = _whitening(C)
+    ref = np.linalg.inv(np.linalg.cholesky(C.transpose(2, 0, 1)))
+    assert np.allclose(W.transpose(2, 0, 1), ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+    assert np.allclose(np.einsum("ikn,kln,jln->nij", W, C, W), np.eye(4), atol=1e-10)
+
+
+@pytest.mark.parametrize("deficient", [False, True])
+def test_scaled_decomposition_equals_svd(deficient):
+    """The normal-equation path (well conditioned) and the SVD fallback (a column that is a combination
+    of others) give the singular values, right vectors and U^T r of numpy's SVD of the scaled J."""
+    from dual_psd_calib.core.identification import _gn_step, _scaled_decomposition
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(400, 5)) * np.array([1.0, 1e3, 0.1, 1.0, 10.0])
+    if deficient:
+        J[:, 4] = 2.0 * J[:, 0] - J[:, 1] / 1e3
+    r = rng.normal(size=400)
+    s, Vt, scale, Utr = _scaled_decomposition(J, r)
+    U_ref, s_ref, Vt_ref = np.linalg.svd(J / np.linalg.norm(J, axis=0), full_matrices=False)
+    assert np.allclose(scale, np.linalg.norm(J, axis=0), rtol=1e-12)
+    assert np.allclose(s, s_ref, rtol=1e-9, atol=1e-12)
+    keep = s_ref > 1e-7 * s_ref[0]
+    assert keep.sum() == (4 if deficient else 5)
+    signs = np.sign((Vt[keep] * Vt_ref[keep]).sum(axis=1))          # singular vectors up to sign
+    assert np.allclose(Vt[keep] * signs[:, None], Vt_ref[keep], atol=1e-8)
+    assert np.allclose(Utr[keep] * signs, (U_ref.T @ r)[keep], rtol=1e-8, atol=1e-10)
+    # The step is a least-squares solution (J step = minus the projection of r); with full rank the only one.
+    step, ls = _gn_step(J, r, 1e-7), -np.linalg.lstsq(J, r, rcond=None)[0]
+    assert np.allclose(J @ step, J @ ls, rtol=1e-8, atol=1e-10)
+    if not deficient:
+        assert np.allclose(step, ls, rtol=1e-8, atol=1e-14)
+
+
+def test_interleaved_placements_give_the_same_fit(cell):
+    """Joint sets whose placements are interleaved (sums over each placement by index, not by runs)
+    fit exactly as the same sets in placement order."""
+    data = simulate_campaign(cell, np.random.default_rng(8)).joint_sets
+    order = np.random.default_rng(9).permutation(len(data))
+    shuffled = data.subset(order)
+    assert (np.diff(shuffled.placement_index()) < 0).any()
+    a, b = identify(cell.model, data), identify(cell.model, shuffled)
+    assert a.ok and b.ok
+    assert np.allclose(a.values, b.values, rtol=0, atol=1e-12)
+    assert np.allclose(a.std, b.std, rtol=1e-9)
+    assert np.allclose(a.residuals_m[order], b.residuals_m, atol=1e-15)
