@@ -6,6 +6,12 @@ Writes bench/results.json and prints a table.
 
 from __future__ import annotations
 
+import os
+
+# BLAS on one thread, for ours and scipy alike (set before numpy loads; an explicit setting wins): on the
+# shared 2-core machine, OpenBLAS's spin-waiting threads made the solver figures 2-5x slower and noisier.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import dataclasses
 import json
 import platform
@@ -21,6 +27,10 @@ from scipy.optimize import least_squares
 from dual_psd_calib.core.design import PoseDesign
 from dual_psd_calib.core.identification import identify, residual_functions
 from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
+
+# What issue 15 asks of the solver: >= 20x scipy's FD on the 27-set campaign, <= 10 us per set at 10 000.
+TARGET_RATIO = 20.0
+TARGET_US_PER_SET = 10.0
 
 
 def median_time(fn, repeats: int) -> tuple[float, object]:
@@ -107,6 +117,30 @@ def bench_full_scope() -> list[dict]:
     return rows
 
 
+def _print_solver_summary(s, scaling) -> None:
+    print("scaling")
+    for r in scaling:
+        print(f"  N = {r['n_joint_sets']:6d}  {r['seconds'] * 1e3:8.1f} ms  {r['us_per_joint_set']:6.1f} us/set"
+              f"  {r['iterations']} iterations  max error {r['max_error_deg']:.2e} deg")
+    big = max(scaling, key=lambda r: r["n_joint_sets"])
+    print(f"  against issue 15: ratio vs scipy FD {s['ratio_vs_full']:.1f}x at {s['n_joint_sets']} sets (asked "
+          f">= {TARGET_RATIO:g}x); {big['us_per_joint_set']:.1f} us per set at {big['n_joint_sets']} sets, "
+          f"{big['seconds'] * 1e3:.0f} ms (asked <= {TARGET_US_PER_SET:g} us) "
+          f"[OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}]")
+
+
+def _print_solver(s) -> None:
+    print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (median)")
+    print(f"  ours (analytic GN, lines eliminated)   {s['ours_s'] * 1e3:9.2f} ms  {s['ours_iterations']} iterations")
+    print(f"  scipy FD, lines as unknowns (17 par.)  {s['scipy_fd_full_s'] * 1e3:9.2f} ms  "
+          f"{s['scipy_fd_full_nfev']} evaluations"
+          f"  ratio {s['ratio_vs_full']:6.1f}x  max |dx| {s['max_solution_diff_rad_full']:.1e} rad")
+    print(f"  scipy FD, lines eliminated (5 par.)    {s['scipy_fd_reduced_s'] * 1e3:9.2f} ms  "
+          f"{s['scipy_fd_reduced_nfev']} evaluations"
+          f"  ratio {s['ratio_vs_reduced']:6.1f}x  max |dx| {s['max_solution_diff_rad_reduced']:.1e} rad")
+    print(f"  same weights as ours: max |dx| {s['max_solution_diff_rad_same_weights']:.1e} rad")
+
+
 def _print_full_scope(rows) -> None:
     print("full model scope (DH-error cell, 21 base parameters; scipy least_squares FD on the same residual)")
     for r in rows:
@@ -120,6 +154,13 @@ def _print_full_scope(rows) -> None:
 
 def main() -> int:
     if sys.argv[1:] == ["full-scope"]:          # this part alone (no ROS): python bench/run.py full-scope
+        _print_full_scope(bench_full_scope())
+        return 0
+    if sys.argv[1:] == ["solver"]:              # the solver parts alone (no ROS): python bench/run.py solver
+        cell = load_cell()
+        s, scaling = bench_solver(cell), bench_scaling(cell)
+        _print_solver(s)
+        _print_solver_summary(s, scaling)
         _print_full_scope(bench_full_scope())
         return 0
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -144,7 +185,7 @@ def main() -> int:
     serial_driver = [serial_bench.driver_rate(r) for r in (2000.0, 5000.0, 10000.0)]
     demo = graph_bench.demo_wall()
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
-                       "platform": platform.platform()},
+                       "platform": platform.platform(), "openblas_threads": os.environ["OPENBLAS_NUM_THREADS"]},
            "solver": solver, "scaling": scaling, "full_scope": full_scope, "aim_offline": aim_core, "aim_ros": aim_ros,
            "campaign": campaign, "acquire": acquire,
            "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay,
@@ -152,19 +193,8 @@ def main() -> int:
     path = Path(__file__).resolve().parent / "results.json"
     path.write_text(json.dumps(out, indent=2))
     s = solver
-    print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (median)")
-    print(f"  ours (analytic GN, lines eliminated)   {s['ours_s'] * 1e3:9.2f} ms  {s['ours_iterations']} iterations")
-    print(f"  scipy FD, lines as unknowns (17 par.)  {s['scipy_fd_full_s'] * 1e3:9.2f} ms  "
-          f"{s['scipy_fd_full_nfev']} evaluations"
-          f"  ratio {s['ratio_vs_full']:6.1f}x  max |dx| {s['max_solution_diff_rad_full']:.1e} rad")
-    print(f"  scipy FD, lines eliminated (5 par.)    {s['scipy_fd_reduced_s'] * 1e3:9.2f} ms  "
-          f"{s['scipy_fd_reduced_nfev']} evaluations"
-          f"  ratio {s['ratio_vs_reduced']:6.1f}x  max |dx| {s['max_solution_diff_rad_reduced']:.1e} rad")
-    print(f"  same weights as ours: max |dx| {s['max_solution_diff_rad_same_weights']:.1e} rad")
-    print("scaling")
-    for r in scaling:
-        print(f"  N = {r['n_joint_sets']:6d}  {r['seconds'] * 1e3:8.1f} ms  {r['us_per_joint_set']:6.1f} us/set"
-              f"  {r['iterations']} iterations  max error {r['max_error_deg']:.2e} deg")
+    _print_solver(s)
+    _print_solver_summary(s, scaling)
     _print_full_scope(full_scope)
     print("servo (aim from the operator's start pose, ~0.3-1.3 mm off)")
     print(f"  core, instant robot: median {aim_core['iterations_median']:.0f} iterations (max "
