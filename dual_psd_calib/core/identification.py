@@ -385,8 +385,7 @@ class _Symmetric(_Problem):
         U = unit(self._group_sum(d).T)                               # (K, 3)
         c0 = (self._group_sum(o) / self.counts).T
         s = ((o - c0.T[:, self.gi]) * U.T[:, self.gi]).sum(axis=0)
-        s_max = np.full(len(U), -np.inf)
-        np.maximum.at(s_max, self.gi, s)
+        s_max = np.maximum.reduceat(s if self._order is None else s[self._order], self._starts)
         E = np.stack([perpendicular_basis(u) for u in U])
         Pa = c0 + (s_max + a_off)[:, None] * U
         Pb = c0 + (s_max + b_off)[:, None] * U
