@@ -93,10 +93,10 @@ def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, P
     (N, 4, k) Jacobian, dh = (I - d u^T / (d.u)) (do + t dd). This is the
     residual of the identification and the sensor model of the aimer.
     """
-    cm = [np.moveaxis(np.asarray(a, dtype=float), 0, -1) for a in (o, d, U, E, Pa, Pb)]
-    jac = None if Jo is None else (np.moveaxis(Jo, 0, -1), np.moveaxis(Jd, 0, -1))
-    f, Jf = line_deviation_cm(*cm, *(jac or (None, None)))
-    return f.T, (None if Jf is None else np.moveaxis(Jf, -1, 0))
+    o, d, U, Pa, Pb = (np.asarray(a, dtype=float).T for a in (o, d, U, Pa, Pb))
+    f, Jf = line_deviation_cm(o, d, U, np.asarray(E, dtype=float).transpose(1, 2, 0), Pa, Pb,
+                              *((None, None) if Jo is None else (Jo.transpose(1, 2, 0), Jd.transpose(1, 2, 0))))
+    return f.T, (None if Jf is None else Jf.transpose(2, 0, 1))
 
 
 def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None):
