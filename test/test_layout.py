@@ -4,8 +4,8 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parent.parent / "dual_psd_calib"
-# Nodes that are the simulated cell (or its device): the only ones that may read dual_psd_calib.sim.
-SIM_NODES = {"sim_robot.py", "psd_driver.py", "fake_psd_device.py", "spot_sources.py"}
+# Nodes that are the simulated cell (or build its device): the only ones that may read dual_psd_calib.sim.
+SIM_NODES = {"sim_robot.py", "spot_sources.py"}
 
 
 def _imports(path: Path) -> set[str]:

@@ -21,7 +21,7 @@ from ..device.fake import PtyDevice, corrupt, sample_line
 from ..device.spots import FORMATS
 from ..errors import InputError
 from .common import OK, WARN, CalibNode, Diagnostics, declare, run
-from .spot_sources import SimSource
+from .spot_sources import sim_source
 
 
 class FakePSDDevice(CalibNode):
@@ -57,9 +57,8 @@ class FakePSDDevice(CalibNode):
         self.seq = 0
         self.corrupted = 0
         # The virtual device of psd_driver's sim mode, emitting into the pty instead of onto topics.
-        self.source = SimSource(self, self._write)
         # corrupt_fraction is the device's own run-time parameter (applied in _post_set_parameters).
-        self.source.runtime_parameters = self.source.runtime_parameters | {"corrupt_fraction"}
+        self.source = sim_source(self, self._write, extra_runtime=frozenset({"corrupt_fraction"}))
         self.add_on_set_parameters_callback(self.source.check_parameters)
         self.add_post_set_parameters_callback(self.source.apply_parameters)
         self.add_post_set_parameters_callback(self._post_set_parameters)
@@ -67,7 +66,7 @@ class FakePSDDevice(CalibNode):
         self.diagnostics.add("device", self._check)
         print(f"fake PSD device on {self.device.slave_path}" +
               (f" (link {self.device.link})" if self.device.link else ""), flush=True)
-        self.get_logger().info(f"writing {self.frame_format} frames at {self.source.rate_hz:g} Hz to "
+        self.get_logger().info(f"writing {self.frame_format} frames at {self.source.expected_rate_hz():g} Hz to "
                                f"{self.device.path}; corrupt fraction {self.corrupt_fraction:g}")
         self.source.start()
 

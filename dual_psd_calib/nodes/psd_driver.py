@@ -5,17 +5,19 @@ Spot sources (parameter ``mode``):
 * ``sim`` -- a :class:`~dual_psd_calib.sim.virtual_psd.VirtualPSD` in the
   simulated cell, driven by the arm's true joint positions
   (``sim/true_joint_states`` from sim_robot), sampled at ``rate_hz`` by a
-  steady-clock timer thread (:class:`.spot_sources.SampleTimer`), one ``measure`` call per
-  tick. With no joint state yet, or one older than ``stale_timeout_s``, it
+  steady-clock timer thread (:class:`~dual_psd_calib.sim.spot_source.SimSpotSource`),
+  one ``measure`` call per tick. With no joint state yet, or one older than ``stale_timeout_s``, it
   publishes NaN spots (never stale ones).
 * ``serial`` -- the real device over a serial line (contract: ``$PSD2`` /
-  ``$PSQ`` frames): a reader thread (:class:`~dual_psd_calib.device.serial_link.SerialLink`)
-  that reconnects by itself, one sample per valid line stamped at reception,
+  ``$PSQ`` frames, :class:`~dual_psd_calib.device.serial_source.SerialSpotSource`):
+  a reader thread that reconnects by itself, one sample per valid line stamped at reception,
   every dropped line counted by cause in ``/diagnostics``.
 
-The sources (:mod:`.spot_sources`) call ``emit(spot1, spot2, stamp_ns)`` once
-per sample; this node owns the publishers, the shared stamp, the rate and
-validity statistics and ``/diagnostics``. A new source registers in ``SOURCES``.
+The sources (plain Python, built from the node's parameters by
+:mod:`.spot_sources`) call ``emit(spot1, spot2, stamp_ns)`` once per sample,
+stamped on the node's clock (sim time with ``use_sim_time:=true``); this node
+owns the publishers, the shared stamp, the rate and validity statistics and
+``/diagnostics``. A new source registers in ``SOURCES``.
 """
 
 from __future__ import annotations
@@ -30,12 +32,11 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
 
 from .common import OK, PSD1_SPOT, PSD2_SPOT, STREAM, WARN, CalibNode, Diagnostics, declare, run
-from .spot_sources import SOURCES, SpotSource
+from .spot_sources import SOURCES, NodeSource
 
 NODE_NAME = "psd_driver"
 FRAME_IDS = ("psd1", "psd2")
 MODES = ("sim", "serial")
-_NAN2 = np.array([math.nan, math.nan])
 
 class PSDDriver(CalibNode):
     """Publishes psd1/spot and psd2/spot (PointStamped, same stamp per pair) and /diagnostics."""
@@ -48,7 +49,7 @@ class PSDDriver(CalibNode):
         self._n = 0                 # samples published since the last diagnostics
         self._n_valid = 0
         self._window_start = time.monotonic()
-        self.source: SpotSource | None = None
+        self.source: NodeSource | None = None
         self.mode = declare(self, "mode", "sim", "spot source", choices=MODES, read_only=True)
         # The serial line (contract); used by mode serial.
         declare(self, "port", "/dev/ttyUSB0", "serial device path (mode serial)", read_only=True)
