@@ -175,6 +175,24 @@ def test_sim_source_stamps_each_sample_at_its_scheduled_time(cell):
     assert out[-1][2] > stamps[-1]
 
 
+def test_sim_source_emits_nothing_before_its_clock_starts(cell):
+    """A stamping clock at 0 (sim time before the first /clock) has no time for a sample: none is emitted."""
+    src, out, steady, clock = _sim(cell, noise_m=0.0, rate_hz=100.0)
+    clock.t = 0.0
+    src.on_joint_state(cell.model.joint_names, cell.first_aimed_pose(cell.placements[0]))
+    src.tick()
+    steady.t += 0.0301
+    src.tick()
+    assert out == [] and src.before_clock == 4
+    h = src.health()
+    assert not h.ok and "clock has not started" in h.message and h.values["samples_before_clock"] == 4
+    clock.t = 5000.0
+    steady.t += 0.01
+    src.tick()
+    assert len(out) == 1 and src.health().ok
+    assert abs(out[0][2] - (5000e9 - 0.1e6)) < 1e3          # due 0.1 ms before the tick, on the new clock
+
+
 def test_sim_source_noise_is_the_one_asked_for(cell):
     pl = cell.placements[0]
     q = cell.first_aimed_pose(pl)
@@ -330,6 +348,8 @@ def test_serial_source_health_while_silent_and_without_a_port():
         assert not h.ok and h.message == "port open, no valid frame yet"
         assert src.on_line(psd2(1, 0, 0, 10, 0, 0, 10), 1) and src.health().ok
         assert not src.on_line(b"$garbage\r\n", 2)
+        assert not src.on_line(psd2(2, 0, 0, 10, 0, 0, 10), 0)      # a clock at 0 has not started
+        assert src.frames == 1 and src.health().values["lines_before_clock"] == 1
         steady.t += 0.6
         h = src.health()
         assert not h.ok and h.message.startswith("port open, no valid frame for 0.6 s (1 lines dropped: "), h.message

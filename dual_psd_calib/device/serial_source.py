@@ -49,6 +49,7 @@ class SerialSpotSource(SpotSource):
         self.silence_timeout_s = float(silence_timeout_s)
         self.drops: dict[str, int] = {c: 0 for c in CAUSES}
         self.frames = 0
+        self.before_clock = 0                      # lines received while the stamping clock read 0
         self.seq = SequenceTracker()
         self._last_stamp_ns = 0
         self._last_frame: float | None = None      # steady time of the last valid frame
@@ -60,6 +61,10 @@ class SerialSpotSource(SpotSource):
 
     def on_line(self, line: bytes, t_ns: int) -> bool:
         """One line from the device, received at ``t_ns``: emitted if it is a valid frame (True)."""
+        if t_ns == 0:
+            # A clock at 0 has not started (sim time before the first /clock): no time to stamp with.
+            self.before_clock += 1
+            return False
         try:
             frame = parse_line(line)
             s1, s2 = frame_spots(frame, self.config, self.drops)
@@ -99,6 +104,8 @@ class SerialSpotSource(SpotSource):
                   "samples_missing": self.seq.missing, "device_restarts": self.seq.restarts,
                   "reconnects": max(0, st.opens - 1), "port_failures": st.failures, "bytes_read": st.bytes_read}
         values.update({f"dropped_{c}": n for c, n in drops.items() if n})
+        if self.before_clock:
+            values["lines_before_clock"] = self.before_clock
         self._warn_drops(drops)
         if st.state != "open":
             return Health(False, st.message, values)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from geometry_msgs.msg import PointStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
@@ -160,6 +161,8 @@ class Recorder(CalibNode):
         # up the bag (directory, storage, streams, names, model) cannot.
         self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters)
         self._now_ns = self._make_now_ns()
+        self.before_clock = 0                        # stream messages not recorded: sim time, no /clock yet
+        self.add_post_set_parameters_callback(self._clock_changed)
         self.bag: LiveBag | None = None
         self.bags: list[Path] = []
         self.recorded: list[str] = []                # placement label of each joint set recorded
@@ -190,7 +193,8 @@ class Recorder(CalibNode):
                                                 durability=STREAM_IN.durability), raw=True)
         self._open_bag()
         self.create_subscription(String, CAMPAIGN, self._on_campaign, LATEST)
-        self.create_timer(flush, self._commit_streams)
+        # On the steady clock: what may be lost to a kill is wall time, whatever time the bag is in.
+        self.create_timer(flush, self._commit_streams, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.create_service(Trigger, "~/record", self._record)
         self.create_service(Trigger, "~/clear", self._clear)
         self.create_service(Trigger, "~/next_placement", self._next_placement)
@@ -233,6 +237,15 @@ class Recorder(CalibNode):
             return lambda: clock.now().nanoseconds
         return time.time_ns
 
+    def _clock_changed(self, params) -> None:
+        """use_sim_time set at run time: rclpy switched the node's clock; read the one now in force."""
+        if any(p.name == "use_sim_time" for p in params):
+            self._now_ns = self._make_now_ns()
+
+    def _waiting_for_clock(self) -> bool:
+        """Sim time, and no /clock yet: the node's clock reads 0, no time to put a message at."""
+        return self._now_ns() == 0
+
     @staticmethod
     def _time_of(stamp_ns: int, arrival_ns: int) -> float:
         """When a sample was taken [s]: its header.stamp if that is on our clock, else its arrival.
@@ -248,10 +261,14 @@ class Recorder(CalibNode):
     def _raw_handler(self, topic: str, handler):
         record = self.record_streams
         pending = self._pending.setdefault(topic, [])
-        now_ns = self._now_ns
 
         def on_raw(data: bytes) -> None:
-            t_ns = now_ns()
+            t_ns = self._now_ns()
+            if not t_ns:
+                # Sim time before the first /clock: a bag time of 0 would put the message decades
+                # before the others, and no age can be taken from it.
+                self.before_clock += 1
+                return
             if record:
                 pending.append((t_ns, data))          # into the bag at the next commit (or record)
             if handler is not None:
@@ -365,6 +382,11 @@ class Recorder(CalibNode):
         return self.recorded.count(label)
 
     def _record(self, request, response):
+        if self._waiting_for_clock():
+            response.success = False
+            response.message = Refusal.NO_DATA.message("not recorded: use_sim_time is true and no /clock has come yet")
+            self.get_logger().info(response.message)
+            return response
         now = self._now()
         stamp = self.get_clock().now()
         reasons, codes = [], []
@@ -470,8 +492,12 @@ class Recorder(CalibNode):
         }
         if self.bag is not None:
             values["messages in bag"] = sum(self.bag.counts.values())
+        if self.before_clock:
+            values["messages before /clock (not recorded)"] = self.before_clock
         if self.bag_error:
             return ERROR, self.bag_error, values
+        if self._waiting_for_clock():
+            return WARN, "use_sim_time is true and no /clock has come yet: nothing is recorded", values
         if not still and self.name_problem:
             return WARN, f"{self.name_problem}; {still.reason}", values
         # Data missing or late is a warning; an arm moving or a spot off centre is the normal not-yet.

@@ -27,9 +27,19 @@ from .common import ERROR, OK, SIM_TRUE_JOINT_STATES, STREAM_IN, declare, declar
 
 
 def node_log(node: Node) -> Callable[[str, str], None]:
-    """A core source's ``log(level, text)`` onto the node's logger."""
+    """A core source's ``log(level, text)`` onto the node's logger.
+
+    One call site per severity: rclpy's logger refuses a second severity from the same line."""
     logger = node.get_logger()
-    return lambda level, text: getattr(logger, level)(text)
+
+    def log(level: str, text: str) -> None:
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
+    return log
 
 
 def node_clock_ns(node: Node) -> Callable[[], int]:

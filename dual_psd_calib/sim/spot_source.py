@@ -84,6 +84,7 @@ class SimSpotSource(SpotSource):
         self.reject_reason = ""
         self._state = "none"              # none | fresh | stale: for one log line per change
         self._last_stamp_ns = 0
+        self.before_clock = 0             # samples not emitted: the stamping clock had not started
         self._lock = threading.Lock()     # sampling vs. run-time setting changes
         self._timer: SampleTimer | None = None
 
@@ -134,6 +135,11 @@ class SimSpotSource(SpotSource):
 
     def _emit_due(self, now: float, sched: np.ndarray) -> None:
         k = len(sched)
+        clock = self._clock_ns()
+        if clock == 0:
+            # A clock at 0 has not started (sim time before the first /clock): no time to stamp with.
+            self.before_clock += k
+            return
         latest = self._latest
         if latest is None or now - latest[1] > self.stale_timeout_s:
             s1 = s2 = np.broadcast_to(_NAN2, (k, 2))
@@ -179,6 +185,11 @@ class SimSpotSource(SpotSource):
                   "joint_states_topic": self.topic,
                   "joint_state_age_s": "never" if age is None else f"{age:.3f}",
                   "rejected_joint_states": self.n_rejected, "dropped_samples": self.n_dropped}
+        if self.before_clock:
+            values["samples_before_clock"] = self.before_clock
+        if self._clock_ns() == 0:
+            return Health(False, "the clock has not started (use_sim_time: no /clock yet): publishing nothing",
+                          values)
         if age is None:
             msg = f"no {self._what}"
             if self.reject_reason:

@@ -1,0 +1,176 @@
+"""Nodes on sim time (use_sim_time:=true): the recorder's bag times and staleness, psd_driver's stamps
+follow /clock, not the wall clock."""
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.rosbag2 import Reader
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from dual_psd_calib.io.bag import read_joint_sets
+from dual_psd_calib.nodes.common import STREAM
+from dual_psd_calib.sim.virtual_psd import VirtualPSD
+
+NAMES = [f"joint_{i}" for i in range(1, 7)]
+Q0 = np.array([0.05, 0.3, -0.2, 0.4, 0.6, -0.5])
+SIM0_NS = 5_000 * 1_000_000_000         # sim time starts at 5000 s: decades before the wall clock
+TRANSIENT = ("[stale]", "[window]", "[no_data]")
+DEEP = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class SimWorld:
+    """/clock, joint states and spots on the test's node, all stamped on one sim time base.
+
+    Sim time runs at wall speed from SIM0 while ``running``; ``paused`` holds it (the /clock keeps
+    coming, with the same time); ``feeding`` is whether joint states and spots are published.
+    """
+
+    def __init__(self, node, rng, joint_states="/joint_states", q=Q0, noise_rad=2e-6):
+        self.node, self.rng = node, rng
+        self.q, self.noise_rad = np.asarray(q, dtype=float), noise_rad
+        self.sim_ns = SIM0_NS
+        self.running = self.feeding = False
+        self.paused = False
+        self._last = time.monotonic()
+        self.clock_pub = node.create_publisher(Clock, "/clock", 10)
+        self.js_pub = node.create_publisher(JointState, joint_states, STREAM)
+        self.spot_pubs = [node.create_publisher(PointStamped, f"/psd{k}/spot", STREAM) for k in (1, 2)]
+        node.create_timer(1 / 250, self._tick)
+        self.diag_stamp_ns = 0            # the recorder's clock, as its /diagnostics stamp it
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+
+    def _on_diag(self, msg):
+        if any(s.name.startswith("recorder") for s in msg.status):
+            self.diag_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+    def _stamp(self):
+        sec, ns = divmod(self.sim_ns, 1_000_000_000)
+        return sec, ns
+
+    def _tick(self):
+        now = time.monotonic()
+        if self.running and not self.paused:
+            self.sim_ns += int((now - self._last) * 1e9)
+        self._last = now
+        sec, ns = self._stamp()
+        if self.running:
+            c = Clock()
+            c.clock.sec, c.clock.nanosec = sec, ns
+            self.clock_pub.publish(c)
+        if not self.feeding:
+            return
+        js = JointState()
+        js.header.stamp.sec, js.header.stamp.nanosec = sec, ns
+        js.name = NAMES
+        js.position = [float(v) for v in self.q + self.rng.normal(0, self.noise_rad, 6)]
+        self.js_pub.publish(js)
+        for k, pub in enumerate(self.spot_pubs):
+            m = PointStamped()
+            m.header.stamp.sec, m.header.stamp.nanosec = sec, ns
+            m.header.frame_id = f"psd{k + 1}"
+            m.point.x, m.point.y = (float(v) for v in self.rng.normal(0, 0.5e-6, 2))
+            pub.publish(m)
+
+
+def _wall_wait(ros, seconds):
+    end = time.monotonic() + seconds
+    ros.spin_until(lambda: time.monotonic() > end, seconds + 1)
+
+
+def test_recorder_on_sim_time_stamps_and_ages_by_clock(ros, tmp_path):
+    out = tmp_path / "bags"
+    ros.procs.start("recorder", "-p", "use_sim_time:=true", "-p", f"output_dir:={out}",
+                    "-p", "spot_max_age_s:=0.6", "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
+    world = SimWorld(ros.node, np.random.default_rng(7))
+    record = ros.node.create_client(Trigger, "/recorder/record")
+    assert record.wait_for_service(timeout_sec=30)
+
+    # Streams before any /clock: the recorder has no time for them; it says so and records none of them.
+    world.feeding = True
+    _wall_wait(ros, 0.5)
+    r = ros.call(record, Trigger.Request())
+    assert not r.success and r.message.startswith("[no_data] ") and "/clock" in r.message, r.message
+
+    # Sim time runs: recorded, the joint set stamped in sim time.
+    world.running = True
+    assert ros.spin_until(lambda: world.diag_stamp_ns >= SIM0_NS, 30), "the recorder never followed /clock"
+
+    def record_when_ready(tries=20):
+        for _ in range(tries):
+            r = ros.call(record, Trigger.Request())
+            if r.success or not r.message.startswith(TRANSIENT):
+                return r
+            _wall_wait(ros, 0.2)
+        return r
+    r = record_when_ready()
+    assert r.success, r.message
+    t_first = world.sim_ns
+
+    # The data stop and sim time stands still: a wall second later the data are not stale in sim time.
+    world.feeding = False
+    world.paused = True
+    _wall_wait(ros, 1.0)                               # > the 0.6 s max ages, on the wall clock
+    r = ros.call(record, Trigger.Request())
+    assert r.success, r.message
+    # Sim time moves on by a second (and the recorder has seen it): now they are.
+    world.sim_ns += 1_000_000_000
+    target = world.sim_ns
+    assert ros.spin_until(lambda: world.diag_stamp_ns >= target, 30)
+    r = ros.call(record, Trigger.Request())
+    assert not r.success and r.message.startswith("[stale] "), r.message
+    t_end = world.sim_ns
+
+    assert ros.procs.stop_all() == {"recorder": 0}, ros.procs.log("recorder")
+    (bag,) = sorted(out.glob("calib_*"))
+    data = read_joint_sets(bag)
+    assert len(data) == 2
+    # Joint sets stamped in sim time: after sim time started, by the time of the records (not the wall clock).
+    for stamp in data.stamps_ns:
+        assert SIM0_NS < stamp <= t_first + 100_000_000, (stamp, t_first)
+    assert data.stamps_ns[1] - data.stamps_ns[0] < 500_000_000       # sim time stood still between them
+    # Every message in the bag at a sim time: none at 0 (before /clock), none at a wall time.
+    with Reader(bag) as reader:
+        times = {}
+        for conn, t, _ in reader.messages():
+            times.setdefault(conn.topic, []).append(t)
+    assert {"/joint_states", "/psd1/spot", "/psd2/spot", "/calibration/joint_sets"} <= set(times), set(times)
+    for topic, ts in times.items():
+        assert len(ts) > 0 and SIM0_NS <= min(ts) and max(ts) <= t_end, (topic, min(ts), max(ts))
+    log = ros.procs.log("recorder")
+    assert "Traceback" not in log, log
+
+
+def test_psd_driver_on_sim_time_stamps_by_clock(ros, cell):
+    pl = cell.placements[0]
+    q = cell.first_aimed_pose(pl)
+    expected = np.concatenate(VirtualPSD(cell, pl.label, noise_m=0.0).measure(q))
+    ros.procs.start("psd_driver", "-p", "use_sim_time:=true", "-p", "noise_m:=0.0", "-p", "rate_hz:=200.0")
+    # Its own spots stay off the test's spot topics: the sim world publishes true joint states only.
+    world = SimWorld(ros.node, np.random.default_rng(1), joint_states="/sim/true_joint_states", q=q, noise_rad=0.0)
+    world.spot_pubs = []
+    got = {1: [], 2: []}
+    for k in (1, 2):
+        ros.node.create_subscription(PointStamped, f"/psd{k}/spot", got[k].append, DEEP)
+    world.feeding = True
+    # No /clock yet: no time to stamp a sample with, so none is published.
+    _wall_wait(ros, 1.5)
+    assert got == {1: [], 2: []}, (len(got[1]), ros.procs.log("psd_driver"))
+    world.running = True
+    assert ros.spin_until(lambda: min(len(got[1]), len(got[2])) >= 100, 30), ros.procs.log("psd_driver")
+    t_now = world.sim_ns
+    stamps = {k: [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in got[k]] for k in (1, 2)}
+    for k in (1, 2):
+        assert SIM0_NS <= min(stamps[k]) and max(stamps[k]) <= t_now + 100_000_000, (k, min(stamps[k]), t_now)
+        assert all(b > a for a, b in zip(stamps[k], stamps[k][1:]))
+    pairs = dict(zip(stamps[2], got[2]))
+    both = [(m, pairs[t]) for t, m in zip(stamps[1], got[1]) if t in pairs]
+    assert len(both) >= 90
+    for m1, m2 in both:
+        xy = np.array([m1.point.x, m1.point.y, m2.point.x, m2.point.y])
+        np.testing.assert_allclose(xy, expected, rtol=0, atol=1e-12)
+    assert ros.procs.stop_all() == {"psd_driver": 0}, ros.procs.log("psd_driver")
