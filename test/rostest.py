@@ -7,9 +7,7 @@ ROS_LOG_DIR in its temp dir; one rclpy Context per test, always shut down.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
-import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,35 +17,35 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-from dual_psd_calib.cli.graph import pick_domain_id  # noqa: E402
+from dual_psd_calib.cli.graph import Graph, private_ros_env  # noqa: E402
 
 
 def ros_env(tmp_path: Path) -> dict:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(pick_domain_id())
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
-    env.setdefault("HOME", str(tmp_path))
-    env["PYTHONUNBUFFERED"] = "1"
+    env = private_ros_env(tmp_path / "ros_log")
+    env["HOME"] = os.environ.get("HOME") or str(tmp_path)
     return env
 
 
 class NodeProcesses:
-    """Starts node processes; stop_all() sends SIGINT, then SIGKILL after a grace period, and reaps."""
+    """Node processes of a test, on a :class:`~dual_psd_calib.cli.graph.Graph` (the one the demo uses).
+
+    ``start(module, *ros_args, name=...)``; ``stop(p)`` sends SIGINT, then SIGKILL after a grace period,
+    and reaps; ``stop_all()`` does that to every process at once. ``procs``: (name, process, log) in
+    start order.
+    """
 
     def __init__(self, env: dict, tmp_path: Path):
         self.env = env
         self.tmp = tmp_path
+        self.graph = Graph(tmp_path, env)
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
     def start(self, module: str, *ros_args: str, name: str | None = None) -> subprocess.Popen:
         name = name or module.rsplit(".", 1)[-1]
-        log = self.tmp / f"{name}.log"
-        cmd = [sys.executable, "-m", f"dual_psd_calib.nodes.{module}", "--ros-args", *ros_args]
-        fh = open(log, "w")
-        p = subprocess.Popen(cmd, env=self.env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
-        fh.close()
-        self.procs.append((name, p, log))
+        if name in self.graph.procs:                 # the same node twice: one log (and exit code) each
+            name = f"{name}_{sum(n.startswith(name) for n, _, _ in self.procs) + 1}"
+        p = self.graph.start(module, args=ros_args, name=name)
+        self.procs.append((name, p, self.graph.log_path(name)))
         return p
 
     def log(self, name: str) -> str:
@@ -57,17 +55,10 @@ class NodeProcesses:
         raise KeyError(name)
 
     def stop(self, p: subprocess.Popen, timeout: float = 10.0) -> int:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
-        return p.returncode
+        return self.graph.stop_one(p, timeout)
 
     def stop_all(self) -> dict[str, int]:
-        return {n: self.stop(p) for n, p, _ in self.procs}
+        return self.graph.stop(grace_s=10.0)
 
 
 @pytest.fixture

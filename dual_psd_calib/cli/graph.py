@@ -13,6 +13,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,11 +86,16 @@ def _param(name: str, value) -> list[str]:
 
 @dataclass
 class Graph:
-    """The running processes of one graph; ``stop()`` is idempotent and always reaps."""
+    """The running processes of one graph; ``stop()`` is idempotent and always reaps.
+
+    ``handle_signals``: SIGTERM/SIGHUP to this process unwind it so that the graph is stopped (set by
+    :meth:`create`, for a command line tool; a test harness leaves its runner's handlers alone).
+    """
 
     workdir: Path
     env: dict
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    handle_signals: bool = False
 
     @classmethod
     def create(cls, workdir: str | Path | None = None, domain_id: int | None = None) -> "Graph":
@@ -97,33 +103,42 @@ class Graph:
         wd.mkdir(parents=True, exist_ok=True)
         (wd / "ros_log").mkdir(exist_ok=True)
         stop_on_termination()
-        return cls(wd, private_ros_env(wd / "ros_log", domain_id))
+        return cls(wd, private_ros_env(wd / "ros_log", domain_id), handle_signals=True)
 
     @property
     def domain_id(self) -> int:
         return int(self.env["ROS_DOMAIN_ID"])
 
-    def start(self, node: str, params: dict | None = None, remaps: dict | None = None) -> subprocess.Popen:
-        args = []
+    def start(self, node: str, params: dict | None = None, remaps: dict | None = None, *,
+              args: Sequence[str] = (), name: str | None = None) -> subprocess.Popen:
+        """Start ``dual_psd_calib.nodes.<node>`` with ``params``, ``remaps`` and further ROS ``args``;
+        its output goes to ``<workdir>/<name>.log`` (``name``: default the node's)."""
+        name = name or node
+        ros_args = []
         for k, v in (params or {}).items():
-            args += _param(k, v)
+            ros_args += _param(k, v)
         for a, b in (remaps or {}).items():
-            args += ["-r", f"{a}:={b}"]
-        log = open(self.workdir / f"{node}.log", "w")
-        cmd = [sys.executable, "-m", f"dual_psd_calib.nodes.{node}", "--ros-args", *args]
+            ros_args += ["-r", f"{a}:={b}"]
+        log = open(self.log_path(name), "w")
+        cmd = [sys.executable, "-m", f"dual_psd_calib.nodes.{node}", "--ros-args", *ros_args, *args]
         p = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         log.close()
-        self.procs[node] = p
+        self.procs[name] = p
         return p
+
+    def log_path(self, name: str) -> Path:
+        return self.workdir / f"{name}.log"
 
     def dead(self) -> list[str]:
         return [n for n, p in self.procs.items() if p.poll() is not None]
 
     def log_tail(self, node: str, lines: int = 5) -> str:
-        path = self.workdir / f"{node}.log"
+        path = self.log_path(node)
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
 
     def stop(self, grace_s: float = 5.0) -> dict[str, int]:
+        if not self.handle_signals:
+            return self._stop(grace_s)
         # A second SIGTERM while stopping must not cut the stop short.
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGHUP):
@@ -133,17 +148,25 @@ class Graph:
         finally:
             stop_on_termination()
 
+    def stop_one(self, p: subprocess.Popen, grace_s: float = 10.0) -> int:
+        """SIGINT to one process of the graph, SIGKILL to its group after ``grace_s``; its exit code."""
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+        return _reap(p, grace_s)
+
     def _stop(self, grace_s: float) -> dict[str, int]:
         for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
         deadline = time.monotonic() + grace_s
-        codes = {}
-        for n, p in self.procs.items():
-            try:
-                p.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
-            codes[n] = p.returncode
-        return codes
+        return {n: _reap(p, max(0.0, deadline - time.monotonic())) for n, p in self.procs.items()}
+
+
+def _reap(p: subprocess.Popen, timeout_s: float) -> int:
+    """Wait for a process; past ``timeout_s`` SIGKILL its process group. Its exit code."""
+    try:
+        p.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(5)
+    return p.returncode
