@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bags import joint_state, write_raw
 from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
@@ -33,31 +34,6 @@ def make_joint_sets(n: int = 7, *, stamps: bool = True) -> JointSets:
     placements = tuple("placement_a" if j < 4 else "placement_b" for j in range(n))
     stamps_ns = tuple(1_700_000_000_123_456_789 + 2_500_000_000 * j for j in range(n)) if stamps else ()
     return JointSets(q_rad=q, placements=placements, joint_names=NAMES, stamps_ns=stamps_ns)
-
-
-def joint_state(names, positions, *, frame_id: str = "placement_a", stamp_ns: int = 1_000):
-    ts = typestore()
-    types = ts.types
-    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-    return types[JOINT_STATE_TYPE](
-        header=types["std_msgs/msg/Header"](
-            stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id),
-        name=list(names),
-        position=np.array(positions, dtype=np.float64),  # a contiguous copy, as CDR needs
-        velocity=np.zeros(0),
-        effort=np.zeros(0),
-    )
-
-
-def write_raw(path: Path, messages, *, topic: str = JOINT_SETS_TOPIC,
-              msgtype: str = JOINT_STATE_TYPE, storage=StoragePlugin.SQLITE3) -> Path:
-    """A bag written with rosbags directly, bypassing write_joint_sets' checks."""
-    ts = typestore()
-    with Writer(path, version=9, storage_plugin=storage) as writer:
-        conn = writer.add_connection(topic, msgtype, typestore=ts)
-        for i, msg in enumerate(messages):
-            writer.write(conn, 1_000 + i, ts.serialize_cdr(msg, msgtype))
-    return path
 
 
 def storage_file(bag: Path) -> Path:

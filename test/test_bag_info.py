@@ -4,33 +4,22 @@ import json
 
 import numpy as np
 import pytest
-from rosbags.rosbag2 import StoragePlugin, Writer
+from bags import joint_state, point_stamped, write_topics
+from rosbags.rosbag2 import StoragePlugin
 
 from dual_psd_calib.cli.main import main
-from dual_psd_calib.io.bag import summarize, typestore, write_joint_sets
+from dual_psd_calib.io.bag import summarize, write_joint_sets
 from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 def _bag_with_spots(path, joint_sets, spots, storage=StoragePlugin.SQLITE3):
     """A bag with the joint sets and a /psd1/spot stream, written with rosbags directly."""
-    ts = typestore()
-    PointStamped = ts.types["geometry_msgs/msg/PointStamped"]
-    Header, Time, Point = (ts.types[t] for t in ("std_msgs/msg/Header", "builtin_interfaces/msg/Time",
-                                                  "geometry_msgs/msg/Point"))
-    JointState = ts.types["sensor_msgs/msg/JointState"]
-    with Writer(path, version=9, storage_plugin=storage) as w:
-        c_js = w.add_connection("/calibration/joint_sets", "sensor_msgs/msg/JointState", typestore=ts)
-        c_sp = w.add_connection("/psd1/spot", "geometry_msgs/msg/PointStamped", typestore=ts)
-        for j, (q, lab) in enumerate(zip(joint_sets.q_rad, joint_sets.placements)):
-            m = JointState(header=Header(stamp=Time(sec=100 + j, nanosec=0), frame_id=lab),
-                           name=list(joint_sets.joint_names), position=np.asarray(q), velocity=np.zeros(0),
-                           effort=np.zeros(0))
-            w.write(c_js, (100 + j) * 10 ** 9, ts.serialize_cdr(m, "sensor_msgs/msg/JointState"))
-        for k, (x, y) in enumerate(spots):
-            m = PointStamped(header=Header(stamp=Time(sec=100, nanosec=k * 1000), frame_id="psd1"),
-                             point=Point(x=float(x), y=float(y), z=0.0))
-            w.write(c_sp, 100 * 10 ** 9 + k * 1000, ts.serialize_cdr(m, "geometry_msgs/msg/PointStamped"))
-    return path
+    js = [((100 + j) * 10 ** 9, joint_state(joint_sets.joint_names, q, frame_id=lab, stamp_ns=(100 + j) * 10 ** 9))
+          for j, (q, lab) in enumerate(zip(joint_sets.q_rad, joint_sets.placements))]
+    sp = [(100 * 10 ** 9 + k * 1000, point_stamped(x, y, stamp_ns=100 * 10 ** 9 + k * 1000))
+          for k, (x, y) in enumerate(spots)]
+    return write_topics(path, {"/calibration/joint_sets": ("sensor_msgs/msg/JointState", js),
+                               "/psd1/spot": ("geometry_msgs/msg/PointStamped", sp)}, storage=storage)
 
 
 @pytest.fixture(scope="module")

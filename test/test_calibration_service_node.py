@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from bags import ros_joint_state as joint_set_msg
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -19,15 +20,6 @@ from dual_psd_calib.nodes.common import LATCHED
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml"
 BUILTIN = {"use_sim_time", "start_type_description_service"}
 NAMES = [f"joint_{i}" for i in range(1, 7)]
-
-
-def joint_set_msg(q, label, stamp_ns, names=NAMES):
-    m = JointState()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    m.header.frame_id = label
-    m.name = list(names)
-    m.position = [float(v) for v in q]
-    return m
 
 
 class DiagWatch:

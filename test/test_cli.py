@@ -8,11 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rosbags.rosbag2 import Writer
-from rosbags.typesys import Stores, get_typestore
+from bags import joint_state, write_raw
 
 from dual_psd_calib.cli.main import main
-from dual_psd_calib.io.bag import write_joint_sets
+from dual_psd_calib.io.bag import typestore, write_joint_sets
 from dual_psd_calib.sim.simcell import simulate_campaign
 
 CLI = Path(sys.executable).parent / "dual-psd-calib"
@@ -23,24 +22,14 @@ JOINTS = [f"joint_{i}" for i in range(2, 7)]
 
 def write_bag_with_rosbags(path, q, labels, storage="sqlite3", names=None, msgtype="sensor_msgs/msg/JointState"):
     """Write joint sets with rosbags directly (independent of our writer)."""
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    JointState = ts.types["sensor_msgs/msg/JointState"]
-    Header = ts.types["std_msgs/msg/Header"]
-    Time = ts.types["builtin_interfaces/msg/Time"]
     names = names or [f"joint_{i}" for i in range(1, 7)]
-    from rosbags.rosbag2 import StoragePlugin
-    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    with Writer(path, version=9, storage_plugin=plugin) as w:
-        conn = w.add_connection("/calibration/joint_sets", msgtype, typestore=ts)
-        for j, (row, lab) in enumerate(zip(q, labels)):
-            t = 1_000_000_000 * (j + 1)
-            if msgtype == "sensor_msgs/msg/JointState":
-                msg = JointState(header=Header(stamp=Time(sec=j + 1, nanosec=0), frame_id=lab), name=list(names),
-                                 position=np.asarray(row, dtype=np.float64), velocity=np.zeros(0), effort=np.zeros(0))
-            else:
-                msg = ts.types[msgtype](data="hello")
-            w.write(conn, t, ts.serialize_cdr(msg, msgtype))
-    return path
+    if msgtype == "sensor_msgs/msg/JointState":
+        msgs = [joint_state(names, row, frame_id=lab, stamp_ns=1_000_000_000 * (j + 1))
+                for j, (row, lab) in enumerate(zip(q, labels))]
+    else:
+        msgs = [typestore().types[msgtype](data="hello") for _ in zip(q, labels)]
+    return write_raw(path, msgs, msgtype=msgtype, storage=storage,
+                     times_ns=[1_000_000_000 * (j + 1) for j in range(len(msgs))])
 
 
 @pytest.fixture(scope="module")

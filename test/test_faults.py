@@ -81,23 +81,8 @@ def test_item03_write_new_keeps_a_foreign_temporary_and_writes(tmp_path):
 
 def _raw_bag(path, cell, rows, *, storage="sqlite3"):
     """A bag of the given (label, stamp_ns, q) rows, written with rosbags directly (no checks)."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from dual_psd_calib.io.bag import JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore
-    ts = typestore()
-    t = ts.types
-    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
-    with Writer(path, version=9, storage_plugin=plugin) as w:
-        conn = w.add_connection(JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore=ts)
-        for i, (label, stamp, q) in enumerate(rows):
-            sec, ns = divmod(stamp, 1_000_000_000)
-            msg = t[JOINT_STATE_TYPE](
-                header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns),
-                                                frame_id=label),
-                name=list(cell.model.joint_names), position=np.array(q, dtype=np.float64),
-                velocity=np.zeros(0), effort=np.zeros(0))
-            w.write(conn, stamp + i, ts.serialize_cdr(msg, JOINT_STATE_TYPE))
-    return path
+    from bags import write_joint_set_rows
+    return write_joint_set_rows(path, rows, cell.model.joint_names, storage=storage)
 
 
 @pytest.fixture(scope="module")
@@ -266,7 +251,7 @@ def small_fs(tmp_path):
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_item05_live_bag_set_refused_on_a_full_disk_is_not_in_the_bag(small_fs, storage):
-    from test_bag import joint_state
+    from bags import joint_state
 
     from dual_psd_calib.errors import BagError
     from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets, typestore
@@ -333,7 +318,7 @@ def test_item06_a_flipped_byte_in_an_mcap_chunk_is_an_error(tmp_path, cell, camp
     if writer == "offline":
         bag = write_joint_sets(tmp_path / "bag", js, storage="mcap")
     else:                                                  # the recorder's bags: committed set by set
-        from test_bag import joint_state
+        from bags import joint_state
         live = LiveBag(tmp_path, storage="mcap")
         live.add_topic("/calibration/joint_sets", JOINT_STATE_TYPE, latched=True)
         ts = typestore()

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from bags import joint_state_cdr, spot_cdr
 
 from dual_psd_calib.errors import BagError, DataError
 from dual_psd_calib.io.bag import read_joint_sets, summarize
@@ -20,27 +21,6 @@ from dual_psd_calib.io.live_bag import LiveBag
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 JS_TOPIC = "/calibration/joint_sets"
 SPOT_TOPIC = "/psd1/spot"
-
-
-def joint_state_cdr(q, label, stamp_ns):
-    """A JointState serialized by rclpy (rmw_fastrtps), as the recorder writes it."""
-    from rclpy.serialization import serialize_message
-    from sensor_msgs.msg import JointState
-    m = JointState()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    m.header.frame_id = label
-    m.name = NAMES
-    m.position = [float(v) for v in q]
-    return serialize_message(m)
-
-
-def spot_cdr(x, y):
-    from geometry_msgs.msg import PointStamped
-    from rclpy.serialization import serialize_message
-    m = PointStamped()
-    m.header.frame_id = "psd1"
-    m.point.x, m.point.y = float(x), float(y)
-    return serialize_message(m)
 
 
 def test_decode_accepts_rclpy_padding_that_rosbags_rejects():
@@ -158,7 +138,7 @@ KILLED_WRITER = textwrap.dedent("""
     import os, signal, sys
     import numpy as np
     sys.path.insert(0, {test_dir!r})
-    from test_live_bag import joint_state_cdr, spot_cdr
+    from bags import joint_state_cdr, spot_cdr
     from dual_psd_calib.io.live_bag import LiveBag
     bag = LiveBag({out!r}, storage={storage!r})
     bag.add_topic("/calibration/joint_sets", "sensor_msgs/msg/JointState", latched=True, depth=1000)
