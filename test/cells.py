@@ -1,4 +1,5 @@
-"""Sim cells other than the packaged one, written by the tests (an operator's placements, other designs)."""
+"""Sim cells and campaigns for the tests: cells other than the packaged one (an operator's placements,
+other designs), and simulated campaigns shared by the test files."""
 
 from __future__ import annotations
 
@@ -6,7 +7,25 @@ import numpy as np
 import yaml
 
 from dual_psd_calib.core.kinematics import beam
-from dual_psd_calib.sim.simcell import load_cell
+from dual_psd_calib.sim.simcell import OfflineCampaign, SimCell, load_cell, simulate_campaign
+
+_CAMPAIGNS: dict[tuple[int, int], tuple[SimCell, OfflineCampaign]] = {}
+
+
+def simulated(cell: SimCell, seed: int) -> OfflineCampaign:
+    """``simulate_campaign(cell, default_rng(seed))``, simulated once per cell and seed for the whole run.
+
+    Shared by every test that asks for it, so its readings are read-only: a test that wants other
+    readings makes a copy.
+    """
+    key = (id(cell), int(seed))
+    hit = _CAMPAIGNS.get(key)
+    if hit is None or hit[0] is not cell:          # the cell is kept with it: its id is not reused
+        camp = simulate_campaign(cell, np.random.default_rng(seed))
+        for js in (camp.joint_sets, camp.exact_joint_sets):
+            js.q_rad.setflags(write=False)
+        hit = _CAMPAIGNS[key] = (cell, camp)
+    return hit[1]
 
 
 def cell_around_pose(tmp_path, base_cell, q_near_rad, *, design=None, standoff_m: float = 0.3,

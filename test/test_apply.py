@@ -5,6 +5,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.validation import validate
@@ -17,7 +18,7 @@ urdf_mod = pytest.importorskip("urdf_parser_py.urdf", reason="urdfdom-py (requir
 def test_corrected_controller_then_a_short_campaign_and_validate_find_nothing_left(cell):
     """Campaign, identify, move each controller zero so that it reads q + c; a one-placement campaign on the
     corrected arm then finds offsets within 3 sigma of zero, and its beams (nominal model) already on their line."""
-    first = simulate_campaign(cell, np.random.default_rng(11)).joint_sets
+    first = simulated(cell, 11).joint_sets
     res = identify(cell.model, first)
     assert res.ok
     # Reading q + c where the arm read q: the arm's angle
@@ -38,7 +39,7 @@ def test_corrected_controller_then_a_short_campaign_and_validate_find_nothing_le
 def test_ros_side_and_controller_side_are_the_same_pose(cell, rng):
     """The calibrated URDF at the readings q is the nominal URDF at the corrected readings q + c (never both)."""
     from test_cell_view_node import urdf_chain
-    res = identify(cell.model, simulate_campaign(cell, np.random.default_rng(11)).joint_sets)
+    res = identify(cell.model, simulated(cell, 11).joint_sets)
     calibrated = robot_urdf(cell.model, None, res.offsets_rad, None)
     nominal = robot_urdf(cell.model)
     for q in rng.uniform(-2, 2, (10, 6)):

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 from bags import joint_state, point_stamped, write_topics
+from cells import simulated
 from rosbags.rosbag2 import StoragePlugin
 
 from dual_psd_calib.cli.main import main
 from dual_psd_calib.io.bag import summarize, write_joint_sets
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 def _bag_with_spots(path, joint_sets, spots, storage=StoragePlugin.SQLITE3):
@@ -24,7 +24,7 @@ def _bag_with_spots(path, joint_sets, spots, storage=StoragePlugin.SQLITE3):
 
 @pytest.fixture(scope="module")
 def joint_sets(cell):
-    return simulate_campaign(cell, np.random.default_rng(4)).joint_sets
+    return simulated(cell, 4).joint_sets
 
 
 def test_summary_counts_placements_spots_and_time(tmp_path, joint_sets):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import yaml
 from bags import ros_joint_state as joint_set_msg
+from cells import simulated
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -178,9 +179,9 @@ def test_bad_parameters_exit_2(ros, tmp_path, args, what):
 def test_inadequate_model_is_refused_full_scope_accepted(ros, tmp_path):
     """Issue 11: joint sets of a robot off its DH table. model_scope offsets: success=false with the
     adequacy reason and nothing written; model_scope full: success."""
-    from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell(CONFIG.parent / "sim_cell_dh_errors.yaml")
-    data = simulate_campaign(cell, np.random.default_rng(4)).joint_sets
+    data = simulated(cell, 4).joint_sets
     pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)
     base = 1_700_000_000_000_000_000
     for j, (q, label) in enumerate(zip(data.q_rad, data.placements)):

@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+from cells import simulated
 from geometry_msgs.msg import PointStamped
 from rclpy.qos import qos_profile_sensor_data
 from scipy.spatial.transform import Rotation
@@ -17,7 +18,6 @@ from dual_psd_calib.core.geometry import distance_to_line, perpendicular_basis, 
 from dual_psd_calib.core.identification import IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.nodes.common import LATCHED, LATEST
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 
@@ -55,7 +55,7 @@ def urdf_chain(text, q):
 
 def test_markers_and_robot_description(ros, tmp_path, cell):
     t_start = time.monotonic()
-    data = simulate_campaign(cell, np.random.default_rng(5)).joint_sets
+    data = simulated(cell, 5).joint_sets
     config = IdentificationConfig(station_offsets_m=(0.18, 0.26))     # the service below: separation_m 0.08
     expected = identify(cell.model, data, config)
     assert expected.ok

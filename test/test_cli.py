@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from bags import joint_state, write_raw
+from cells import simulated
 
 from dual_psd_calib.cli.main import main
 from dual_psd_calib.io.bag import typestore, write_joint_sets
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 CLI = Path(sys.executable).parent / "dual-psd-calib"
 KEYS = {"converged", "iterations", "n_joint_sets", "n_placements", "parameters", "offsets_rad", "offsets_deg",
@@ -34,7 +34,7 @@ def write_bag_with_rosbags(path, q, labels, storage="sqlite3", names=None, msgty
 
 @pytest.fixture(scope="module")
 def campaign(cell):
-    return simulate_campaign(cell, np.random.default_rng(3))
+    return simulated(cell, 3)
 
 
 @pytest.fixture

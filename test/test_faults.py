@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.errors import InputError
 
@@ -48,8 +49,7 @@ def test_item01_fake_device_link_replaces_a_stale_pty_link(tmp_path):
 def test_item02_report_leaves_an_existing_partial_directory_alone(tmp_path, cell):
     from dual_psd_calib.io.bag import write_joint_sets
     from dual_psd_calib.report.html import build_report
-    from dual_psd_calib.sim.simcell import simulate_campaign
-    bag = write_joint_sets(tmp_path / "bag", simulate_campaign(cell, np.random.default_rng(2)).joint_sets)
+    bag = write_joint_sets(tmp_path / "bag", simulated(cell, 2).joint_sets)
     partial = tmp_path / ".out.partial"
     partial.mkdir()
     (partial / "keep.txt").write_text("mine")
@@ -87,8 +87,7 @@ def _raw_bag(path, cell, rows, *, storage="sqlite3"):
 
 @pytest.fixture(scope="module")
 def campaign_rows(cell):
-    from dual_psd_calib.sim.simcell import simulate_campaign
-    js = simulate_campaign(cell, np.random.default_rng(2)).joint_sets
+    js = simulated(cell, 2).joint_sets
     return [(label, 1_700_000_000_000_000_000 + 1_000_000_000 * j, q)
             for j, (label, q) in enumerate(zip(js.placements, js.q_rad))]
 

@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from cells import simulated
 from scipy.stats import chi2
 
 from dual_psd_calib.cli.main import main
@@ -27,7 +28,7 @@ from dual_psd_calib.core.model import RobotModel, load_model
 from dual_psd_calib.errors import DataError
 from dual_psd_calib.io.bag import write_joint_sets
 from dual_psd_calib.resources import config_path
-from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
+from dual_psd_calib.sim.simcell import load_cell
 
 MODEL = load_model()
 DEG = np.pi / 180
@@ -143,7 +144,7 @@ def test_adequacy_false_alarm_rate_on_nominal_data_and_dof(cell):
     stats, fails = [], 0
     runs = 200
     for seed in range(runs):
-        res = identify(cell.model, simulate_campaign(cell, np.random.default_rng(1000 + seed)).joint_sets)
+        res = identify(cell.model, simulated(cell, 1000 + seed).joint_sets)
         stats.append(res.adequacy["statistic"])
         fails += not res.adequacy["passed"]
     dof = res.adequacy["dof"]

@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.core.design import PoseDesign, aimed_configurations
 from dual_psd_calib.core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
@@ -133,7 +134,7 @@ def test_converges_from_zero_for_large_offsets(cell, seed):
 
 def test_noisy_default_cell_meets_target(cell):
     """3 placements x 9, 0.001 deg encoders, 2 um PSD: every |error| well below 0.01 deg."""
-    camp = simulate_campaign(cell, np.random.default_rng(1))
+    camp = simulated(cell, 1)
     res = identify(cell.model, camp.joint_sets)
     err = np.degrees(res.offsets_rad - cell.offsets_rad)
     assert res.ok
@@ -154,7 +155,7 @@ def test_weighting_matters_on_a_poor_design(cell):
 
 
 def test_result_reports_covariance_structure(cell):
-    camp = simulate_campaign(cell, np.random.default_rng(2))
+    camp = simulated(cell, 2)
     res = identify(cell.model, camp.joint_sets)
     assert res.covariance.shape == (5, 5)
     assert np.allclose(np.diag(res.correlation), 1.0)

@@ -6,6 +6,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from cells import simulated
 from scipy.spatial.transform import Rotation
 
 from dual_psd_calib.core.geometry import matrix_to_rpy, rpy
@@ -13,12 +14,11 @@ from dual_psd_calib.core.identification import MOUNT_PARAMETERS, IdentificationC
 from dual_psd_calib.core.kinematics import beam, fk, urdf_origins
 from dual_psd_calib.core.validation import validate
 from dual_psd_calib.io.outputs import corrected_readings, correction_table, urdf_fragment
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 @pytest.fixture(scope="module")
 def campaign(cell):
-    return simulate_campaign(cell, np.random.default_rng(5))
+    return simulated(cell, 5)
 
 
 def test_rpy_round_trip(rng):

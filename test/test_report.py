@@ -4,13 +4,12 @@ import re
 import shutil
 import subprocess
 
-import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.errors import InputError
 from dual_psd_calib.io.bag import write_joint_sets
 from dual_psd_calib.report.html import STEPS, build_report
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 FIGURES = {"spread.png", "residuals.png", "parameters.png", "coverage.png", "cv.png"}
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -22,7 +21,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 @pytest.fixture(scope="module")
 def report(tmp_path_factory, cell):
     tmp = tmp_path_factory.mktemp("report")
-    bag = write_joint_sets(tmp / "bag", simulate_campaign(cell, np.random.default_rng(2)).joint_sets)
+    bag = write_joint_sets(tmp / "bag", simulated(cell, 2).joint_sets)
     steps = []
     index = build_report(bag, tmp / "out", cell.model, progress=lambda d, n: steps.append((d, n)))
     return bag, index, steps

@@ -4,18 +4,18 @@ import json
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.core.identification import IdentificationConfig, identify, robust_weights
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.errors import DataError
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 BAD = {4: (2, 0.05), 15: (4, -0.08)}         # joint set index -> (joint index, error [deg])
 
 
 @pytest.fixture(scope="module")
 def campaign(cell):
-    return simulate_campaign(cell, np.random.default_rng(3)).joint_sets
+    return simulated(cell, 3).joint_sets
 
 
 def corrupted(js):

@@ -2,17 +2,17 @@
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.core.geometry import unit
 from dual_psd_calib.core.identification import IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.core.scene import DEFAULT_BEAM_LENGTH_M, build_scene
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 @pytest.fixture(scope="module")
 def campaign(cell):
-    data = simulate_campaign(cell, np.random.default_rng(5)).joint_sets
+    data = simulated(cell, 5).joint_sets
     return data, identify(cell.model, data)
 
 

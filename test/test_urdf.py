@@ -8,6 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 import yaml
+from cells import simulated
 from scipy.spatial.transform import Rotation
 from test_cell_view_node import urdf_chain
 
@@ -187,9 +188,8 @@ def test_identify_writes_kinematics_yaml_and_robot_urdf_never_over_a_file(tmp_pa
     from dual_psd_calib.cli.main import main
     from dual_psd_calib.core.identification import IdentificationConfig, identify
     from dual_psd_calib.io.bag import write_joint_sets
-    from dual_psd_calib.sim.simcell import simulate_campaign
 
-    data = simulate_campaign(cell, np.random.default_rng(3)).joint_sets
+    data = simulated(cell, 3).joint_sets
     bag = write_joint_sets(tmp_path / "bag", data)
     kin, urdf = tmp_path / "kin.yaml", tmp_path / "arm.urdf"
     assert main(["identify", str(bag), "--estimate-mount", "--kinematics-yaml", str(kin),

@@ -5,18 +5,18 @@ import json
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.cli.progress import Progress
 from dual_psd_calib.core.identification import identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.core.validation import cross_validate, folds_of, per_configuration, projected_spread, validate
 from dual_psd_calib.errors import DataError
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 
 @pytest.fixture(scope="module")
 def campaign(cell):
-    return simulate_campaign(cell, np.random.default_rng(11)).joint_sets
+    return simulated(cell, 11).joint_sets
 
 
 def test_exact_aimed_poses_have_no_spread_with_the_true_parameters(cell):
