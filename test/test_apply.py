@@ -38,7 +38,7 @@ def test_corrected_controller_then_a_short_campaign_and_validate_find_nothing_le
 
 def test_ros_side_and_controller_side_are_the_same_pose(cell, rng):
     """The calibrated URDF at the readings q is the nominal URDF at the corrected readings q + c (never both)."""
-    from test_cell_view_node import urdf_chain
+    from oracles import urdf_chain
     res = identify(cell.model, simulated(cell, 11).joint_sets)
     calibrated = robot_urdf(cell.model, None, res.offsets_rad, None)
     nominal = robot_urdf(cell.model)

@@ -11,10 +11,10 @@ import yaml
 from bags import ros_joint_state as joint_set_msg
 from cells import simulated
 from diagnostic_msgs.msg import DiagnosticArray
+from oracles import exact_sets
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from test_identification import exact_sets
 
 from dual_psd_calib.nodes.common import LATCHED
 

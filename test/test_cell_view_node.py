@@ -4,14 +4,14 @@ import time
 
 import numpy as np
 import pytest
+from bags import ros_joint_state as joint_set_msg
 from cells import simulated
 from geometry_msgs.msg import PointStamped
+from oracles import urdf_chain
 from rclpy.qos import qos_profile_sensor_data
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from test_calibration_service_node import joint_set_msg
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dual_psd_calib.core.geometry import distance_to_line, perpendicular_basis, unit
@@ -28,29 +28,6 @@ def _pts(m):
 
 def _by_key(msg):
     return {(m.ns, m.id): m for m in msg.markers if m.action == Marker.ADD}
-
-
-def urdf_chain(text, q):
-    """Every link's pose from a URDF by urdfdom-py and scipy: origins and axis rotations composed here."""
-    from urdf_parser_py.urdf import URDF
-    robot = URDF.from_xml_string(text.encode())
-    poses = {robot.get_root(): np.eye(4)}
-    qmap = dict(zip(NAMES, q))
-    pending = list(robot.joints)
-    while pending:
-        j = pending.pop(0)
-        if j.parent not in poses:
-            pending.append(j)
-            continue
-        M = np.eye(4)
-        M[:3, :3] = Rotation.from_euler("xyz", j.origin.rpy).as_matrix()
-        M[:3, 3] = j.origin.xyz
-        if j.type == "revolute":
-            R = np.eye(4)
-            R[:3, :3] = Rotation.from_rotvec(np.asarray(j.axis) * qmap[j.name]).as_matrix()
-            M = M @ R
-        poses[j.child] = poses[j.parent] @ M
-    return poses
 
 
 def test_markers_and_robot_description(ros, tmp_path, cell):

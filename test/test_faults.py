@@ -187,8 +187,8 @@ def _record_when_ready(ros, rec, settle):
 
 
 def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros, tmp_path):
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import Feeder, settle
 
     from dual_psd_calib.io.bag import read_joint_sets
     out = tmp_path / "runs"
@@ -373,7 +373,7 @@ def test_item14_identical_joint_sets_exit_3_for_identify_validate_and_report(tmp
 def test_item11_spot_outside_the_active_area_is_nan_and_counted(ros, tmp_path):
     import math
 
-    from test_psd_serial_node import SerialDriver
+    from feeds import SerialDriver
 
     from dual_psd_calib.device.fake import sample_line
     from dual_psd_calib.device.protocol import checksum, parse_line
@@ -730,7 +730,7 @@ def test_item19_cr_only_line_endings_are_lines_too():
 
 
 def test_item19_serial_driver_reads_a_cr_only_device(ros, tmp_path):
-    from test_psd_serial_node import SerialDriver
+    from feeds import SerialDriver
 
     from dual_psd_calib.device.fake import sample_line
     drv = SerialDriver(ros, tmp_path)
@@ -781,11 +781,11 @@ def test_item09_calibration_service_parameters_at_run_time(ros, tmp_path, cell):
     import json
     import time
 
+    from bags import ros_joint_state as joint_set_msg
+    from oracles import exact_sets
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
-    from test_calibration_service_node import joint_set_msg
-    from test_identification import exact_sets
 
     from dual_psd_calib.nodes.common import LATCHED
     out, new_out = tmp_path / "results", tmp_path / "elsewhere"
@@ -838,8 +838,8 @@ RECORDER_FIXED = {"output_dir": "/tmp", "storage": "bogus", "record_streams": Fa
 
 
 def test_item09_recorder_parameters_at_run_time(ros, tmp_path):
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import Feeder, settle
     ros.procs.start("recorder", "-p", f"output_dir:={tmp_path / 'bags'}", "-p", "spot_max_age_s:=0.6",
                     "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
     clients = _param_clients(ros, "recorder")
@@ -882,8 +882,8 @@ def test_item09_psd_driver_refuses_what_its_mode_does_not_apply(ros, tmp_path):
 
 
 def test_item05_recorder_on_a_full_disk_acknowledges_exactly_what_is_in_its_bags(ros, small_fs):
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import Feeder, settle
 
     from dual_psd_calib.io.bag import read_joint_sets
     mnt, fill = small_fs

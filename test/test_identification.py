@@ -1,12 +1,12 @@
 """Identification: exact recovery, rank facts, weighting, robustness of the solver."""
 
-import dataclasses
 
 import numpy as np
 import pytest
 from cells import simulated
+from oracles import exact_sets
 
-from dual_psd_calib.core.design import PoseDesign, aimed_configurations
+from dual_psd_calib.core.design import PoseDesign
 from dual_psd_calib.core.identification import MOUNT_PARAMETERS, OFFSET_PARAMETERS, IdentificationConfig, identify
 from dual_psd_calib.core.jointsets import JointSets
 from dual_psd_calib.core.model import LaserMount
@@ -14,21 +14,6 @@ from dual_psd_calib.errors import DataError
 from dual_psd_calib.sim.simcell import simulate_campaign
 
 TRUE_DEG = np.array([0.0, 1.2, 0.8, -1.4, -0.6, -1.0])
-
-
-def exact_sets(cell, offsets_rad, mount, design=None, placements=None):
-    """Perfect aimed joint sets of the cell's placements on a robot with these offsets and mount."""
-    cell = dataclasses.replace(cell, offsets_rad=np.asarray(offsets_rad), mount=mount)
-    if design is not None:
-        cell = dataclasses.replace(cell, design=design)
-    qs, labels = [], []
-    for pl in cell.placements[:placements]:
-        c1, d = cell.placed_device(pl).incident_line()
-        poses = aimed_configurations(cell.model, c1, d, cell.first_aimed_pose(pl), cell.design,
-                                     delta=cell.offsets_rad, mount=mount)
-        qs.append(poses.q_rad)
-        labels += [pl.label] * len(poses.q_rad)
-    return JointSets(np.vstack(qs), tuple(labels))
 
 
 @pytest.mark.parametrize("n_placements", [1, 3])

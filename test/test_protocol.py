@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from oracles import framed
 
 from dual_psd_calib.core.sensors import QuadrantPSD
 from dual_psd_calib.device.fake import corrupt, sample_line
@@ -24,11 +25,6 @@ from dual_psd_calib.device.protocol import (
     parse_line,
 )
 from dual_psd_calib.device.spots import DeviceConfig, frame_spots
-
-
-def framed(body: bytes, hh: str | None = None) -> bytes:
-    hh = hh if hh is not None else "%02X" % functools.reduce(operator.xor, body, 0)
-    return b"$" + body + b"*" + hh.encode() + b"\r\n"
 
 
 def test_checksum_is_the_xor_of_the_body(rng):

@@ -8,49 +8,13 @@ import time
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
+from feeds import SerialDriver
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from dual_psd_calib.core.sensors import QuadrantPSD
 from dual_psd_calib.device.fake import PtyDevice, corrupt, sample_line
-from dual_psd_calib.io.cdr import point_stamped
 
 DEEP = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-
-
-class SerialDriver:
-    """psd_driver (mode serial) on a pty, the test's subscribers, and its latest diagnostics."""
-
-    def __init__(self, ros, tmp_path, *params: str, start_device: bool = True):
-        self.ros = ros
-        self.dev = PtyDevice(tmp_path / "psd_port") if start_device else None
-        self.link = tmp_path / "psd_port"
-        self.s1: list[tuple[int, float, float]] = []       # (stamp ns, x, y), decoded from the raw bytes
-        self.s2: list[tuple[int, float, float]] = []
-        self.diag: dict[str, str] = {}
-        self.level = None
-        self.message = ""
-        node = ros.node
-        node.create_subscription(PointStamped, "psd1/spot", lambda d: self.s1.append(point_stamped(d)), DEEP,
-                                 raw=True)
-        node.create_subscription(PointStamped, "psd2/spot", lambda d: self.s2.append(point_stamped(d)), DEEP,
-                                 raw=True)
-        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
-        self.proc = ros.procs.start("psd_driver", "-p", "mode:=serial", "-p", f"port:={self.link}",
-                                    "-p", "reconnect_period_s:=0.2", *params)
-
-    def _on_diag(self, msg):
-        for s in msg.status:
-            if s.name.startswith("psd_driver"):
-                self.diag = {kv.key: kv.value for kv in s.values}
-                self.level = s.level[0] if isinstance(s.level, bytes) else s.level
-                self.message = s.message
-
-    def wait_open(self, timeout=10.0, opens=1):
-        ok = self.ros.spin_until(lambda: self.diag.get("port_state") == "open"
-                                 and int(self.diag.get("reconnects", -1)) >= opens - 1, timeout)
-        assert ok, (self.diag, self.message, self.ros.procs.log("psd_driver"))
 
 
 def test_psd2_and_quadrant_frames_give_the_right_spots(ros, tmp_path, rng):

@@ -7,68 +7,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from geometry_msgs.msg import PointStamped
+from feeds import Feeder, settle
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from dual_psd_calib.io.bag import read_custom_data, read_joint_sets, summarize
-from dual_psd_calib.nodes.common import LATCHED, STREAM
+from dual_psd_calib.nodes.common import LATCHED
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 Q0 = np.array([0.05, 0.3, -0.2, 0.4, 0.6, -0.5])
 TRANSIENT = ("stale", "not full", "too few joint_states")
 BUILTIN = {"use_sim_time", "start_type_description_service"}
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "recorder.params.yaml"
-
-
-class Feeder:
-    """Fake robot driver (200 Hz) and PSD driver (500 Hz) on the test's node."""
-
-    def __init__(self, node, rng):
-        self.node, self.rng = node, rng
-        self.q = Q0.copy()
-        self.velocity = np.zeros(6)
-        self.noise = 2e-6
-        self.names = list(NAMES)
-        self.spot1 = np.zeros(2)
-        self.spot2 = np.zeros(2)
-        self.spots_on = True
-        self.t0 = time.monotonic()
-        self.js_pub = node.create_publisher(JointState, "/joint_states", STREAM)
-        self.s1_pub = node.create_publisher(PointStamped, "/psd1/spot", STREAM)
-        self.s2_pub = node.create_publisher(PointStamped, "/psd2/spot", STREAM)
-        node.create_timer(1 / 200, self.joints)
-        node.create_timer(1 / 500, self.spots)
-
-    def truth(self):
-        return self.q + self.velocity * (time.monotonic() - self.t0)
-
-    def joints(self):
-        q = self.truth() + self.rng.normal(0, self.noise, 6)
-        msg = JointState()
-        msg.header.stamp = self.node.get_clock().now().to_msg()
-        # Reversed order, plus an extra joint: the recorder must pick its six by name.
-        order = [5, 4, 3, 2, 1, 0]
-        msg.name = [self.names[i] for i in order] + ["gripper"]
-        msg.position = [float(q[i]) for i in order] + [0.0]
-        self.js_pub.publish(msg)
-
-    def spots(self):
-        if not self.spots_on:
-            return
-        stamp = self.node.get_clock().now().to_msg()
-        for pub, s, frame in ((self.s1_pub, self.spot1, "psd1"), (self.s2_pub, self.spot2, "psd2")):
-            m = PointStamped()
-            m.header.stamp = stamp
-            m.header.frame_id = frame
-            noisy = s + self.rng.normal(0, 0.5e-6, 2)
-            m.point.x, m.point.y = float(noisy[0]), float(noisy[1])
-            pub.publish(m)
-
-
-def settle(ros, seconds=0.35):
-    end = time.monotonic() + seconds
-    ros.spin_until(lambda: time.monotonic() > end, seconds + 1)
 
 
 def test_recorder(ros, tmp_path):

@@ -9,8 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from test_protocol import framed
-from test_virtual_psd import _by_hand, _near
+from oracles import framed, poses_near, spots_by_hand
 
 from dual_psd_calib.device.sampling import SampleSchedule, SampleTimer
 from dual_psd_calib.device.serial_source import SerialSpotSource
@@ -144,12 +143,12 @@ def test_sim_source_gives_the_spots_the_optics_predict(cell, rng):
     src, out, steady, clock = _sim(cell, noise_m=0.0, rate_hz=200.0)
     names = list(cell.model.joint_names)
     order = [3, 1, 5, 0, 2, 4]                      # by name, in any order
-    for q in _near(cell, pl, 5, 2e-3, rng):
+    for q in poses_near(cell, pl, 5, 2e-3, rng):
         assert src.on_joint_state([names[i] for i in order] + ["gripper"], [q[i] for i in order] + [0.3])
         out.clear()
         src.tick()
         (s1, s2, _), = out
-        h1, h2 = _by_hand(cell, pl, q)
+        h1, h2 = spots_by_hand(cell, pl, q)
         assert np.isfinite(h1).all() and np.isfinite(h2).all()
         np.testing.assert_allclose(s1, h1[0], atol=1e-12)
         np.testing.assert_allclose(s2, h2[0], atol=1e-12)
@@ -202,7 +201,7 @@ def test_sim_source_noise_is_the_one_asked_for(cell):
     steady.t += 0.0499                               # many samples in one measure() call
     src.tick()
     s1 = np.array([s for s, _, _ in out])
-    h1, _ = _by_hand(cell, pl, q)
+    h1, _ = spots_by_hand(cell, pl, q)
     assert len(s1) == len(grid(100.0, 1000.0, 100.0499))
     err = s1 - h1[0]
     assert abs(err.mean()) < 5 * 2e-6 / math.sqrt(err.size)
@@ -237,10 +236,10 @@ def test_sim_source_settings_at_run_time(cell, rng):
     assert src.problem("noise_m", math.nan) and src.problem("rate_hz", 0.0)
     assert src.problem("placement", other.label) is None
     src.set("placement", other.label)
-    q = _near(cell, other, 1, 1e-3, rng)[0]
+    q = poses_near(cell, other, 1, 1e-3, rng)[0]
     src.on_joint_state(cell.model.joint_names, q)
     src.tick()
-    h1, h2 = _by_hand(cell, other, q)
+    h1, h2 = spots_by_hand(cell, other, q)
     np.testing.assert_allclose(out[-1][0], h1[0], atol=1e-12)
     np.testing.assert_allclose(out[-1][1], h2[0], atol=1e-12)
     assert src.health().values["placement"] == other.label

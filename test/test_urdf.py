@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import yaml
 from cells import simulated
+from oracles import urdf_chain
 from scipy.spatial.transform import Rotation
-from test_cell_view_node import urdf_chain
 
 from dual_psd_calib.core.kinematics import beam, fk, frames
 from dual_psd_calib.core.model import LaserMount, RobotModel

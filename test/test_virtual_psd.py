@@ -2,46 +2,18 @@
 
 import numpy as np
 import pytest
+from oracles import poses_near, spots_by_hand
 
-from dual_psd_calib.core.kinematics import beam, fk
+from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.core.optics import spots
 from dual_psd_calib.errors import InputError
 from dual_psd_calib.sim.virtual_psd import VirtualPSD
 
 
-def _by_hand(cell, placement, q):
-    """Spots from first principles: FK at theta = q + theta_home + delta, then ray/plane hits and a mirror."""
-    q = np.atleast_2d(q)
-    T = fk(cell.model, q + cell.offsets_rad)          # delta folded into the readings: independent of beam()
-    o = T[:, :3, 3] + np.einsum("nij,j->ni", T[:, :3, :3], cell.mount.origin_m)
-    d = np.einsum("nij,j->ni", T[:, :3, :3], cell.mount.direction)
-    dev = cell.placed_device(placement)
-    out = []
-    hit = None                                           # PSD1's hit point, the origin of the reflected ray
-    for p, dd, oo in ((dev.psd1, d, o), (dev.psd2, None, None)):
-        if dd is None:                                   # reflect off PSD1 at its hit point
-            n1 = dev.psd1.normal
-            dd = d - 2.0 * (d @ n1)[:, None] * n1
-            oo = hit
-        t = ((p.centre_m - oo) @ p.normal) / (dd @ p.normal)
-        hit = oo + t[:, None] * dd
-        s = (hit - p.centre_m) @ p.axes
-        ok = np.all(np.abs(s) <= p.half_width_m, axis=1) & (t > 0) & (dd @ p.normal < 0)
-        if out:
-            ok &= np.isfinite(out[0][:, 0])
-        out.append(np.where(ok[:, None], s, np.nan))
-    return out
-
-
-def _near(cell, placement, n, scale, rng):
-    q0 = cell.first_aimed_pose(placement)
-    return q0 + rng.normal(0.0, scale, (n, 6))
-
-
 def test_noise_free_equals_independent_computation(cell, rng):
     for pl in cell.placements:
         v = VirtualPSD(cell, pl.label, noise_m=0.0)
-        q = _near(cell, pl, 50, 2e-3, rng)
+        q = poses_near(cell, pl, 50, 2e-3, rng)
         s1, s2 = v.measure(q)
         assert s1.shape == s2.shape == (50, 2)
         # The same composition of the core functions ...
@@ -50,7 +22,7 @@ def test_noise_free_equals_independent_computation(cell, rng):
         np.testing.assert_array_equal(s1, ref.psd1)
         np.testing.assert_array_equal(s2, ref.psd2)
         # ... and first principles.
-        h1, h2 = _by_hand(cell, pl, q)
+        h1, h2 = spots_by_hand(cell, pl, q)
         assert np.isfinite(h1).all() and np.isfinite(h2).all()
         np.testing.assert_allclose(s1, h1, rtol=0, atol=1e-12)
         np.testing.assert_allclose(s2, h2, rtol=0, atol=1e-12)
@@ -111,7 +83,7 @@ def test_outside_active_area_is_nan(cell):
     assert np.isnan(s1[1:]).all() and np.isnan(s2[1:]).all()     # both axes NaN, no noise on NaN
     # A beam that hits PSD1 but misses PSD2's active area: NaN on PSD2 only.
     for scale in np.geomspace(1e-4, 3e-2, 40):
-        qs = _near(cell, pl, 400, scale, np.random.default_rng(2))
+        qs = poses_near(cell, pl, 400, scale, np.random.default_rng(2))
         a, b = VirtualPSD(cell, pl.label, noise_m=0.0).measure(qs)
         one = np.isfinite(a).all(axis=1) & np.isnan(b).all(axis=1)
         if one.any():
@@ -124,7 +96,7 @@ def test_outside_active_area_is_nan(cell):
 
 def test_saturation_clips(cell):
     pl = cell.placements[0]
-    qs = _near(cell, pl, 200, 3e-3, np.random.default_rng(3))
+    qs = poses_near(cell, pl, 200, 3e-3, np.random.default_rng(3))
     free, _ = VirtualPSD(cell, pl.label, noise_m=0.0).measure(qs)
     sat, _ = VirtualPSD(cell, pl.label, noise_m=0.0, saturation_m=1e-3).measure(qs)
     ok = np.isfinite(free).all(axis=1)
