@@ -174,3 +174,34 @@ def test_psd_driver_on_sim_time_stamps_by_clock(ros, cell):
         xy = np.array([m1.point.x, m1.point.y, m2.point.x, m2.point.y])
         np.testing.assert_allclose(xy, expected, rtol=0, atol=1e-12)
     assert ros.procs.stop_all() == {"psd_driver": 0}, ros.procs.log("psd_driver")
+
+
+def test_recorder_follows_use_sim_time_set_at_run_time(ros, tmp_path):
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    out = tmp_path / "bags"
+    ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", "spot_max_age_s:=0.6",
+                    "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
+    world = SimWorld(ros.node, np.random.default_rng(8))
+    setp = ros.node.create_client(SetParameters, "/recorder/set_parameters")
+    req = SetParameters.Request(parameters=[Parameter("use_sim_time", value=True).to_parameter_msg()])
+    assert ros.call(setp, req).results[0].successful
+    world.running = world.feeding = True
+    assert ros.spin_until(lambda: world.diag_stamp_ns >= SIM0_NS, 30), "the recorder never followed /clock"
+    record = ros.node.create_client(Trigger, "/recorder/record")
+    for _ in range(20):
+        r = ros.call(record, Trigger.Request())
+        if r.success or not r.message.startswith(TRANSIENT):
+            break
+        _wall_wait(ros, 0.2)
+    assert r.success, r.message
+    t_end = world.sim_ns
+    assert ros.procs.stop_all() == {"recorder": 0}, ros.procs.log("recorder")
+    (bag,) = sorted(out.glob("calib_*"))
+    (stamp,) = read_joint_sets(bag).stamps_ns
+    assert SIM0_NS < stamp <= t_end
+    with Reader(bag) as reader:
+        spots = [t for conn, t, _ in reader.messages() if conn.topic == "/psd1/spot"]
+    # recorded from the switch on: at sim times once the clock came (none at a wall time: > 1e18 ns)
+    assert spots and max(spots) <= t_end, (min(spots), max(spots), t_end)
