@@ -124,8 +124,7 @@ def test_sample_timer_ends_quietly_when_its_owner_is_shutting_down():
 
     timer = SampleTimer(callback, on_error=errors.append, alive=lambda: alive[0]).start()
     assert called.wait(WAIT_S)
-    timer._thread.join(WAIT_S)
-    assert not timer.running() and errors == []
+    assert timer.join(WAIT_S) and errors == []
 
 
 # -- the simulated device ---------------------------------------------------------------------------------
@@ -261,12 +260,13 @@ def test_sim_source_samples_in_its_own_thread(cell):
     src = SimSpotSource(cell, emit, rate_hz=1000.0)
     src.on_joint_state(cell.model.joint_names, cell.first_aimed_pose(cell.placements[0]))
     src.start()
+    assert src.sampling()
     try:
         assert enough.wait(WAIT_S), len(got)
     finally:
         src.close()
     assert all(b > a for a, b in zip(got, got[1:]))
-    assert not src._timer.running()                  # closed: the thread has ended
+    assert not src.sampling()                        # closed: the thread has ended
 
 
 # -- the serial device ----------------------------------------------------------------------------------

@@ -1,1 +1,2 @@
-"""The real dual-PSD device: serial protocol, port lifecycle, spot decoding, a fake device. No ROS."""
+"""The real dual-PSD device: serial protocol, port lifecycle, spot decoding, the serial spot source, a fake
+device; what every spot source shares (sampling.py). No ROS."""

@@ -169,6 +169,11 @@ class SampleTimer:
     def running(self) -> bool:
         return self._thread.is_alive()
 
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for the thread to end (by stop(), or by itself at shutdown); True if it has."""
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
     def stop(self, timeout: float = 1.0) -> None:
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():

@@ -176,6 +176,10 @@ class SimSpotSource(SpotSource):
     def _sampling_failed(self, exc: BaseException) -> None:
         self._log("error", f"sampling failed: {type(exc).__name__}: {exc}")
 
+    def sampling(self) -> bool:
+        """Whether the sampling thread runs (started and not closed)."""
+        return self._timer is not None and self._timer.running()
+
     def expected_rate_hz(self) -> float | None:
         return self.rate_hz
 
