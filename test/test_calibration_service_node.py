@@ -8,26 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from bags import ros_joint_state as joint_set_msg
+from cells import simulated
 from diagnostic_msgs.msg import DiagnosticArray
+from oracles import exact_sets
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from test_identification import exact_sets
 
 from dual_psd_calib.nodes.common import LATCHED
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml"
 BUILTIN = {"use_sim_time", "start_type_description_service"}
 NAMES = [f"joint_{i}" for i in range(1, 7)]
-
-
-def joint_set_msg(q, label, stamp_ns, names=NAMES):
-    m = JointState()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    m.header.frame_id = label
-    m.name = list(names)
-    m.position = [float(v) for v in q]
-    return m
 
 
 class DiagWatch:
@@ -186,9 +179,9 @@ def test_bad_parameters_exit_2(ros, tmp_path, args, what):
 def test_inadequate_model_is_refused_full_scope_accepted(ros, tmp_path):
     """Issue 11: joint sets of a robot off its DH table. model_scope offsets: success=false with the
     adequacy reason and nothing written; model_scope full: success."""
-    from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
+    from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell(CONFIG.parent / "sim_cell_dh_errors.yaml")
-    data = simulate_campaign(cell, np.random.default_rng(4)).joint_sets
+    data = simulated(cell, 4).joint_sets
     pub = ros.node.create_publisher(JointState, "/calibration/joint_sets", LATCHED)
     base = 1_700_000_000_000_000_000
     for j, (q, label) in enumerate(zip(data.q_rad, data.placements)):

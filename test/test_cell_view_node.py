@@ -4,20 +4,20 @@ import time
 
 import numpy as np
 import pytest
+from bags import ros_joint_state as joint_set_msg
+from cells import simulated
 from geometry_msgs.msg import PointStamped
+from oracles import urdf_chain
 from rclpy.qos import qos_profile_sensor_data
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from test_calibration_service_node import joint_set_msg
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dual_psd_calib.core.geometry import distance_to_line, perpendicular_basis, unit
 from dual_psd_calib.core.identification import IdentificationConfig, identify
 from dual_psd_calib.core.kinematics import beam
 from dual_psd_calib.nodes.common import LATCHED, LATEST
-from dual_psd_calib.sim.simcell import simulate_campaign
 
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 
@@ -30,32 +30,9 @@ def _by_key(msg):
     return {(m.ns, m.id): m for m in msg.markers if m.action == Marker.ADD}
 
 
-def urdf_chain(text, q):
-    """Every link's pose from a URDF by urdfdom-py and scipy: origins and axis rotations composed here."""
-    from urdf_parser_py.urdf import URDF
-    robot = URDF.from_xml_string(text.encode())
-    poses = {robot.get_root(): np.eye(4)}
-    qmap = dict(zip(NAMES, q))
-    pending = list(robot.joints)
-    while pending:
-        j = pending.pop(0)
-        if j.parent not in poses:
-            pending.append(j)
-            continue
-        M = np.eye(4)
-        M[:3, :3] = Rotation.from_euler("xyz", j.origin.rpy).as_matrix()
-        M[:3, 3] = j.origin.xyz
-        if j.type == "revolute":
-            R = np.eye(4)
-            R[:3, :3] = Rotation.from_rotvec(np.asarray(j.axis) * qmap[j.name]).as_matrix()
-            M = M @ R
-        poses[j.child] = poses[j.parent] @ M
-    return poses
-
-
 def test_markers_and_robot_description(ros, tmp_path, cell):
     t_start = time.monotonic()
-    data = simulate_campaign(cell, np.random.default_rng(5)).joint_sets
+    data = simulated(cell, 5).joint_sets
     config = IdentificationConfig(station_offsets_m=(0.18, 0.26))     # the service below: separation_m 0.08
     expected = identify(cell.model, data, config)
     assert expected.ok

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cells import simulated
 
 from dual_psd_calib.errors import InputError
 
@@ -48,8 +49,7 @@ def test_item01_fake_device_link_replaces_a_stale_pty_link(tmp_path):
 def test_item02_report_leaves_an_existing_partial_directory_alone(tmp_path, cell):
     from dual_psd_calib.io.bag import write_joint_sets
     from dual_psd_calib.report.html import build_report
-    from dual_psd_calib.sim.simcell import simulate_campaign
-    bag = write_joint_sets(tmp_path / "bag", simulate_campaign(cell, np.random.default_rng(2)).joint_sets)
+    bag = write_joint_sets(tmp_path / "bag", simulated(cell, 2).joint_sets)
     partial = tmp_path / ".out.partial"
     partial.mkdir()
     (partial / "keep.txt").write_text("mine")
@@ -81,29 +81,13 @@ def test_item03_write_new_keeps_a_foreign_temporary_and_writes(tmp_path):
 
 def _raw_bag(path, cell, rows, *, storage="sqlite3"):
     """A bag of the given (label, stamp_ns, q) rows, written with rosbags directly (no checks)."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from dual_psd_calib.io.bag import JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore
-    ts = typestore()
-    t = ts.types
-    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
-    with Writer(path, version=9, storage_plugin=plugin) as w:
-        conn = w.add_connection(JOINT_SETS_TOPIC, JOINT_STATE_TYPE, typestore=ts)
-        for i, (label, stamp, q) in enumerate(rows):
-            sec, ns = divmod(stamp, 1_000_000_000)
-            msg = t[JOINT_STATE_TYPE](
-                header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns),
-                                                frame_id=label),
-                name=list(cell.model.joint_names), position=np.array(q, dtype=np.float64),
-                velocity=np.zeros(0), effort=np.zeros(0))
-            w.write(conn, stamp + i, ts.serialize_cdr(msg, JOINT_STATE_TYPE))
-    return path
+    from bags import write_joint_set_rows
+    return write_joint_set_rows(path, rows, cell.model.joint_names, storage=storage)
 
 
 @pytest.fixture(scope="module")
 def campaign_rows(cell):
-    from dual_psd_calib.sim.simcell import simulate_campaign
-    js = simulate_campaign(cell, np.random.default_rng(2)).joint_sets
+    js = simulated(cell, 2).joint_sets
     return [(label, 1_700_000_000_000_000_000 + 1_000_000_000 * j, q)
             for j, (label, q) in enumerate(zip(js.placements, js.q_rad))]
 
@@ -203,8 +187,8 @@ def _record_when_ready(ros, rec, settle):
 
 
 def test_item04_recorder_refuses_readings_outside_the_limits_or_overflowing(ros, tmp_path):
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import Feeder, settle
 
     from dual_psd_calib.io.bag import read_joint_sets
     out = tmp_path / "runs"
@@ -266,7 +250,7 @@ def small_fs(tmp_path):
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_item05_live_bag_set_refused_on_a_full_disk_is_not_in_the_bag(small_fs, storage):
-    from test_bag import joint_state
+    from bags import joint_state
 
     from dual_psd_calib.errors import BagError
     from dual_psd_calib.io.bag import JOINT_STATE_TYPE, read_joint_sets, typestore
@@ -333,7 +317,7 @@ def test_item06_a_flipped_byte_in_an_mcap_chunk_is_an_error(tmp_path, cell, camp
     if writer == "offline":
         bag = write_joint_sets(tmp_path / "bag", js, storage="mcap")
     else:                                                  # the recorder's bags: committed set by set
-        from test_bag import joint_state
+        from bags import joint_state
         live = LiveBag(tmp_path, storage="mcap")
         live.add_topic("/calibration/joint_sets", JOINT_STATE_TYPE, latched=True)
         ts = typestore()
@@ -389,7 +373,7 @@ def test_item14_identical_joint_sets_exit_3_for_identify_validate_and_report(tmp
 def test_item11_spot_outside_the_active_area_is_nan_and_counted(ros, tmp_path):
     import math
 
-    from test_psd_serial_node import SerialDriver
+    from feeds import SerialDriver
 
     from dual_psd_calib.device.fake import sample_line
     from dual_psd_calib.device.protocol import checksum, parse_line
@@ -746,7 +730,7 @@ def test_item19_cr_only_line_endings_are_lines_too():
 
 
 def test_item19_serial_driver_reads_a_cr_only_device(ros, tmp_path):
-    from test_psd_serial_node import SerialDriver
+    from feeds import SerialDriver
 
     from dual_psd_calib.device.fake import sample_line
     drv = SerialDriver(ros, tmp_path)
@@ -797,11 +781,11 @@ def test_item09_calibration_service_parameters_at_run_time(ros, tmp_path, cell):
     import json
     import time
 
+    from bags import ros_joint_state as joint_set_msg
+    from oracles import exact_sets
     from sensor_msgs.msg import JointState
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
-    from test_calibration_service_node import joint_set_msg
-    from test_identification import exact_sets
 
     from dual_psd_calib.nodes.common import LATCHED
     out, new_out = tmp_path / "results", tmp_path / "elsewhere"
@@ -854,8 +838,8 @@ RECORDER_FIXED = {"output_dir": "/tmp", "storage": "bogus", "record_streams": Fa
 
 
 def test_item09_recorder_parameters_at_run_time(ros, tmp_path):
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import Feeder, settle
     ros.procs.start("recorder", "-p", f"output_dir:={tmp_path / 'bags'}", "-p", "spot_max_age_s:=0.6",
                     "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")
     clients = _param_clients(ros, "recorder")
@@ -898,8 +882,8 @@ def test_item09_psd_driver_refuses_what_its_mode_does_not_apply(ros, tmp_path):
 
 
 def test_item05_recorder_on_a_full_disk_acknowledges_exactly_what_is_in_its_bags(ros, small_fs):
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import Feeder, settle
 
     from dual_psd_calib.io.bag import read_joint_sets
     mnt, fill = small_fs

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from statistics import NormalDist
 
 import numpy as np
@@ -18,6 +19,7 @@ import pytest
 from dual_psd_calib.cli.main import main
 from dual_psd_calib.core import noise
 from dual_psd_calib.core.jointsets import JointSets
+from dual_psd_calib.core.refusals import TRANSIENT, code_of
 from dual_psd_calib.device.fake import sample_line
 from dual_psd_calib.device.protocol import parse_line
 from dual_psd_calib.io.bag import typestore, write_joint_sets
@@ -376,11 +378,12 @@ def test_report_shows_the_measured_noise(sim_bag, tmp_path, cell, capsys):
 def test_noise_of_a_bag_the_recorder_node_wrote(ros, tmp_path):
     """The real recorder over rclpy, fed joint states (2 urad, 200 Hz) and spots (0.5 um, 500 Hz) of known noise
     by test_recorder_node's Feeder, the arm jumping between four poses: the noise of its bag comes back."""
+    from feeds import Feeder, settle
     from std_srvs.srv import Trigger
-    from test_recorder_node import CONFIG, TRANSIENT, Feeder, settle
 
     out = tmp_path / "runs"
-    ros.procs.start("recorder", "--params-file", str(CONFIG), "-p", f"output_dir:={out}",
+    config = Path(__file__).resolve().parent.parent / "config" / "recorder.params.yaml"
+    ros.procs.start("recorder", "--params-file", str(config), "-p", f"output_dir:={out}",
                     "-p", "spot_max_age_s:=0.6", "-p", "joint_states_max_age_s:=0.6")
     feeder = Feeder(ros.node, np.random.default_rng(21))
     client = ros.node.create_client(Trigger, "/recorder/record")
@@ -391,7 +394,7 @@ def test_noise_of_a_bag_the_recorder_node_wrote(ros, tmp_path):
         settle(ros, 0.4)
         for _ in range(8):                           # a loaded machine can stall a node: retry, as the aimer does
             r = ros.call(client, Trigger.Request())
-            if r.success or not any(w in r.message for w in (*TRANSIENT, "moving")):
+            if r.success or code_of(r.message) not in TRANSIENT:
                 break
             settle(ros, 0.3)
         assert r.success, r.message

@@ -23,9 +23,9 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rclpy.qos import qos_profile_sensor_data
+from screens import expected_cell, marks, squares
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
-from test_watch import expected_cell, marks, squares
 
 from dual_psd_calib.cli.watch import UNICODE, Screen
 
