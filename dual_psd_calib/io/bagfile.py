@@ -503,12 +503,12 @@ def _snapshot_sqlite(p: Path, dst: Path) -> Path | None:
             con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0, isolation_level=None)
             try:
                 con.execute("BEGIN")
-                con.execute("SELECT count(*) FROM sqlite_master").fetchone()     # the shared lock, held
+                con.execute("PRAGMA schema_version").fetchone()     # reads the header: the shared lock, held
                 shutil.copy2(db, dst / db.name)
                 con.execute("COMMIT")
             finally:
                 con.close()
-    except (OSError, sqlite3.Error):
+    except (OSError, sqlite3.Error, ValueError):      # ValueError: sqlite3 decoding a damaged file's text
         shutil.rmtree(dst, ignore_errors=True)
         return None
     return dst
