@@ -169,13 +169,13 @@ def test_rviz_config_is_installed_and_shows_what_is_published():
 
 
 def test_stream_remaps_reach_the_side_node(ros, tmp_path):
-    """The streams are read by calibration_service_view: a global remap moves its subscription too."""
+    """The streams are read by _calibration_service_view: a global remap moves its subscription too."""
     ros.procs.start("calibration_service", "-p", f"output_dir:={tmp_path / 'out'}",
                     "-r", "joint_states:=/arm/joint_states")
 
     def subscribed():
         try:
-            topics = dict(ros.node.get_subscriber_names_and_types_by_node("calibration_service_view", "/"))
+            topics = dict(ros.node.get_subscriber_names_and_types_by_node("_calibration_service_view", "/"))
         except Exception:  # noqa: BLE001 - the node is not up yet
             return False
         return "/arm/joint_states" in topics and "/psd1/spot" in topics and "/joint_states" not in topics

@@ -74,3 +74,16 @@ def test_domain_range_from_the_environment(monkeypatch):
             pick_domain_id()
     monkeypatch.delenv(DOMAIN_RANGE_ENV)
     assert 1 <= pick_domain_id() <= 100
+
+
+def test_a_global_node_rename_keeps_the_helper_nodes_apart(ros, tmp_path):
+    """`ros2 run ... -r __node:=x` renames every node of the process, helpers too, unless they say otherwise:
+    two nodes of one name shared a rosout publisher and the aimer aborted at shutdown (exit -6)."""
+    ros.procs.start("aimer", "-r", "__node:=cell_aimer", name="aimer")
+    ros.procs.start("calibration_service", "-r", "__node:=cell_calib", "-p", f"output_dir:={tmp_path / 'out'}",
+                    name="calibration_service")
+    want = {"cell_aimer", "_cell_aimer_streams", "cell_calib", "_cell_calib_view"}
+    assert ros.spin_until(lambda: want <= set(ros.node.get_node_names()), 30.0), ros.node.get_node_names()
+    assert ros.procs.stop_all() == {"aimer": 0, "calibration_service": 0}
+    for name in ("aimer", "calibration_service"):
+        assert "already registered" not in ros.procs.log(name), ros.procs.log(name)

@@ -20,7 +20,6 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -166,8 +165,7 @@ class AimerNode(CalibNode):
         # `ros2 node list`) spun by a single-threaded executor of its own: rclpy's multi-threaded
         # executor, which the blocking services need, falls behind them (measured: 15 of 500 spot pairs
         # in 2 s, the rest a growing backlog). Global remaps (-r joint_states:=...) apply to it too.
-        self._streams = rclpy.create_node(f"_{self.get_name()}_streams", context=self.context,
-                                          namespace=self.get_namespace())
+        self._streams = common.side_node(self, "streams")
         guard = self._guarded
         self._streams.create_subscription(JointState, common.JOINT_STATES, guard(common.JOINT_STATES, self._on_joints),
                                           common.STREAM_IN)

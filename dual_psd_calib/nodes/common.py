@@ -280,6 +280,17 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+def side_node(parent: Node, suffix: str, **kwargs) -> Node:
+    """A helper node of ``parent``'s process, hidden ('_' names are not listed by `ros2 node list`), named
+    after it: ``_<parent>_<suffix>`` in its namespace. Global remaps (-r joint_states:=...) apply to it,
+    except a global ``__node:=`` (``ros2 run ... -r __node:=x``), which would give both nodes one name:
+    rcl then shares one rosout publisher between them, and destroying one of them at shutdown aborted
+    the process (``terminate called without an active exception``)."""
+    name = f"_{parent.get_name()}_{suffix}"
+    return rclpy.create_node(name, context=parent.context, namespace=parent.get_namespace(),
+                             cli_args=["--ros-args", "-r", f"__node:={name}"], **kwargs)
+
+
 def _rcl_text(exc: BaseException) -> str:
     """rcl's error on one line, without its C source locations (", at /project/src/parse.c:841")."""
     text = re.sub(r",? at /\S+:\d+", "", str(exc))

@@ -17,7 +17,6 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import Point, PointStamped, Vector3
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,7 +29,7 @@ from ..core.jointsets import JointSets
 from ..core.model import RobotModel
 from ..core.scene import Scene, build_scene, calibrated_geometry
 from ..io.urdf import robot_urdf
-from .common import JOINT_STATES, LATEST, PSD1_SPOT, PSD2_SPOT
+from .common import JOINT_STATES, LATEST, PSD1_SPOT, PSD2_SPOT, side_node
 
 # Best effort (hears reliable and best-effort publishers, like common.STREAM_IN), newest message only.
 NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -117,9 +116,7 @@ class CellView:
         self._dirty = True
         self.markers_pub = node.create_publisher(MarkerArray, MARKERS, LATEST)
         self.description_pub = node.create_publisher(String, ROBOT_DESCRIPTION, LATEST)
-        self._side = rclpy.create_node(f"{node.get_name()}_view", context=node.context,
-                                       namespace=node.get_namespace(), start_parameter_services=False,
-                                       enable_rosout=False)
+        self._side = side_node(node, "view", start_parameter_services=False, enable_rosout=False)
         ignore = lambda _msg: None  # noqa: E731 - never called: nothing spins the side node
         self._streams = [self._side.create_subscription(t, topic, ignore, NEWEST) for t, topic in (
             (JointState, JOINT_STATES), (PointStamped, PSD1_SPOT), (PointStamped, PSD2_SPOT))]
