@@ -29,6 +29,8 @@ from .design import PoseDesign, beam_motion, beam_twist_step
 from .geometry import line_deviation, perpendicular_basis
 from .kinematics import beam, beam_jacobians
 from .model import RobotModel
+from .motion import JointMove, MotionLimits
+from .predict import MovePredictor
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,17 @@ def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray) -> np.ndarray:
     return J + np.outer(de - J @ dq, dq) / n
 
 
+# The deviation probe shifts the beam by this at the stations: ~0.3 mm of spot motion, as probe_step_rad.
+PROBE_DEVIATION_M = 3e-4
+# A placement's first aim tries the last placement's device sensitivity (instead of probing) when the
+# nominal beam is within these of that placement's line: the device moved little.
+CARRY_ANGLE_RAD = np.radians(3.0)
+CARRY_DISTANCE_M = 0.02
+# A walk jumps to its predicted end when two consecutive predictions agree within this (per joint):
+# ~0.1 mm at the device, which one servo correction takes out.
+JUMP_AGREEMENT_RAD = 3e-4
+
+
 class CampaignCancelled(AimingError):
     """A cancel request stopped the aim or campaign between two moves; the arm holds where it is."""
 
@@ -104,6 +117,11 @@ class CampaignReport:
     skipped: list[SkippedPoint] = field(default_factory=list)
     cancelled: bool = False
     stopped: str = ""                     # why it ended before the last point (other than a cancel)
+    moves: int = 0                        # every move of the campaign: probing, walking, predicted, servo
+    probes: int = 0                       # image-Jacobian probes (12 moves + 1 back each)
+    iterations: int = 0                   # servo iterations
+    predicted_moves: int = 0              # design points reached in one predicted move
+    motion_s: float = 0.0                 # planned motion time of all moves (0 without motion limits)
 
     @property
     def n_recorded(self) -> int:
@@ -123,7 +141,9 @@ class CampaignReport:
     def to_dict(self) -> dict:
         return {"total": self.total, "recorded": [{"s_m": s, "phi_rad": p} for s, p in self.recorded],
                 "skipped": [p.to_dict() for p in self.skipped], "cancelled": self.cancelled,
-                "stopped": self.stopped}
+                "stopped": self.stopped, "moves": self.moves, "probes": self.probes,
+                "servo_iterations": self.iterations, "predicted_moves": self.predicted_moves,
+                "motion_s": self.motion_s}
 
 
 @dataclass
@@ -147,10 +167,35 @@ class DeviceSensitivity:
 
     def __init__(self, model: RobotModel, q: np.ndarray, J_image: np.ndarray, stations_m=(0.3, 0.36)):
         self.model = model
+        self.stations_m = tuple(stations_m)
         o, d = beam(model, q)
         self.frame = (d, perpendicular_basis(d), o + stations_m[0] * d, o + stations_m[1] * d)
         Jd = self.deviation_jacobian(q)
         self.S = J_image @ np.linalg.pinv(Jd)
+
+    @classmethod
+    def carried(cls, previous: "DeviceSensitivity", q: np.ndarray) -> "DeviceSensitivity":
+        """The previous placement's S in a frame at q: right when the device has moved little since."""
+        new = cls.__new__(cls)
+        new.model = previous.model
+        o, d = beam(previous.model, q)
+        new.frame = (d, perpendicular_basis(d), o + previous.stations_m[0] * d, o + previous.stations_m[1] * d)
+        new.stations_m = previous.stations_m
+        new.S = previous.S.copy()
+        return new
+
+    def line_distance(self, q: np.ndarray) -> tuple[float, float]:
+        """(angle [rad], distance [m] at the first station) between the nominal beam at q and this frame's line."""
+        o, d = beam(self.model, q)
+        u, pa = self.frame[0], self.frame[2]
+        angle = float(np.arccos(np.clip(d @ u, -1.0, 1.0)))
+        w = o + ((pa - o) @ u) / (d @ u) * d - pa       # where the beam crosses the first station's plane
+        return angle, float(np.linalg.norm(w))
+
+    def deviation(self, q: np.ndarray) -> np.ndarray:
+        """The nominal beam's deviation at q from this frame's line (4,) [m]."""
+        o, d = beam(self.model, np.asarray(q)[None])
+        return line_deviation(o, d, *(np.asarray(a)[None] for a in self.frame))[0][0]
 
     def deviation_jacobian(self, q: np.ndarray) -> np.ndarray:
         o, d, J_o, J_d, _ = beam_jacobians(self.model, np.asarray(q)[None])
@@ -171,8 +216,19 @@ class Aimer:
 
     def __init__(self, model: RobotModel, config: AimConfig, move: Callable[[np.ndarray], None],
                  measure: Callable[[], np.ndarray], q0: np.ndarray,
-                 log: Callable[[str], None] | None = None, cancelled: Callable[[], bool] | None = None):
+                 log: Callable[[str], None] | None = None, cancelled: Callable[[], bool] | None = None, *,
+                 predictor: MovePredictor | None = None, limits: MotionLimits | None = None,
+                 prior_sensitivity: DeviceSensitivity | None = None, probe_mode: str = "joints"):
         self.model = model
+        # Recorded poses -> the next move in one go (None: every move walks, measuring the drift).
+        self.predictor = predictor
+        self.limits = limits                     # to time the moves (the time model of a real arm)
+        # The last placement's device sensitivity: tried instead of probing when the beam is near its line.
+        self.prior_sensitivity = prior_sensitivity
+        self.carried = 0                         # placements aimed with a carried sensitivity (no probe)
+        if probe_mode not in ("joints", "deviations"):
+            raise AimingError(f"probe mode must be joints or deviations, got {probe_mode!r}")
+        self.probe_mode = probe_mode             # joints: 12 moves + 1 back; deviations: 4 moves
         self._cancelled = cancelled or (lambda: False)
         self.cfg = config
         self._move = move
@@ -182,6 +238,10 @@ class Aimer:
         self.log = log or (lambda _m: None)
         self.probes = 0
         self.moves = 0
+        self.iterations = 0                      # servo iterations, over every aim
+        self.motion_s = 0.0                      # planned motion time of every move (with limits)
+        self.predicted_moves = 0                 # moves to a design point in one go
+        self.walked_moves = 0                    # moves to a design point walked in steps
 
     # -- primitives ---------------------------------------------------------------------
 
@@ -190,6 +250,8 @@ class Aimer:
         if e.shape != (4,) or not np.isfinite(e).all():
             raise AimingError("spots lost: the beam is not on both PSDs (a NaN spot); jog the robot back "
                               "so the beam hits both sensors, then aim again")
+        if self.predictor is not None and self.sensitivity is not None:
+            self.predictor.observe(self.q, e)        # every stop tells of the arm's drift
         return e
 
     def _check_cancel(self) -> None:
@@ -205,6 +267,8 @@ class Aimer:
             raise AimingError(f"refusing to move: {self.model.joint_names[j]} would reach "
                               f"{np.degrees(q[j]):.2f} deg, within {np.degrees(self.cfg.limit_margin_rad):.1f} deg "
                               "of its limit")
+        if self.limits is not None:
+            self.motion_s += JointMove.plan(self.q, q, self.limits).duration_s
         self._move(q)
         self.moves += 1
         self.q = np.array(q, dtype=float)
@@ -231,6 +295,71 @@ class Aimer:
         self.sensitivity = DeviceSensitivity(self.model, q0, J)
         self.probes += 1
         return J
+
+    def probe_deviations(self) -> np.ndarray:
+        """Measure the device sensitivity S by four one-sided moves that each shift the beam one way.
+
+        J = S @ dDev/dq has only S (4x4) unknown, so four moves suffice where :meth:`probe` takes
+        thirteen: move k displaces the beam by PROBE_DEVIATION_M along axis k of its deviation at the
+        two stations (the minimum-norm joint step on the nominal model), and S's column k is the spot
+        change over that. The arm stays at the last probe pose (the servo goes on from there).
+        """
+        q0 = self.q.copy()
+        frame = DeviceSensitivity(self.model, q0, np.eye(4, 6))     # the frame only: S comes below
+        Jd = frame.deviation_jacobian(q0)
+        e0 = self._spots()
+        dE, dV = np.empty((4, 4)), np.empty((4, 4))
+        for k in range(4):
+            dv = np.zeros(4)
+            dv[k] = PROBE_DEVIATION_M
+            q = q0 + np.linalg.pinv(Jd) @ dv
+            self._go(q)
+            dE[:, k] = self._spots() - e0
+            # The deviation the step really made on the nominal model: a shift at one station alone tilts
+            # the beam, and the arm's second-order motion is a few % of the shift.
+            dV[:, k] = frame.deviation(q) - frame.deviation(q0)
+        if np.linalg.matrix_rank(dE, tol=1e-6 * max(np.abs(dE).max(), 1e-300)) < 4:
+            raise AimingError("probing found fewer than 4 independent spot motions: the beam is grazing a "
+                              "sensor or the spots are saturated; move closer to the aimed pose")
+        frame.S = dE @ np.linalg.inv(dV)
+        self.sensitivity = frame
+        self.probes += 1
+        return frame.S @ Jd
+
+    def _carry_sensitivity(self) -> bool:
+        """Use the previous placement's sensitivity if the device moved little; True when it is taken.
+
+        Only when the nominal beam here is within CARRY_ANGLE_RAD and CARRY_DISTANCE_M of that placement's
+        line, and one servo step with it at least halves the spots' error (the device may have turned
+        about the beam, which the beam alone does not show). Otherwise the arm goes back if the spots
+        were lost, and the caller probes.
+        """
+        prev, self.prior_sensitivity = self.prior_sensitivity, None      # one try per placement
+        if prev is None:
+            return False
+        angle, dist = prev.line_distance(self.q)
+        if angle > CARRY_ANGLE_RAD or dist > CARRY_DISTANCE_M:
+            return False
+        cand = DeviceSensitivity.carried(prev, self.q)
+        e0 = self._spots()
+        q0 = self.q.copy()
+        dq = cap(dls_step(cand.image_jacobian(q0), e0, self.cfg.gain, self.cfg.damping_m_per_rad),
+                 self.cfg.max_step_rad)
+        self._go(q0 + dq)
+        e1 = np.asarray(self._measure(), dtype=float)
+        if e1.shape == (4,) and np.isfinite(e1).all() and np.max(np.abs(e1)) <= 0.5 * np.max(np.abs(e0)):
+            if self.cfg.broyden:
+                cand.update(q0, dq, e1 - e0)
+            self.sensitivity = cand
+            self.carried += 1
+            self.iterations += 1
+            self.log(f"device sensitivity carried over from the last placement (beam {np.degrees(angle):.2f} deg, "
+                     f"{dist * 1e3:.1f} mm from its line): no probe")
+            return True
+        self.log("the last placement's device sensitivity does not fit here: probing")
+        if not (e1.shape == (4,) and np.isfinite(e1).all()):
+            self._go(q0)
+        return False
 
     def jacobian(self) -> np.ndarray:
         if self.sensitivity is None:
@@ -260,14 +389,20 @@ class Aimer:
         dq = dls_step(self.jacobian(), e, self.cfg.gain, self.cfg.damping_m_per_rad, z if np.any(z) else None)
         return cap(dq, self.cfg.max_step_rad)
 
-    def aim(self, tolerance_m: float | None = None, max_iterations: int | None = None) -> AimReport:
-        """Servo until every spot coordinate is within tolerance; probe first if needed."""
+    def aim(self, tolerance_m: float | None = None, max_iterations: int | None = None, *,
+            spots_m: np.ndarray | None = None) -> AimReport:
+        """Servo until every spot coordinate is within tolerance; probe first if needed.
+
+        ``spots_m``: the spots just measured where the arm is (saves a measurement).
+        """
         tol = self.cfg.tolerance_m if tolerance_m is None else tolerance_m
         budget = self.cfg.max_iterations if max_iterations is None else max_iterations
         self._check_cancel()
         if self.sensitivity is None:
-            self.probe()
-        e = self._spots()
+            if not self._carry_sensitivity():
+                self.probe_deviations() if self.probe_mode == "deviations" else self.probe()
+            spots_m = None
+        e = self._spots() if spots_m is None or not np.isfinite(spots_m).all() else np.asarray(spots_m, float)
         history = [float(np.max(np.abs(e)))]
         it = 0
         while np.max(np.abs(e)) > tol:
@@ -275,6 +410,7 @@ class Aimer:
                 raise AimingError(f"aiming did not converge in {budget} iterations: spots still "
                                   f"{np.max(np.abs(e)) * 1e6:.1f} um off (tolerance {tol * 1e6:.1f} um)")
             it += 1
+            self.iterations += 1
             q_before = self.q.copy()
             dq = self._servo(e)
             self._go(self.q + dq)
@@ -293,7 +429,7 @@ class Aimer:
         rep.phase = "aimed"
         return rep
 
-    def move_along_beam(self, ds_m: float, dphi_rad: float) -> int:
+    def move_along_beam(self, ds_m: float, dphi_rad: float, q_from: np.ndarray | None = None) -> np.ndarray | None:
         """Slide/roll the beam by (ds, dphi) in capped steps, compensating the drift as it goes.
 
         The steps follow the nominal robot Jacobian (no device pose needed).
@@ -302,8 +438,14 @@ class Aimer:
         rate (spot change per unit of the move) is measured after each step
         and fed forward, together with a servo correction of the drift so far,
         into the next step. The first step is short, to learn the rate safely.
+
+        With a predictor (and ``q_from``, the aimed pose the move started from), after the first step the
+        rest of the move is tried in one go to the pose the stops so far predict (once per move); the
+        spots measured there are returned (None when the whole move was walked).
         """
         lam, steps, retries = 0.0, 0, 0
+        jumped = q_from is None or self.predictor is None
+        last_target = None
         rate = np.zeros(4)                          # d(spots)/d(lambda) of the drift
         e = self._spots()
         cap_rad = self.cfg.move_step_rad / 4        # learning step
@@ -337,6 +479,17 @@ class Aimer:
             e = e_new
             lam += dlam
             steps += 1
+            if not jumped and lam < 1.0 - 1e-12:
+                # Jump once the prediction has settled: two steps in a row predict the same end pose.
+                target = self.predictor.target(q_from, ds_m, dphi_rad, self.sensitivity)
+                if target is not None and last_target is not None and \
+                        np.max(np.abs(target - last_target)) < JUMP_AGREEMENT_RAD:
+                    jumped = True
+                    e_jump = self._jump(q_from, ds_m, dphi_rad)
+                    if e_jump is not None:
+                        self.walked_moves += 1
+                        return e_jump
+                last_target = target
             # Adapt the step to how well the drift was predicted: the spots
             # must stay well inside the sensors (a few mm).
             off = np.max(np.abs(e))
@@ -344,7 +497,43 @@ class Aimer:
                 cap_rad = max(cap_rad / 2, np.radians(0.25))
             elif off < self.cfg.drift_limit_m / 4:
                 cap_rad = min(cap_rad * 1.5, self.cfg.move_step_rad)
-        return steps
+        self.walked_moves += 1
+        return None
+
+    def move_to(self, ds_m: float, dphi_rad: float) -> np.ndarray | None:
+        """From an aimed pose to the design point (ds, dphi) away: in one move where predicted, else walked.
+
+        With a fit of the recorded poses (:class:`~dual_psd_calib.core.predict.MovePredictor`) the arm
+        goes straight to the predicted aimed pose; should the spots be lost there anyway (a fit that was
+        off), it comes back to where it was and walks (:meth:`move_along_beam`). Returns the spots
+        measured at the end of a predicted move (None after a walk), for the servo to start from.
+        """
+        q_from = self.q.copy()
+        e = self._jump(q_from, ds_m, dphi_rad)
+        if e is not None:
+            return e
+        return self.move_along_beam(ds_m, dphi_rad, q_from=q_from)
+
+    def _jump(self, q_from: np.ndarray, ds_m: float, dphi_rad: float) -> np.ndarray | None:
+        """One move to the predicted aimed pose (ds, dphi) from the aimed q_from; its spots, or None.
+
+        None: no prediction, or the spots were lost there (then the arm is back where it was).
+        """
+        if self.predictor is None:
+            return None
+        target = self.predictor.target(q_from, ds_m, dphi_rad, self.sensitivity)
+        if target is None:
+            return None
+        q_back = self.q.copy()
+        self._go(target)
+        e = np.asarray(self._measure(), dtype=float)
+        if e.shape == (4,) and np.isfinite(e).all():
+            self.predicted_moves += 1
+            self.predictor.observe(self.q, e)
+            return e
+        self.log("the predicted move lost the spots: back, and walking there instead")
+        self._go(q_back)
+        return None
 
     def run_campaign(self, design: PoseDesign, record: Callable[[tuple[float, float]], None],
                      progress: Callable[[int, int, tuple[float, float]], None] | None = None, *,
@@ -360,14 +549,20 @@ class Aimer:
         """
         points = design.grid()
         rep = CampaignReport(total=len(points))
+        start = (self.moves, self.probes, self.iterations, self.motion_s, self.predicted_moves)
+        if self.predictor is not None:
+            self.predictor.start_placement()      # a new line; the offsets fit so far carries over
         s0, phi0 = 0.0, 0.0                     # where the arm is, in design coordinates: the last good pose
         q_good = None
         for k, (s, phi) in enumerate(points):
             try:
+                e = None
                 if (s, phi) != (s0, phi0):
-                    self.move_along_beam(s - s0, phi - phi0)
-                self.aim()
+                    e = self.move_to(s - s0, phi - phi0)
+                self.aim(spots_m=e)
                 record((s, phi))
+                if self.predictor is not None:
+                    self.predictor.add(self.q)
             except CampaignCancelled:
                 rep.cancelled = True
                 break
@@ -395,6 +590,9 @@ class Aimer:
             rep.recorded.append((s, phi))
             if progress is not None:
                 progress(k + 1, len(points), (s, phi))
+        rep.moves, rep.probes, rep.iterations, rep.motion_s, rep.predicted_moves = (
+            self.moves - start[0], self.probes - start[1], self.iterations - start[2],
+            self.motion_s - start[3], self.predicted_moves - start[4])
         if not rep.cancelled and rep.n_recorded < min_poses:
             raise AimingError(f"campaign failed: {rep.summary()}; at least {min_poses} are needed "
                               "(min_poses_per_placement)")

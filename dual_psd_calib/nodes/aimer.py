@@ -36,6 +36,7 @@ from ..core.design import AIMER_DESIGN, PoseDesign, check_design, optimise_desig
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.model import load_model
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
+from ..core.predict import MovePredictor
 from ..core.refusals import TRANSIENT, Refusal, code_of
 from ..core.settling import SpotSettler
 from ..errors import AimingError, CalibError, InputError
@@ -120,6 +121,12 @@ class AimerNode(CalibNode):
             "min_poses_per_placement": declare(self, "min_poses_per_placement", 5,
                                                "a campaign fails when it records fewer poses than this", lo=1,
                                                hi=1000),
+            "predict_moves": declare(self, "predict_moves", True,
+                                     "campaign: go to each design point in one move predicted from the poses "
+                                     "recorded so far (an offsets fit, kept across run_campaign calls, each a new "
+                                     "placement) and reuse the last placement's device sensitivity when the beam "
+                                     "is near its line; false: walk every move in drift-measuring steps and probe "
+                                     "every placement (the former strategy)"),
             "auto_acquire": declare(self, "auto_acquire", True,
                                     "run_campaign acquires first when the spots are not valid at its start"),
             "acquire_radius_m": declare(self, "acquire_radius_m", 0.03,
@@ -160,6 +167,9 @@ class AimerNode(CalibNode):
         self.n_commands = 0
         self.max_command_step_rad = 0.0                    # largest step between consecutive position set points
         self._runs: list[dict] = []                        # campaign reports, for the bag's custom data
+        # What the recorded poses say of the arm, across run_campaign calls (each one a placement).
+        self._predictor = MovePredictor(self.model)
+        self._last_sensitivity = None                      # the last placement's probed device sensitivity
         self._design_used = (self.design, False)
 
         # The 250 Hz streams (750 messages/s) on a hidden helper node ('_' names are not listed by
@@ -425,9 +435,12 @@ class AimerNode(CalibNode):
         with self._cond:
             # Only spots of the arm as it is now count: someone may have jogged it (or moved the device).
             self._arrived_stamp = self._joint_stamp
-        # A new call may follow a new device placement: measure the sensitivity again.
+        # A new call may follow a new device placement: the sensitivity is measured again, unless
+        # predict_moves and the beam is near the last placement's line (then tried, and probed if wrong).
+        predict = self.p["predict_moves"]
         self.aimer = Aimer(self.model, self.cfg, self.move, self.measure, q, log=self.get_logger().info,
-                           cancelled=self._cancel.is_set)
+                           cancelled=self._cancel.is_set, predictor=self._predictor if predict else None,
+                           limits=self.limits, prior_sensitivity=self._last_sensitivity if predict else None)
         return self.aimer
 
     def _publish_campaign(self) -> None:
@@ -526,7 +539,8 @@ class AimerNode(CalibNode):
 
             def progress(k, total, sp):
                 run["recorded"].append({"s_m": sp[0], "phi_rad": sp[1]})
-                self._say(f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg)")
+                self._say(f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg; "
+                          f"{aimer.moves} moves, {aimer.probes} probe, {aimer.iterations} servo iterations so far)")
 
             try:
                 rep = aimer.run_campaign(design, self._record_now, progress=progress, on_skip=skipped,
@@ -535,13 +549,15 @@ class AimerNode(CalibNode):
                 run["stopped"] = str(exc)
                 raise
             finally:
+                self._last_sensitivity = aimer.sensitivity
                 self._publish_campaign()
             run.update(rep.to_dict())
             self._publish_campaign()
             if rep.cancelled:
                 raise CampaignCancelled(f"{rep.summary()}; what was recorded stays")
             return (f"campaign done: {rep.summary()} in {time.monotonic() - t0:.1f} s "
-                    f"({aimer.moves} moves, {aimer.probes} probe)")
+                    f"({aimer.moves} moves, {aimer.probes} probe, {aimer.iterations} servo iterations, "
+                    f"{aimer.predicted_moves} predicted moves, planned motion {aimer.motion_s:.1f} s)")
         return self._run("campaign", go, response)
 
     def _srv_cancel(self, _req, response):
