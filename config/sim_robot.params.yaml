@@ -14,6 +14,10 @@
     max_acceleration_rad_s2: 30.0
     # fraction of the model's rated joint speeds. Range 0.01 .. 1. Read-only (set at start-up).
     velocity_scale: 1.0
+    # after each stop the arm rings down for this long, like a real servo (a damped 10 Hz oscillation from
+    # the move's tracking lag, 0.2 ms at its peak speed), in the readings and the true positions [s]; 0 =
+    # stops dead. Range 0 .. 5. Read-only (set at start-up).
+    settle_time_s: 0.2
     # white noise std of each joint reading, per sample [rad]. Range 0 .. 0.01. Read-only (set at start-
     # up).
     encoder_noise_rad: 1.0e-05

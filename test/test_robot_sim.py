@@ -229,3 +229,38 @@ def test_follower_and_encoder_together(model):
             f.step(DT)
             enc.read(f.q, f.moving)
     assert enc.n_bias_draws == 3
+
+
+def test_ring_down_after_a_stop_lasts_settle_s_and_its_velocity_is_its_derivative(model):
+    from dual_psd_calib.sim.robot_sim import SETTLE_LAG_S
+    f = JointFollower.from_model(model, q0=np.zeros(6), max_acceleration_rad_s2=30.0, settle_s=0.2)
+    target = np.array([0.3, -0.2, 0.1, 0.4, 0.05, -0.6])
+    f.set_target(target)
+    peak = np.zeros(6)
+    run_until_still(f, check=lambda _q, _qd, g: np.maximum(peak, np.abs(g.qd), out=peak))
+    assert np.array_equal(f.q, target)                 # the drive itself is exactly there
+    t, pos, vel = 0.0, [], []
+    while f.settling:
+        p, v = f.residual()
+        pos.append(p)
+        vel.append(v)
+        f.step(DT)
+        t += DT
+        assert t < 1.0
+    assert t == pytest.approx(0.2, abs=2 * DT)         # rings for settle_s, then stops dead
+    assert not np.any(f.residual()[0]) and not np.any(f.residual()[1])
+    pos, vel = np.array(pos), np.array(vel)
+    # Starts at the tracking lag of the move's peak speed, and decays.
+    assert np.allclose(np.abs(pos[0]), SETTLE_LAG_S * peak, rtol=1e-9)
+    assert np.abs(pos[-5:]).max() < 0.05 * np.abs(pos[0]).max()
+    # The reported velocity is the derivative of the reported position (central differences).
+    fd = (pos[2:] - pos[:-2]) / (2 * DT)
+    assert np.abs(fd - vel[1:-1]).max() < 0.05 * np.abs(vel).max()
+    # Without settle_s the arm stops dead.
+    g = JointFollower.from_model(model, q0=np.zeros(6), max_acceleration_rad_s2=30.0)
+    g.set_target(target)
+    run_until_still(g)
+    g.step(DT)
+    assert not g.settling and not np.any(g.residual()[0])
+    with pytest.raises(InputError):
+        JointFollower.from_model(model, settle_s=-0.1)

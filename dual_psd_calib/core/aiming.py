@@ -226,6 +226,10 @@ class Aimer:
         # The last placement's device sensitivity: tried instead of probing when the beam is near its line.
         self.prior_sensitivity = prior_sensitivity
         self.carried = 0                         # placements aimed with a carried sensitivity (no probe)
+        # Predicted moves land within tens of um, where a servo step's spot change is a few times the
+        # noise: a secant update from it would corrupt S (measured on the DH-error cell: 156 servo
+        # iterations for 50 poses with every update, 69 without). Only well-above-noise steps update S.
+        self.broyden_min_m = 25 * config.tolerance_m if predictor is not None else 0.0
         if probe_mode not in ("joints", "deviations"):
             raise AimingError(f"probe mode must be joints or deviations, got {probe_mode!r}")
         self.probe_mode = probe_mode             # joints: 12 moves + 1 back; deviations: 4 moves
@@ -415,7 +419,7 @@ class Aimer:
             dq = self._servo(e)
             self._go(self.q + dq)
             e_new = self._spots()
-            if self.cfg.broyden:
+            if self.cfg.broyden and np.max(np.abs(e_new - e)) > self.broyden_min_m:
                 self.sensitivity.update(q_before, dq, e_new - e)
             e = e_new
             history.append(float(np.max(np.abs(e))))

@@ -125,8 +125,9 @@ class AimerNode(CalibNode):
                                      "campaign: go to each design point in one move predicted from the poses "
                                      "recorded so far (an offsets fit, kept across run_campaign calls, each a new "
                                      "placement) and reuse the last placement's device sensitivity when the beam "
-                                     "is near its line; false: walk every move in drift-measuring steps and probe "
-                                     "every placement (the former strategy)"),
+                                     "is near its line, else probe it by 4 moves (aim, acquire and campaign); "
+                                     "false: walk every move in drift-measuring steps and probe every joint, 13 "
+                                     "moves (the former strategy)"),
             "auto_acquire": declare(self, "auto_acquire", True,
                                     "run_campaign acquires first when the spots are not valid at its start"),
             "acquire_radius_m": declare(self, "acquire_radius_m", 0.03,
@@ -440,7 +441,8 @@ class AimerNode(CalibNode):
         predict = self.p["predict_moves"]
         self.aimer = Aimer(self.model, self.cfg, self.move, self.measure, q, log=self.get_logger().info,
                            cancelled=self._cancel.is_set, predictor=self._predictor if predict else None,
-                           limits=self.limits, prior_sensitivity=self._last_sensitivity if predict else None)
+                           limits=self.limits, prior_sensitivity=self._last_sensitivity if predict else None,
+                           probe_mode="deviations" if predict else "joints")
         return self.aimer
 
     def _publish_campaign(self) -> None:

@@ -3,7 +3,8 @@
 Stands in for a robot driver: takes position commands
 (``forward_position_controller/commands``) or joint trajectories
 (``joint_trajectory_controller/joint_trajectory``), moves a simulated arm
-within its velocity, acceleration and joint limits, and publishes the noisy
+within its velocity, acceleration and joint limits (ringing down for
+``settle_time_s`` after each stop, like a real servo), and publishes the noisy
 encoder readings on ``joint_states`` and the noise-free positions on
 ``sim/true_joint_states`` (for the virtual PSD), at ``rate_hz``.
 The true joint offsets of the sim cell are not used here.
@@ -47,7 +48,8 @@ class SimRobot(CalibNode):
         self._joints = JointStateMap(self.joint_names, exact=True)
         q0 = self._initial_positions(p)
         self.follower = JointFollower.from_model(self.model, q0, velocity_scale=p["velocity_scale"],
-                                                 max_acceleration_rad_s2=p["max_acceleration_rad_s2"])
+                                                 max_acceleration_rad_s2=p["max_acceleration_rad_s2"],
+                                                 settle_s=p["settle_time_s"])
         self.encoder = EncoderModel(n_joints=len(self.joint_names), noise_rad=p["encoder_noise_rad"],
                                     bias_rad=p["encoder_bias_rad"], resolution_rad=p["encoder_resolution_rad"],
                                     seed=p["seed"])
@@ -92,6 +94,11 @@ class SimRobot(CalibNode):
                                                lo=0.1, hi=1000.0, read_only=True)
         d["velocity_scale"] = declare(self, "velocity_scale", 1.0,
                                       "fraction of the model's rated joint speeds", lo=0.01, hi=1.0, read_only=True)
+        d["settle_time_s"] = declare(self, "settle_time_s", 0.2,
+                                     "after each stop the arm rings down for this long, like a real servo (a "
+                                     "damped 10 Hz oscillation from the move's tracking lag, 0.2 ms at its peak "
+                                     "speed), in the readings and the true positions [s]; 0 = stops dead",
+                                     lo=0.0, hi=5.0, read_only=True)
         d["encoder_noise_rad"] = declare(self, "encoder_noise_rad", 1e-5,
                                          "white noise std of each joint reading, per sample [rad]",
                                          lo=0.0, hi=0.01, read_only=True)
@@ -221,10 +228,12 @@ class SimRobot(CalibNode):
         f = self.follower
         moving = f.moving
         stamp = self.get_clock().now().to_msg()
-        velocity = f.qd.tolist()
-        readings = JointState(name=self.joint_names, position=self.encoder.read(f.q, moving).tolist(),
+        ring_q, ring_qd = f.residual()                  # the ring-down after a stop (settle_time_s)
+        q = f.q + ring_q
+        velocity = (f.qd + ring_qd).tolist()
+        readings = JointState(name=self.joint_names, position=self.encoder.read(q, moving).tolist(),
                               velocity=velocity)
-        truth = JointState(name=self.joint_names, position=f.q.tolist(), velocity=velocity)
+        truth = JointState(name=self.joint_names, position=q.tolist(), velocity=velocity)
         readings.header.stamp = truth.header.stamp = stamp
         self.pub_states.publish(readings)
         self.pub_true.publish(truth)
@@ -262,6 +271,7 @@ class SimRobot(CalibNode):
             "publish rate requested [Hz]": f"{self.params['rate_hz']:g}",
             "command interface": self.params["command_interface"],
             "settled for [s]": f"{self.follower.settled_for_s:.3f}",
+            "settling": self.follower.settling,
         }
 
 

@@ -9,7 +9,9 @@ angle is q + theta_home + delta, which does not concern the drive.
   overshoot), inside the joint limits (targets beyond them are clamped and
   reported).  A target is either a set point (:meth:`~JointFollower.set_target`)
   or a timed trajectory, interpolated linearly in time and then held
-  (:meth:`~JointFollower.set_trajectory`).
+  (:meth:`~JointFollower.set_trajectory`). With ``settle_s`` > 0 the arm
+  rings down after each stop, like a real servo: a damped oscillation from
+  the move's tracking lag, zero after ``settle_s`` (:meth:`~JointFollower.residual`).
 * :class:`EncoderModel` -- what the controller reads: true + bias + white
   noise, quantised.  The bias is redrawn each time the arm comes to rest
   after a motion: the reading at a pose repeats only to within ``bias_rad``.
@@ -29,6 +31,12 @@ from ..core.checks import non_negative, vector
 from ..errors import InputError
 
 __all__ = ["JointFollower", "EncoderModel", "bang_bang_time"]
+
+# The ring-down after a stop (JointFollower.settle_s): it starts from the move's tracking lag, this
+# long at its peak speed (0.2 ms: 9e-5 rad, tens of um at the tool, from 0.44 rad/s), and
+# oscillates at a structural mode of this frequency.
+SETTLE_LAG_S = 2e-4
+SETTLE_HZ = 10.0
 
 
 def bang_bang_time(distance_rad, max_velocity_rad_s, max_acceleration_rad_s2) -> np.ndarray:
@@ -56,6 +64,8 @@ class JointFollower:
     q0: np.ndarray | None = None
     tolerance_rad: float = 1e-9           # snap to the target within this, when slow
     velocity_eps_rad_s: float = 1e-9      # |qd| above this counts as moving
+    # After each stop the arm rings down for this long, like a real servo (0 = stops dead): see residual_rad.
+    settle_s: float = 0.0
 
     q: np.ndarray = field(init=False)
     qd: np.ndarray = field(init=False)
@@ -77,6 +87,7 @@ class JointFollower:
         self.max_acceleration_rad_s2 = self._positive_per_joint("max_acceleration_rad_s2",
                                                                 self.max_acceleration_rad_s2)
         self.tolerance_rad = non_negative("tolerance_rad", self.tolerance_rad)
+        self.settle_s = non_negative("settle_s", self.settle_s)
         self.velocity_eps_rad_s = non_negative("velocity_eps_rad_s", self.velocity_eps_rad_s)
         if self.q0 is None:
             q0 = np.clip(np.zeros(n), self.lower_rad, self.upper_rad)
@@ -96,6 +107,9 @@ class JointFollower:
         self._traj_t: np.ndarray | None = None       # absolute follower times (K,)
         self._traj_q: np.ndarray | None = None       # points (K, n)
         self._was_still = True
+        self._peak_speed = np.zeros(n)                  # per joint, during the current move
+        self._ring_t: float | None = None               # time since the last stop, while ringing down
+        self._ring_amp = np.zeros(n)
 
     def _positive_per_joint(self, name: str, value) -> np.ndarray:
         v = np.broadcast_to(np.asarray(value, dtype=float), self.lower_rad.shape).copy() \
@@ -106,13 +120,13 @@ class JointFollower:
 
     @classmethod
     def from_model(cls, model, q0=None, *, velocity_scale: float = 1.0,
-                   max_acceleration_rad_s2: float = 30.0) -> "JointFollower":
+                   max_acceleration_rad_s2: float = 30.0, settle_s: float = 0.0) -> "JointFollower":
         """A follower with a RobotModel's joint limits and rated speeds (times ``velocity_scale``)."""
         if not (0.0 < velocity_scale <= 1.0):
             raise InputError(f"velocity_scale must be in (0, 1], got {velocity_scale!r}")
         return cls(lower_rad=model.lower_rad, upper_rad=model.upper_rad,
                    max_velocity_rad_s=np.asarray(model.max_velocity_rad_s) * velocity_scale,
-                   max_acceleration_rad_s2=max_acceleration_rad_s2, q0=q0)
+                   max_acceleration_rad_s2=max_acceleration_rad_s2, q0=q0, settle_s=settle_s)
 
     # ------------------------------------------------------------------ state
     @property
@@ -239,7 +253,39 @@ class JointFollower:
         # Time at rest since the step in which the arm came to rest.
         still = not self.moving
         self.settled_for_s = self.settled_for_s + dt if (still and self._was_still) else 0.0
+        if self.settle_s > 0:
+            if not still:
+                self._peak_speed = np.maximum(self._peak_speed, np.abs(self.qd))
+                self._ring_t = None
+            elif not self._was_still:               # just stopped: ring down from the move's tracking lag
+                self._ring_t, self._ring_amp = 0.0, SETTLE_LAG_S * self._peak_speed
+                self._peak_speed = np.zeros(self.n_joints)
+            elif self._ring_t is not None:
+                self._ring_t += dt
+                if self._ring_t >= self.settle_s:
+                    self._ring_t = None
         self._was_still = still
+
+    @property
+    def settling(self) -> bool:
+        """At rest on the drive's side but still ringing down (settle_s after the stop)."""
+        return self._ring_t is not None
+
+    def residual(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) of the ring-down added to q and qd after a stop [rad, rad/s].
+
+        A damped oscillation at SETTLE_HZ from the move's tracking lag (SETTLE_LAG_S times its peak speed,
+        per joint), its envelope (1 - t/T) exp(-4 t/T) reaching exactly zero at T = settle_s.
+        """
+        if self._ring_t is None:
+            z = np.zeros(self.n_joints)
+            return z, z
+        t, T, w = self._ring_t, self.settle_s, 2.0 * np.pi * SETTLE_HZ
+        env = (1.0 - t / T) * np.exp(-4.0 * t / T)
+        denv = (-1.0 / T - 4.0 / T * (1.0 - t / T)) * np.exp(-4.0 * t / T)
+        pos = self._ring_amp * env * np.cos(w * t)
+        vel = self._ring_amp * (denv * np.cos(w * t) - env * w * np.sin(w * t))
+        return pos, vel
 
 
 @dataclass

@@ -313,14 +313,16 @@ class AimedCampaign:
     joint_sets: JointSets                # the recorded readings (encoder noise added)
     reports: list                        # one core.aiming.CampaignReport per placement
     probes: list[int]                    # probes per placement (0: the sensitivity was carried over)
+    arm_moves: list[int]                 # moves the arm made per placement (counted by the arm, not the aimer)
+    exact_q_rad: np.ndarray              # (N, 6) where the arm really was at each record (no encoder noise)
 
 
 def aimed_campaign(cell: SimCell, *, predict: bool = True, psd_noise_m: float = 0.6e-6, seed: int = 0,
-                   config=None) -> AimedCampaign:
+                   config=None, predictor=None, log=None) -> AimedCampaign:
     """Every placement's design walked by the aimer (core.aiming.Aimer, as the node runs it) on the true cell.
 
     The arm is instant and exact (the true kinematics at the commanded readings); the spots are the true
-    optics plus white noise. ``predict``: one MovePredictor across the placements and the device
+    optics plus white noise. ``predict``: one MovePredictor (or ``predictor``) across the placements and the device
     sensitivity carried from one to the next, or else probed by four moves (the node's ``predict_moves``);
     False walks every move and probes every joint (the former strategy).
     """
@@ -329,29 +331,33 @@ def aimed_campaign(cell: SimCell, *, predict: bool = True, psd_noise_m: float = 
     from ..core.optics import spots
     from ..core.predict import MovePredictor
     rng = np.random.default_rng(seed)
-    predictor = MovePredictor(cell.model) if predict else None
+    predictor = (predictor or MovePredictor(cell.model)) if predict else None
     config = config or AimConfig()
-    qs, labels, reports, probes, prior = [], [], [], [], None
+    qs, exact, labels, reports, probes, arm_moves, prior = [], [], [], [], [], [], None
     q_now = None
     for pl in cell.placements:
         dev = cell.placed_device(pl)
-        state = {"q": cell.start_pose(pl, near=q_now)}
+        state = {"q": cell.start_pose(pl, near=q_now), "moves": 0}
 
         def move(q, state=state):
             state["q"] = np.array(q, dtype=float)
+            state["moves"] += 1
 
         def measure(state=state, dev=dev):
             o, d = beam(cell.truth_model, state["q"], cell.offsets_rad, cell.mount)
             return spots(dev, o[None], d[None]).vector[0] + rng.normal(0.0, psd_noise_m, 4)
 
         def record(_sp, state=state, label=pl.label):
+            exact.append(state["q"].copy())
             qs.append(state["q"] + rng.normal(0.0, cell.encoder_noise_rad, 6))
             labels.append(label)
 
         aimer = Aimer(cell.model, config, move, measure, state["q"], predictor=predictor, prior_sensitivity=prior,
-                      probe_mode="deviations" if predict else "joints")
+                      probe_mode="deviations" if predict else "joints", log=log)
         reports.append(aimer.run_campaign(cell.design, record))
         probes.append(aimer.probes)
+        arm_moves.append(state["moves"])
         prior = aimer.sensitivity if predict else None
         q_now = state["q"]
-    return AimedCampaign(JointSets(np.array(qs), tuple(labels), cell.model.joint_names), reports, probes)
+    return AimedCampaign(JointSets(np.array(qs), tuple(labels), cell.model.joint_names), reports, probes,
+                         arm_moves, np.array(exact))
