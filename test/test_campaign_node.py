@@ -208,7 +208,7 @@ def test_trajectory_interface_times_its_points_from_the_limits(ros, cell):
     assert ros.spin_until(lambda: seen["spot"], 60.0)
     res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 120.0)
     assert res.success, res.message
-    assert len(trajs) >= 12                                     # the probing moves, then the servo steps
+    assert len(trajs) >= 5                                      # the 4 probing moves, then the servo steps
     v_lim = 0.2 * cell.model.max_velocity_rad_s
     for tr in trajs:
         assert list(tr.joint_names) == list(cell.model.joint_names)
@@ -217,3 +217,82 @@ def test_trajectory_interface_times_its_points_from_the_limits(ros, cell):
         assert np.all(np.diff(t) > 0) and t[0] > 0
         if len(q) > 1:
             assert np.all(np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None] <= v_lim * (1 + 1e-3))
+
+
+def _jog(ros, q_goal, velocity_scale=0.2):
+    """Stream set points to q_goal as an operator's jog would (sim_robot is strict), and wait until still there."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from dual_psd_calib.core.model import load_model
+    from dual_psd_calib.core.motion import CommandStreamer, JointMove, MotionLimits
+    state = {"q": None, "qd": None}
+
+    def on(m):
+        state.update(q=np.array(m.position), qd=np.array(m.velocity))
+    sub = ros.node.create_subscription(JointState, "/joint_states", on, 10)
+    cmd = ros.node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
+    assert ros.spin_until(lambda: state["q"] is not None, 10.0)
+    limits = MotionLimits.from_model(load_model(), velocity_scale, 1.0)
+    streamer = CommandStreamer(JointMove.plan(state["q"], q_goal, limits), limits, 1.0 / 250)
+    hold = 2
+    while not streamer.done or hold:
+        hold -= streamer.done
+        cmd.publish(Float64MultiArray(data=[float(v) for v in streamer.next(state["q"])]))
+        t = time.monotonic() + 1.0 / 250
+        ros.spin_until(lambda: time.monotonic() >= t, 1.0, step=0.002)
+    assert ros.spin_until(lambda: np.max(np.abs(state["q"] - q_goal)) < 2e-4 and np.max(np.abs(state["qd"])) < 1e-3,
+                          60.0)
+    ros.node.destroy_subscription(sub)
+    ros.node.destroy_publisher(cmd)
+
+
+def _counts(message):
+    """(moves, probes, servo iterations, predicted moves) from run_campaign's answer."""
+    import re
+    m = re.search(r"\((\d+) moves, (\d+) probe, (\d+) servo iterations, (\d+) predicted moves", message)
+    assert m, message
+    return tuple(int(v) for v in m.groups())
+
+
+def test_two_placements_over_ros_take_at_most_3_moves_per_pose_after_the_first_probe(ros, cell, tmp_path):
+    """The packaged cell's first two placements, one run_campaign each (sim_robot strict, ringing down 0.2 s
+    after each stop): after the first placement's probing, at most 3 moves per recorded pose, counted by the
+    aimer's answers and cross-checked with its per-pose progress and the campaign record in the bag's metadata."""
+    from rcl_interfaces.msg import Parameter as ParamMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from std_srvs.srv import Trigger
+    _graph(ros, cell.path, tmp_path, relay=False)
+    seen = _listen(ros)
+    run = ros.node.create_client(Trigger, "/aimer/run_campaign")
+    assert ros.spin_until(lambda: seen["spot"], 60.0)
+    answers = []
+    for k, pl in enumerate(cell.placements[:2]):
+        if k:
+            req = SetParameters.Request(parameters=[ParamMsg(name="placement", value=ParameterValue(
+                type=ParameterType.PARAMETER_STRING, string_value=pl.label))])
+            assert ros.call(ros.node.create_client(SetParameters, "/psd_driver/set_parameters"), req,
+                            10.0).results[0].successful
+            assert ros.call(ros.node.create_client(Trigger, "/recorder/next_placement"), Trigger.Request(),
+                            10.0).success
+            _jog(ros, cell.start_pose(pl, near=np.array(seen["sets"][-1].position)))
+        res = ros.call(run, Trigger.Request(), 300.0)
+        assert res.success and "9 of 9 poses recorded" in res.message, res.message
+        answers.append(_counts(res.message))
+    (m1, p1, i1, pr1), (m2, p2, i2, pr2) = answers
+    assert p1 == 1 and p2 <= 1                                   # at most one probe per placement
+    assert (m1 - 4 * p1 + m2) / 18 <= 3.0, answers               # a probe by deviations is 4 moves
+    assert pr1 >= 6 and pr2 == 8, answers                        # the second placement: every move predicted
+    assert len(seen["sets"]) == 18
+    # The per-pose progress counts the same moves (the last pose's count is the answer's).
+    posed = [m for m in seen["progress"] if " recorded (" in m]
+    assert len(posed) == 18
+    import re
+    so_far = [int(re.search(r"; (\d+) moves", m).group(1)) for m in posed]
+    assert so_far[8] == m1 and so_far[17] == m2 and all(b >= a for a, b in zip(so_far[9:], so_far[10:]))
+    ros.spin_until(lambda: seen["campaign"] is not None and len(seen["campaign"]["runs"]) == 2
+                   and "moves" in seen["campaign"]["runs"][-1], 5.0)
+    runs = seen["campaign"]["runs"]
+    assert [r["moves"] for r in runs] == [m1, m2] and [r["servo_iterations"] for r in runs] == [i1, i2]
+    assert all(r["motion_s"] > 0 for r in runs)

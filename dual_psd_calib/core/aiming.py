@@ -83,15 +83,14 @@ def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray) -> np.ndarray:
     return J + np.outer(de - J @ dq, dq) / n
 
 
+# A walk in predicted steps gives up (and walks the rest measuring the drift) after this many.
+PREDICTED_WALK_STEPS = 8
 # The deviation probe shifts the beam by this at the stations: ~0.3 mm of spot motion, as probe_step_rad.
 PROBE_DEVIATION_M = 3e-4
 # A placement's first aim tries the last placement's device sensitivity (instead of probing) when the
 # nominal beam is within these of that placement's line: the device moved little.
 CARRY_ANGLE_RAD = np.radians(3.0)
 CARRY_DISTANCE_M = 0.02
-# A walk jumps to its predicted end when two consecutive predictions agree within this (per joint):
-# ~0.1 mm at the device, which one servo correction takes out.
-JUMP_AGREEMENT_RAD = 3e-4
 
 
 class CampaignCancelled(AimingError):
@@ -433,7 +432,7 @@ class Aimer:
         rep.phase = "aimed"
         return rep
 
-    def move_along_beam(self, ds_m: float, dphi_rad: float, q_from: np.ndarray | None = None) -> np.ndarray | None:
+    def move_along_beam(self, ds_m: float, dphi_rad: float) -> int:
         """Slide/roll the beam by (ds, dphi) in capped steps, compensating the drift as it goes.
 
         The steps follow the nominal robot Jacobian (no device pose needed).
@@ -443,13 +442,8 @@ class Aimer:
         and fed forward, together with a servo correction of the drift so far,
         into the next step. The first step is short, to learn the rate safely.
 
-        With a predictor (and ``q_from``, the aimed pose the move started from), after the first step the
-        rest of the move is tried in one go to the pose the stops so far predict (once per move); the
-        spots measured there are returned (None when the whole move was walked).
         """
         lam, steps, retries = 0.0, 0, 0
-        jumped = q_from is None or self.predictor is None
-        last_target = None
         rate = np.zeros(4)                          # d(spots)/d(lambda) of the drift
         e = self._spots()
         cap_rad = self.cfg.move_step_rad / 4        # learning step
@@ -483,17 +477,6 @@ class Aimer:
             e = e_new
             lam += dlam
             steps += 1
-            if not jumped and lam < 1.0 - 1e-12:
-                # Jump once the prediction has settled: two steps in a row predict the same end pose.
-                target = self.predictor.target(q_from, ds_m, dphi_rad, self.sensitivity)
-                if target is not None and last_target is not None and \
-                        np.max(np.abs(target - last_target)) < JUMP_AGREEMENT_RAD:
-                    jumped = True
-                    e_jump = self._jump(q_from, ds_m, dphi_rad)
-                    if e_jump is not None:
-                        self.walked_moves += 1
-                        return e_jump
-                last_target = target
             # Adapt the step to how well the drift was predicted: the spots
             # must stay well inside the sensors (a few mm).
             off = np.max(np.abs(e))
@@ -501,8 +484,7 @@ class Aimer:
                 cap_rad = max(cap_rad / 2, np.radians(0.25))
             elif off < self.cfg.drift_limit_m / 4:
                 cap_rad = min(cap_rad * 1.5, self.cfg.move_step_rad)
-        self.walked_moves += 1
-        return None
+        return steps
 
     def move_to(self, ds_m: float, dphi_rad: float) -> np.ndarray | None:
         """From an aimed pose to the design point (ds, dphi) away: in one move where predicted, else walked.
@@ -512,11 +494,59 @@ class Aimer:
         off), it comes back to where it was and walks (:meth:`move_along_beam`). Returns the spots
         measured at the end of a predicted move (None after a walk), for the servo to start from.
         """
+        if self.predictor is None:
+            self.move_along_beam(ds_m, dphi_rad)
+            self.walked_moves += 1
+            return None
         q_from = self.q.copy()
         e = self._jump(q_from, ds_m, dphi_rad)
         if e is not None:
             return e
-        return self.move_along_beam(ds_m, dphi_rad, q_from=q_from)
+        return self._predicted_walk(q_from, ds_m, dphi_rad)
+
+    def _predicted_walk(self, q_from: np.ndarray, ds_m: float, dphi_rad: float) -> np.ndarray | None:
+        """Towards (ds, dphi) in growing steps, each to the aimed pose the stops so far predict.
+
+        Every stop feeds the predictor's fit (the nominal model before there is one), so each step
+        lands better than the last and may be longer: x3 while the spots stay within half the drift
+        limit. The first step is as short as a walk's learning step. A step that loses the spots is
+        undone and shortened; after two, the rest is walked (:meth:`move_along_beam`). Returns the
+        spots at the end.
+        """
+        full = beam_twist_step(self.model, q_from, ds_m, dphi_rad)
+        frac = min(1.0, self.cfg.move_step_rad / 4 / max(np.max(np.abs(full)), 1e-15))
+        lam, lost, steps = 0.0, 0, 0
+        e = None
+        while lam < 1.0 - 1e-12 and steps < PREDICTED_WALK_STEPS:
+            steps += 1
+            nxt = min(1.0, lam + frac)
+            target = self.predictor.target(q_from, nxt * ds_m, nxt * dphi_rad, self.sensitivity, nominal=True)
+            if target is None:
+                break
+            q_back = self.q.copy()
+            self._go(target)
+            e_new = np.asarray(self._measure(), dtype=float)
+            if not (e_new.shape == (4,) and np.isfinite(e_new).all()):
+                self._go(q_back)
+                lost += 1
+                if lost >= 2:
+                    break
+                frac /= 3
+                continue
+            self.predictor.observe(self.q, e_new)
+            lam, e = nxt, e_new
+            off = np.max(np.abs(e))
+            if off > self.cfg.drift_limit_m:
+                break                         # the prediction is poor here: the walk measures the drift instead
+            frac *= 3.0 if off < self.cfg.drift_limit_m / 2 else 1.0
+        if lam < 1.0 - 1e-12:
+            self.log("the predicted steps fell short (spots lost or far off): walking the rest")
+            self.move_along_beam((1 - lam) * ds_m, (1 - lam) * dphi_rad)
+            e = None
+        else:
+            self.predicted_moves += 1
+        self.walked_moves += 1
+        return e
 
     def _jump(self, q_from: np.ndarray, ds_m: float, dphi_rad: float) -> np.ndarray | None:
         """One move to the predicted aimed pose (ds, dphi) from the aimed q_from; its spots, or None.

@@ -38,6 +38,7 @@ _PIECE_RAD = np.radians(5.0)
 # The drift fit: at least this many stops of the placement, finite differences of this step, and
 # singular values below this fraction of the largest left out (not determined by the stops).
 _MIN_STOPS = 3
+_MIN_SPREAD_RAD = np.radians(1.0)               # and spread over more than this on some joint
 _FD_RAD = 1e-6
 _DRIFT_RCOND = 1e-3
 
@@ -89,6 +90,8 @@ class MovePredictor:
         if sensitivity is None or len(self._stops) < _MIN_STOPS:
             return None
         Q = np.array([q for q, _ in self._stops])
+        if np.max(Q.max(axis=0) - Q.min(axis=0)) < _MIN_SPREAD_RAD:
+            return None                              # stops around one pose: nothing learnt of the drift
         v = np.linalg.solve(sensitivity.S, np.array([e for _, e in self._stops]).T).T
         frame = tuple(np.broadcast_to(a, (len(Q),) + np.shape(a)) for a in sensitivity.frame)
 
@@ -143,16 +146,20 @@ class MovePredictor:
         self.offsets_rad, self.mount, self.fitted_on = res.offsets_rad.copy(), res.mount, len(data)
         self.fits += 1
 
-    def target(self, q_aimed: np.ndarray, ds_m: float, dphi_rad: float, sensitivity=None) -> np.ndarray | None:
+    def target(self, q_aimed: np.ndarray, ds_m: float, dphi_rad: float, sensitivity=None, *,
+               nominal: bool = False) -> np.ndarray | None:
         """Readings of the aimed pose (ds, dphi) from the aimed pose ``q_aimed``; None without a fit.
 
         The move slides/rolls along the beam of the fitted kinematics at ``q_aimed`` (which is on the
         line: that pose is aimed), solved exactly by IK on the branch nearest ``q_aimed``. The fit is
-        identify's where determined, else this placement's drift fit (:meth:`drift_offsets`).
+        identify's where determined, else this placement's drift fit (:meth:`drift_offsets`); with
+        ``nominal``, the nominal model where there is no fit yet.
         """
         delta, _source = self.offsets(sensitivity)
         if delta is None:
-            return None
+            if not nominal:
+                return None
+            delta = np.zeros(6)
         mount = self.mount if _source == "identify" else self.model.laser
         q = np.asarray(q_aimed, dtype=float)
         # In pieces, each on the IK branch nearest the last: one jump of 90 deg of roll could land on
