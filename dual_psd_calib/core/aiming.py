@@ -536,7 +536,7 @@ class Aimer:
             self.predictor.observe(self.q, e_new)
             lam, e = nxt, e_new
             off = np.max(np.abs(e))
-            if off > self.cfg.drift_limit_m:
+            if off > 2 * self.cfg.drift_limit_m:
                 break                         # the prediction is poor here: the walk measures the drift instead
             frac *= 3.0 if off < self.cfg.drift_limit_m / 2 else 1.0
         if lam < 1.0 - 1e-12:
