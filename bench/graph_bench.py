@@ -147,53 +147,133 @@ def _timed_trigger(node, ex, service: str, limit_s: float = 900.0):
     return fut.result(), time.monotonic() - t
 
 
-def campaign_over_ros(velocity_scale: float, placement: int = 0) -> dict:
-    """One placement's default campaign over ROS: sim_robot (strict, rated speeds x velocity_scale) + psd_driver
-    + recorder + aimer at the same velocity_scale. Wall time, moves per recorded pose, largest command step."""
+# The time model of a real arm (campaign_over_ros): each move costs its planned motion time (the aimer's
+# JointMove under its limits), the servo's settling after the stop and one settled measurement; each recorded
+# pose the aimer's record_settle_s more. Settling: sim_robot's settle_time_s (0.2 s, a realistic servo);
+# measuring: 4 blocks of spot_samples pairs at the PSD's 250 Hz (the settler near the centre).
+BENCH_SETTLE_S = 0.2
+BENCH_SPOT_SAMPLES = 5
+BENCH_RECORD_SETTLE_S = 0.22
+BENCH_MEASURE_S = 4 * BENCH_SPOT_SAMPLES / 250.0
+
+
+def real_arm_estimate_s(moves: int, motion_s: float, recorded: int) -> float:
+    """Seconds on a real arm: planned motion + moves x (settle + measure) + recorded x record_settle_s."""
+    return motion_s + moves * (BENCH_SETTLE_S + BENCH_MEASURE_S) + recorded * BENCH_RECORD_SETTLE_S
+
+
+def _jog(node, ex, cmd, state, q_goal, limits):
+    """Stream limited set points to q_goal (sim_robot is strict), as an operator's jog; wait until still there."""
+    from std_msgs.msg import Float64MultiArray
+
+    from dual_psd_calib.core.motion import CommandStreamer, JointMove
+    streamer = CommandStreamer(JointMove.plan(state["q"], q_goal, limits), limits, 1.0 / 250)
+    hold = 2
+    tick = time.monotonic()
+    while not streamer.done or hold:
+        hold -= streamer.done
+        cmd.publish(Float64MultiArray(data=[float(v) for v in streamer.next(state["q"])]))
+        tick += 1.0 / 250
+        while time.monotonic() < tick:
+            ex.spin_once(timeout_sec=0.001)
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end and not (np.max(np.abs(state["q"] - q_goal)) < 2e-4
+                                            and np.max(np.abs(state["qd"])) < 1e-3):
+        ex.spin_once(timeout_sec=0.01)
+
+
+def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: int = 3) -> dict:
+    """The default campaign over ROS at each placement in turn (psd_driver's placement switched, the recorder's
+    next placement, the arm jogged to the placement's start pose, then /aimer/run_campaign): sim_robot strict at
+    its default settle_time_s, psd_driver, recorder, aimer at velocity_scale with predict_moves. Per placement:
+    wall time, moves, probes, servo iterations, predicted moves, planned motion time and the real-arm estimate;
+    then the largest command step and the strict driver's rejections."""
     import re
 
     from diagnostic_msgs.msg import DiagnosticArray
+    from rcl_interfaces.msg import Parameter as ParamMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
 
     from dual_psd_calib.cli.graph import Graph
-    from dual_psd_calib.core.motion import LEAD_PERIODS
+    from dual_psd_calib.core.motion import LEAD_PERIODS, MotionLimits
     from dual_psd_calib.sim.simcell import load_cell
     cell = load_cell()
-    pl = cell.placements[placement]
     vmax = float(np.max(cell.model.max_velocity_rad_s)) * velocity_scale
     graph = Graph.create()
-    graph.start("sim_robot", {"initial_placement": pl.label, "max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6,
+    graph.start("sim_robot", {"max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6,
+                              "settle_time_s": BENCH_SETTLE_S,
                               "max_command_step_rad": (LEAD_PERIODS + 2) * vmax / 250.0 + 2e-3})
-    graph.start("psd_driver", {"placement": pl.label, "rate_hz": 250.0})
+    graph.start("psd_driver", {"rate_hz": 250.0})
     graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
                              "settle_window_s": 0.2})
-    graph.start("aimer", {"velocity_scale": velocity_scale, "acceleration_scale": 1.0, "spot_samples": 5,
-                          "record_settle_s": 0.22, "drift_limit_m": 2e-3, "max_iterations": 20,
-                          "move_timeout_s": 60.0})
+    graph.start("aimer", {"velocity_scale": velocity_scale, "acceleration_scale": 1.0,
+                          "spot_samples": BENCH_SPOT_SAMPLES, "record_settle_s": BENCH_RECORD_SETTLE_S,
+                          "drift_limit_m": 2e-3, "max_iterations": 20, "move_timeout_s": 60.0,
+                          "predict_moves": bool(predict)})
     rclpy, ctx, node, ex = ros_client(graph)
-    diag = {}
+    diag, state = {}, {"q": None, "qd": None}
 
     def on_diag(msg):
         for st in msg.status:
             diag[st.name] = {v.key: v.value for v in st.values}
+
+    def on_joints(m):
+        state.update(q=np.array(m.position), qd=np.array(m.velocity))
+
+    rows, failed = [], None
     try:
         node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
-        res, wall = _timed_trigger(node, ex, "/aimer/run_campaign")
+        node.create_subscription(JointState, "/joint_states", on_joints, 10)
+        cmd = node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
+        set_placement = node.create_client(SetParameters, "/psd_driver/set_parameters")
+        next_placement = node.create_client(Trigger, "/recorder/next_placement")
+        jog_limits = MotionLimits.from_model(cell.model, max(velocity_scale, 0.2), 1.0)
+        for k, pl in enumerate(cell.placements[:placements]):
+            if k:
+                req = SetParameters.Request(parameters=[ParamMsg(name="placement", value=ParameterValue(
+                    type=ParameterType.PARAMETER_STRING, string_value=pl.label))])
+                for cli, r in ((set_placement, req), (next_placement, Trigger.Request())):
+                    fut = cli.call_async(r)
+                    while not fut.done():
+                        ex.spin_once(timeout_sec=0.01)
+                _jog(node, ex, cmd, state, cell.start_pose(pl, near=state["q"]), jog_limits)
+            res, wall = _timed_trigger(node, ex, "/aimer/run_campaign")
+            if res is None or not res.success:
+                failed = f"placement {pl.label}: {None if res is None else res.message}"
+                break
+            m = re.search(r"(\d+) of (\d+) poses recorded.*\((\d+) moves, (\d+) probe, (\d+) servo iterations, "
+                          r"(\d+) predicted moves, planned motion ([\d.]+) s\)", res.message)
+            recorded, moves, probes, its, predicted, motion = (int(m.group(1)), int(m.group(3)), int(m.group(4)),
+                                                               int(m.group(5)), int(m.group(6)), float(m.group(7)))
+            rows.append({"placement": pl.label, "wall_s": wall, "recorded": recorded, "moves": moves,
+                         "probes": probes, "servo_iterations": its, "predicted_moves": predicted,
+                         "planned_motion_s": motion,
+                         "real_arm_estimate_s": real_arm_estimate_s(moves, motion, recorded)})
         _spin_for(ex, 2.2)
     finally:
         ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
         graph.stop()
-    if res is None or not res.success:
-        return {"velocity_scale": velocity_scale, "ok": False, "message": None if res is None else res.message}
-    m = re.search(r"(\d+) of (\d+) poses recorded.*\((\d+) moves, (\d+) probe\)", res.message)
-    recorded, moves = int(m.group(1)), int(m.group(3))
     aim, sim = diag.get("aimer: servo", {}), diag.get("sim_robot: robot", {})
-    return {"velocity_scale": velocity_scale, "ok": True, "wall_s": wall, "recorded": recorded, "moves": moves,
-            "moves_per_pose": moves / recorded,
-            "largest_command_step_rad": float(aim.get("largest_command_step_rad", "nan")),
-            "one_period_at_scale_rad": vmax / 250.0,
-            "rejected_by_strict_driver": int(sim.get("commands too far from the arm", "-1"))}
+    out = {"velocity_scale": velocity_scale, "predict_moves": bool(predict), "ok": failed is None and bool(rows),
+           "message": failed, "placements": rows,
+           "largest_command_step_rad": float(aim.get("largest_command_step_rad", "nan")),
+           "one_period_at_scale_rad": vmax / 250.0,
+           "rejected_by_strict_driver": int(sim.get("commands too far from the arm", "-1")),
+           "time_model": {"settle_s": BENCH_SETTLE_S, "measure_s": BENCH_MEASURE_S,
+                          "record_s": BENCH_RECORD_SETTLE_S}}
+    if rows:
+        n = sum(r["recorded"] for r in rows)
+        out.update(recorded=n, moves=sum(r["moves"] for r in rows), wall_s=sum(r["wall_s"] for r in rows),
+                   moves_per_pose=sum(r["moves"] for r in rows) / n,
+                   servo_iterations=sum(r["servo_iterations"] for r in rows),
+                   real_arm_estimate_s=sum(r["real_arm_estimate_s"] for r in rows))
+    return out
 
 
 def acquire_offline(n: int = 60) -> dict:

@@ -118,19 +118,56 @@ def _print_full_scope(rows) -> None:
               f"max error {r['max_offset_error_deg']:.4f} deg")
 
 
+def _campaign_runs(graph_bench) -> list[dict]:
+    """The 3-placement campaign over ROS: predicted moves and the former walk at velocity_scale 0.1, in one run;
+    predicted at 1.0."""
+    return [graph_bench.campaign_over_ros(0.1, predict=True), graph_bench.campaign_over_ros(0.1, predict=False),
+            graph_bench.campaign_over_ros(1.0, predict=True)]
+
+
+def _print_campaign(campaign) -> None:
+    tm = campaign[0]["time_model"]
+    print("campaign over ROS, 3 placements x 9 poses, sim_robot strict (settles "
+          f"{tm['settle_s']:g} s per stop), aimer streaming at velocity_scale; real-arm estimate = planned motion + "
+          f"moves x (settle {tm['settle_s']:g} s + measure {tm['measure_s']:g} s) + poses x record "
+          f"{tm['record_s']:g} s")
+    for c in campaign:
+        what = f"  {c['velocity_scale']:4g} {'predicted' if c['predict_moves'] else 'walked (former)'}"
+        if not c["ok"]:
+            print(f"{what}: FAILED {c['message']}")
+            continue
+        for r in c["placements"]:
+            print(f"    {r['placement']:<6} {r['wall_s']:6.1f} s wall, {r['recorded']} poses, {r['moves']:4d} moves "
+                  f"({r['moves'] / r['recorded']:.1f} per pose, {r['probes']} probe), {r['servo_iterations']:3d} servo "
+                  f"iterations, {r['predicted_moves']} predicted; planned motion {r['planned_motion_s']:6.1f} s, "
+                  f"real arm ~{r['real_arm_estimate_s']:6.1f} s")
+        print(f"{what}: {c['wall_s']:6.1f} s wall, {c['recorded']} poses, {c['moves']} moves "
+              f"({c['moves_per_pose']:.1f} per pose), {c['servo_iterations']} servo iterations; whole campaign on a "
+              f"real arm ~{c['real_arm_estimate_s']:.0f} s; largest step between set points "
+              f"{c['largest_command_step_rad']:.5f} rad (one period at that speed {c['one_period_at_scale_rad']:.5f}), "
+              f"{c['rejected_by_strict_driver']} rejected")
+
+
 def main() -> int:
     if sys.argv[1:] == ["full-scope"]:          # this part alone (no ROS): python bench/run.py full-scope
         _print_full_scope(bench_full_scope())
         return 0
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import graph_bench
+    if sys.argv[1:] == ["campaign"]:            # this part alone (a ROS graph, minutes): python bench/run.py campaign
+        campaign = _campaign_runs(graph_bench)
+        path = Path(__file__).resolve().parent / "results_campaign.json"
+        path.write_text(json.dumps({"campaign": campaign}, indent=2))
+        _print_campaign(campaign)
+        print(f"written {path}")
+        return 0
     cell = load_cell()
     solver = bench_solver(cell)
     scaling = bench_scaling(cell)
     full_scope = bench_full_scope()
     aim_core = graph_bench.aim_offline()
     aim_ros = graph_bench.aim_over_ros()
-    campaign = [graph_bench.campaign_over_ros(v) for v in (0.1, 1.0)]
+    campaign = _campaign_runs(graph_bench)
     acquire = {"offline": graph_bench.acquire_offline(), "ros": graph_bench.acquire_over_ros(0.1)}
     psd = [graph_bench.psd_rate_and_latency(r) for r in (500.0, 1000.0)]
     import bag_bench
@@ -171,15 +208,7 @@ def main() -> int:
           f"{aim_core['iterations_max']}), {aim_core['ms_median']:.1f} ms of computation per aim")
     print(f"  over ROS (sim_robot + psd_driver + aimer): median {aim_ros['seconds_median']:.2f} s per aim, "
           f"max {aim_ros['iterations_max']} servo iterations after the 12 probing moves")
-    print("campaign over ROS, one placement (9 poses), sim_robot strict, aimer streaming at velocity_scale:")
-    for c in campaign:
-        if not c["ok"]:
-            print(f"  {c['velocity_scale']:4g}: FAILED {c['message']}")
-            continue
-        print(f"  {c['velocity_scale']:4g}: {c['wall_s']:6.1f} s wall, {c['recorded']} poses, {c['moves']} moves "
-              f"({c['moves_per_pose']:.1f} per pose), largest step between set points "
-              f"{c['largest_command_step_rad']:.5f} rad (one period at that speed {c['one_period_at_scale_rad']:.5f}), "
-              f"{c['rejected_by_strict_driver']} rejected")
+    _print_campaign(campaign)
     a, r = acquire["offline"], acquire["ros"]
     print(f"acquire from rough poses (beam <= 29 mm from PSD1, <= 2.9 deg off the line): offline {a['found']} of "
           f"{a['n']} found, moves median {a['moves_median']:.0f}, worst {a['moves_max']}")
