@@ -231,7 +231,16 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
         cmd = node.create_publisher(Float64MultiArray, "/forward_position_controller/commands", 10)
         set_placement = node.create_client(SetParameters, "/psd_driver/set_parameters")
         next_placement = node.create_client(Trigger, "/recorder/next_placement")
-        jog_limits = MotionLimits.from_model(cell.model, max(velocity_scale, 0.2), 1.0)
+        # The jog at the campaign's speed: the strict driver's step limit is set for it.
+        jog_limits = MotionLimits.from_model(cell.model, velocity_scale, 1.0)
+
+        def rejected_now():
+            """The strict driver's count of rejected set points, from a diagnostics message after now."""
+            diag.pop("sim_robot: robot", None)
+            t_end = time.monotonic() + 5.0
+            while "sim_robot: robot" not in diag and time.monotonic() < t_end:
+                ex.spin_once(timeout_sec=0.05)
+            return int(diag.get("sim_robot: robot", {}).get("commands too far from the arm", "-1"))
         for k, pl in enumerate(cell.placements[:placements]):
             if k:
                 req = SetParameters.Request(parameters=[ParamMsg(name="placement", value=ParameterValue(
@@ -241,7 +250,9 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
                     while not fut.done():
                         ex.spin_once(timeout_sec=0.01)
                 _jog(node, ex, cmd, state, cell.start_pose(pl, near=state["q"]), jog_limits)
+            before = rejected_now()
             res, wall = _timed_trigger(node, ex, "/aimer/run_campaign")
+            after = rejected_now()
             if res is None or not res.success:
                 failed = f"placement {pl.label}: {None if res is None else res.message}"
                 break
@@ -251,7 +262,7 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
                                                                int(m.group(5)), int(m.group(6)), float(m.group(7)))
             rows.append({"placement": pl.label, "wall_s": wall, "recorded": recorded, "moves": moves,
                          "probes": probes, "servo_iterations": its, "predicted_moves": predicted,
-                         "planned_motion_s": motion,
+                         "planned_motion_s": motion, "rejected_during_campaign": after - before,
                          "real_arm_estimate_s": real_arm_estimate_s(moves, motion, recorded)})
         _spin_for(ex, 2.2)
     finally:

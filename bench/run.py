@@ -140,7 +140,7 @@ def _print_campaign(campaign) -> None:
             print(f"    {r['placement']:<6} {r['wall_s']:6.1f} s wall, {r['recorded']} poses, {r['moves']:4d} moves "
                   f"({r['moves'] / r['recorded']:.1f} per pose, {r['probes']} probe), {r['servo_iterations']:3d} servo "
                   f"iterations, {r['predicted_moves']} predicted; planned motion {r['planned_motion_s']:6.1f} s, "
-                  f"real arm ~{r['real_arm_estimate_s']:6.1f} s")
+                  f"real arm ~{r['real_arm_estimate_s']:6.1f} s; {r['rejected_during_campaign']} set points rejected")
         print(f"{what}: {c['wall_s']:6.1f} s wall, {c['recorded']} poses, {c['moves']} moves "
               f"({c['moves_per_pose']:.1f} per pose), {c['servo_iterations']} servo iterations; whole campaign on a "
               f"real arm ~{c['real_arm_estimate_s']:.0f} s; largest step between set points "
