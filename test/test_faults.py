@@ -945,7 +945,7 @@ AIMER_CHANGES = {        # name: (a valid new value, an invalid one)
     "still_velocity_rad_s": (3e-3, -1.0), "move_timeout_s": (20.0, 0.0), "spot_timeout_s": (3.0, 0.0),
     "record_settle_s": (0.3, -1.0), "velocity_scale": (0.2, 1.5), "acceleration_scale": (0.6, 0.0),
     "min_poses_per_placement": (4, 0), "auto_acquire": (False, 1), "acquire_radius_m": (0.02, 1.0),
-    "acquire_angle_rad": (0.04, 1.0), "acquire_standoff_m": (0.4, 0.0),
+    "acquire_angle_rad": (0.04, 1.0), "acquire_standoff_m": (0.4, 0.0), "predict_moves": (False, "yes"),
 }
 AIMER_FIXED = {"model_file": "/etc/passwd", "command_interface": "trajectory", "record_service": "x",
                "command_rate_hz": 100.0, "position_command_topic": "x", "trajectory_command_topic": "y"}
