@@ -14,6 +14,7 @@ from dual_psd_calib.core.predict import MovePredictor
 from dual_psd_calib.sim.simcell import aimed_campaign, load_cell
 
 PROBE_MOVES_JOINTS = 13          # the former probe: every joint +-, then back
+PROBE_MOVES_DEVIATIONS = 4       # the probe along the beam's four deviation axes
 
 
 def _true_spots(cell, placement, q):
@@ -58,10 +59,9 @@ def test_predictor_waits_until_identify_is_determined(cell):
     assert pred.fitted_on == 3
 
 
-def _moves_after_first_probe(run):
+def _moves_after_first_probe(run, probe_moves):
     """Moves of the whole campaign after the first placement's probing, per recorded pose."""
-    first_probe = 4 if run.reports[0].predicted_moves or run.probes[0] == 0 else PROBE_MOVES_JOINTS
-    return (sum(run.arm_moves) - first_probe * run.probes[0]) / sum(r.n_recorded for r in run.reports)
+    return (sum(run.arm_moves) - probe_moves * run.probes[0]) / sum(r.n_recorded for r in run.reports)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -72,7 +72,8 @@ def test_offline_campaign_at_most_3_moves_per_pose_and_no_more_servo_iterations(
     assert n == [9, 9, 9] and [r.n_recorded for r in old.reports] == [9, 9, 9]
     # The arm's own count of moves is the aimer's.
     assert new.arm_moves == [r.moves for r in new.reports]
-    assert _moves_after_first_probe(new) <= 3.0
+    assert _moves_after_first_probe(new, PROBE_MOVES_DEVIATIONS) <= 3.0
+    assert _moves_after_first_probe(old, PROBE_MOVES_JOINTS) > 9.0          # the former walk, for scale
     assert sum(r.iterations for r in new.reports) <= sum(r.iterations for r in old.reports)
     assert sum(new.arm_moves) < 0.5 * sum(old.arm_moves)
     assert all(p <= 1 for p in new.probes)

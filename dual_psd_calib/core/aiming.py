@@ -117,9 +117,9 @@ class CampaignReport:
     cancelled: bool = False
     stopped: str = ""                     # why it ended before the last point (other than a cancel)
     moves: int = 0                        # every move of the campaign: probing, walking, predicted, servo
-    probes: int = 0                       # image-Jacobian probes (12 moves + 1 back each)
+    probes: int = 0                       # sensitivity probes (13 moves by joints, 4 by deviations)
     iterations: int = 0                   # servo iterations
-    predicted_moves: int = 0              # design points reached in one predicted move
+    predicted_moves: int = 0              # design points reached in one predicted move (not walked)
     motion_s: float = 0.0                 # planned motion time of all moves (0 without motion limits)
 
     @property
@@ -441,7 +441,6 @@ class Aimer:
         rate (spot change per unit of the move) is measured after each step
         and fed forward, together with a servo correction of the drift so far,
         into the next step. The first step is short, to learn the rate safely.
-
         """
         lam, steps, retries = 0.0, 0, 0
         rate = np.zeros(4)                          # d(spots)/d(lambda) of the drift
@@ -510,8 +509,8 @@ class Aimer:
         Every stop feeds the predictor's fit (the nominal model before there is one), so each step
         lands better than the last and may be longer: x3 while the spots stay within half the drift
         limit. The first step is as short as a walk's learning step. A step that loses the spots is
-        undone and shortened; after two, the rest is walked (:meth:`move_along_beam`). Returns the
-        spots at the end.
+        undone and shortened; after two such, 8 steps, or spots beyond twice the drift limit, the rest
+        is walked (:meth:`move_along_beam`). Returns the spots at the end (None after walking the rest).
         """
         full = beam_twist_step(self.model, q_from, ds_m, dphi_rad)
         frac = min(1.0, self.cfg.move_step_rad / 4 / max(np.max(np.abs(full)), 1e-15))
@@ -543,8 +542,6 @@ class Aimer:
             self.log("the predicted steps fell short (spots lost or far off): walking the rest")
             self.move_along_beam((1 - lam) * ds_m, (1 - lam) * dphi_rad)
             e = None
-        else:
-            self.predicted_moves += 1
         self.walked_moves += 1
         return e
 
