@@ -277,6 +277,11 @@ def test_two_placements_over_ros_take_at_most_3_moves_per_pose_after_the_first_p
             assert ros.call(ros.node.create_client(Trigger, "/recorder/next_placement"), Trigger.Request(),
                             10.0).success
             _jog(ros, cell.start_pose(pl, near=np.array(seen["sets"][-1].position)))
+        # The aimer itself hears both streams (its diagnostics say so): discovery can lag the test's own.
+        seen["diag"].pop("aimer: servo", None)
+        assert ros.spin_until(lambda: "aimer: servo" in seen["diag"]
+                              and float(seen["diag"]["aimer: servo"][2]["spots_age_s"]) < 0.5
+                              and float(seen["diag"]["aimer: servo"][2]["joint_states_age_s"]) < 0.5, 60.0)
         res = ros.call(run, Trigger.Request(), 300.0)
         assert res.success and "9 of 9 poses recorded" in res.message, res.message
         answers.append(_counts(res.message))
