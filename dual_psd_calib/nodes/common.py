@@ -363,6 +363,13 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
     except CalibError as exc:
         print(f"[{name}] fatal: {exc}", file=sys.stderr)
         code = exc.exit_code
+    except RuntimeError as exc:
+        # SIGINT shuts the context down under a running executor: taking a message at that moment can
+        # fail inside rclpy ("Unable to convert call argument '0' ..." seen at shutdown under sim time).
+        # After shutdown that is the end of the spin; before, a fault of ours, reported in one line.
+        if rclpy.ok():
+            print(f"[{name}] fatal: internal error: {one_line(exc)}", file=sys.stderr)
+            code = 1
     finally:
         code = code or int(getattr(node, "exit_code", 0) or 0)      # a node that failed while running
         if node is not None:
