@@ -7,8 +7,15 @@ the arm is still there, and "measure" into an average of fresh spot pairs.
 It never knows the device pose. Aims and campaigns run on their own
 executor thread, so ``cancel``, ``check_campaign`` and the diagnostics
 answer while the arm moves. Refusals start with a stable code in brackets
-(``[busy]``, ``[no_joint_states]``, ``[no_spots]``, ``[failed]``,
-``[cancelled]``, ``[idle]``).
+(``[busy]``, ``[no_joint_states]``, ``[no_spots]``, ``[no_clock]``,
+``[failed]``, ``[cancelled]``, ``[idle]``).
+
+Time (:class:`~dual_psd_calib.core.timebase.Timebase`): ages, timeouts, settle
+times and the 250 Hz stream are on the steady clock, or with
+``use_sim_time:=true`` on sim time (nothing is commanded before the first
+``/clock``; while sim time stands still nothing ages and no timeout runs out,
+and ``cancel`` or shutdown end the wait). Diagnostics are published on the
+steady clock either way.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ import numpy as np
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -38,6 +46,7 @@ from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..core.predict import MovePredictor
 from ..core.refusals import TRANSIENT, Refusal, code_of
 from ..core.settling import SpotSettler
+from ..core.timebase import Timebase, WaitEnded
 from ..errors import AimingError, CalibError, InputError
 from . import common
 from .common import ERROR, OK, WARN, CalibNode, declare, run
@@ -148,6 +157,9 @@ class AimerNode(CalibNode):
             self, [n for n, spec in common.declared(self).items() if not spec.read_only],
             apply=self._apply_parameters, validate=self._validate_parameters)
 
+        # Ages, timeouts and the command stream's pace: the steady clock, or sim time (use_sim_time).
+        self.time = self._make_timebase()
+        self.add_post_set_parameters_callback(self._clock_changed)
         self._cond = threading.Condition()
         self._q: np.ndarray | None = None
         self._qd = np.zeros(6)
@@ -155,7 +167,10 @@ class AimerNode(CalibNode):
         self._joint_stamp = 0
         self._arrived_stamp = 0
         self._pending: dict[tuple[int, int], np.ndarray] = {}
-        self._spots: deque[tuple[float, np.ndarray]] = deque(maxlen=1000)
+        # (arrival number, arrival time, pair, stamp [ns]): measure takes what came since by number, as
+        # many pairs can arrive at one sim time.
+        self._spots: deque[tuple[int, float, np.ndarray, int]] = deque(maxlen=1000)
+        self._n_spots = 0
         self._joints = JointStateMap(self.model.joint_names)
         self.n_bad_joint_states = 0
         self.state = "idle"
@@ -205,7 +220,8 @@ class AimerNode(CalibNode):
         self.create_service(Trigger, "~/acquire", self._srv_acquire, callback_group=work)
         self.create_service(Trigger, "~/cancel", self._srv_cancel, callback_group=quick)
         self.create_service(Trigger, "~/check_campaign", self._srv_check, callback_group=work)
-        self.diag = common.Diagnostics(self)
+        # On the steady clock: the diagnostics say what the aimer waits for also while sim time stands.
+        self.diag = common.Diagnostics(self, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.diag.add("servo", self._check)
         # What this campaign is, for the record (the recorder puts it in the bag's custom data).
         self._campaign = self.create_publisher(String, common.CAMPAIGN, common.LATEST)
@@ -246,6 +262,41 @@ class AimerNode(CalibNode):
             self._design_used = (self.design, False)
             self._publish_campaign()
 
+    # -- time -----------------------------------------------------------------------------
+
+    def _make_timebase(self) -> Timebase:
+        if self.get_parameter("use_sim_time").value:
+            clock = self.get_clock()
+            return Timebase(lambda: clock.now().nanoseconds, sim=True)
+        return Timebase.steady()
+
+    def _clock_changed(self, params) -> None:
+        """use_sim_time set at run time: rclpy switched the node's clock; from the next wait on, this one.
+        (Arrival times taken on the other clock look stale until new messages come.)"""
+        if any(p.name == "use_sim_time" for p in params):
+            self.time = self._make_timebase()
+
+    def _stop_reason(self) -> str:
+        """Why a wait must end now ('' = it goes on): the node shuts down, or a cancel came while sim
+        time stands still (a running clock lets the move end, as a cancel always waits for it to)."""
+        if not self._cancel.is_set():
+            return ""
+        if not self.context.ok():
+            return "the node is shutting down"
+        if self.time.standing():
+            return f"cancelled while sim time stood still at {self.time.now_s():.3f} s"
+        return ""
+
+    def _halt_if_stopped(self) -> None:
+        if why := self._stop_reason():
+            raise CampaignCancelled(why)
+
+    def _sleep_until(self, tb: Timebase, t_s: float) -> None:
+        try:
+            tb.sleep_until(t_s, self._stop_reason)
+        except WaitEnded as exc:
+            raise CampaignCancelled(str(exc)) from None
+
     # -- inputs ---------------------------------------------------------------------------
 
     def _on_joints(self, msg: JointState) -> None:
@@ -259,7 +310,7 @@ class AimerNode(CalibNode):
         qd = np.zeros(6) if qd is None else qd
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with self._cond:
-            self._q, self._qd, self._joint_t, self._joint_stamp = q, qd, time.monotonic(), stamp
+            self._q, self._qd, self._joint_t, self._joint_stamp = q, qd, self.time.now_s(), stamp
 
     def _on_spot(self, k: int, msg: PointStamped) -> None:
         key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
@@ -273,7 +324,8 @@ class AimerNode(CalibNode):
                 return
             pair = np.concatenate([xy, other[1]] if k == 0 else [other[1], xy])
             # No notify: the waiting side polls (a wake-up per sample would starve the executor).
-            self._spots.append((time.monotonic(), pair, key[0] * 1_000_000_000 + key[1]))
+            self._n_spots += 1
+            self._spots.append((self._n_spots, self.time.now_s(), pair, key[0] * 1_000_000_000 + key[1]))
 
     # -- what the core aimer drives -------------------------------------------------------
 
@@ -311,29 +363,34 @@ class AimerNode(CalibNode):
                                      time_from_start=Duration(sec=int(t), nanosec=int(round((t % 1) * 1e9))))
                 for t, pt in zip(times, points)]))
             self._last_command = np.asarray(q, dtype=float).copy()
-            time.sleep(move.duration_s)
+            tb = self.time
+            self._sleep_until(tb, tb.now_s() + move.duration_s)
             return
+        # One set point per period of the aimer's clock: the steady clock, or sim time, which is what a
+        # simulator's controllers follow (a faster or slower simulation gets them as fast, or as slow).
         streamer = CommandStreamer(move, self.limits, period)
-        tick = time.monotonic()
+        tb = self.time
+        tick = tb.now_s()
         while not streamer.done:
             self._publish_position(streamer.next(self._reading()))
             tick += period
-            time.sleep(max(0.0, tick - time.monotonic()))
-            if time.monotonic() - tick > 5 * period:          # fell behind (a stalled process): re-phase
-                tick = time.monotonic()
+            self._sleep_until(tb, tick)
+            if tb.now_s() - tick > 5 * period:          # fell behind (a stalled process, a clock jump): re-phase
+                tick = tb.now_s()
 
     def move(self, q: np.ndarray) -> None:
         """Command q and return once the arm is still there."""
         q = np.asarray(q, dtype=float)
         self._command(q)
         tol, vtol = self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"]
-        deadline = time.monotonic() + self.p["move_timeout_s"]
+        tb = self.time
+        deadline = tb.now_s() + self.p["move_timeout_s"]
         still, last = 0, None
         period = 1.0 / self.p["command_rate_hz"]
-        next_hold = time.monotonic() + period
+        next_hold = tb.now_s() + period
         with self._cond:
             while True:
-                if self.p["command_interface"] == "position" and time.monotonic() >= next_hold:
+                if self.p["command_interface"] == "position" and tb.now_s() >= next_hold:
                     # Keep streaming the goal, as EGM wants a set point every period.
                     self._cond.release()
                     try:
@@ -350,13 +407,13 @@ class AimerNode(CalibNode):
                             break
                     else:
                         still = 0
-                left = deadline - time.monotonic()
-                if self._cancel.is_set() and not self.context.ok():
-                    raise CampaignCancelled("the node is shutting down")
+                now = tb.now_s()
+                left = deadline - now
+                self._halt_if_stopped()
                 if left <= 0:
                     raise AimingError(f"the robot did not reach the commanded pose within {self.p['move_timeout_s']} s;"
                                       " is the driver running, and on the same command interface?")
-                self._cond.wait(min(left, 0.004, max(0.0, next_hold - time.monotonic())))
+                self._cond.wait(tb.wall_timeout(min(left, 0.004, next_hold - now)))
 
     def measure(self) -> np.ndarray:
         """The spots where the arm now is (core.settling.SpotSettler over fresh pairs).
@@ -366,34 +423,39 @@ class AimerNode(CalibNode):
         """
         settler = SpotSettler(self.p["spot_samples"], self.p["stable_tolerance_m"], self.fine_below_m,
                               NAN_CONFIRM_S)
-        deadline = time.monotonic() + self.p["spot_timeout_s"]
-        seen = 0.0                                      # receive time of the last pair taken
+        tb = self.time
+        deadline = tb.now_s() + self.p["spot_timeout_s"]
+        seen = 0                                        # arrival number of the last pair taken
         while True:
             with self._cond:
                 new = []
-                for t, pair, st in reversed(self._spots):   # newest first: only what came since
-                    if t <= seen:
+                for n, _t, pair, st in reversed(self._spots):   # newest first: only what came since
+                    if n <= seen:
                         break
                     if st > self._arrived_stamp:
-                        new.append((t, pair))
+                        new.append((n, pair))
                 new.reverse()
             if new:
                 seen = new[-1][0]
-                settler.add(pair for _t, pair in new)
-            out = settler.result(time.monotonic())
+                settler.add(pair for _n, pair in new)
+            now = tb.now_s()
+            out = settler.result(now)
             if out is not None:
                 return out
-            if self._cancel.is_set() and not self.context.ok():
-                raise CampaignCancelled("the node is shutting down")
-            if time.monotonic() > deadline:
+            self._halt_if_stopped()
+            if now > deadline:
                 pairs, blocks = settler.seen
                 raise AimingError(f"no settled spots from the PSD driver within {self.p['spot_timeout_s']} s "
                                   f"({pairs} spot pairs of the arm at rest, {blocks} blocks)")
-            time.sleep(0.004)
+            time.sleep(tb.wall_timeout(0.004))
 
     def _record_now(self, point: tuple[float, float]) -> None:
-        """Ask the recorder to record; retry when it only saw the arm settling or its data lagging."""
-        time.sleep(self.p["record_settle_s"])
+        """Ask the recorder to record; retry when it only saw the arm settling or its data lagging.
+
+        The settle waits are on the aimer's clock (sim time with use_sim_time); the recorder's answer
+        is a round trip over the network, waited for on the wall clock."""
+        tb = self.time
+        self._sleep_until(tb, tb.now_s() + self.p["record_settle_s"])
         if not self._record.wait_for_service(timeout_sec=2.0):
             raise AimingError(f"recorder service {self._record.srv_name} is not available")
         for attempt in range(3):
@@ -407,27 +469,32 @@ class AimerNode(CalibNode):
                 return
             if code_of(res.message) not in TRANSIENT or attempt == 2:
                 break
-            time.sleep(self.p["record_settle_s"])
+            self._sleep_until(tb, tb.now_s() + self.p["record_settle_s"])
         raise AimingError(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
                           f"{res.message}")
 
     # -- services ---------------------------------------------------------------------------
 
     def _core(self) -> Aimer:
-        # Right after start-up the topics may still be connecting: wait a little for data.
+        # Right after start-up the topics may still be connecting: wait a little for data. Connecting
+        # takes wall time, so the wait is on the wall clock (and ends even if sim time stands still);
+        # the ages of the data are on the aimer's clock (sim time: nothing ages while it stands).
+        tb = self.time
         deadline = time.monotonic() + self.p["spot_timeout_s"]
         with self._cond:
             while True:
-                now = time.monotonic()
+                now = tb.now_s()
                 q = None if self._q is None else self._q.copy()
-                fresh = bool(self._spots) and now - self._spots[-1][0] < 0.5
+                fresh = bool(self._spots) and now - self._spots[-1][1] < 0.5
                 # The reading must be of now (its stamp, not only its arrival): a backlog would start
                 # the search or the servo from where the arm was a moment ago.
                 current = self.get_clock().now().nanoseconds - self._joint_stamp < 0.1e9
-                if (q is not None and now - self._joint_t < 0.5 and fresh and current) or now > deadline:
+                if (q is not None and now - self._joint_t < 0.5 and fresh and current) or \
+                        time.monotonic() > deadline:
                     break
                 self._cond.wait(0.1)
-        if q is None or time.monotonic() - self._joint_t > 1.0:
+                self._halt_if_stopped()
+        if q is None or tb.now_s() - self._joint_t > 1.0:
             raise Refused(Refusal.NO_JOINT_STATES, "no joint_states from the robot: not moving it blindly")
         if not fresh:
             raise Refused(Refusal.NO_SPOTS, "no spots from the PSD driver: not moving the robot blindly")
@@ -468,6 +535,9 @@ class AimerNode(CalibNode):
         self.state = what
         self._cancel.clear()
         try:
+            if not self.time.started():
+                raise Refused(Refusal.NO_CLOCK, "use_sim_time is true and no /clock has come yet: not moving "
+                                                "the robot without a time to go by")
             response.success, response.message = True, fn()
         except Refused as exc:
             response.success, response.message = False, exc.code.message(f"{what} refused: {exc}")
@@ -510,7 +580,8 @@ class AimerNode(CalibNode):
     def _srv_campaign(self, _req, response):
         def go():
             aimer = self._core()
-            t0 = time.monotonic()
+            tb = self.time
+            t0 = tb.now_s()
             if self.p["auto_acquire"] and not np.isfinite(self.measure()).all():
                 self._acquire(aimer)
             design = self.design
@@ -555,7 +626,7 @@ class AimerNode(CalibNode):
             self._publish_campaign()
             if rep.cancelled:
                 raise CampaignCancelled(f"{rep.summary()}; what was recorded stays")
-            return (f"campaign done: {rep.summary()} in {time.monotonic() - t0:.1f} s "
+            return (f"campaign done: {rep.summary()} in {tb.now_s() - t0:.1f} s{' of sim time' if tb.sim else ''} "
                     f"({aimer.moves} moves, {aimer.probes} probe, {aimer.iterations} servo iterations, "
                     f"{aimer.predicted_moves} predicted moves, planned motion {aimer.motion_s:.1f} s)")
         return self._run("campaign", go, response)
@@ -601,14 +672,24 @@ class AimerNode(CalibNode):
         self._streams.destroy_node()
 
     def _check(self):
+        tb = self.time
+        now = tb.now_s()
         with self._cond:
-            age = time.monotonic() - self._joint_t if self._q is not None else float("inf")
-            spot_age = time.monotonic() - self._spots[-1][0] if self._spots else float("inf")
-        level = self.last_level
+            age = now - self._joint_t if self._q is not None else float("inf")
+            spot_age = now - self._spots[-1][1] if self._spots else float("inf")
+        level, text = self.last_level, f"{self.state}; last: {self.last}"
         if age > 1.0 or spot_age > 1.0:
             level = ERROR if self.state != "idle" else WARN
-        return level, f"{self.state}; last: {self.last}", {
+        clock = "steady"
+        if tb.sim:
+            clock = f"sim time {now:.3f} s" if tb.started() else "sim time, no /clock yet"
+            if not tb.started():
+                level, text = WARN, f"{text}; use_sim_time is true and no /clock has come yet: nothing is commanded"
+            elif tb.standing():
+                clock += " (standing still)"
+        return level, text, {
             "state": self.state, "joint_states_age_s": f"{age:.3f}", "spots_age_s": f"{spot_age:.3f}",
+            "clock": clock,
             "command_interface": self.p["command_interface"], "velocity_scale": f"{self.p['velocity_scale']:g}",
             "position_commands_sent": self.n_commands,
             "largest_command_step_rad": f"{self.max_command_step_rad:.6f}",

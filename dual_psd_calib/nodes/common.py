@@ -251,12 +251,14 @@ class CalibNode(Node):
 class Diagnostics:
     """Publishes one DiagnosticStatus per registered check on /diagnostics, at a fixed rate."""
 
-    def __init__(self, node: Node, period_s: float = 1.0, hardware_id: str = ""):
+    def __init__(self, node: Node, period_s: float = 1.0, hardware_id: str = "", clock=None):
+        """``clock``: what the timer runs on (default the node's clock: sim time with use_sim_time);
+        the stamps are always on the node's clock."""
         self._node = node
         self._checks: list[tuple[str, Callable[[], tuple[int, str, dict]]]] = []
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         self._hw = hardware_id or node.get_name()
-        self._timer = node.create_timer(period_s, self.publish)
+        self._timer = node.create_timer(period_s, self.publish, clock=clock)
 
     def add(self, name: str, check: Callable[[], tuple[int, str, dict]]) -> None:
         self._checks.append((f"{self._node.get_name()}: {name}", check))
