@@ -32,6 +32,7 @@ from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -664,6 +665,11 @@ class AimerNode(CalibNode):
             self._streams_executor.spin()
         except (ExternalShutdownException, KeyboardInterrupt):
             pass
+        except _rclpy.RCLError:
+            # SIGINT shut the context down between two waits of this thread: rclpy then fails to make
+            # the next wait set (instead of ExternalShutdownException). A shutdown, not an error.
+            if self.context.ok():
+                raise
 
     def shutdown(self) -> None:
         """At node shutdown: a running aim or campaign stops at its next move."""
