@@ -1,9 +1,9 @@
 """The aimer on sim time (use_sim_time:=true) over ROS: sim_robot, psd_driver and the aimer follow a
-/clock the test publishes at half the wall clock's speed from 5000 s.
+/clock the test publishes at a quarter of the wall clock's speed from 5000 s.
 
 Before the first /clock the aimer refuses to move ([no_clock]); on sim time it aims, its command stream
-is paced by sim time (250 set points per sim second: half as many per wall second as on the steady
-clock), the ages of its data are ages in sim time (none while sim time stands still), and a cancel or a
+is paced by sim time (250 set points per sim second: a quarter as many per wall second as on the
+steady clock), the ages of its data are ages in sim time (none while sim time stands still), and a cancel or a
 shutdown ends a wait on a standing clock.
 """
 
@@ -17,7 +17,7 @@ from std_srvs.srv import Trigger
 from dual_psd_calib.core.refusals import Refusal, code_of
 
 SIM0_NS = 5_000 * 1_000_000_000         # sim time starts at 5000 s: decades before the wall clock
-RATE = 0.5                              # sim seconds per wall second
+RATE = 0.25                             # sim seconds per wall second
 PERIOD_S = 1 / 250                      # the aimer's command_rate_hz (default)
 
 
@@ -56,7 +56,7 @@ class AimerView:
         self.values: dict[str, str] = {}
         self.n_diag = 0
         self.clock = clock
-        self.commands: list[tuple[float, int]] = []          # (wall time, sim time [ns]) of each, as received
+        self.commands: list[tuple] = []          # (wall time, sim time [ns], set point) of each, as received
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         node.create_subscription(Float64MultiArray, "/forward_position_controller/commands", self._on_cmd, 1000)
 
@@ -67,8 +67,8 @@ class AimerView:
                 self.values["message"] = s.message
                 self.n_diag += 1
 
-    def _on_cmd(self, _msg):
-        self.commands.append((time.monotonic(), self.clock.now_ns()))
+    def _on_cmd(self, msg):
+        self.commands.append((time.monotonic(), self.clock.now_ns(), tuple(msg.data)))
 
     def next_report(self, ros, pred=lambda v: True, timeout=30.0):
         """The first diagnostics report from now on that satisfies pred (or fail)."""
@@ -131,23 +131,22 @@ def test_aimer_on_sim_time(ros):
     ros.spin_until(lambda: False, 0.2)                    # the last set points in flight
     got = view.commands[n0:]
     assert len(got) > 50, (len(got), r.message)           # it moved
-    # The set points come in bursts (a move, then the arm is still for the measurement). Within the
-    # bursts: one per period of sim time; paced by the steady clock they would come one per period of
-    # wall time, twice as many per sim second.
-    bursts, cur = [], [got[0]]
+    # A move is a run of set points each different from the last (holds repeat one): within the runs,
+    # one per period of sim time; paced by the steady clock they would come one per period of wall
+    # time, four times as many per sim second (measured with the stream put on the steady clock: 3.9).
+    runs, cur = [], [got[0]]
     for a, b in zip(got, got[1:]):
-        if b[0] - a[0] > 0.05:
-            bursts.append(cur)
+        if b[2] == a[2] or b[0] - a[0] > 0.05:
+            runs.append(cur)
             cur = []
         cur.append(b)
-    bursts.append(cur)
-    long = [b for b in bursts if len(b) >= 10]
-    n = sum(len(b) - 1 for b in long)
-    sim_span_s = sum(b[-1][1] - b[0][1] for b in long) * 1e-9
-    wall_span_s = sum(b[-1][0] - b[0][0] for b in long)
-    assert n >= 30, [len(b) for b in bursts]
-    rate = n / sim_span_s
-    assert 0.4 / PERIOD_S < rate < 1.5 / PERIOD_S, (rate, n, sim_span_s, wall_span_s)
+    runs.append(cur)
+    runs = [r for r in runs if len(r) >= 5]
+    n = sum(len(r) - 1 for r in runs)
+    sim_span_s = sum(r[-1][1] - r[0][1] for r in runs) * 1e-9
+    assert n >= 30, [len(r) for r in runs]
+    per_period = n / sim_span_s * PERIOD_S
+    assert 0.4 < per_period < 2.0, (per_period, n, sim_span_s, [len(r) for r in runs])
 
     # A shutdown ends a wait on a standing clock too: every node exits cleanly.
     clock.paused = True
