@@ -541,8 +541,8 @@ def _tdot(J: np.ndarray, r: np.ndarray) -> np.ndarray:
 _NORMAL_EQUATIONS_MIN_SV = 1e-4
 
 
-def _scaled_decomposition(J: np.ndarray, r: np.ndarray):
-    """The column-scaled J / scale = U diag(s) Vt: returns s, Vt, scale and U^T r."""
+def _decomposition(J: np.ndarray, r: np.ndarray):
+    """The column-scaled J / scale = U diag(s) Vt: returns s, Vt, scale, U^T r and J^T J."""
     # Jacobi column scaling (parameters have different units), floored so that
     # a column that is ~0 (an unobservable parameter) is not blown up to 1.
     H = _gram(J)
@@ -552,24 +552,40 @@ def _scaled_decomposition(J: np.ndarray, r: np.ndarray):
     w, V = w[::-1], V[:, ::-1]
     if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
         s = np.sqrt(w)
-        return s, V.T, scale, (V.T @ (_tdot(J, r) / scale)) / s      # U = (J / scale) V / s
+        return s, V.T, scale, (V.T @ (_tdot(J, r) / scale)) / s, H      # U = (J / scale) V / s
     U, s, Vt = np.linalg.svd(J / scale, full_matrices=False)
-    return s, Vt, scale, U.T @ r
+    return s, Vt, scale, U.T @ r, H
 
 
-def _singular_values(J: np.ndarray) -> np.ndarray:
+def _scaled_decomposition(J: np.ndarray, r: np.ndarray):
+    """The column-scaled J / scale = U diag(s) Vt: returns s, Vt, scale and U^T r."""
+    return _decomposition(J, r)[:4]
+
+
+def _singular_values(J: np.ndarray, H: np.ndarray | None = None) -> np.ndarray:
     """Singular values of J, descending (from J^T J where that is accurate, see above)."""
-    w = np.linalg.eigvalsh(_gram(J))[::-1]
+    w = np.linalg.eigvalsh(_gram(J) if H is None else H)[::-1]
     if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
         return np.sqrt(w)
     return np.linalg.svd(J, compute_uv=False)
 
 
-def _gn_step(J, r, rank_tol):
-    s, Vt, scale, Utr = _scaled_decomposition(J, r)
-    keep = s > rank_tol * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
+def _kept(s, rank_tol):
+    return s > rank_tol * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
+
+
+def _gn_step(J, r, rank_tol, dec=None):
+    s, Vt, scale, Utr = (dec or _decomposition(J, r))[:4]
+    keep = _kept(s, rank_tol)
     y = Utr[keep] / s[keep]
     return -(Vt[keep].T @ y) / scale
+
+
+def _std_of(dec, rank_tol) -> np.ndarray:
+    """The parameters' 1-sigma of a whitened J from its decomposition (the identifiable part)."""
+    s, Vt, scale = dec[:3]
+    keep = _kept(s, rank_tol)
+    return np.sqrt(((Vt[keep] / s[keep, None]) ** 2).sum(axis=0)) / scale
 
 
 def _lm_step(J, r, mu):
@@ -620,9 +636,10 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
     it = 0
     lm_steps = 0
     w_at = noise_weights = None
+    dec = None
     while True:
-        # Linearise at x. The last linearisation (at the solution) is also the
-        # one the covariance and the report are computed from.
+        # Linearise at x. The last linearisation is also the one the covariance and the report are
+        # computed from.
         frames = problem.frame(x)
         # The noise weights depend on x only through the joint Jacobians: re-use them once the
         # steps are below _WEIGHT_REFRESH (they then change by ~1e-7 relative; the estimate by far less).
@@ -634,18 +651,24 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         r, J, e, ells = problem.evaluate(x, frames, weights)
         cost = _sumsq(r)
         history.append(cost)
+        dec = None
         if not np.isfinite(cost):
             raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
         if converged or it >= config.max_iterations:
             break
         it += 1
-        step = _gn_step(J, r, config.rank_tolerance) if mu == 0 else _lm_step(J, r, mu)
+        if mu == 0:
+            dec = _decomposition(J, r)
+            step = _gn_step(J, r, config.rank_tolerance, dec)
+        else:
+            step = _lm_step(J, r, mu)
+        tried = None
         if mu == 0 and np.max(np.abs(step)) < _TRUST_STEP:
             pass        # a Gauss-Newton step this small is safe to take without a line search
         else:
             for _ in range(30):
-                r_try = problem.evaluate(x + step, frames, weights, want_jac=False)[0]
-                c_try = _sumsq(r_try)
+                tried = problem.evaluate(x + step, frames, weights, want_jac=False)
+                c_try = _sumsq(tried[0])
                 if np.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
                     mu = 0.0 if mu < 1e-6 else mu / 10
                     break
@@ -653,13 +676,51 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 mu = 1e-3 if mu == 0 else mu * 10
                 lm_steps += 1
                 step = _lm_step(J, r, mu)
+                dec = None
             else:
                 break           # no step lowers the cost: stuck, reported as not converged
-        x = x + step
         if progress is not None:
             progress(it, cost)
+        nxt = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if dec is not None else None
+        if nxt is not None and np.max(np.abs(nxt[0])) < config.step_tolerance:
+            # Converged without the linearisation that would confirm it: the residual at the solution
+            # with this linearisation's frames and weights; J and the covariance are this linearisation's.
+            x = x + step + nxt[0]
+            r, _, e, ells = problem.evaluate(x, frames, weights, want_jac=False)
+            history.append(_sumsq(r))
+            converged = True
+            break
+        x = x + step
         converged = bool(np.max(np.abs(step)) < config.step_tolerance)
-    return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells, noise_weights), lm_steps)
+    return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells, noise_weights), lm_steps,
+                   dec)
+
+
+def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
+    """The Gauss-Newton step that would follow ``step``, without linearising again, and the residual at
+    x + step it comes from: (next step, that evaluation), or None when it cannot be predicted so.
+
+    From x + step the next step is -J'^+ r(x + step); with the Jacobian J of x instead of J' it is
+    -J^+ (r(x + step) - r - J step) (J^+ (r + J step) = 0 for a Gauss-Newton step): the pseudo-inverse of
+    what the linear model missed, known from the line search's residual at x + step. Its error is
+    of order |J' - J| |next step|, so when the next step is below step_tolerance the fit ends at
+    x + step + next step (a simplified-Newton step) without the linearisation that would confirm it.
+    Not judged so: steps over one sigma (the noise weights and frames, re-derived at the next
+    linearisation, change by a fraction ~ the step of what they are, and can move the minimum by more),
+    and a J near rank deficiency or with a nearly dead column (what is identifiable is then decided at
+    the solution itself: the residual left at x makes a column such as delta_1's look observable).
+    """
+    s, Vt, scale = dec[:3]
+    if not (s[-1] > _NORMAL_EQUATIONS_MIN_SV * s[0] and scale.min() > _DEAD_COLUMN * scale.max()):
+        return None
+    std = _std_of(dec, config.rank_tolerance)
+    if not (np.abs(step) <= std).all():
+        return None
+    if tried is None:
+        tried = problem.evaluate(x + step, frames, weights, want_jac=False)
+    keep = _kept(s, config.rank_tolerance)
+    g = _tdot(J, tried[0] - r - J @ step) / scale
+    return -(Vt[keep].T @ ((Vt[keep] @ g) / s[keep] ** 2)) / scale, tried
 
 
 def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
@@ -684,7 +745,7 @@ def _reweighted(problem: _Problem, x, frames, weights, config):
     return Lam * w, W * np.sqrt(w)
 
 
-def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps) -> IdentificationResult:
+def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps, dec=None) -> IdentificationResult:
     config = problem.config
     # A joint offset is an angle: one a full turn away is the same offset.
     x = x.copy()
@@ -692,11 +753,16 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
     x[is_delta] = (x[is_delta] + np.pi) % (2 * np.pi) - np.pi
     frames, weights, r, J, e, ells, noise_weights = lin
     names = config.parameters
-    s, Vt, scale, _ = _scaled_decomposition(J, r)
+    # The decomposition of J the last step was computed from, if there is one (J is the same).
+    s, Vt, scale, _, H = dec if dec is not None else _decomposition(J, r)
     rank = int((s > config.rank_tolerance * s[0]).sum()) if s[0] > 0 else 0
     unobservable = [_describe(Vt[i] / scale, names) for i in range(rank, len(s))]
-    H = _gram(J)
-    cov = np.linalg.pinv(H, rcond=config.rank_tolerance ** 2)
+    sv = _singular_values(J, H)
+    if rank == len(names) and sv[-1] ** 2 > config.rank_tolerance ** 2 * sv[0] ** 2:
+        # What pinv(H) gives here (no singular value of H under its cut), from the decomposition at hand.
+        cov = (Vt.T / s ** 2) @ Vt / np.outer(scale, scale)
+    else:
+        cov = np.linalg.pinv(H, rcond=config.rank_tolerance ** 2)
     if problem.config.method == "paper":
         # Unweighted ratio residuals: scale by the a-posteriori variance.
         dof = max(len(r) - len(x), 1)
@@ -707,7 +773,6 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps)
             std[np.abs(Vt[i] / scale) > 1e-3 * np.abs(Vt[i] / scale).max()] = np.inf
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(std, std)
-    sv = _singular_values(J)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     m = J.shape[0]
     observability = {
