@@ -42,16 +42,24 @@ def rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 
 def perpendicular_basis(u: np.ndarray) -> np.ndarray:
-    """A deterministic 3x2 orthonormal basis of the plane normal to unit u."""
-    x, y, z = np.asarray(u, dtype=float) / np.sqrt(u[0] ** 2 + u[1] ** 2 + u[2] ** 2)
-    # e1 = helper x u with helper = z (or x when u is near z); e2 = u x e1.
-    if abs(z) < 0.9:
-        e1 = np.array([-y, x, 0.0])
-    else:
-        e1 = np.array([0.0, -z, y])
-    e1 /= np.sqrt(e1 @ e1)
-    e2 = np.array([y * e1[2] - z * e1[1], z * e1[0] - x * e1[2], x * e1[1] - y * e1[0]])
-    return np.column_stack([e1, e2])
+    """A deterministic 3x2 orthonormal basis of the plane normal to u (3,), or of each of u (..., 3):
+    (..., 3, 2)."""
+    u = np.asarray(u, dtype=float)
+    v = u / np.sqrt((u * u).sum(axis=-1, keepdims=True))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    near_z = np.abs(z) >= 0.9
+    # e1 = helper x u with helper = z (or x when u is near z); e2 = u x e1. Written into one array:
+    # at a few vectors numpy's call overhead is the cost.
+    B = np.zeros(u.shape + (2,))
+    e1, e2 = B[..., 0], B[..., 1]
+    e1[..., 0] = np.where(near_z, 0.0, -y)
+    e1[..., 1] = np.where(near_z, -z, x)
+    e1[..., 2] = np.where(near_z, y, 0.0)
+    e1 /= np.sqrt((e1 * e1).sum(axis=-1, keepdims=True))
+    e2[..., 0] = y * e1[..., 2] - z * e1[..., 1]
+    e2[..., 1] = z * e1[..., 0] - x * e1[..., 2]
+    e2[..., 2] = x * e1[..., 1] - y * e1[..., 0]
+    return B
 
 
 def fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -370,6 +370,7 @@ class _Symmetric(_Problem):
         self._order = None if (np.diff(self.gi) >= 0).all() else np.argsort(self.gi, kind="stable")
         self._starts = np.r_[0, np.cumsum([len(g) for g in self.groups])[:-1]]
         self._dev = None
+        self._S = None             # (Lam, the inverse of its sum over each placement)
 
     def _group_sum(self, A: np.ndarray) -> np.ndarray:
         """Sums over each placement of a component-major array (..., N) -> (..., K)."""
@@ -386,7 +387,7 @@ class _Symmetric(_Problem):
         c0 = (self._group_sum(o) / self.counts).T
         s = ((o - c0.T[:, self.gi]) * U.T[:, self.gi]).sum(axis=0)
         s_max = np.maximum.reduceat(s if self._order is None else s[self._order], self._starts)
-        E = np.stack([perpendicular_basis(u) for u in U])
+        E = perpendicular_basis(U)                                   # (K, 3, 2)
         Pa = c0 + (s_max + a_off)[:, None] * U
         Pb = c0 + (s_max + b_off)[:, None] * U
         fr = _Frames((U, E, Pa, Pb))
@@ -435,7 +436,10 @@ class _Symmetric(_Problem):
         eliminated lines and those lines (K x (4,)); rows ordered joint set by joint set."""
         Lam, W = weights
         f, _, F = self._deviations(x, frames, want_jac)
-        S = np.linalg.inv(self._group_sum(Lam).transpose(2, 0, 1))            # (K, 4, 4)
+        # The lines' normal matrices depend on the weights alone: kept for the line search's points.
+        if self._S is None or self._S[0] is not Lam:
+            self._S = (Lam, np.linalg.inv(self._group_sum(Lam).transpose(2, 0, 1)))             # (K, 4, 4)
+        S = self._S[1]
         ell = np.einsum("kij,jk->ki", S, self._group_sum(np.einsum("ijn,jn->in", Lam, f)))
         e = f - ell.T[:, self.gi]
         r = np.einsum("ijn,jn->ni", W, e)
