@@ -266,3 +266,25 @@ def test_interleaved_placements_give_the_same_fit(cell):
     assert np.allclose(a.values, b.values, rtol=0, atol=1e-12)
     assert np.allclose(a.std, b.std, rtol=1e-9)
     assert np.allclose(a.residuals_m[order], b.residuals_m, atol=1e-15)
+
+
+@pytest.mark.parametrize("mount", [False, True])
+def test_ending_on_the_predicted_step_is_a_minimum(cell, mount):
+    """A fit that ends on the predicted next step (no confirming linearisation) ends where a fresh
+    linearisation at the result, with weights and frames re-derived there, finds nothing left to do:
+    its Gauss-Newton step is below step_tolerance, and its covariance is the result's (to 1e-5 of the
+    1-sigma products: the result's comes from the linearisation one step before)."""
+    from dual_psd_calib.core.identification import _gn_step, _Symmetric
+    data = simulate_campaign(cell, np.random.default_rng(21)).joint_sets
+    cfg = IdentificationConfig(parameters=MOUNT_PARAMETERS if mount else OFFSET_PARAMETERS)
+    res = identify(cell.model, data, cfg)
+    assert res.ok and res.lm_steps == 0
+    # The history holds one cost per linearisation plus the final residual's: none to confirm.
+    assert len(res.cost_history) == res.iterations + 1
+    p = _Symmetric(cell.model, data, cfg)
+    frames = p.frame(res.values)
+    r, J, *_ = p.evaluate(res.values, frames, p.weights(res.values, frames))
+    assert np.abs(_gn_step(J, r, cfg.rank_tolerance)).max() < cfg.step_tolerance
+    cov = np.linalg.inv(J.T @ J)
+    assert (np.abs(cov - res.covariance) / np.outer(res.std, res.std)).max() < 1e-5
+    assert abs(float(r @ r) - res.cost_history[-1]) < 1e-6 * res.cost_history[-1]

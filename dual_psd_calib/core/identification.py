@@ -67,7 +67,8 @@ class IdentificationConfig:
     max_iterations: int = 100
     # Converged when the largest Gauss-Newton step component is below this
     # (rad or m); GN converges quadratically here, so the error left after
-    # that step is orders of magnitude smaller still.
+    # that step is orders of magnitude smaller still. The step after the last
+    # one taken is mostly predicted without linearising again (see _next_step).
     step_tolerance: float = 1e-10
     # Where the residual is measured, along each line, from the most forward
     # laser position: PSD1 (the clearance left at the closest pose) and the
