@@ -844,7 +844,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
                 "(--model-scope full), --estimate-mount, or check --sigma-q-deg / --sigma-psd-um")
     return IdentificationResult(
         method=config.method, parameters=names, values=x.copy(), offsets_rad=p[:6].copy(),
-        mount=LaserMount.from_params(*p[6:_N_CORE]), mount_estimated=mount_est,
+        mount=problem._mount(*p[6:_N_CORE]), mount_estimated=mount_est,
         converged=converged, iterations=iterations, covariance=cov, std=std, correlation=corr,
         singular_values=sv, condition_number=cond, observability=observability, rank=rank,
         unobservable=unobservable, residuals_m=(e if e is not None else r.reshape(-1, 4)), residual_rms_m=rms,
