@@ -237,3 +237,20 @@ def test_bad_names_are_one_line_and_exit_2(ros, argv):
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and out.stdout == ""
     assert len(out.stderr.strip().splitlines()) == 1 and "Invalid" in out.stderr, out.stderr
+
+
+def test_ctrl_c_arrives_even_if_the_parent_blocked_and_ignored_it(ros):
+    """Signal masks and SIG_IGN are inherited across exec (and Python keeps an inherited SIG_IGN for SIGINT):
+    the live view takes Ctrl-C back, since it is how one leaves it."""
+    _publishers(ros)
+    launcher = ("import os, signal, sys; signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}); "
+                "signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                "os.execv(sys.executable, [sys.executable, '-m', 'dual_psd_calib.cli.main', 'watch', '--rate', '10'])")
+    term = Terminal([sys.executable, "-c", launcher], ros.env)
+    try:
+        assert _wait_screen(ros, term, lambda: "joint_6" in term.text(), 60.0), term.raw[-2000:]
+        os.write(term.master, b"\x03")
+        assert _wait_screen(ros, term, lambda: term.proc.poll() is not None, 20.0), term.raw[-2000:]
+        assert term.proc.returncode == 0 and termios.tcgetattr(term.slave) == term.before
+    finally:
+        term.close()

@@ -497,6 +497,17 @@ def cmd_replay(args) -> int:
     return run(args)
 
 
+def _take_ctrl_c() -> None:
+    """Ctrl-C is how one leaves the live view: make sure it arrives, whatever the parent process left us
+    (signal masks and ignored signals are inherited across exec; Python keeps an inherited SIG_IGN)."""
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread():
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGTSTP,
+                                                    signal.SIGCONT})
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def cmd_watch(args) -> int:
     from .watch import Loop, Screen, Watcher, glyphs_for, live, once
     for name in ("rate", "stale_s", "timeout_s"):
@@ -525,6 +536,7 @@ def cmd_watch(args) -> int:
     from .graph import stop_on_termination
     topics = {**DEFAULT_TOPICS, "joint_states": args.joint_states, "psd1": args.psd1_spot, "psd2": args.psd2_spot,
               "progress": f"{args.aimer}/progress", "diagnostics": args.diagnostics}
+    _take_ctrl_c()
     stop_on_termination()                          # SIGTERM / SIGHUP unwind as Ctrl-C: the terminal is restored
     feed = WatchFeed(args.namespace, topics, args.ros_args[1:])
     try:
