@@ -675,6 +675,9 @@ class AimerNode(CalibNode):
         """At node shutdown: a running aim or campaign stops at its next move."""
         self._cancel.set()
         self._streams_executor.shutdown(timeout_sec=1.0)
+        # The streams thread must be out of rclpy before its node goes: a thread still inside a wait when
+        # the process exits aborted it ('terminate called without an active exception', exit -6).
+        self._streams_thread.join(timeout=2.0)
         self._streams.destroy_node()
 
     def _check(self):
