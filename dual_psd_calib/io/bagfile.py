@@ -7,8 +7,8 @@ in time order. It reads through rosbags, with two recovery paths:
 - a sqlite3 bag with a ``-journal`` or ``-wal`` file beside its database
   (the writer was killed inside a transaction), or one written to in the last
   few seconds (a recorder may be writing it now): the storage files are copied
-  to a temporary directory, the copy kept only if no file changed while it was
-  taken, and opened there with sqlite3, which rolls the journal back (or
+  to a temporary directory (under a shared lock, which a live writer's commit
+  waits for) and opened there with sqlite3, which rolls a journal back (or
   applies the WAL) to the last commit; the bag itself is never modified.
   rosbags opens sqlite3 bags ``immutable`` (without locks), so reading a bag
   in place while it is written can see a commit half done;
@@ -465,29 +465,22 @@ def _has_journal(p: Path) -> bool:
     return any(f.stat().st_size > 0 for pat in ("*.db3-journal", "*.db3-wal") for f in p.glob(pat))
 
 
-LIVE_S = 5.0            # a sqlite3 bag written to this recently may have a writer: read a stable copy
-_QUIET_S = 0.02         # > the file system's timestamp granularity: a later write gets a later mtime
-_COPY_ATTEMPTS = 100
+LIVE_S = 5.0            # a sqlite3 bag written to this recently may have a writer: read a snapshot
 
 
-def _storage_files(p: Path) -> list[Path]:
-    return sorted(f for pat in ("*.db3", "*.db3-journal", "*.db3-wal", "*.db3-shm") for f in p.glob(pat))
-
-
-def _signature(p: Path) -> tuple:
-    out = []
-    for f in _storage_files(p):
-        try:
-            st = f.stat()
-        except FileNotFoundError:            # a journal deleted at a commit
-            continue
-        out.append((f.name, st.st_size, st.st_mtime_ns))
-    return tuple(out)
+def _newest_write_ns(p: Path) -> int:
+    newest = 0
+    for pat in ("*.db3", "*.db3-journal", "*.db3-wal", "*.db3-shm"):
+        for f in p.glob(pat):
+            try:
+                newest = max(newest, f.stat().st_mtime_ns)
+            except FileNotFoundError:        # a journal deleted at a commit
+                pass
+    return newest
 
 
 def _written_lately(p: Path) -> bool:
-    newest = max((m for _, _, m in _signature(p)), default=0)
-    return time.time_ns() - newest < LIVE_S * 1e9
+    return time.time_ns() - _newest_write_ns(p) < LIVE_S * 1e9
 
 
 def _snapshot_sqlite(p: Path, dst: Path) -> Path | None:
@@ -515,27 +508,13 @@ def _snapshot_sqlite(p: Path, dst: Path) -> Path | None:
 
 
 def _recover_sqlite(p: Path, dst: Path) -> Path:
-    """Copy the bag's storage to ``dst``, a copy during which no file of it changed.
-
-    The copy starts only when the files have been quiet for longer than the timestamp granularity, so a
-    write during the copy shows as a changed size or mtime; then it is taken again."""
-    problem = "it is being written without a pause; try again when the recorder is idle"
-    for _ in range(_COPY_ATTEMPTS):
-        before = _signature(p)
-        if time.time_ns() - max((m for _, _, m in before), default=0) < _QUIET_S * 1e9:
-            time.sleep(_QUIET_S)
-            continue
-        shutil.rmtree(dst, ignore_errors=True)
-        try:
-            shutil.copytree(p, dst)
-        except shutil.Error as exc:          # a journal deleted by a commit while we copied
-            problem = one_line(exc)
-            continue
-        except OSError as exc:
-            raise BagError(f"bag {p}: cannot copy it to read: {one_line(exc)}") from exc
-        if _signature(p) == before:
-            return dst
-    raise BagError(f"bag {p}: cannot take a consistent copy to read: {problem}")
+    """Copy the bag to ``dst`` for _roll_back: a bag the read-only snapshot could not open (a hot journal
+    left by a killed writer, which nothing writes any more; or a damaged file, reported from the copy)."""
+    try:
+        shutil.copytree(p, dst)
+    except OSError as exc:
+        raise BagError(f"bag {p}: cannot copy it to read: {one_line(exc)}") from exc
+    return dst
 
 
 def _roll_back(p: Path, copy: Path) -> None:
