@@ -232,13 +232,13 @@ def test_whitening_equals_inverse_cholesky():
 def test_scaled_decomposition_equals_svd(deficient):
     """The normal-equation path (well conditioned) and the SVD fallback (a column that is a combination
     of others) give the singular values, right vectors and U^T r of numpy's SVD of the scaled J."""
-    from dual_psd_calib.core.identification import _gn_step, _scaled_decomposition
+    from dual_psd_calib.core.identification import _decomposition, _gn_step
     rng = np.random.default_rng(4)
     J = rng.normal(size=(400, 5)) * np.array([1.0, 1e3, 0.1, 1.0, 10.0])
     if deficient:
         J[:, 4] = 2.0 * J[:, 0] - J[:, 1] / 1e3
     r = rng.normal(size=400)
-    s, Vt, scale, Utr = _scaled_decomposition(J, r)
+    s, Vt, scale, Utr = _decomposition(J, r)[:4]
     U_ref, s_ref, Vt_ref = np.linalg.svd(J / np.linalg.norm(J, axis=0), full_matrices=False)
     assert np.allclose(scale, np.linalg.norm(J, axis=0), rtol=1e-12)
     assert np.allclose(s, s_ref, rtol=1e-9, atol=1e-12)

@@ -396,10 +396,6 @@ class _Symmetric(_Problem):
         return fr
 
     def _per_set(self, fr):
-        if not isinstance(fr, _Frames):
-            U, E, Pa, Pb = fr
-            fr = _Frames(fr)
-            fr.per_set = (U.T[:, self.gi], E.transpose(1, 2, 0)[:, :, self.gi], Pa.T[:, self.gi], Pb.T[:, self.gi])
         return fr.per_set
 
     def _deviations(self, x, fr, want_jac):
@@ -562,11 +558,6 @@ def _decomposition(J: np.ndarray, r: np.ndarray):
     return s, Vt, scale, U.T @ r, H
 
 
-def _scaled_decomposition(J: np.ndarray, r: np.ndarray):
-    """The column-scaled J / scale = U diag(s) Vt: returns s, Vt, scale and U^T r."""
-    return _decomposition(J, r)[:4]
-
-
 def _singular_values(J: np.ndarray, H: np.ndarray | None = None) -> np.ndarray:
     """Singular values of J, descending (from J^T J where that is accurate, see above)."""
     w = np.linalg.eigvalsh(_gram(J) if H is None else H)[::-1]
@@ -687,10 +678,10 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         if progress is not None:
             progress(it, cost)
         nxt = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if dec is not None else None
-        if nxt is not None and np.max(np.abs(nxt[0])) < config.step_tolerance:
+        if nxt is not None and np.max(np.abs(nxt)) < config.step_tolerance:
             # Converged without the linearisation that would confirm it: the residual at the solution
             # with this linearisation's frames and weights; J and the covariance are this linearisation's.
-            x = x + step + nxt[0]
+            x = x + step + nxt
             r, _, e, ells = problem.evaluate(x, frames, weights, want_jac=False)
             history.append(_sumsq(r))
             converged = True
@@ -702,8 +693,8 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
 
 
 def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
-    """The Gauss-Newton step that would follow ``step``, without linearising again, and the residual at
-    x + step it comes from: (next step, that evaluation), or None when it cannot be predicted so.
+    """The Gauss-Newton step that would follow ``step``, without linearising again (from the residual at
+    x + step, ``tried`` or evaluated here), or None when it cannot be predicted so.
 
     From x + step the next step is -J'^+ r(x + step); with the Jacobian J of x instead of J' it is
     -J^+ (r(x + step) - r - J step) (J^+ (r + J step) = 0 for a Gauss-Newton step): the pseudo-inverse of
@@ -725,7 +716,7 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
         tried = problem.evaluate(x + step, frames, weights, want_jac=False)
     keep = _kept(s, config.rank_tolerance)
     g = _tdot(J, tried[0] - r - J @ step) / scale
-    return -(Vt[keep].T @ ((Vt[keep] @ g) / s[keep] ** 2)) / scale, tried
+    return -(Vt[keep].T @ ((Vt[keep] @ g) / s[keep] ** 2)) / scale
 
 
 def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:

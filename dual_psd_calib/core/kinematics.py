@@ -175,13 +175,18 @@ def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = 
 
 
 # The geometric parameters the full model scope can estimate, in the column order of
-# ``beam_parameter_jacobians``: corrections to the model's theta (= the zero offsets), a, alpha, d, beta.
+# ``_beam_parameter_jacobians``: corrections to the model's theta (= the zero offsets), a, alpha, d, beta.
 GEOMETRY_KINDS = ("delta", "a", "alpha", "d", "beta")
 
 
 def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d: np.ndarray):
-    """d o / d p and d d / d p for the 30 DH parameters, component-major (3, 30, N); see
-    :func:`beam_parameter_jacobians`."""
+    """d o / d p and d d / d p for the 30 DH parameters (theta_i, a_i, alpha_i, d_i, beta_i), component-major
+    (3, 30, N), columns grouped as GEOMETRY_KINDS x joints 1..6.
+
+    Link i is Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) Ry(beta_i): theta_i turns about z_(i-1),
+    d_i slides along it, a_i slides along x of the link's DH frame F_i = T_i Ry(-beta_i), alpha_i
+    and beta_i turn about x and y of F_i through its origin.
+    """
     z_prev = F[:6, 2].transpose(1, 0, 2)                  # (3, 6, N)
     p_prev = F[:6, 3].transpose(1, 0, 2)
     xT, yF, zT = (F[1:, k].transpose(1, 0, 2) for k in range(3))
@@ -205,24 +210,6 @@ def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d
     J_o[:, 24:30] = _cross0(yF, dof)
     J_d[:, 24:30] = _cross0(yF, dd_)
     return J_o, J_d
-
-
-def beam_parameter_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
-                             mount: LaserMount | None = None):
-    """Beam (o, d) and their Jacobians w.r.t. the 30 DH parameters (theta_i, a_i, alpha_i, d_i, beta_i).
-
-    Returns o, d (N, 3), J_o, J_d (N, 3, 30), columns grouped as GEOMETRY_KINDS x joints 1..6, and the
-    flange rotation R (N, 3, 3).
-    Link i is Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) Ry(beta_i): theta_i turns about z_(i-1),
-    d_i slides along it, a_i slides along x of the link's DH frame F_i = T_i Ry(-beta_i), alpha_i
-    and beta_i turn about x and y of F_i through its origin.
-    """
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    F = _chain(model, q, delta)
-    o, d = _beam_of(F, model.laser if mount is None else mount)
-    J_o, J_d = _beam_parameter_jacobians(model, F, o, d)
-    R = F[6, :3].transpose(1, 0, 2)
-    return tuple(_batch_first(a, (len(q),)) for a in (o, d, J_o, J_d, R))
 
 
 def corrected_model(model: RobotModel, corrections: np.ndarray) -> RobotModel:
