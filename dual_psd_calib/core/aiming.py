@@ -165,23 +165,28 @@ class DeviceSensitivity:
     """
 
     def __init__(self, model: RobotModel, q: np.ndarray, J_image: np.ndarray, stations_m=(0.3, 0.36)):
+        self._set_frame(model, q, stations_m)
+        self.S = J_image @ np.linalg.pinv(self.deviation_jacobian(q))
+
+    def _set_frame(self, model: RobotModel, q: np.ndarray, stations_m) -> None:
         self.model = model
         self.stations_m = tuple(stations_m)
         o, d = beam(model, q)
-        self.frame = (d, perpendicular_basis(d), o + stations_m[0] * d, o + stations_m[1] * d)
-        Jd = self.deviation_jacobian(q)
-        self.S = J_image @ np.linalg.pinv(Jd)
+        self.frame = (d, perpendicular_basis(d), o + self.stations_m[0] * d, o + self.stations_m[1] * d)
+
+    @classmethod
+    def with_S(cls, model: RobotModel, q: np.ndarray, S: np.ndarray | None,
+               stations_m=(0.3, 0.36)) -> "DeviceSensitivity":
+        """The frame at q with a given S (None: to be measured)."""
+        new = cls.__new__(cls)
+        new._set_frame(model, q, stations_m)
+        new.S = S
+        return new
 
     @classmethod
     def carried(cls, previous: "DeviceSensitivity", q: np.ndarray) -> "DeviceSensitivity":
         """The previous placement's S in a frame at q: right when the device has moved little since."""
-        new = cls.__new__(cls)
-        new.model = previous.model
-        o, d = beam(previous.model, q)
-        new.frame = (d, perpendicular_basis(d), o + previous.stations_m[0] * d, o + previous.stations_m[1] * d)
-        new.stations_m = previous.stations_m
-        new.S = previous.S.copy()
-        return new
+        return cls.with_S(previous.model, q, previous.S.copy(), previous.stations_m)
 
     def line_distance(self, q: np.ndarray) -> tuple[float, float]:
         """(angle [rad], distance [m] at the first station) between the nominal beam at q and this frame's line."""
@@ -308,19 +313,19 @@ class Aimer:
         change over that. The arm stays at the last probe pose (the servo goes on from there).
         """
         q0 = self.q.copy()
-        frame = DeviceSensitivity(self.model, q0, np.eye(4, 6))     # the frame only: S comes below
+        frame = DeviceSensitivity.with_S(self.model, q0, None)     # the frame only: S comes below
         Jd = frame.deviation_jacobian(q0)
+        step = np.linalg.pinv(Jd) * PROBE_DEVIATION_M             # column k: the joint step of move k
+        v0 = frame.deviation(q0)
         e0 = self._spots()
         dE, dV = np.empty((4, 4)), np.empty((4, 4))
         for k in range(4):
-            dv = np.zeros(4)
-            dv[k] = PROBE_DEVIATION_M
-            q = q0 + np.linalg.pinv(Jd) @ dv
+            q = q0 + step[:, k]
             self._go(q)
             dE[:, k] = self._spots() - e0
             # The deviation the step really made on the nominal model: a shift at one station alone tilts
             # the beam, and the arm's second-order motion is a few % of the shift.
-            dV[:, k] = frame.deviation(q) - frame.deviation(q0)
+            dV[:, k] = frame.deviation(q) - v0
         if np.linalg.matrix_rank(dE, tol=1e-6 * max(np.abs(dE).max(), 1e-300)) < 4:
             raise AimingError("probing found fewer than 4 independent spot motions: the beam is grazing a "
                               "sensor or the spots are saturated; move closer to the aimed pose")

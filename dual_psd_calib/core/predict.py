@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import CalibError
 from .design import beam_motion, beam_twist_step
 from .geometry import line_deviation
-from .identification import IdentificationConfig, check_data, identify
+from .identification import IdentificationConfig, identify
 from .jointsets import JointSets
 from .kinematics import beam
 from .model import RobotModel
@@ -136,8 +136,7 @@ class MovePredictor:
             return
         data = JointSets(np.array(self._q)[keep], tuple(labels[keep]), self.model.joint_names)
         try:
-            check_data(data, self.config)
-            res = identify(self.model, data, self.config)
+            res = identify(self.model, data, self.config)        # DataError while not determined
         except CalibError:
             return                                   # not determined (yet): keep the previous fit
         if not (res.converged and np.isfinite(res.offsets_rad).all()
