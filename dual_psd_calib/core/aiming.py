@@ -229,7 +229,6 @@ class Aimer:
         self.limits = limits                     # to time the moves (the time model of a real arm)
         # The last placement's device sensitivity: tried instead of probing when the beam is near its line.
         self.prior_sensitivity = prior_sensitivity
-        self.carried = 0                         # placements aimed with a carried sensitivity (no probe)
         # Predicted moves land within tens of um, where a servo step's spot change is a few times the
         # noise: a secant update from it would corrupt S (measured on the DH-error cell: 156 servo
         # iterations for 50 poses with every update, 69 without). Only well-above-noise steps update S.
@@ -249,7 +248,6 @@ class Aimer:
         self.iterations = 0                      # servo iterations, over every aim
         self.motion_s = 0.0                      # planned motion time of every move (with limits)
         self.predicted_moves = 0                 # moves to a design point in one go
-        self.walked_moves = 0                    # moves to a design point walked in steps
 
     # -- primitives ---------------------------------------------------------------------
 
@@ -359,7 +357,6 @@ class Aimer:
             if self.cfg.broyden:
                 cand.update(q0, dq, e1 - e0)
             self.sensitivity = cand
-            self.carried += 1
             self.iterations += 1
             self.log(f"device sensitivity carried over from the last placement (beam {np.degrees(angle):.2f} deg, "
                      f"{dist * 1e3:.1f} mm from its line): no probe")
@@ -500,7 +497,6 @@ class Aimer:
         """
         if self.predictor is None:
             self.move_along_beam(ds_m, dphi_rad)
-            self.walked_moves += 1
             return None
         q_from = self.q.copy()
         e = self._jump(q_from, ds_m, dphi_rad)
@@ -547,7 +543,6 @@ class Aimer:
             self.log("the predicted steps fell short (spots lost or far off): walking the rest")
             self.move_along_beam((1 - lam) * ds_m, (1 - lam) * dphi_rad)
             e = None
-        self.walked_moves += 1
         return e
 
     def _jump(self, q_from: np.ndarray, ds_m: float, dphi_rad: float) -> np.ndarray | None:
@@ -555,8 +550,6 @@ class Aimer:
 
         None: no prediction, or the spots were lost there (then the arm is back where it was).
         """
-        if self.predictor is None:
-            return None
         target = self.predictor.target(q_from, ds_m, dphi_rad, self.sensitivity)
         if target is None:
             return None

@@ -61,7 +61,6 @@ class MovePredictor:
         self.offsets_rad: np.ndarray | None = None   # the last usable fit (None: no prediction yet)
         self.mount = model.laser
         self.fitted_on = 0                            # joint sets the last usable fit used
-        self.fits = 0
         self._stops: list[tuple[np.ndarray, np.ndarray]] = []
 
     def start_placement(self) -> str:
@@ -143,7 +142,6 @@ class MovePredictor:
                 and np.abs(res.offsets_rad).max() < _PLAUSIBLE_RAD):
             return
         self.offsets_rad, self.mount, self.fitted_on = res.offsets_rad.copy(), res.mount, len(data)
-        self.fits += 1
 
     def target(self, q_aimed: np.ndarray, ds_m: float, dphi_rad: float, sensitivity=None, *,
                nominal: bool = False) -> np.ndarray | None:
