@@ -101,18 +101,27 @@ def read_joint_sets(
     p = Path(path)
     expected = _check_joint_names(joint_names) if joint_names is not None else None
     with open_bag(p) as bag:
-        matching = [t for t in bag.topics if t.name == topic]
-        if not matching:
-            topics = ", ".join(sorted({t.name for t in bag.topics})) or "none"
-            raise BagError(f"bag {p}: topic {topic} not found (topics: {topics})")
-        for t in matching:
-            if t.msgtype != JOINT_STATE_TYPE:
-                raise BagError(f"bag {p}: topic {topic} has type {t.msgtype}, expected {JOINT_STATE_TYPE}")
-        # Raw records first: a corrupt storage fails here, a corrupt
-        # message fails below with its index.
-        raw = [data for _, _, data in bag.messages([topic])]
-        if notes is not None and bag.recovered:
-            notes.append(bag.recovered)
+        return joint_sets_of(bag, topic=topic, joint_names=expected, notes=notes, limits=limits, skipped=skipped)
+
+
+def joint_sets_of(bag, *, topic: str = JOINT_SETS_TOPIC, joint_names: Sequence[str] | None = None,
+                  notes: list[str] | None = None, limits=None, skipped: list[str] | None = None) -> JointSets:
+    """:func:`read_joint_sets` on a bag already open (an ``open_bag`` BagFile), for a caller that reads
+    more of it: one open, one snapshot of a live bag."""
+    p = bag.path
+    expected = _check_joint_names(joint_names) if joint_names is not None else None
+    matching = [t for t in bag.topics if t.name == topic]
+    if not matching:
+        topics = ", ".join(sorted({t.name for t in bag.topics})) or "none"
+        raise BagError(f"bag {p}: topic {topic} not found (topics: {topics})")
+    for t in matching:
+        if t.msgtype != JOINT_STATE_TYPE:
+            raise BagError(f"bag {p}: topic {topic} has type {t.msgtype}, expected {JOINT_STATE_TYPE}")
+    # Raw records first: a corrupt storage fails here, a corrupt
+    # message fails below with its index.
+    raw = [data for _, _, data in bag.messages([topic])]
+    if notes is not None and bag.recovered:
+        notes.append(bag.recovered)
     return _joint_sets(p, raw, topic, expected, limits, skipped)
 
 

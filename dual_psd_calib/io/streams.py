@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 from rosbags.serde import SerdeError
 
+from ..core.joint_state import JointStateError, JointStateMap
 from ..core.noise import NoiseEstimate, StillWindow, estimate
 from ..core.recording import STAMP_WINDOW_S, sample_time_s
 from ..errors import BagError, DataError, InputError
-from .bag import JOINT_STATE_TYPE, POINT_TYPE, SPOT_TOPICS, read_custom_data, read_joint_sets
+from .bag import JOINT_STATE_TYPE, POINT_TYPE, SPOT_TOPICS, joint_sets_of, read_custom_data
 from .bagfile import decode_cdr, open_bag, read_problem
 from .cdr import CdrError, point_stamped
 
@@ -80,11 +81,20 @@ def read_still_windows(path: str | Path, window_s: float | None = None) -> tuple
     if window_s is not None and not (math.isfinite(window_s) and window_s > 0):
         raise InputError(f"--window-s must be a positive number of seconds, got {window_s}")
     recovered: list[str] = []
-    sets = read_joint_sets(p, notes=recovered)
-    if not len(sets):
-        raise DataError(f"bag {p}: no usable joint sets, so no still windows")
+    with open_bag(p) as bag:
+        sets = joint_sets_of(bag, notes=recovered)
+        if not len(sets):
+            raise DataError(f"bag {p}: no usable joint sets, so no still windows")
+        windows, info = _windows(p, bag, sets, window_s)
+    return windows, {**info, "joint_sets": len(sets), "joint_names": sets.joint_names,
+                     "recovered": "; ".join(recovered)}
+
+
+def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWindow], dict]:
+    """read_still_windows on the open ``bag`` whose joint sets are ``sets``."""
     ends = np.array(sorted(sets.stamps_ns), dtype=np.int64)
     names = sets.joint_names
+    joints = JointStateMap(names)
     spot_t: list[list[list[float]]] = [[[] for _ in ends] for _ in SPOT_TOPICS]
     spot_xy: list[list[list[tuple[float, float]]]] = [[[] for _ in ends] for _ in SPOT_TOPICS]
     joint_t: list[list[float]] = [[] for _ in ends]
@@ -96,58 +106,61 @@ def read_still_windows(path: str | Path, window_s: float | None = None) -> tuple
         return i if i < len(ends) and t_ns >= ends[i] - w_ns else -1
 
     early, late = int(0.05 * _NS), int(STAMP_WINDOW_S * _NS)
-    with open_bag(p) as bag:
-        wanted = {JOINT_STATES_TOPIC: JOINT_STATE_TYPE, **{t: POINT_TYPE for t in SPOT_TOPICS}}
-        present = [t for t in bag.topics if t.name in wanted]
-        for t in present:
-            if t.msgtype != wanted[t.name]:
-                raise BagError(f"bag {p}: topic {t.name} has type {t.msgtype}, expected {wanted[t.name]}")
-        if not present:
-            raise BagError(f"bag {p}: no raw streams ({', '.join(wanted)}): recorded without record_streams?")
-        source = "option"
+    wanted = {JOINT_STATES_TOPIC: JOINT_STATE_TYPE, **{t: POINT_TYPE for t in SPOT_TOPICS}}
+    present = [t for t in bag.topics if t.name in wanted]
+    for t in present:
+        if t.msgtype != wanted[t.name]:
+            raise BagError(f"bag {p}: topic {t.name} has type {t.msgtype}, expected {wanted[t.name]}")
+    if not present:
+        raise BagError(f"bag {p}: no raw streams ({', '.join(wanted)}): recorded without record_streams?")
+    source = "option"
+    if window_s is None:
+        window_s, source = settle_window_of(p), "bag"
         if window_s is None:
-            window_s, source = settle_window_of(p), "bag"
-            if window_s is None:
-                raise BagError(f"bag {p}: it does not say its settle window (no settle_window_s in the custom data "
-                               f"{RECORDER_PARAMETERS_KEY}); give --window-s")
-        w_ns = int(round(window_s * _NS))
-        counts = dict.fromkeys(wanted, 0)
-        for topic, t_rec, data in bag.messages(sorted({t.name for t in present})):
-            counts[topic.name] += 1
-            # A sample time is within [arrival - 2 s, arrival + 0.05 s]: skip, undecoded, what no window can hold.
-            i = int(np.searchsorted(ends, t_rec - late, side="left"))
-            if i >= len(ends) or t_rec < ends[i] - w_ns - early:
+            raise BagError(f"bag {p}: it does not say its settle window (no settle_window_s in the custom data "
+                           f"{RECORDER_PARAMETERS_KEY}); give --window-s")
+    w_ns = int(round(window_s * _NS))
+    counts = dict.fromkeys(wanted, 0)
+    for topic, t_rec, data in bag.messages(sorted({t.name for t in present})):
+        counts[topic.name] += 1
+        # A sample time is within [arrival - 2 s, arrival + 0.05 s]: skip, undecoded, what no window can hold.
+        i = int(np.searchsorted(ends, t_rec - late, side="left"))
+        if i >= len(ends) or t_rec < ends[i] - w_ns - early:
+            continue
+        where = f"bag {p}: message {counts[topic.name]} on {topic.name}"
+        if topic.name == JOINT_STATES_TOPIC:
+            try:
+                msg = decode_cdr(data, JOINT_STATE_TYPE)
+                stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+                got = [str(n) for n in msg.name]
+                pos = np.asarray(msg.position, dtype=float)
+            except (SerdeError, struct.error, IndexError, ValueError) as exc:
+                raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
+            t = sample_time_s(stamp, t_rec)
+            k = window_of(int(round(t * _NS)))
+            if k < 0:
                 continue
-            where = f"bag {p}: message {counts[topic.name]} on {topic.name}"
-            if topic.name == JOINT_STATES_TOPIC:
-                try:
-                    msg = decode_cdr(data, JOINT_STATE_TYPE)
-                    stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
-                    got = [str(n) for n in msg.name]
-                    pos = np.asarray(msg.position, dtype=float)
-                except (SerdeError, struct.error, IndexError, ValueError) as exc:
-                    raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
-                t = sample_time_s(stamp, t_rec)
-                k = window_of(int(round(t * _NS)))
-                if k < 0:
-                    continue
-                if len(got) != len(pos) or not set(names) <= set(got):
-                    skipped += 1                          # another publisher's joints (a gripper), or broken
-                    continue
-                joint_t[k].append(t)
-                joint_q[k].append(pos[[got.index(n) for n in names]])
-            else:
-                try:
-                    stamp, x, y = point_stamped(data)
-                except CdrError as exc:
-                    raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
-                t = sample_time_s(stamp, t_rec)
-                k = window_of(int(round(t * _NS)))
-                if k >= 0:
-                    psd = SPOT_TOPICS.index(topic.name)
-                    spot_t[psd][k].append(t)
-                    spot_xy[psd][k].append((x, y))
-        labels = dict(zip(sets.stamps_ns, sets.placements))
+            try:
+                if not got:
+                    raise JointStateError("positions without joint names")
+                idx = joints.index(got, len(pos))     # the project's one set of rules (duplicates too)
+            except JointStateError:
+                skipped += 1                          # another publisher's joints (a gripper), or broken
+                continue
+            joint_t[k].append(t)
+            joint_q[k].append(pos[idx])
+        else:
+            try:
+                stamp, x, y = point_stamped(data)
+            except CdrError as exc:
+                raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
+            t = sample_time_s(stamp, t_rec)
+            k = window_of(int(round(t * _NS)))
+            if k >= 0:
+                psd = SPOT_TOPICS.index(topic.name)
+                spot_t[psd][k].append(t)
+                spot_xy[psd][k].append((x, y))
+    labels = dict(zip(sets.stamps_ns, sets.placements))
     windows = []
     for k, end in enumerate(ends):
         order = [np.argsort(spot_t[i][k], kind="stable") for i in (0, 1)]
@@ -158,8 +171,7 @@ def read_still_windows(path: str | Path, window_s: float | None = None) -> tuple
             spot_xy_m=tuple(np.asarray(spot_xy[i][k], float).reshape(-1, 2)[order[i]] for i in (0, 1)),
             joint_t_s=np.asarray(joint_t[k], float)[jorder],
             q_rad=np.asarray(joint_q[k], float).reshape(-1, len(names))[jorder]))
-    return windows, {"settle_window_s": float(window_s), "window_source": source, "joint_sets": len(sets),
-                     "joint_names": names, "skipped_joint_states": skipped, "recovered": "; ".join(recovered)}
+    return windows, {"settle_window_s": float(window_s), "window_source": source, "skipped_joint_states": skipped}
 
 
 def measure_noise(path: str | Path, window_s: float | None = None) -> BagNoise:
