@@ -43,13 +43,14 @@ def _config(args, model):
 
 def _noise_parameters(bag):
     """The bag's measured noise, for --noise-from-bag: both parameters, or a DataError saying why not."""
+    from ..core.noise import FLOOR_NOTE
     from ..errors import DataError
     from ..io.streams import measure_noise
     measured = measure_noise(bag)
     est = measured.estimate
-    missing = [n for n, v in (("sigma_psd_m", est.sigma_psd_m), ("sigma_q_rad", est.sigma_q_rad)) if v is None]
+    missing = est.missing
     if missing:
-        why = "; ".join(n for n in est.notes if not n.startswith("errors constant")) or "too few samples"
+        why = "; ".join(n for n in est.notes if n != FLOOR_NOTE) or "too few samples"
         raise DataError(f"--noise-from-bag: the still windows of {bag} do not give {' and '.join(missing)} ({why})")
     return measured
 
@@ -421,7 +422,7 @@ def cmd_noise(args) -> int:
     from ..io.streams import measure_noise
     measured = measure_noise(args.bag, args.window_s)
     est = measured.estimate
-    missing = [n for n, v in (("sigma_psd_m", est.sigma_psd_m), ("sigma_q_rad", est.sigma_q_rad)) if v is None]
+    missing = est.missing
     if args.json:
         print(dumps(measured.to_dict()))
     else:
@@ -530,11 +531,11 @@ def cmd_watch(args) -> int:
     from ..core.model import load_model
     model = load_model(args.model)
     try:
-        from ..nodes.watch_feed import DEFAULT_TOPICS, WatchFeed
+        from ..nodes.watch_feed import WatchFeed
     except ImportError as exc:
         raise InputError(f"watch needs ROS 2 (rclpy and the common interfaces): {exc}") from None
     from .graph import stop_on_termination
-    topics = {**DEFAULT_TOPICS, "joint_states": args.joint_states, "psd1": args.psd1_spot, "psd2": args.psd2_spot,
+    topics = {"joint_states": args.joint_states, "psd1": args.psd1_spot, "psd2": args.psd2_spot,
               "progress": f"{args.aimer}/progress", "diagnostics": args.diagnostics}
     _take_ctrl_c()
     stop_on_termination()                          # SIGTERM / SIGHUP unwind as Ctrl-C: the terminal is restored

@@ -281,7 +281,7 @@ def _joints_block(j: JointsView, stale_s: float) -> list[str]:
     return lines
 
 
-def _aimer_block(a: AimerView, stale_s: float, width: int, g: Glyphs) -> list[str]:
+def _aimer_block(a: AimerView, stale_s: float, g: Glyphs) -> list[str]:
     s = a.status
     if s is None:
         lines = [f"{printable(a.node)}: not heard (no '{printable(a.node)}: servo' status on /diagnostics yet)"]
@@ -354,7 +354,7 @@ def render(state: WatchState, width: int = 100, height: int | None = None, *, gl
     else:
         lines += squares[0] + [""] + squares[1] + [""] + joints
     lines += [scale, ""]
-    lines += _aimer_block(state.aimer, state.stale_s, width, glyphs) + [""]
+    lines += _aimer_block(state.aimer, state.stale_s, glyphs) + [""]
     lines += _diag_block(state)
     lines = [s[:width] for s in lines]
     if height is not None and len(lines) > height:

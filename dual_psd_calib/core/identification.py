@@ -108,6 +108,10 @@ class IdentificationConfig:
                 and self.outlier_threshold > 0):
             raise DataError("loss_scale and outlier_threshold must be positive")
 
+    def sigma_q_for(self, model: RobotModel) -> float:
+        """The joint reading sigma [rad] a fit uses: ``sigma_q_rad``, or the model's encoder noise."""
+        return model.encoder_noise_rad if self.sigma_q_rad is None else self.sigma_q_rad
+
     @classmethod
     def from_options(cls, *, estimate_mount: bool = False, method: str = "symmetric", sigma_q_rad: float | None = None,
                      sigma_psd_m: float = 2e-6, psd1_clearance_m: float = 0.18, separation_m: float = 0.06,
@@ -249,7 +253,7 @@ class _Problem:
         self.gi = data.placement_index()
         self.groups = [np.flatnonzero(self.gi == k) for k in range(len(data.placement_labels))]
         self.labels = data.placement_labels
-        self.sigma_q = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
+        self.sigma_q = config.sigma_q_for(model)
         # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
         # offsets/mount only keep the fast path.
         self.geometric = bool((self.est >= _N_CORE).any())

@@ -35,8 +35,12 @@ import numpy as np
 
 from ..errors import DataError
 
-__all__ = ["AxisNoise", "JointNoise", "NoiseEstimate", "SpotNoise", "StillWindow", "estimate", "flat_sigma",
-           "joint_noise", "quantum", "spot_noise"]
+__all__ = ["FLOOR_NOTE", "AxisNoise", "JointNoise", "NoiseEstimate", "SpotNoise", "StillWindow", "estimate",
+           "flat_sigma", "joint_noise", "quantum", "spot_noise"]
+
+# Always among the notes: what still-window data cannot show (callers leave it out of error messages).
+FLOOR_NOTE = ("errors constant over a settle window (a reading bias at each pose, repeatability) are not "
+              "in still-window data: sigma_q_rad is a floor; the fit's chi-square test tells if they dominate")
 
 # Welch segments: at most this long (a longer window gives several), at least MIN (fewer bins in the
 # upper band than a quarter of that give no usable median).
@@ -166,6 +170,11 @@ class NoiseEstimate:
     notes: tuple[str, ...] = ()
     sigma_psd_sample_m: float | None = None     # per sample: RMS over the PSD axes of the flat-spectrum sigma
     sigma_q_sample_rad: float | None = None     # per sample: RMS over the joints of sigma_used_rad
+
+    @property
+    def missing(self) -> list[str]:
+        """The identification parameters this estimate cannot give."""
+        return [n for n, v in (("sigma_psd_m", self.sigma_psd_m), ("sigma_q_rad", self.sigma_q_rad)) if v is None]
 
     def to_dict(self) -> dict:
         return {"sigma_psd_m": self.sigma_psd_m, "sigma_q_rad": self.sigma_q_rad,
@@ -389,6 +398,5 @@ def estimate(windows: Sequence[StillWindow], joint_names: Sequence[str]) -> Nois
     if used_q and max(used_q) > 2 * min(used_q):
         notes.append("the joints' reading noise differs by more than 2x; identification takes one sigma for "
                      "all joints (their RMS)")
-    notes.append("errors constant over a settle window (a reading bias at each pose, repeatability) are not "
-                 "in still-window data: sigma_q_rad is a floor; the fit's chi-square test tells if they dominate")
+    notes.append(FLOOR_NOTE)
     return NoiseEstimate(tuple(spots), joints, len(used), sig_psd, sig_q, tuple(notes), sample_psd, sample_q)

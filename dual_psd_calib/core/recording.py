@@ -23,8 +23,10 @@ from .refusals import Refusal
 # peak-to-peak of 60 samples is ~4.6 sigma of the encoder noise).
 STILL_BINS = 3
 _MAX_SAMPLES = 200_000          # a bound on memory whatever the rates and windows
-# A header.stamp within this much before the receiver's clock is taken as the sample time.
+# A header.stamp within this much before the receiver's clock (or STAMP_AHEAD_S after it) is taken as
+# the sample time.
 STAMP_WINDOW_S = 2.0
+STAMP_AHEAD_S = 0.05
 
 
 def sample_time_s(stamp_ns: int, arrival_ns: int) -> float:
@@ -36,7 +38,7 @@ def sample_time_s(stamp_ns: int, arrival_ns: int) -> float:
     """
     now = arrival_ns * 1e-9
     t = stamp_ns * 1e-9
-    return t if now - STAMP_WINDOW_S <= t <= now + 0.05 else now
+    return t if now - STAMP_WINDOW_S <= t <= now + STAMP_AHEAD_S else now
 
 
 @dataclass(frozen=True)

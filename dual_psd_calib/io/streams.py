@@ -21,7 +21,7 @@ from rosbags.serde import SerdeError
 
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.noise import NoiseEstimate, StillWindow, estimate
-from ..core.recording import STAMP_WINDOW_S, sample_time_s
+from ..core.recording import STAMP_AHEAD_S, STAMP_WINDOW_S, sample_time_s
 from ..errors import BagError, DataError, InputError
 from .bag import JOINT_STATE_TYPE, POINT_TYPE, SPOT_TOPICS, joint_sets_of, read_custom_data
 from .bagfile import decode_cdr, open_bag, read_problem
@@ -105,7 +105,7 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
         i = int(np.searchsorted(ends, t_ns, side="left"))     # the first window ending at or after t
         return i if i < len(ends) and t_ns >= ends[i] - w_ns else -1
 
-    early, late = int(0.05 * _NS), int(STAMP_WINDOW_S * _NS)
+    early, late = int(STAMP_AHEAD_S * _NS), int(STAMP_WINDOW_S * _NS)
     wanted = {JOINT_STATES_TOPIC: JOINT_STATE_TYPE, **{t: POINT_TYPE for t in SPOT_TOPICS}}
     present = [t for t in bag.topics if t.name in wanted]
     for t in present:
@@ -123,7 +123,8 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
     counts = dict.fromkeys(wanted, 0)
     for topic, t_rec, data in bag.messages(sorted({t.name for t in present})):
         counts[topic.name] += 1
-        # A sample time is within [arrival - 2 s, arrival + 0.05 s]: skip, undecoded, what no window can hold.
+        # A sample time is within [arrival - STAMP_WINDOW_S, arrival + STAMP_AHEAD_S]: skip, undecoded,
+        # what no window can hold.
         i = int(np.searchsorted(ends, t_rec - late, side="left"))
         if i >= len(ends) or t_rec < ends[i] - w_ns - early:
             continue

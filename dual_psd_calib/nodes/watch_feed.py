@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from ..errors import InputError
-from .common import DIAGNOSTICS, JOINT_STATES, PSD1_SPOT, PSD2_SPOT, _rcl_text
+from .common import _rcl_text
 from .markers import NEWEST
 
 EVENTS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -110,6 +110,3 @@ class WatchFeed:
 def _never(_msg) -> None:
     """The subscriptions' callback: never called, nothing spins the node (poll takes the messages)."""
 
-
-DEFAULT_TOPICS = {"joint_states": JOINT_STATES, "psd1": PSD1_SPOT, "psd2": PSD2_SPOT,
-                  "diagnostics": DIAGNOSTICS}

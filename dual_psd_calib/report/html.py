@@ -148,7 +148,7 @@ def _um(v) -> str:
 
 def _noise_html(noise, config: IdentificationConfig, model: RobotModel) -> str:
     """The measured noise of the bag's still windows, beside what the fit assumed."""
-    sq = model.encoder_noise_rad if config.sigma_q_rad is None else config.sigma_q_rad
+    sq = config.sigma_q_for(model)
     used = (f"<p>This fit assumed sigma_psd_m = {config.sigma_psd_m:.3g} m ({config.sigma_psd_m * 1e6:.3f} µm) and "
             f"sigma_q_rad = {sq:.3g} rad ({math.degrees(sq):.3g} deg).</p>")
     if isinstance(noise, str):
