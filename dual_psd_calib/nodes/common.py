@@ -282,6 +282,20 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+def take_waiting(sub) -> list[tuple]:
+    """Every (message, MessageInfo) waiting on ``sub``, oldest first, taken without spinning: for
+    subscriptions nothing spins, read at a display's rate instead of a callback per message."""
+    out = []
+    with sub.handle:
+        while (got := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+            out.append(got)
+    return out
+
+
+def never_called(_msg) -> None:
+    """The callback of a subscription read with take_waiting: nothing spins it."""
+
+
 def side_node(parent: Node, suffix: str, **kwargs) -> Node:
     """A helper node of ``parent``'s process, hidden ('_' names are not listed by `ros2 node list`), named
     after it: ``_<parent>_<suffix>`` in its namespace. Global remaps (-r joint_states:=...) apply to it,

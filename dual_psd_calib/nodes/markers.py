@@ -29,7 +29,7 @@ from ..core.jointsets import JointSets
 from ..core.model import RobotModel
 from ..core.scene import Scene, build_scene, calibrated_geometry
 from ..io.urdf import robot_urdf
-from .common import JOINT_STATES, LATEST, PSD1_SPOT, PSD2_SPOT, side_node
+from .common import JOINT_STATES, LATEST, PSD1_SPOT, PSD2_SPOT, never_called, side_node, take_waiting
 
 # Best effort (hears reliable and best-effort publishers, like common.STREAM_IN), newest message only.
 NEWEST = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -117,8 +117,7 @@ class CellView:
         self.markers_pub = node.create_publisher(MarkerArray, MARKERS, LATEST)
         self.description_pub = node.create_publisher(String, ROBOT_DESCRIPTION, LATEST)
         self._side = side_node(node, "view", start_parameter_services=False, enable_rosout=False)
-        ignore = lambda _msg: None  # noqa: E731 - never called: nothing spins the side node
-        self._streams = [self._side.create_subscription(t, topic, ignore, NEWEST) for t, topic in (
+        self._streams = [self._side.create_subscription(t, topic, never_called, NEWEST) for t, topic in (
             (JointState, JOINT_STATES), (PointStamped, PSD1_SPOT), (PointStamped, PSD2_SPOT))]
         node.create_timer(1.0 / rate_hz, self.publish)
         self.publish_description()
@@ -126,11 +125,8 @@ class CellView:
     @staticmethod
     def _newest(sub):
         """The newest message waiting on a stream's subscription, or None."""
-        msg = None
-        with sub.handle:
-            while (got := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
-                msg = got[0]
-        return msg
+        waiting = take_waiting(sub)
+        return waiting[-1][0] if waiting else None
 
     def _take_streams(self) -> None:
         joints, spot1, spot2 = (self._newest(s) for s in self._streams)

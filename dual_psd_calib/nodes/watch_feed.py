@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from ..errors import InputError
-from .common import _rcl_text
+from .common import _rcl_text, never_called, take_waiting
 from .markers import NEWEST
 
 EVENTS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -50,11 +50,11 @@ class WatchFeed:
                                           namespace=namespace, start_parameter_services=False,
                                           enable_rosout=False)
             self._subs = {
-                "joint_states": self.node.create_subscription(JointState, topics["joint_states"], _never, NEWEST),
-                "psd1": self.node.create_subscription(PointStamped, topics["psd1"], _never, NEWEST),
-                "psd2": self.node.create_subscription(PointStamped, topics["psd2"], _never, NEWEST),
-                "progress": self.node.create_subscription(String, topics["progress"], _never, EVENTS),
-                "diagnostics": self.node.create_subscription(DiagnosticArray, topics["diagnostics"], _never,
+                "joint_states": self.node.create_subscription(JointState, topics["joint_states"], never_called, NEWEST),
+                "psd1": self.node.create_subscription(PointStamped, topics["psd1"], never_called, NEWEST),
+                "psd2": self.node.create_subscription(PointStamped, topics["psd2"], never_called, NEWEST),
+                "progress": self.node.create_subscription(String, topics["progress"], never_called, EVENTS),
+                "diagnostics": self.node.create_subscription(DiagnosticArray, topics["diagnostics"], never_called,
                                                              EVENTS),
             }
         except (NameValidationException, _rclpy.RCLError, ValueError, TypeError) as exc:   # a bad namespace or name
@@ -72,10 +72,7 @@ class WatchFeed:
     @staticmethod
     def _take(sub, newest_only: bool):
         """(message, arrival time on time.monotonic()) of what waits on ``sub``."""
-        out = []
-        with sub.handle:
-            while (got := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
-                out.append(got)
+        out = take_waiting(sub)
         if newest_only:
             out = out[-1:]
         now_mono, now_ns = time.monotonic(), time.time_ns()
@@ -105,8 +102,3 @@ class WatchFeed:
             node.destroy_node()
             self.node = None
         rclpy.try_shutdown(context=self.context)
-
-
-def _never(_msg) -> None:
-    """The subscriptions' callback: never called, nothing spins the node (poll takes the messages)."""
-
