@@ -128,7 +128,6 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
         i = int(np.searchsorted(ends, t_rec - late, side="left"))
         if i >= len(ends) or t_rec < ends[i] - w_ns - early:
             continue
-        where = f"bag {p}: message {counts[topic.name]} on {topic.name}"
         if topic.name == JOINT_STATES_TOPIC:
             try:
                 msg = decode_cdr(data, JOINT_STATE_TYPE)
@@ -136,7 +135,8 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
                 got = [str(n) for n in msg.name]
                 pos = np.asarray(msg.position, dtype=float)
             except (SerdeError, struct.error, IndexError, ValueError) as exc:
-                raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
+                raise BagError(f"bag {p}: message {counts[topic.name]} on {topic.name}: cannot decode: "
+                               f"{read_problem(exc)}") from exc
             t = sample_time_s(stamp, t_rec)
             k = window_of(int(round(t * _NS)))
             if k < 0:
@@ -154,7 +154,8 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
             try:
                 stamp, x, y = point_stamped(data)
             except CdrError as exc:
-                raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
+                raise BagError(f"bag {p}: message {counts[topic.name]} on {topic.name}: cannot decode: "
+                               f"{read_problem(exc)}") from exc
             t = sample_time_s(stamp, t_rec)
             k = window_of(int(round(t * _NS)))
             if k >= 0:
