@@ -215,11 +215,14 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
                           "drift_limit_m": 2e-3, "max_iterations": 20, "move_timeout_s": 60.0,
                           "predict_moves": bool(predict)})
     rclpy, ctx, node, ex = ros_client(graph)
-    diag, state = {}, {"q": None, "qd": None}
+    diag, state, busy_rates = {}, {"q": None, "qd": None}, []
 
     def on_diag(msg):
         for st in msg.status:
             diag[st.name] = {v.key: v.value for v in st.values}
+            aim = diag.get("aimer: servo", {})
+            if st.name == "aimer: servo" and aim.get("state", "idle") != "idle" and "spot_pairs_per_s" in aim:
+                busy_rates.append(float(aim["spot_pairs_per_s"]))      # what the aimer takes in while it works
 
     def on_joints(m):
         state.update(q=np.array(m.position), qd=np.array(m.velocity))
@@ -276,6 +279,9 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
            "largest_command_step_rad": float(aim.get("largest_command_step_rad", "nan")),
            "one_period_at_scale_rad": vmax / 250.0,
            "rejected_by_strict_driver": int(sim.get("commands too far from the arm", "-1")),
+           "aimer_spot_pairs_per_s_while_busy": {
+               "median": statistics.median(busy_rates) if busy_rates else None,
+               "min": min(busy_rates) if busy_rates else None, "n": len(busy_rates), "published_hz": 250.0},
            "time_model": {"settle_s": BENCH_SETTLE_S, "measure_s": BENCH_MEASURE_S,
                           "record_s": BENCH_RECORD_SETTLE_S}}
     if rows:

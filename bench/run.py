@@ -180,6 +180,10 @@ def _print_campaign(campaign) -> None:
               f"real arm ~{c['real_arm_estimate_s']:.0f} s; largest step between set points "
               f"{c['largest_command_step_rad']:.5f} rad (one period at that speed {c['one_period_at_scale_rad']:.5f}), "
               f"{c['rejected_by_strict_driver']} rejected")
+        r = c["aimer_spot_pairs_per_s_while_busy"]
+        if r["n"]:
+            print(f"      the aimer took in {r['median']:.0f} spot pairs/s (median, lowest {r['min']:.0f}, over "
+                  f"{r['n']} diagnostics while busy) of {r['published_hz']:g} published")
 
 
 def main() -> int:

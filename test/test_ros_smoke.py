@@ -82,8 +82,10 @@ def test_a_global_node_rename_keeps_the_helper_nodes_apart(ros, tmp_path):
     ros.procs.start("aimer", "-r", "__node:=cell_aimer", name="aimer")
     ros.procs.start("calibration_service", "-r", "__node:=cell_calib", "-p", f"output_dir:={tmp_path / 'out'}",
                     name="calibration_service")
-    want = {"cell_aimer", "_cell_aimer_streams", "cell_calib", "_cell_calib_view"}
+    want = {"cell_aimer", "cell_calib", "_cell_calib_view"}
     assert ros.spin_until(lambda: want <= set(ros.node.get_node_names()), 30.0), ros.node.get_node_names()
+    # The aimer is one node (the graph lists hidden '_' names too): its streams and services are on it.
+    assert not [n for n in ros.node.get_node_names() if "aimer" in n and n != "cell_aimer"], ros.node.get_node_names()
     assert ros.procs.stop_all() == {"aimer": 0, "calibration_service": 0}
     for name in ("aimer", "calibration_service"):
         assert "already registered" not in ros.procs.log(name), ros.procs.log(name)

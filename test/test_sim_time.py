@@ -94,7 +94,7 @@ def test_recorder_on_sim_time_stamps_and_ages_by_clock(ros, tmp_path):
     world.feeding = True
     _wall_wait(ros, 0.5)
     r = ros.call(record, Trigger.Request())
-    assert not r.success and r.message.startswith("[no_data] ") and "/clock" in r.message, r.message
+    assert not r.success and r.message.startswith("[no_clock] ") and "/clock" in r.message, r.message
 
     # Sim time runs: recorded, the joint set stamped in sim time.
     world.running = True

@@ -16,7 +16,7 @@ class Refusal(str, Enum):
     IDLE = "idle"                      # nothing to cancel
     NO_JOINT_STATES = "no_joint_states"
     NO_SPOTS = "no_spots"
-    NO_CLOCK = "no_clock"              # use_sim_time and no /clock yet: no time to move by
+    NO_CLOCK = "no_clock"              # use_sim_time and no /clock yet: no time to move or record by
     FAILED = "failed"                  # an aim, acquire or campaign was tried and did not succeed
     CANCELLED = "cancelled"
     UNREACHABLE = "unreachable"        # check_campaign: the design cannot be walked from here

@@ -4,9 +4,10 @@ A thin shell around :mod:`dual_psd_calib.core.aiming`: it turns "move to q"
 into a velocity- and acceleration-limited stream of position set points (or
 a timed joint trajectory, :mod:`dual_psd_calib.core.motion`) and waits until
 the arm is still there, and "measure" into an average of fresh spot pairs.
-It never knows the device pose. Aims and campaigns run on their own
-executor thread, so ``cancel``, ``check_campaign`` and the diagnostics
-answer while the arm moves. Refusals start with a stable code in brackets
+It never knows the device pose. One node on one single-threaded executor:
+aims and campaigns run on a worker thread that their service callbacks
+await, so the streams, ``cancel``, ``check_campaign`` and the diagnostics
+are served while the arm moves. Refusals start with a stable code in brackets
 (``[busy]``, ``[no_joint_states]``, ``[no_spots]``, ``[no_clock]``,
 ``[failed]``, ``[cancelled]``, ``[idle]``).
 
@@ -31,8 +32,7 @@ from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import PointStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -48,7 +48,7 @@ from ..core.predict import MovePredictor
 from ..core.refusals import TRANSIENT, Refusal, code_of
 from ..core.settling import SpotSettler
 from ..core.timebase import Timebase, WaitEnded
-from ..errors import AimingError, CalibError, InputError
+from ..errors import AimingError, CalibError, InputError, one_line
 from . import common
 from .common import ERROR, OK, WARN, CalibNode, declare, run
 
@@ -172,6 +172,7 @@ class AimerNode(CalibNode):
         # many pairs can arrive at one sim time.
         self._spots: deque[tuple[int, float, np.ndarray, int]] = deque(maxlen=1000)
         self._n_spots = 0
+        self._rate_mark = (time.monotonic(), 0)            # (steady time, spot pairs): the diagnostics' rate
         self._joints = JointStateMap(self.model.joint_names)
         self.n_bad_joint_states = 0
         self.state = "idle"
@@ -188,39 +189,36 @@ class AimerNode(CalibNode):
         self._last_sensitivity = None                      # the last placement's probed device sensitivity
         self._design_used = (self.design, False)
 
-        # The 250 Hz streams (750 messages/s) on a hidden helper node ('_' names are not listed by
-        # `ros2 node list`) spun by a single-threaded executor of its own: rclpy's multi-threaded
-        # executor, which the blocking services need, falls behind them (measured: 15 of 500 spot pairs
-        # in 2 s, the rest a growing backlog). Global remaps (-r joint_states:=...) apply to it too.
-        self._streams = common.side_node(self, "streams")
-        guard = self._guarded
-        self._streams.create_subscription(JointState, common.JOINT_STATES, guard(common.JOINT_STATES, self._on_joints),
-                                          common.STREAM_IN)
-        self._streams.create_subscription(PointStamped, common.PSD1_SPOT,
-                                          guard(common.PSD1_SPOT, lambda m: self._on_spot(0, m)), common.STREAM_IN)
-        self._streams.create_subscription(PointStamped, common.PSD2_SPOT,
-                                          guard(common.PSD2_SPOT, lambda m: self._on_spot(1, m)), common.STREAM_IN)
-        self._streams_executor = SingleThreadedExecutor(context=self.context)
-        self._streams_executor.add_node(self._streams)
-        self._streams_thread = threading.Thread(target=self._spin_streams, name="aimer-streams", daemon=True)
-        self._streams_thread.start()
+        # The 250 Hz streams (750 messages/s) in their own group: never held by a running aim.
+        streams = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM_IN,
+                                 callback_group=streams)
+        self.create_subscription(PointStamped, common.PSD1_SPOT, lambda m: self._on_spot(0, m), common.STREAM_IN,
+                                 callback_group=streams)
+        self.create_subscription(PointStamped, common.PSD2_SPOT, lambda m: self._on_spot(1, m), common.STREAM_IN,
+                                 callback_group=streams)
         if p["command_interface"] == "position":
             self._cmd = self.create_publisher(Float64MultiArray, p["position_command_topic"], 10)
         else:
             self._cmd = self.create_publisher(JointTrajectory, p["trajectory_command_topic"], 10)
         self._progress = self.create_publisher(String, "~/progress", 10)
-        # Aims and campaigns block for seconds to minutes: they run in their own callback group, on
-        # another thread of the multi-threaded executor, while the streams, the recorder's answers,
-        # cancel and check_campaign are served meanwhile. (An async service callback awaiting a worker
-        # thread was tried: rclpy Jazzy's executor then starves the subscriptions.)
+        # Aims and campaigns block for seconds to minutes: they run on a worker thread, and their service
+        # callbacks are coroutines awaiting it, in a reentrant group (rclpy holds a callback's group for as
+        # long as its coroutine runs: in the node's default group they would hold up everything else). The
+        # one single-threaded executor meanwhile serves the streams, the recorder's answers, cancel,
+        # check_campaign, parameters and diagnostics. (rclpy's multi-threaded executor was measured falling
+        # behind the streams: 15 of 500 spot pairs in 2 s.)
         work, quick = ReentrantCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self._record = self.create_client(Trigger, p["record_service"], callback_group=quick)
         self._busy = threading.Lock()                      # one aim or campaign at a time
+        self._worker: threading.Thread | None = None
+        # A finished worker wakes the executor, which then resumes the awaiting service callback.
+        self._wake = self.create_guard_condition(lambda: None, callback_group=quick)
         self.create_service(Trigger, "~/aim", self._srv_aim, callback_group=work)
         self.create_service(Trigger, "~/run_campaign", self._srv_campaign, callback_group=work)
         self.create_service(Trigger, "~/acquire", self._srv_acquire, callback_group=work)
         self.create_service(Trigger, "~/cancel", self._srv_cancel, callback_group=quick)
-        self.create_service(Trigger, "~/check_campaign", self._srv_check, callback_group=work)
+        self.create_service(Trigger, "~/check_campaign", self._srv_check, callback_group=quick)
         # On the steady clock: the diagnostics say what the aimer waits for also while sim time stands.
         self.diag = common.Diagnostics(self, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.diag.add("servo", self._check)
@@ -527,14 +525,31 @@ class AimerNode(CalibNode):
         self._progress.publish(String(data=text))
         self.get_logger().info(text)
 
-    def _run(self, what: str, fn, response):
-        """Run a blocking aim/campaign (on a worker thread of the executor); one at a time."""
+    async def _run(self, what: str, fn, response):
+        """Run a blocking aim/campaign on a worker thread and await it (the service callback); one at a time."""
         if not self._busy.acquire(blocking=False):
             response.success = False
             response.message = Refusal.BUSY.message(f"{what} refused: the aimer is busy ({self.state})")
             return response
         self.state = what
         self._cancel.clear()
+        done = Future()
+
+        def work():
+            try:
+                self._work(what, fn, response)
+            finally:
+                self.state = "idle"
+                self._busy.release()
+                done.set_result(response)
+                self._wake.trigger()
+
+        self._worker = threading.Thread(target=work, name=f"aimer-{what}", daemon=True)
+        self._worker.start()
+        return await done
+
+    def _work(self, what: str, fn, response) -> None:
+        """fn's outcome as the Trigger response: its text, or a refusal whose first token is its code."""
         try:
             if not self.time.started():
                 raise Refused(Refusal.NO_CLOCK, "use_sim_time is true and no /clock has come yet: not moving "
@@ -546,24 +561,24 @@ class AimerNode(CalibNode):
             response.success, response.message = False, Refusal.CANCELLED.message(f"{what}: {exc}")
         except CalibError as exc:
             response.success, response.message = False, Refusal.FAILED.message(f"{what} failed: {exc}")
-        finally:
-            self.state = "idle"
-            self._busy.release()
+        except Exception as exc:          # noqa: BLE001 - a fault of ours: said in one line, the node lives on
+            response.success, response.message = False, Refusal.INTERNAL.message(
+                f"{what} failed: internal error (please report it): {type(exc).__name__}: {one_line(exc)}")
+            self.get_logger().error(response.message)
         self.last, self.last_level = response.message, (OK if response.success else WARN)
         # (rclpy ties one severity to each logging call site: two separate calls.)
         if response.success:
             self.get_logger().info(response.message)
         else:
             self.get_logger().warning(response.message)
-        return response
 
-    def _srv_aim(self, _req, response):
+    async def _srv_aim(self, _req, response):
         def go():
             aimer = self._core()
             rep = aimer.aim()
             return (f"aimed in {rep.iterations} iterations ({aimer.probes} probe): spots "
                     f"{np.hypot(*rep.spots_m[:2]) * 1e6:.2f} / {np.hypot(*rep.spots_m[2:]) * 1e6:.2f} um")
-        return self._run("aim", go, response)
+        return await self._run("aim", go, response)
 
     def _acquire(self, aimer: Aimer) -> str:
         rep = aimer.acquire(self.acquire_cfg)
@@ -571,14 +586,14 @@ class AimerNode(CalibNode):
         self._say(f"acquire: {text}; aimed")
         return text
 
-    def _srv_acquire(self, _req, response):
+    async def _srv_acquire(self, _req, response):
         def go():
             aimer = self._core()
             text = self._acquire(aimer)
             return f"acquired: {text}; aimed ({aimer.moves} moves, {aimer.probes} probe)"
-        return self._run("acquire", go, response)
+        return await self._run("acquire", go, response)
 
-    def _srv_campaign(self, _req, response):
+    async def _srv_campaign(self, _req, response):
         def go():
             aimer = self._core()
             tb = self.time
@@ -630,7 +645,7 @@ class AimerNode(CalibNode):
             return (f"campaign done: {rep.summary()} in {tb.now_s() - t0:.1f} s{' of sim time' if tb.sim else ''} "
                     f"({aimer.moves} moves, {aimer.probes} probe, {aimer.iterations} servo iterations, "
                     f"{aimer.predicted_moves} predicted moves, planned motion {aimer.motion_s:.1f} s)")
-        return self._run("campaign", go, response)
+        return await self._run("campaign", go, response)
 
     def _srv_cancel(self, _req, response):
         if not self._busy.locked():
@@ -660,25 +675,16 @@ class AimerNode(CalibNode):
         self._say(response.message)
         return response
 
-    def _spin_streams(self) -> None:
-        try:
-            self._streams_executor.spin()
-        except (ExternalShutdownException, KeyboardInterrupt):
-            pass
-        except _rclpy.RCLError:
-            # SIGINT shut the context down between two waits of this thread: rclpy then fails to make
-            # the next wait set (instead of ExternalShutdownException). A shutdown, not an error.
-            if self.context.ok():
-                raise
-
     def shutdown(self) -> None:
-        """At node shutdown: a running aim or campaign stops at its next move."""
+        """At node shutdown: a running aim or campaign stops at once (every wait of it checks)."""
         self._cancel.set()
-        self._streams_executor.shutdown(timeout_sec=1.0)
-        # The streams thread must be out of rclpy before its node goes: a thread still inside a wait when
-        # the process exits aborted it ('terminate called without an active exception', exit -6).
-        self._streams_thread.join(timeout=2.0)
-        self._streams.destroy_node()
+        worker = self._worker
+        # The worker must be out of rclpy before the node goes: a thread still inside rclpy when the
+        # process exits aborted it ('terminate called without an active exception', exit -6).
+        if worker is not None and worker.is_alive():
+            worker.join(timeout=5.0)
+            if worker.is_alive():
+                self.get_logger().error(f"the {self.state} did not stop within 5 s of shutdown")
 
     def _check(self):
         tb = self.time
@@ -689,6 +695,9 @@ class AimerNode(CalibNode):
         level, text = self.last_level, f"{self.state}; last: {self.last}"
         if age > 1.0 or spot_age > 1.0:
             level = ERROR if self.state != "idle" else WARN
+        t, n = time.monotonic(), self._n_spots
+        t0, n0 = self._rate_mark
+        self._rate_mark = (t, n)
         clock = "steady"
         if tb.sim:
             clock = f"sim time {now:.3f} s" if tb.started() else "sim time, no /clock yet"
@@ -702,7 +711,9 @@ class AimerNode(CalibNode):
             "command_interface": self.p["command_interface"], "velocity_scale": f"{self.p['velocity_scale']:g}",
             "position_commands_sent": self.n_commands,
             "largest_command_step_rad": f"{self.max_command_step_rad:.6f}",
-            "joint_states_dropped": self.n_bad_joint_states}
+            "joint_states_dropped": self.n_bad_joint_states,
+            # Pairs matched from both PSDs per second of the steady clock: 250 at the driver's default rate.
+            "spot_pairs_received": n, "spot_pairs_per_s": f"{(n - n0) / max(t - t0, 1e-9):.1f}"}
 
 
 class Refused(AimingError):
@@ -714,7 +725,7 @@ class Refused(AimingError):
 
 
 def main(args: list[str] | None = None) -> None:
-    sys.exit(run(AimerNode, args, threads=3))
+    sys.exit(run(AimerNode, args))
 
 
 if __name__ == "__main__":

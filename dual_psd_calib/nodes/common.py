@@ -15,7 +15,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -333,8 +333,7 @@ def _init_quietly(args: list[str]) -> None:
         sys.stderr.flush()
 
 
-def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: int = 1,
-        events: bool = False) -> int:
+def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bool = False) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2.
 
     ``events``: spin with rclpy's C++ EventsExecutor, which takes several
@@ -356,13 +355,11 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, threads: i
         except _rclpy.RCLError as exc:
             raise InputError(_rcl_text(exc)) from None
         warn_unknown_parameters(node)
-        # rclpy's multi-threaded executor costs several times more CPU per
-        # message: only the node whose services block for minutes (the aimer) uses it.
+        # One thread: rclpy's multi-threaded executor costs several times more CPU per message (the aimer
+        # runs its long services on a worker thread instead).
         if events:
             from rclpy.experimental import EventsExecutor
             executor = EventsExecutor()
-        elif threads > 1:
-            executor = MultiThreadedExecutor(num_threads=threads)
         else:
             executor = SingleThreadedExecutor()
         executor.add_node(node)

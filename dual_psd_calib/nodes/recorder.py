@@ -370,7 +370,7 @@ class Recorder(CalibNode):
     def _record(self, request, response):
         if self._waiting_for_clock():
             response.success = False
-            response.message = Refusal.NO_DATA.message("not recorded: use_sim_time is true and no /clock has come yet")
+            response.message = Refusal.NO_CLOCK.message("not recorded: use_sim_time is true and no /clock has come yet")
             self.get_logger().info(response.message)
             return response
         now = self._now()
