@@ -89,3 +89,48 @@ def test_a_global_node_rename_keeps_the_helper_nodes_apart(ros, tmp_path):
     assert ros.procs.stop_all() == {"aimer": 0, "calibration_service": 0}
     for name in ("aimer", "calibration_service"):
         assert "already registered" not in ros.procs.log(name), ros.procs.log(name)
+
+
+def test_aimer_serves_its_quick_services_while_an_aim_blocks_and_a_fault_in_one_answers_internal(ros):
+    """The aimer is one node on one single-threaded executor: an aim's work runs on a worker thread that the
+    aim's (coroutine) service callback awaits, so cancel and a second aim answer while it blocks; a fault
+    nobody foresaw in it is one '[internal]' line, and the node goes on."""
+    import threading
+
+    from std_srvs.srv import Trigger
+
+    from dual_psd_calib.nodes.aimer import AimerNode
+
+    aimer = AimerNode(context=ros.context)
+    release = threading.Event()
+
+    def stuck_core():
+        assert release.wait(30.0)
+        raise ValueError("boom")
+
+    aimer._core = stuck_core
+    ros.executor.add_node(aimer)
+    try:
+        aim = ros.node.create_client(Trigger, "/aimer/aim")
+        cancel = ros.node.create_client(Trigger, "/aimer/cancel")
+        assert aim.wait_for_service(timeout_sec=10.0)
+        first = aim.call_async(Trigger.Request())
+        assert ros.spin_until(lambda: aimer.state == "aim", 10.0)
+        busy = ros.call(aim, Trigger.Request(), 10.0)
+        assert not busy.success and busy.message.startswith("[busy] "), busy.message
+        res = ros.call(cancel, Trigger.Request(), 10.0)
+        assert res.success and "cancelling the aim" in res.message, res.message
+        assert not first.done()
+        release.set()
+        assert ros.spin_until(first.done, 10.0)
+        out = first.result()
+        assert not out.success and out.message.startswith("[internal] aim failed: internal error"), out.message
+        assert "ValueError: boom" in out.message
+        # Idle again: nothing to cancel.
+        res = ros.call(cancel, Trigger.Request(), 10.0)
+        assert not res.success and res.message.startswith("[idle] "), res.message
+    finally:
+        release.set()
+        ros.executor.remove_node(aimer)
+        aimer.shutdown()
+        aimer.destroy_node()

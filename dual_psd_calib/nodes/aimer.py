@@ -562,6 +562,10 @@ class AimerNode(CalibNode):
         except CalibError as exc:
             response.success, response.message = False, Refusal.FAILED.message(f"{what} failed: {exc}")
         except Exception as exc:          # noqa: BLE001 - a fault of ours: said in one line, the node lives on
+            if not self.context.ok():     # rclpy refusing a publish or a call after SIGINT: the shutdown's doing
+                response.success, response.message = False, Refusal.CANCELLED.message(
+                    f"{what}: the node is shutting down")
+                return
             response.success, response.message = False, Refusal.INTERNAL.message(
                 f"{what} failed: internal error (please report it): {type(exc).__name__}: {one_line(exc)}")
             self.get_logger().error(response.message)
