@@ -22,7 +22,7 @@ setup(
     ],
     python_requires=">=3.10",
     install_requires=["numpy>=1.24", "scipy>=1.10", "PyYAML>=6", "rosbags>=0.11.9,<0.12", "pyserial>=3.5",
-                      "matplotlib>=3.6"],
+                      "ruamel.yaml>=0.17", "matplotlib>=3.6"],
     zip_safe=True,
     maintainer="dual_psd_calib maintainers",
     maintainer_email="calib@dual-psd-calib.dev",

@@ -9,6 +9,9 @@ import numpy as np
 
 from dual_psd_calib.cli.demo import ros_client
 
+# The spot rate of the graph benches (the demo's; psd_driver's own default is 500 Hz).
+PSD_RATE_HZ = 250.0
+
 
 def _spin_for(ex, seconds):
     end = time.monotonic() + seconds
@@ -60,7 +63,7 @@ def aim_over_ros(repeats: int = 3) -> dict:
     cell = load_cell()
     graph = Graph.create()
     graph.start("sim_robot", {"max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6})
-    graph.start("psd_driver", {"rate_hz": 250.0})
+    graph.start("psd_driver", {"rate_hz": PSD_RATE_HZ})
     graph.start("aimer", {})
     rclpy, ctx, node, ex = ros_client(graph)
     out = []
@@ -207,7 +210,7 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
     graph.start("sim_robot", {"max_acceleration_rad_s2": 60.0, "encoder_noise_rad": 2e-6,
                               "settle_time_s": BENCH_SETTLE_S,
                               "max_command_step_rad": (LEAD_PERIODS + 2) * vmax / 250.0 + 2e-3})
-    graph.start("psd_driver", {"rate_hz": 250.0})
+    graph.start("psd_driver", {"rate_hz": PSD_RATE_HZ})
     graph.start("recorder", {"output_dir": str(graph.workdir / "bags"), "still_tolerance_rad": 4e-5,
                              "settle_window_s": 0.2})
     graph.start("aimer", {"velocity_scale": velocity_scale, "acceleration_scale": 1.0,
@@ -281,7 +284,7 @@ def campaign_over_ros(velocity_scale: float, predict: bool = True, placements: i
            "rejected_by_strict_driver": int(sim.get("commands too far from the arm", "-1")),
            "aimer_spot_pairs_per_s_while_busy": {
                "median": statistics.median(busy_rates) if busy_rates else None,
-               "min": min(busy_rates) if busy_rates else None, "n": len(busy_rates), "published_hz": 250.0},
+               "min": min(busy_rates) if busy_rates else None, "n": len(busy_rates), "published_hz": PSD_RATE_HZ},
            "time_model": {"settle_s": BENCH_SETTLE_S, "measure_s": BENCH_MEASURE_S,
                           "record_s": BENCH_RECORD_SETTLE_S}}
     if rows:

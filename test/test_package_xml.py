@@ -102,3 +102,26 @@ def test_a_missing_dependency_is_found(tmp_path):
         assert changed != text
         (tmp_path / f"package{k}.xml").write_text(changed)
         assert undeclared(tmp_path / f"package{k}.xml", run_time_imports()) == {"ruamel": "python3-ruamel.yaml"}
+
+
+def test_no_dependency_is_declared_twice():
+    deps = declared()
+    twice = {key: tags for key, tags in deps.items() if len(tags) != len(set(tags))}
+    assert not twice, twice
+
+
+# Top-level import name -> the PyPI distribution that provides it (for pip installs: setup.py).
+PYPI_NAME = {"numpy": "numpy", "scipy": "scipy", "yaml": "PyYAML", "ruamel": "ruamel.yaml", "serial": "pyserial",
+             "matplotlib": "matplotlib", "rosbags": "rosbags"}
+
+
+def test_setup_py_requires_every_non_ros_run_time_import():
+    """A pip install (no rosdep) gets what the package imports too: ruamel.yaml is imported, not only rosbags'."""
+    tree = ast.parse((ROOT / "setup.py").read_text(encoding="utf-8"))
+    reqs = next(kw.value for node in ast.walk(tree) if isinstance(node, ast.Call)
+                for kw in node.keywords if kw.arg == "install_requires")
+    names = {ast.literal_eval(el).split(">")[0].split("<")[0].split("=")[0].strip() for el in reqs.elts}
+    imports = run_time_imports()
+    wanted = {PYPI_NAME[m] for m in imports if ROSDEP_KEY[m].startswith("python3-")}
+    assert wanted == set(PYPI_NAME.values())          # the walk sees them all
+    assert wanted <= names, sorted(wanted - names)

@@ -195,3 +195,16 @@ def test_joint_state_map_rules():
         exact.positions(["gripper", *names], [0.0] * 7)                          # a joint set names exactly six
     with pytest.raises(JointStateError):
         exact.positions([], [0.0] * 6)
+
+
+def test_the_readme_lists_every_refusal_code_and_no_other():
+    """The README's table of refusal codes is the contract scripts branch on: it must match the enumeration."""
+    import re
+    from pathlib import Path
+
+    from dual_psd_calib.core.refusals import Refusal
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    listed = re.findall(r"^  \| `\[([a-z_]+)\]` \|", text, flags=re.M)
+    assert len(listed) == len(set(listed)), listed
+    assert set(listed) == {r.value for r in Refusal}

@@ -110,9 +110,9 @@ def read_problem(exc: BaseException) -> str:
         mark = getattr(exc, "problem_mark", None)
         return "not valid YAML" + (f" at line {mark.line + 1}" if mark is not None else "") + \
             f" ({getattr(exc, 'problem', None) or 'damaged'})"
-    if isinstance(exc, (TypeError, AttributeError, IndexError, EOFError, struct.error)):
+    if isinstance(exc, (IndexError, EOFError, struct.error)):
         return f"a record is cut short or damaged ({type(exc).__name__})"
-    if isinstance(exc, (OverflowError, MemoryError)):
+    if isinstance(exc, OverflowError):
         return "a record gives an impossible length: the file is damaged"
     if isinstance(exc, KeyError):
         return f"a required entry is missing: {detail}"

@@ -43,7 +43,7 @@ try:  # rosbags >= 0.11 reads sqlite3 storage through apsw, older ones through s
 except ImportError:  # pragma: no cover
     SQLITE_ERRORS = (sqlite3.Error,)
 
-__all__ = ["ROSBAGS_VERSION", "SQLITE_ERRORS", "TESTED", "check_writer", "commit_storage", "counts",
+__all__ = ["ROSBAGS_VERSION", "SQLITE_ERRORS", "TESTED", "check_new_writer", "check_writer", "commit_storage", "counts",
            "insert_many", "metadata_info", "storage_fd", "storage_offset", "write_chunk_crcs"]
 
 TESTED = ">=0.11.9,<0.12"           # the versions this module was checked against (patch releases of 0.11.9)

@@ -8,11 +8,10 @@ It never knows the device pose. One node on one single-threaded executor:
 aims and campaigns run on a worker thread that their service callbacks
 await, so the streams, ``cancel``, ``check_campaign`` and the diagnostics
 are served while the arm moves. Refusals start with a stable code in brackets
-(``[busy]``, ``[no_joint_states]``, ``[no_spots]``, ``[no_clock]``,
-``[failed]``, ``[cancelled]``, ``[idle]``).
+(:class:`~dual_psd_calib.core.refusals.Refusal`; the README's table).
 
 Time (:class:`~dual_psd_calib.core.timebase.Timebase`): ages, timeouts, settle
-times and the 250 Hz stream are on the steady clock, or with
+times and the 250 Hz command stream are on the steady clock, or with
 ``use_sim_time:=true`` on sim time (nothing is commanded before the first
 ``/clock``; while sim time stands still nothing ages and no timeout runs out,
 and ``cancel`` or shutdown end the wait). Diagnostics are published on the
@@ -189,7 +188,8 @@ class AimerNode(CalibNode):
         self._last_sensitivity = None                      # the last placement's probed device sensitivity
         self._design_used = (self.design, False)
 
-        # The 250 Hz streams (750 messages/s) in their own group: never held by a running aim.
+        # The streams (joint states at the robot's rate, spots at the PSD driver's: 250 + 2 x 500 messages/s
+        # with sim_robot's and psd_driver's defaults) in their own group: never held by a running aim.
         streams = MutuallyExclusiveCallbackGroup()
         self.create_subscription(JointState, common.JOINT_STATES, self._on_joints, common.STREAM_IN,
                                  callback_group=streams)
@@ -716,7 +716,7 @@ class AimerNode(CalibNode):
             "position_commands_sent": self.n_commands,
             "largest_command_step_rad": f"{self.max_command_step_rad:.6f}",
             "joint_states_dropped": self.n_bad_joint_states,
-            # Pairs matched from both PSDs per second of the steady clock: 250 at the driver's default rate.
+            # Pairs matched from both PSDs per second of the steady clock: the PSD driver's rate_hz when none is lost.
             "spot_pairs_received": n, "spot_pairs_per_s": f"{(n - n0) / max(t - t0, 1e-9):.1f}"}
 
 
