@@ -13,7 +13,7 @@ from oracles import urdf_chain
 from scipy.spatial.transform import Rotation
 
 from dual_psd_calib.core.kinematics import beam, fk, frames
-from dual_psd_calib.core.model import LaserMount, RobotModel
+from dual_psd_calib.core.model import LaserMount
 from dual_psd_calib.io.urdf import kinematics_yaml, robot_urdf
 
 urdf_mod = pytest.importorskip("urdf_parser_py.urdf", reason="urdfdom-py (requirements-dev.txt) is not installed")
@@ -29,10 +29,8 @@ def dh_errors(model, rng):
                                theta_home_rad=model.theta_home_rad + rng.normal(0, 3e-3, 6))
 
 
-def issue11_fields(model, rng):
-    """zero_offsets_rad and beta_rad (the full model scope's), where the model has them."""
-    if not {"zero_offsets_rad", "beta_rad"} <= {f.name for f in dataclasses.fields(RobotModel)}:
-        pytest.skip("the model has no zero_offsets_rad / beta_rad (the full model scope is not on this branch)")
+def full_model_fields(model, rng):
+    """DH errors plus zero_offsets_rad and beta_rad (the full model scope's)."""
     return dataclasses.replace(dh_errors(model, rng), zero_offsets_rad=rng.normal(0, 0.01, 6),
                                beta_rad=np.r_[0.0, rng.normal(0, 2e-3), 0.0, 0.0, 0.0, 0.0])
 
@@ -50,7 +48,7 @@ def geometry(case, model, rng):
         return None, DELTA, MOUNT
     if case == "dh_errors":
         return dh_errors(model, rng), DELTA, MOUNT
-    return dataclasses.replace(issue11_fields(model, rng), laser=MOUNT), None, None
+    return dataclasses.replace(full_model_fields(model, rng), laser=MOUNT), None, None
 
 
 @pytest.mark.parametrize("case", CASES)
