@@ -12,21 +12,25 @@
     intensity: 1000.0
     # also make this symlink point at the pty ('' = none). Read-only (set at start-up).
     link: ""
-    # quadrant model of PSD1: 1/e^2 spot radius [m]. Range 1e-06 .. 0.05. Read-only (set at start-up).
+    # quadrant model of PSD1: 1/e^2 spot radius [m] (frame_format quadrant). Range 1e-06 .. 0.05. Read-
+    # only (set at start-up).
     psd1_spot_radius_m: 0.001
-    # quadrant model of PSD1: gap [m]. Range 0 .. 0.01. Read-only (set at start-up).
+    # quadrant model of PSD1: gap between quadrants [m]. Range 0 .. 0.01. Read-only (set at start-up).
     psd1_gap_m: 0.0
-    # quadrant model of PSD1: gains A-D. Read-only (set at start-up).
+    # quadrant model of PSD1: relative gains of quadrants A, B, C, D. Read-only (set at start-up).
     psd1_gains: [1.0, 1.0, 1.0, 1.0]
-    # quadrant model of PSD1: half side [m]. Range 1e-05 .. 0.1. Read-only (set at start-up).
+    # quadrant model of PSD1: half side of the active area [m]. Range 1e-05 .. 0.1. Read-only (set at
+    # start-up).
     psd1_half_width_m: 0.005
-    # quadrant model of PSD2: 1/e^2 spot radius [m]. Range 1e-06 .. 0.05. Read-only (set at start-up).
+    # quadrant model of PSD2: 1/e^2 spot radius [m] (frame_format quadrant). Range 1e-06 .. 0.05. Read-
+    # only (set at start-up).
     psd2_spot_radius_m: 0.001
-    # quadrant model of PSD2: gap [m]. Range 0 .. 0.01. Read-only (set at start-up).
+    # quadrant model of PSD2: gap between quadrants [m]. Range 0 .. 0.01. Read-only (set at start-up).
     psd2_gap_m: 0.0
-    # quadrant model of PSD2: gains A-D. Read-only (set at start-up).
+    # quadrant model of PSD2: relative gains of quadrants A, B, C, D. Read-only (set at start-up).
     psd2_gains: [1.0, 1.0, 1.0, 1.0]
-    # quadrant model of PSD2: half side [m]. Range 1e-05 .. 0.1. Read-only (set at start-up).
+    # quadrant model of PSD2: half side of the active area [m]. Range 1e-05 .. 0.1. Read-only (set at
+    # start-up).
     psd2_half_width_m: 0.005
     # seed of the damage. Range 0 .. 2.14748e+09. Read-only (set at start-up).
     corruption_seed: 7

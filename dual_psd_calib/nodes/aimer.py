@@ -50,105 +50,86 @@ from ..core.settling import SpotSettler
 from ..core.timebase import Timebase, WaitEnded
 from ..errors import AimingError, CalibError, InputError, one_line
 from . import common
-from .common import ERROR, OK, WARN, CalibNode, declare, run
+from .common import ERROR, OK, WARN, CalibNode, ParameterSpec, ParameterTable, declare_table, run
 
 # Spots NaN for this long (not just a blanked sample or two) mean the beam is off a sensor.
 NAN_CONFIRM_S = 0.3
 
+# The defaults of the core's configurations, so the node's cannot drift from them.
+_AIM = AimConfig()
+_ACQUIRE = AcquireConfig()
+
+PARAMETERS: ParameterTable = (
+    ParameterSpec("model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True),
+    ParameterSpec("command_interface", "position", "command topic to drive", choices=("position", "trajectory"),
+                  read_only=True),
+    ParameterSpec("position_command_topic", common.POSITION_COMMANDS, "std_msgs/Float64MultiArray set points, "
+                  "command_interface position (abb_ros2: forward_command_controller_position/commands)",
+                  read_only=True),
+    ParameterSpec("trajectory_command_topic", common.TRAJECTORY_COMMANDS, "trajectory_msgs/JointTrajectory, "
+                  "command_interface trajectory", read_only=True),
+    ParameterSpec("gain", _AIM.gain, "servo gain lambda", lo=0.05, hi=1.5),
+    ParameterSpec("damping_m_per_rad", _AIM.damping_m_per_rad, "damped least squares mu [m/rad]", lo=0.0, hi=1.0),
+    ParameterSpec("tolerance_m", _AIM.tolerance_m, "aimed when every spot coordinate is within this [m]", lo=1e-7,
+                  hi=1e-3),
+    ParameterSpec("max_iterations", _AIM.max_iterations, "servo budget of one aim", lo=1, hi=100),
+    ParameterSpec("max_step_rad", _AIM.max_step_rad, "cap of one servo step per joint [rad]", lo=1e-5, hi=0.2),
+    ParameterSpec("probe_step_rad", _AIM.probe_step_rad, "probing move of each joint to measure the image "
+                  "Jacobian [rad]", lo=1e-6, hi=0.01),
+    ParameterSpec("move_step_rad", _AIM.move_step_rad, "largest joint step of a move along/about the beam [rad]",
+                  lo=0.001, hi=0.5),
+    ParameterSpec("drift_limit_m", _AIM.drift_limit_m, "moves shorten their steps when the spots drift further "
+                  "[m]", lo=1e-5, hi=4e-3),
+    ParameterSpec("limit_margin_rad", _AIM.limit_margin_rad, "keep this far from every joint limit [rad]", lo=0.0,
+                  hi=0.5),
+    ParameterSpec("design_s_m", list(AIMER_DESIGN.s_m), "campaign: slides along the beam from the first aimed "
+                  "pose [m]"),
+    ParameterSpec("design_phi_rad", list(AIMER_DESIGN.phi_rad), "campaign: rolls about the beam from the first "
+                  "aimed pose [rad]"),
+    ParameterSpec("design_optimise", False, "campaign: choose the (s, phi) extents from the first aimed pose that "
+                  "minimise the predicted std (reachable within the limits; as many levels as design_s_m / "
+                  "design_phi_rad have)"),
+    ParameterSpec("design_criterion", "A", "design_optimise: A (sum of variances) or D (determinant)",
+                  choices=("A", "D")),
+    ParameterSpec("spot_samples", 10, "spot pairs averaged per measurement", lo=1, hi=1000),
+    ParameterSpec("stable_tolerance_m", 4e-6, "two consecutive spot averages agree within this: settled [m]",
+                  lo=1e-8, hi=1e-3),
+    ParameterSpec("arrive_tolerance_rad", 1e-4, "the arm has arrived when every reading is this close [rad]",
+                  lo=1e-6, hi=0.05),
+    ParameterSpec("still_velocity_rad_s", 2e-3, "and every joint velocity below this [rad/s]", lo=1e-6, hi=1.0),
+    ParameterSpec("move_timeout_s", 10.0, "give up when the arm does not arrive [s]", lo=0.1, hi=120.0),
+    ParameterSpec("spot_timeout_s", 2.0, "give up without fresh spots [s]", lo=0.05, hi=60.0),
+    ParameterSpec("record_service", "recorder/record", "service that records a joint set (std_srvs/Trigger)",
+                  read_only=True),
+    ParameterSpec("record_settle_s", 0.4, "wait this long still before asking to record [s]", lo=0.0, hi=10.0),
+    ParameterSpec("velocity_scale", 0.1, "fraction of the model's rated joint speeds the moves use", lo=0.001,
+                  hi=1.0),
+    ParameterSpec("acceleration_scale", 0.5, "fraction of the model's joint acceleration limits the moves use",
+                  lo=0.001, hi=1.0),
+    ParameterSpec("command_rate_hz", 250.0, "position set points per second while moving (EGM's rate); "
+                  "trajectory points are 10 times sparser", lo=10.0, hi=1000.0, read_only=True),
+    ParameterSpec("min_poses_per_placement", 5, "a campaign fails when it records fewer poses than this", lo=1,
+                  hi=1000),
+    ParameterSpec("predict_moves", True, "campaign: go to each design point in one move predicted from the poses "
+                  "recorded so far (an offsets fit, kept across run_campaign calls, each a new placement) and reuse "
+                  "the last placement's device sensitivity when the beam is near its line, else probe it by 4 moves "
+                  "(aim, acquire and campaign); false: walk every move in drift-measuring steps and probe every "
+                  "joint, 13 moves (the former strategy)"),
+    ParameterSpec("auto_acquire", True, "run_campaign acquires first when the spots are not valid at its start"),
+    ParameterSpec("acquire_radius_m", _ACQUIRE.radius_m, "acquire: the beam is within this of PSD1 at the start "
+                  "[m]", lo=0.001, hi=0.2),
+    ParameterSpec("acquire_angle_rad", float(_ACQUIRE.angle_rad), "acquire: and its direction within this of the "
+                  "line [rad]", lo=1e-3, hi=0.35),
+    ParameterSpec("acquire_standoff_m", _ACQUIRE.standoff_m, "acquire: roughly how far PSD1 is ahead of the laser "
+                  "[m]", lo=0.05, hi=2.0),
+)
 
 class AimerNode(CalibNode):
     NODE_NAME = "aimer"
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        d = AimConfig()
-        self.p = p = {
-            "model_file": declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)",
-                                  read_only=True),
-            "command_interface": declare(self, "command_interface", "position", "command topic to drive",
-                                         choices=("position", "trajectory"), read_only=True),
-            "position_command_topic": declare(self, "position_command_topic", common.POSITION_COMMANDS,
-                                              "std_msgs/Float64MultiArray set points, command_interface position "
-                                              "(abb_ros2: forward_command_controller_position/commands)",
-                                              read_only=True),
-            "trajectory_command_topic": declare(self, "trajectory_command_topic", common.TRAJECTORY_COMMANDS,
-                                                "trajectory_msgs/JointTrajectory, command_interface trajectory",
-                                                read_only=True),
-            "gain": declare(self, "gain", d.gain, "servo gain lambda", lo=0.05, hi=1.5),
-            "damping_m_per_rad": declare(self, "damping_m_per_rad", d.damping_m_per_rad,
-                                         "damped least squares mu [m/rad]", lo=0.0, hi=1.0),
-            "tolerance_m": declare(self, "tolerance_m", d.tolerance_m,
-                                   "aimed when every spot coordinate is within this [m]", lo=1e-7, hi=1e-3),
-            "max_iterations": declare(self, "max_iterations", d.max_iterations, "servo budget of one aim",
-                                      lo=1, hi=100),
-            "max_step_rad": declare(self, "max_step_rad", d.max_step_rad, "cap of one servo step per joint [rad]",
-                                    lo=1e-5, hi=0.2),
-            "probe_step_rad": declare(self, "probe_step_rad", d.probe_step_rad,
-                                      "probing move of each joint to measure the image Jacobian [rad]",
-                                      lo=1e-6, hi=0.01),
-            "move_step_rad": declare(self, "move_step_rad", d.move_step_rad,
-                                     "largest joint step of a move along/about the beam [rad]", lo=0.001, hi=0.5),
-            "drift_limit_m": declare(self, "drift_limit_m", d.drift_limit_m,
-                                     "moves shorten their steps when the spots drift further [m]", lo=1e-5, hi=4e-3),
-            "limit_margin_rad": declare(self, "limit_margin_rad", d.limit_margin_rad,
-                                        "keep this far from every joint limit [rad]", lo=0.0, hi=0.5),
-            "design_s_m": declare(self, "design_s_m", list(AIMER_DESIGN.s_m),
-                                  "campaign: slides along the beam from the first aimed pose [m]"),
-            "design_phi_rad": declare(self, "design_phi_rad", list(AIMER_DESIGN.phi_rad),
-                                      "campaign: rolls about the beam from the first aimed pose [rad]"),
-            "design_optimise": declare(self, "design_optimise", False,
-                                       "campaign: choose the (s, phi) extents from the first aimed pose that minimise "
-                                       "the predicted std (reachable within the limits; as many levels as "
-                                       "design_s_m / design_phi_rad have)"),
-            "design_criterion": declare(self, "design_criterion", "A", "design_optimise: A (sum of variances) or "
-                                        "D (determinant)", choices=("A", "D")),
-            "spot_samples": declare(self, "spot_samples", 10, "spot pairs averaged per measurement", lo=1, hi=1000),
-            "stable_tolerance_m": declare(self, "stable_tolerance_m", 4e-6,
-                                          "two consecutive spot averages agree within this: settled [m]",
-                                          lo=1e-8, hi=1e-3),
-            "arrive_tolerance_rad": declare(self, "arrive_tolerance_rad", 1e-4,
-                                            "the arm has arrived when every reading is this close [rad]",
-                                            lo=1e-6, hi=0.05),
-            "still_velocity_rad_s": declare(self, "still_velocity_rad_s", 2e-3,
-                                            "and every joint velocity below this [rad/s]", lo=1e-6, hi=1.0),
-            "move_timeout_s": declare(self, "move_timeout_s", 10.0, "give up when the arm does not arrive [s]",
-                                      lo=0.1, hi=120.0),
-            "spot_timeout_s": declare(self, "spot_timeout_s", 2.0, "give up without fresh spots [s]",
-                                      lo=0.05, hi=60.0),
-            "record_service": declare(self, "record_service", "recorder/record",
-                                      "service that records a joint set (std_srvs/Trigger)", read_only=True),
-            "record_settle_s": declare(self, "record_settle_s", 0.4,
-                                       "wait this long still before asking to record [s]", lo=0.0, hi=10.0),
-            "velocity_scale": declare(self, "velocity_scale", 0.1,
-                                      "fraction of the model's rated joint speeds the moves use", lo=0.001, hi=1.0),
-            "acceleration_scale": declare(self, "acceleration_scale", 0.5,
-                                          "fraction of the model's joint acceleration limits the moves use",
-                                          lo=0.001, hi=1.0),
-            "command_rate_hz": declare(self, "command_rate_hz", 250.0,
-                                       "position set points per second while moving (EGM's rate); trajectory "
-                                       "points are 10 times sparser", lo=10.0, hi=1000.0, read_only=True),
-            "min_poses_per_placement": declare(self, "min_poses_per_placement", 5,
-                                               "a campaign fails when it records fewer poses than this", lo=1,
-                                               hi=1000),
-            "predict_moves": declare(self, "predict_moves", True,
-                                     "campaign: go to each design point in one move predicted from the poses "
-                                     "recorded so far (an offsets fit, kept across run_campaign calls, each a new "
-                                     "placement) and reuse the last placement's device sensitivity when the beam "
-                                     "is near its line, else probe it by 4 moves (aim, acquire and campaign); "
-                                     "false: walk every move in drift-measuring steps and probe every joint, 13 "
-                                     "moves (the former strategy)"),
-            "auto_acquire": declare(self, "auto_acquire", True,
-                                    "run_campaign acquires first when the spots are not valid at its start"),
-            "acquire_radius_m": declare(self, "acquire_radius_m", 0.03,
-                                        "acquire: the beam is within this of PSD1 at the start [m]", lo=0.001,
-                                        hi=0.2),
-            "acquire_angle_rad": declare(self, "acquire_angle_rad", float(np.radians(3.0)),
-                                         "acquire: and its direction within this of the line [rad]", lo=1e-3,
-                                         hi=0.35),
-            "acquire_standoff_m": declare(self, "acquire_standoff_m", 0.3,
-                                          "acquire: roughly how far PSD1 is ahead of the laser [m]", lo=0.05,
-                                          hi=2.0),
-        }
+        self.p = p = declare_table(self, PARAMETERS)
         self.model = load_model(p["model_file"] or None)
         self.fine_below_m = 10 * p["tolerance_m"]
         self.cfg, self.design, self.limits, self.acquire_cfg = self._configure(p)

@@ -27,7 +27,36 @@ from rclpy.utilities import remove_ros_args
 from ..errors import CalibError, InputError
 from ..io.bagfile import open_bag
 from ..io.replay import ReplayConfig, ReplayStats, replay_bag, topics_to_replay
-from .common import CAMPAIGN, ERROR, JOINT_SETS, OK, WARN, CalibNode, Diagnostics, RuntimeParameters, declare, run
+from .common import (
+    CAMPAIGN,
+    ERROR,
+    JOINT_SETS,
+    OK,
+    WARN,
+    CalibNode,
+    Diagnostics,
+    ParameterSpec,
+    ParameterTable,
+    RuntimeParameters,
+    declare_table,
+    run,
+)
+
+# The command line (``BAG --rate R ...``, main()) wins over these.
+PARAMETERS: ParameterTable = (
+    ParameterSpec("bag", "", "the bag to replay (a rosbag2 directory or a .mcap / .db3 file)"),
+    ParameterSpec("rate", 1.0, "replay speed, x real time", lo=0.01, hi=1000.0),
+    ParameterSpec("loop", False, "replay again and again until stopped"),
+    ParameterSpec("topics", [""], "only these topics (['']: all)"),
+    ParameterSpec("exit_at_end", False, "exit when the bag has been played (false: keep latched topics up)"),
+    ParameterSpec("clock", False, "publish /clock (rosgraph_msgs/Clock) from the bag's time, at most every 25 ms "
+                  "of bag time and before every message, for nodes with use_sim_time:=true"),
+    ParameterSpec("start_delay_s", 1.0, "wait this long before the first message, so subscribers are connected "
+                  "[s]", lo=0.0, hi=60.0),
+    ParameterSpec("wait_for_subscribers", 0, "before the start delay, wait until every replayed topic has at least "
+                  "this many subscribers, /clock too (0: do not wait): on a loaded machine discovery can take longer "
+                  "than any delay", lo=0, hi=100),
+)
 
 
 def message_class(msgtype: str):
@@ -61,21 +90,10 @@ class BagReplay(CalibNode):
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
         cli = dict(self.CLI)
-        bag = declare(self, "bag", "", "the bag to replay (a rosbag2 directory or a .mcap / .db3 file)")
-        rate = declare(self, "rate", 1.0, "replay speed, x real time", lo=0.01, hi=1000.0)
-        loop = declare(self, "loop", False, "replay again and again until stopped")
-        topics = declare(self, "topics", [""], "only these topics (['']: all)")
-        self.exit_at_end = bool(cli.get("exit_at_end", declare(
-            self, "exit_at_end", False, "exit when the bag has been played (false: keep latched topics up)")))
-        clock = declare(self, "clock", False, "publish /clock (rosgraph_msgs/Clock) from the bag's time, at most "
-                        "every 25 ms of bag time and before every message, for nodes with use_sim_time:=true")
-        delay = declare(self, "start_delay_s", 1.0,
-                        "wait this long before the first message, so subscribers are connected [s]", lo=0.0, hi=60.0)
-        self.wait_for_subscribers = declare(
-            self, "wait_for_subscribers", 0, "before the start delay, wait until every replayed topic has at least "
-            "this many subscribers, /clock too (0: do not wait): on a loaded machine discovery can take "
-            "longer than any delay",
-            lo=0, hi=100)
+        p = declare_table(self, PARAMETERS)
+        bag, rate, loop, topics, clock = p["bag"], p["rate"], p["loop"], p["topics"], p["clock"]
+        delay, self.wait_for_subscribers = p["start_delay_s"], p["wait_for_subscribers"]
+        self.exit_at_end = bool(cli.get("exit_at_end", p["exit_at_end"]))
         # A replay is set up once: every change at run time is refused, with the reason.
         self.parameters = RuntimeParameters(self, (), apply=lambda _changes: None)
         bag = cli.get("bag", bag)

@@ -42,8 +42,10 @@ from .common import (
     WARN,
     CalibNode,
     Diagnostics,
+    ParameterSpec,
+    ParameterTable,
     RuntimeParameters,
-    declare,
+    declare_table,
     run,
 )
 from .markers import CellView
@@ -89,6 +91,32 @@ def summary(res, path: Path | None = None) -> str:
     return text
 
 
+_ID = IdentificationConfig.from_options()           # the defaults, shared with the CLI
+
+PARAMETERS: ParameterTable = (
+    ParameterSpec("model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True),
+    ParameterSpec("estimate_mount", False, "also identify the laser mount (b2, oy, oz; b1 is absorbed by joint_6)"),
+    ParameterSpec("method", "symmetric", "residual: symmetric line deviations, or the paper's ratios",
+                  choices=("symmetric", "paper")),
+    ParameterSpec("sigma_q_rad", -1.0, "encoder noise per joint [rad] (< 0: the model's)", lo=-1.0, hi=0.1),
+    ParameterSpec("sigma_psd_m", _ID.sigma_psd_m, "PSD spot noise [m]", lo=1e-9, hi=1e-2),
+    ParameterSpec("psd1_clearance_m", _ID.station_offsets_m[0], "PSD1 distance beyond the closest laser position "
+                  "[m]", lo=1e-3, hi=10.0),
+    ParameterSpec("separation_m", round(_ID.station_offsets_m[1] - _ID.station_offsets_m[0], 12),
+                  "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0),
+    ParameterSpec("output_dir", DEFAULT_OUTPUT_DIR, "directory for the result YAML files, one new file per "
+                  "identification (~ expanded; created if missing)"),
+    ParameterSpec("loss", "linear", "robust loss of each joint set's whitened residual (huber/cauchy: one bad aim "
+                  "cannot spoil the fit)", choices=("linear", "huber", "cauchy")),
+    ParameterSpec("loss_scale", _ID.loss_scale, "where the robust loss leaves the quadratic, in whitened units (1 = "
+                  "one noise sigma)", lo=0.1, hi=100.0),
+    ParameterSpec("model_scope", "offsets", "offsets: the joint zero offsets; full: the identifiable base "
+                  "parameters of the geometric model and the laser mount", choices=("offsets", "full")),
+    ParameterSpec("min_joint_sets", 3, "identify refuses with fewer joint sets than this", lo=3, hi=1_000_000),
+    ParameterSpec("base_frame", "base_link", "frame id of calibration/markers (the robot's base frame, "
+                  "robot_description's root)", read_only=True),
+)
+
 RUNTIME = ("estimate_mount", "method", "sigma_q_rad", "sigma_psd_m", "psd1_clearance_m", "separation_m", "loss",
            "loss_scale", "min_joint_sets", "output_dir", "model_scope")
 
@@ -110,40 +138,15 @@ class CalibrationService(CalibNode):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        model_file = declare(self, "model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True)
-        estimate_mount = declare(self, "estimate_mount", False,
-                                 "also identify the laser mount (b2, oy, oz; b1 is absorbed by joint_6)")
-        method = declare(self, "method", "symmetric",
-                         "residual: symmetric line deviations, or the paper's ratios", choices=("symmetric", "paper"))
-        sigma_q = declare(self, "sigma_q_rad", -1.0, "encoder noise per joint [rad] (< 0: the model's)",
-                          lo=-1.0, hi=0.1)
-        d = IdentificationConfig.from_options()           # the defaults, shared with the CLI
-        sigma_psd = declare(self, "sigma_psd_m", d.sigma_psd_m, "PSD spot noise [m]", lo=1e-9, hi=1e-2)
-        clearance = declare(self, "psd1_clearance_m", d.station_offsets_m[0],
-                            "PSD1 distance beyond the closest laser position [m]", lo=1e-3, hi=10.0)
-        separation = declare(self, "separation_m", round(d.station_offsets_m[1] - d.station_offsets_m[0], 12),
-                             "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0)
-        out = declare(self, "output_dir", DEFAULT_OUTPUT_DIR,
-                      "directory for the result YAML files, one new file per identification (~ expanded; "
-                      "created if missing)")
-        loss = declare(self, "loss", "linear", "robust loss of each joint set's whitened residual "
-                       "(huber/cauchy: one bad aim cannot spoil the fit)", choices=("linear", "huber", "cauchy"))
-        loss_scale = declare(self, "loss_scale", d.loss_scale,
-                             "where the robust loss leaves the quadratic, in whitened "
-                             "units (1 = one noise sigma)", lo=0.1, hi=100.0)
-        self.model_scope = declare(self, "model_scope", "offsets",
-                                   "offsets: the joint zero offsets; full: the identifiable base parameters of the "
-                                   "geometric model and the laser mount", choices=("offsets", "full"))
-        self.min_sets = declare(self, "min_joint_sets", 3, "identify refuses with fewer joint sets than this",
-                                lo=3, hi=1_000_000)
-        self.base_frame = declare(self, "base_frame", "base_link", "frame id of calibration/markers (the robot's "
-                                  "base frame, robot_description's root)", read_only=True)
+        p = declare_table(self, PARAMETERS)
+        self.model_scope, self.min_sets, self.base_frame = p["model_scope"], p["min_joint_sets"], p["base_frame"]
 
-        self.model = load_model(model_file or None)
-        self.config = identification_config(estimate_mount=estimate_mount, method=method, sigma_q_rad=sigma_q,
-                                            sigma_psd_m=sigma_psd, psd1_clearance_m=clearance,
-                                            separation_m=separation, loss=loss, loss_scale=loss_scale)
-        self.output_dir = _output_dir(out)
+        self.model = load_model(p["model_file"] or None)
+        self.config = identification_config(
+            estimate_mount=p["estimate_mount"], method=p["method"], sigma_q_rad=p["sigma_q_rad"],
+            sigma_psd_m=p["sigma_psd_m"], psd1_clearance_m=p["psd1_clearance_m"], separation_m=p["separation_m"],
+            loss=p["loss"], loss_scale=p["loss_scale"])
+        self.output_dir = _output_dir(p["output_dir"])
         # Everything but the model can be changed at run time; used from the next identify on.
         self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters,
                                             validate=self._validate_parameters)

@@ -8,8 +8,8 @@ import math
 import os
 import re
 import sys
-from dataclasses import dataclass
-from typing import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Callable, Mapping, Sequence
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -18,6 +18,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..errors import CalibError, InputError, one_line
@@ -59,18 +60,30 @@ OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, Diagnostic
 
 @dataclass(frozen=True)
 class ParameterSpec:
-    """What :func:`declare` was told of a parameter: its default (so its type), range, choices."""
+    """One row of a node's parameter table: its name, default (so its type), description, range
+    (``lo``..``hi``, numbers), choices (strings) and whether it is read-only (set at start-up)."""
 
+    name: str
     default: object
+    description: str = ""
     lo: float | None = None
     hi: float | None = None
     choices: tuple[str, ...] | None = None
     read_only: bool = False
-    description: str = ""
+
+    @property
+    def text(self) -> str:
+        """The description the node declares (and the params file shows): the choices appended."""
+        return self.description + (f" (one of: {', '.join(self.choices)})" if self.choices else "")
+
+
+#: A node's parameters, in the order it declares them (and its params file lists them). Tables that
+#: several nodes share (a spot source's, the quadrant model) are concatenated with ``+``.
+ParameterTable = tuple[ParameterSpec, ...]
 
 
 def declared(node: Node) -> dict[str, ParameterSpec]:
-    """The parameters declared with :func:`declare` on ``node``, by name."""
+    """The parameters declared with :func:`declare_table` on ``node``, by name."""
     return node.__dict__.setdefault("_dual_psd_calib_parameters", {})
 
 
@@ -117,11 +130,24 @@ def value_problem(spec: ParameterSpec, value) -> str:
     return ""
 
 
-def declare(node: Node, name: str, default, description: str, *, lo: float | None = None,
-            hi: float | None = None, read_only: bool = False, choices: Sequence[str] | None = None):
-    """Declare a parameter with a description (and range) and return its value."""
-    desc = description + (f" (one of: {', '.join(choices)})" if choices else "")
-    d = ParameterDescriptor(description=desc, read_only=read_only)
+def declare_table(node: Node, table: ParameterTable, defaults: Mapping[str, object] | None = None) -> dict:
+    """Declare every parameter of ``table`` on ``node`` and return their values by name.
+
+    ``defaults``: in place of the table's, for a default that depends on what the node has loaded
+    (the sim cell's joint names); the table keeps the one its params file shows. A bad override
+    (wrong type, out of range, not one of the choices) raises a one-line InputError.
+    """
+    defaults = dict(defaults or {})
+    if unknown := set(defaults) - {spec.name for spec in table}:
+        raise ValueError(f"defaults for parameters not in the table: {sorted(unknown)}")
+    return {spec.name: _declare(node, replace(spec, default=defaults[spec.name]) if spec.name in defaults else spec)
+            for spec in table}
+
+
+def _declare(node: Node, spec: ParameterSpec):
+    """Declare one parameter with its descriptor (description, range, read-only) and return its value."""
+    name, default, lo, hi = spec.name, spec.default, spec.lo, spec.hi
+    d = ParameterDescriptor(description=spec.text, read_only=spec.read_only)
     if lo is not None and hi is not None:
         if isinstance(default, bool):
             pass
@@ -129,7 +155,6 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
             d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
         elif isinstance(default, float):
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-    spec = ParameterSpec(default, lo, hi, tuple(choices) if choices is not None else None, read_only, desc)
     declared(node)[name] = spec
     try:
         value = node.declare_parameter(name, default, d).value
@@ -142,9 +167,11 @@ def declare(node: Node, name: str, default, description: str, *, lo: float | Non
         if isinstance(default, float) and "'INTEGER'" in text:
             text += f" (write it as a float, e.g. {float(default)!r})"
         raise InputError(f"parameter {name}: {text}") from None
-    if isinstance(default, (list, tuple)) and value is None:
-        value = []                      # rclpy reads an override "[]" as no value at all
-    if choices is not None and (problem := value_problem(spec, value)):
+    if value is None and isinstance(default, (list, tuple, Parameter.Type)):
+        # rclpy reads an override "[]" as no value at all, and so a typed empty array (declared by its
+        # Parameter.Type) that nothing overrides.
+        value = []
+    if spec.choices is not None and (problem := value_problem(spec, value)):
         raise InputError(f"parameter {name}: {problem}")
     return value
 
@@ -165,7 +192,7 @@ def warn_unknown_parameters(node: Node) -> list[str]:
 class RuntimeParameters:
     """Run-time parameter changes of a node, one way for every node that uses it.
 
-    Every parameter declared with :func:`declare` is read-only, or in ``runtime``: a change is
+    Every parameter declared with :func:`declare_table` is read-only, or in ``runtime``: a change is
     checked against its declaration (:func:`value_problem`), then by ``validate(changes)`` (the
     node's own rule, e.g. one that relates several values; returns a reason or ''), and refused
     with the reason (SetParametersResult(successful=False)); accepted, it is handed to

@@ -16,12 +16,24 @@ import sys
 
 import numpy as np
 
-from ..core.sensors import QuadrantPSD
 from ..device.fake import PtyDevice, corrupt, sample_line
 from ..device.spots import FORMATS
 from ..errors import InputError
-from .common import OK, WARN, CalibNode, Diagnostics, declare, run
-from .spot_sources import sim_source
+from .common import OK, WARN, CalibNode, Diagnostics, ParameterSpec, ParameterTable, declare_table, run
+from .spot_sources import QUADRANT_MODEL, SIM_SOURCE, quadrant_models, sim_source
+
+DEVICE: ParameterTable = (
+    ParameterSpec("frame_format", "psd2", "frames to write", choices=FORMATS, read_only=True),
+    ParameterSpec("corrupt_fraction", 0.0, "fraction of the lines damaged on purpose (run-time changeable)",
+                  lo=0.0, hi=1.0),
+    ParameterSpec("intensity", 1000.0, "sum signal of a lit PSD (0 when the spot is off it)", lo=0.0, hi=1e9,
+                  read_only=True),
+    ParameterSpec("link", "", "also make this symlink point at the pty ('' = none)", read_only=True),
+) + QUADRANT_MODEL + (
+    ParameterSpec("corruption_seed", 7, "seed of the damage", lo=0, hi=2**31 - 1, read_only=True),
+)
+#: Everything the node declares (its params file): its own, then the sim source's.
+PARAMETERS: ParameterTable = DEVICE + SIM_SOURCE
 
 
 class FakePSDDevice(CalibNode):
@@ -29,27 +41,11 @@ class FakePSDDevice(CalibNode):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        self.frame_format = declare(self, "frame_format", "psd2", "frames to write", choices=FORMATS,
-                                    read_only=True)
-        self.corrupt_fraction = declare(self, "corrupt_fraction", 0.0,
-                                        "fraction of the lines damaged on purpose (run-time changeable)",
-                                        lo=0.0, hi=1.0)
-        self.intensity = declare(self, "intensity", 1000.0, "sum signal of a lit PSD (0 when the spot is off it)",
-                                 lo=0.0, hi=1e9, read_only=True)
-        link = declare(self, "link", "", "also make this symlink point at the pty ('' = none)", read_only=True)
-        self.quadrants = []
-        for k in (1, 2):
-            r = declare(self, f"psd{k}_spot_radius_m", 1e-3, f"quadrant model of PSD{k}: 1/e^2 spot radius [m]",
-                        lo=1e-6, hi=0.05, read_only=True)
-            g = declare(self, f"psd{k}_gap_m", 0.0, f"quadrant model of PSD{k}: gap [m]", lo=0.0, hi=0.01,
-                        read_only=True)
-            gains = declare(self, f"psd{k}_gains", [1.0, 1.0, 1.0, 1.0], f"quadrant model of PSD{k}: gains A-D",
-                            read_only=True)
-            hw = declare(self, f"psd{k}_half_width_m", 5e-3, f"quadrant model of PSD{k}: half side [m]",
-                         lo=1e-5, hi=0.1, read_only=True)
-            self.quadrants.append(QuadrantPSD(spot_radius_m=r, gap_m=g, gains=tuple(gains), half_width_m=hw))
-        self._rng = np.random.default_rng(declare(self, "corruption_seed", 7, "seed of the damage", lo=0,
-                                                  hi=2**31 - 1, read_only=True))
+        p = declare_table(self, DEVICE)
+        self.frame_format, self.corrupt_fraction = p["frame_format"], p["corrupt_fraction"]
+        self.intensity, link = p["intensity"], p["link"]
+        self.quadrants = quadrant_models(p)
+        self._rng = np.random.default_rng(p["corruption_seed"])
         try:
             self.device = PtyDevice(link or None)
         except OSError as exc:

@@ -31,12 +31,32 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
 
-from .common import OK, PSD1_SPOT, PSD2_SPOT, STREAM, WARN, CalibNode, Diagnostics, declare, run
-from .spot_sources import SOURCES, NodeSource
+from .common import (
+    OK,
+    PSD1_SPOT,
+    PSD2_SPOT,
+    STREAM,
+    WARN,
+    CalibNode,
+    Diagnostics,
+    ParameterSpec,
+    ParameterTable,
+    declare_table,
+    run,
+)
+from .spot_sources import SERIAL_SOURCE, SIM_SOURCE, SOURCES, NodeSource
 
 NODE_NAME = "psd_driver"
 FRAME_IDS = ("psd1", "psd2")
 MODES = ("sim", "serial")
+
+# Declared in every mode, the serial line's too; the sim source declares its own in mode sim.
+DRIVER: ParameterTable = (
+    ParameterSpec("mode", "sim", "spot source", choices=MODES, read_only=True),
+) + SERIAL_SOURCE
+#: What the node declares in its default mode (sim): its params file.
+PARAMETERS: ParameterTable = DRIVER + SIM_SOURCE
+
 
 class PSDDriver(CalibNode):
     """Publishes psd1/spot and psd2/spot (PointStamped, same stamp per pair) and /diagnostics."""
@@ -50,35 +70,15 @@ class PSDDriver(CalibNode):
         self._n_valid = 0
         self._window_start = time.monotonic()
         self.source: NodeSource | None = None
-        self.mode = declare(self, "mode", "sim", "spot source", choices=MODES, read_only=True)
-        # The serial line (contract); used by mode serial.
-        declare(self, "port", "/dev/ttyUSB0", "serial device path (mode serial)", read_only=True)
-        declare(self, "baudrate", 115200, "serial baud rate (mode serial)", lo=1, hi=10_000_000,
-                 read_only=True)
-        declare(self, "frame_format", "psd2", "serial frame format (mode serial)",
-                 choices=("psd2", "quadrant"), read_only=True)
-        declare(self, "min_intensity", 1.0, "a spot whose sum signal (or sum of quadrant currents) is below "
-                "this is invalid: NaN (mode serial)", lo=0.0, hi=1e12)
-        declare(self, "reconnect_period_s", 0.5, "retry opening a lost or missing port this often [s] "
-                "(mode serial)", lo=0.05, hi=1.0, read_only=True)
-        declare(self, "silence_timeout_s", 0.5, "port open but no valid frame for this long: ERROR [s] "
-                "(mode serial)", lo=0.01, hi=60.0)
-        for k in (1, 2):
-            declare(self, f"psd{k}_spot_radius_m", 1e-3, f"quadrant model of PSD{k}: 1/e^2 spot radius [m] "
-                    "(frame_format quadrant)", lo=1e-6, hi=0.05, read_only=True)
-            declare(self, f"psd{k}_gap_m", 0.0, f"quadrant model of PSD{k}: gap between quadrants [m]",
-                    lo=0.0, hi=0.01, read_only=True)
-            declare(self, f"psd{k}_gains", [1.0, 1.0, 1.0, 1.0], f"quadrant model of PSD{k}: relative gains "
-                    "of quadrants A, B, C, D", read_only=True)
-            declare(self, f"psd{k}_half_width_m", 5e-3, f"quadrant model of PSD{k}: half side of the active "
-                    "area [m]", lo=1e-5, hi=0.1, read_only=True)
+        p = declare_table(self, DRIVER)
+        self.mode = p["mode"]
         self._pub1 = self.create_publisher(PointStamped, PSD1_SPOT, STREAM)
         self._pub2 = self.create_publisher(PointStamped, PSD2_SPOT, STREAM)
         self._msgs = tuple(PointStamped() for _ in FRAME_IDS)
         for m, frame in zip(self._msgs, FRAME_IDS):
             m.header.frame_id = frame
             m.point.z = 0.0
-        self.source = SOURCES[self.mode](self, self._emit)
+        self.source = SOURCES[self.mode](self, self._emit, p)
         self.add_on_set_parameters_callback(self.source.check_parameters)
         self.add_post_set_parameters_callback(self.source.apply_parameters)
         self._diag = Diagnostics(self, 1.0, hardware_id="dual_psd_device")
@@ -131,8 +131,6 @@ class PSDDriver(CalibNode):
                   "joint_state_age_s": src_values.pop("joint_state_age_s", "n/a"),
                   "rate_hz": expected if expected else "device", **src_values}
         return level, "; ".join(msgs) if msgs else "spots valid", values
-
-    # -- parameters ------------------------------------------------------
 
     def shutdown(self) -> None:
         if self.source is not None:

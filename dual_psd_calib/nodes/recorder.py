@@ -54,8 +54,10 @@ from .common import (
     WARN,
     CalibNode,
     Diagnostics,
+    ParameterSpec,
+    ParameterTable,
     RuntimeParameters,
-    declare,
+    declare_table,
     run,
 )
 
@@ -79,6 +81,43 @@ def _joint_names_default() -> list[str]:
         return [f"joint_{i}" for i in range(1, 7)]
 
 
+PARAMETERS: ParameterTable = (
+    ParameterSpec("output_dir", DEFAULT_OUTPUT_DIR, "directory for the bags, one new bag per run, never "
+                  "overwritten (~ expanded; created if missing)"),
+    ParameterSpec("storage", "sqlite3", "rosbag2 storage of the bags", choices=tuple(STORAGES)),
+    ParameterSpec("record_streams", True, "also record the raw joint_states, spot and command streams (for "
+                  "replay)"),
+    ParameterSpec("flush_period_s", 0.5, "the raw streams are committed to disk this often: at most this much of "
+                  "them is lost if the recorder is killed [s] (joint sets are committed at once)", lo=0.05, hi=1.0),
+    ParameterSpec("queue_depth", 2000, "subscription queue of each stream: messages that may arrive while the "
+                  "recorder is busy committing to disk (2000: 100 ms at 20 kHz)", lo=10, hi=1_000_000),
+    ParameterSpec("bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n] (a plain name, no '/')"),
+    ParameterSpec("model_file", "", "robot model YAML stored in the bag's custom data ('' = the packaged IRB120)"),
+    ParameterSpec("cell_file", "", "cell / campaign design YAML stored in the bag's custom data ('' = none)"),
+    ParameterSpec("placement_prefix", "placement", "placement labels are <prefix>_1, <prefix>_2, ... "
+                  "(header.frame_id of each joint set)"),
+    ParameterSpec("spot_tolerance_m", 5e-6, "each spot, averaged over the settle window, must be within this of "
+                  "its PSD centre [m]", lo=1e-7, hi=1e-3),
+    ParameterSpec("still_tolerance_rad", 2e-5, "the arm is still when no joint moves more than this within the "
+                  "settle window [rad] (spread of the window's thirds' averages, so reading noise is not motion)",
+                  lo=1e-7, hi=1e-2),
+    ParameterSpec("settle_window_s", 0.3, "readings are averaged over this window, in which the arm must be still "
+                  "[s]", lo=0.02, hi=5.0),
+    ParameterSpec("spot_max_age_s", 0.2, "spots older than this are stale and refuse a record [s]", lo=0.005,
+                  hi=10.0),
+    ParameterSpec("joint_states_max_age_s", 0.2, "joint_states older than this are stale and refuse a record [s]",
+                  lo=0.005, hi=10.0),
+    ParameterSpec("still_velocity_tolerance_rad_s", 0.0, "if > 0 and joint_states carry velocities: the RMS "
+                  "velocity of every joint over the settle window must be below this [rad/s] (0: velocities are "
+                  "not checked)", lo=0.0, hi=10.0),
+    ParameterSpec("position_command_topic", POSITION_COMMANDS, "position command topic recorded (abb_ros2: "
+                  "forward_command_controller_position/commands)", read_only=True),
+    ParameterSpec("trajectory_command_topic", TRAJECTORY_COMMANDS, "joint trajectory topic recorded",
+                  read_only=True),
+    ParameterSpec("joint_names", _joint_names_default(), "the six joint names of the arm, in the model's order "
+                  "(the order of every joint set)"),
+)
+
 RUNTIME = ("spot_tolerance_m", "still_tolerance_rad", "settle_window_s", "spot_max_age_s",
            "joint_states_max_age_s", "still_velocity_tolerance_rad_s")
 PARAMETERS_KEY = "dual_psd_calib.recorder_parameters"
@@ -89,50 +128,17 @@ class Recorder(CalibNode):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        out = declare(self, "output_dir", DEFAULT_OUTPUT_DIR,
-                      "directory for the bags, one new bag per run, never overwritten (~ expanded; created if "
-                      "missing)")
-        storage = declare(self, "storage", "sqlite3", "rosbag2 storage of the bags", choices=tuple(STORAGES))
-        self.record_streams = declare(self, "record_streams", True,
-                                      "also record the raw joint_states, spot and command streams (for replay)")
-        flush = declare(self, "flush_period_s", 0.5,
-                        "the raw streams are committed to disk this often: at most this much of them is lost "
-                        "if the recorder is killed [s] (joint sets are committed at once)", lo=0.05, hi=1.0)
-        depth = declare(self, "queue_depth", 2000,
-                        "subscription queue of each stream: messages that may arrive while the recorder is busy "
-                        "committing to disk (2000: 100 ms at 20 kHz)", lo=10, hi=1_000_000)
-        self.bag_prefix = plain_name("parameter bag_prefix", declare(
-            self, "bag_prefix", "calib", "bag directory names are <prefix>_<UTC time>[_n] (a plain name, no '/')"))
-        model_file = declare(self, "model_file", "",
-                             "robot model YAML stored in the bag's custom data ('' = the packaged IRB120)")
-        cell_file = declare(self, "cell_file", "",
-                            "cell / campaign design YAML stored in the bag's custom data ('' = none)")
-        self.prefix = declare(self, "placement_prefix", "placement",
-                              "placement labels are <prefix>_1, <prefix>_2, ... (header.frame_id of each joint set)")
-        tol = declare(self, "spot_tolerance_m", 5e-6,
-                      "each spot, averaged over the settle window, must be within this of its PSD centre [m]",
-                      lo=1e-7, hi=1e-3)
-        still_tol = declare(self, "still_tolerance_rad", 2e-5,
-                            "the arm is still when no joint moves more than this within the settle window [rad] "
-                            "(spread of the window's thirds' averages, so reading noise is not motion)",
-                            lo=1e-7, hi=1e-2)
-        window = declare(self, "settle_window_s", 0.3,
-                         "readings are averaged over this window, in which the arm must be still [s]", lo=0.02, hi=5.0)
-        spot_age = declare(self, "spot_max_age_s", 0.2,
-                           "spots older than this are stale and refuse a record [s]", lo=0.005, hi=10.0)
-        joint_age = declare(self, "joint_states_max_age_s", 0.2,
-                            "joint_states older than this are stale and refuse a record [s]", lo=0.005, hi=10.0)
-        vel_tol = declare(self, "still_velocity_tolerance_rad_s", 0.0,
-                          "if > 0 and joint_states carry velocities: the RMS velocity of every joint over the "
-                          "settle window must be below this [rad/s] (0: velocities are not checked)", lo=0.0, hi=10.0)
-        commands = {POSITION_COMMANDS: declare(self, "position_command_topic", POSITION_COMMANDS,
-                                               "position command topic recorded (abb_ros2: "
-                                               "forward_command_controller_position/commands)", read_only=True),
-                    TRAJECTORY_COMMANDS: declare(self, "trajectory_command_topic", TRAJECTORY_COMMANDS,
-                                                 "joint trajectory topic recorded", read_only=True)}
-        names = declare(self, "joint_names", _joint_names_default(),
-                        "the six joint names of the arm, in the model's order (the order of every joint set)")
-        names = [str(n) for n in names]
+        p = declare_table(self, PARAMETERS)
+        out, storage, self.record_streams = p["output_dir"], p["storage"], p["record_streams"]
+        flush, depth = p["flush_period_s"], p["queue_depth"]
+        self.bag_prefix = plain_name("parameter bag_prefix", p["bag_prefix"])
+        model_file, cell_file, self.prefix = p["model_file"], p["cell_file"], p["placement_prefix"]
+        tol, still_tol, window = p["spot_tolerance_m"], p["still_tolerance_rad"], p["settle_window_s"]
+        spot_age, joint_age = p["spot_max_age_s"], p["joint_states_max_age_s"]
+        vel_tol = p["still_velocity_tolerance_rad_s"]
+        commands = {POSITION_COMMANDS: p["position_command_topic"],
+                    TRAJECTORY_COMMANDS: p["trajectory_command_topic"]}
+        names = [str(n) for n in p["joint_names"]]
         if len(names) != 6 or len(set(names)) != 6 or not all(n.strip() for n in names):
             raise InputError(f"parameter joint_names: need 6 distinct non-empty names, got {names}")
         self.joint_names = tuple(names)

@@ -26,11 +26,40 @@ from ..errors import InputError
 from ..sim.robot_sim import EncoderModel, JointFollower
 from ..sim.simcell import load_cell
 from . import common
-from .common import ERROR, OK, WARN, CalibNode, declare, run
+from .common import ERROR, OK, WARN, CalibNode, ParameterSpec, ParameterTable, declare_table, run
 
 # At most this many integration steps per timer callback: if the process
 # stalls for longer, the simulation drops the backlog instead of racing.
 MAX_CATCH_UP_STEPS = 50
+
+PARAMETERS: ParameterTable = (
+    ParameterSpec("cell_file", "", "sim cell YAML ('' = the packaged sim cell)", read_only=True),
+    ParameterSpec("rate_hz", 250.0, "simulation and joint_states publish rate [Hz]", lo=10.0, hi=2000.0,
+                  read_only=True),
+    ParameterSpec("command_interface", "position", "which command topic to follow",
+                  choices=("position", "trajectory"), read_only=True),
+    ParameterSpec("max_acceleration_rad_s2", 30.0, "acceleration limit of every joint [rad/s^2]", lo=0.1,
+                  hi=1000.0, read_only=True),
+    ParameterSpec("velocity_scale", 1.0, "fraction of the model's rated joint speeds", lo=0.01, hi=1.0,
+                  read_only=True),
+    ParameterSpec("settle_time_s", 0.2, "after each stop the arm rings down for this long, like a real servo (a "
+                  "damped 10 Hz oscillation from the move's tracking lag, 0.2 ms at its peak speed), in the "
+                  "readings and the true positions [s]; 0 = stops dead", lo=0.0, hi=5.0, read_only=True),
+    ParameterSpec("encoder_noise_rad", 1e-5, "white noise std of each joint reading, per sample [rad]", lo=0.0,
+                  hi=0.01, read_only=True),
+    ParameterSpec("encoder_bias_rad", 1.7453292519943295e-05, "std of the reading bias, redrawn each time the arm "
+                  "comes to rest [rad]", lo=0.0, hi=0.01, read_only=True),
+    ParameterSpec("encoder_resolution_rad", 0.0, "reading quantisation step [rad] (0 = none)", lo=0.0, hi=0.01,
+                  read_only=True),
+    ParameterSpec("initial_placement", "", "start at this sim-cell placement's start pose ('' = the first "
+                  "placement)", read_only=True),
+    ParameterSpec("initial_positions", Parameter.Type.DOUBLE_ARRAY, "six start joint readings [rad] (empty = the "
+                  "placement's start pose)", read_only=True),
+    ParameterSpec("seed", 0, "seed of the encoder noise generator", read_only=True),
+    ParameterSpec("max_command_step_rad", 0.0, "strict mode, like a real driver: a position command farther than "
+                  "this from where the arm is is rejected (ERROR in /diagnostics) [rad]; 0 = off, every set point "
+                  "is ramped to", lo=0.0, hi=10.0, read_only=True),
+)
 
 
 class SimRobot(CalibNode):
@@ -38,8 +67,7 @@ class SimRobot(CalibNode):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        self._declare_parameters()         # a bad override raises InputError: one line, exit code 2
-        p = self.params
+        self.params = p = declare_table(self, PARAMETERS)     # a bad override: InputError, one line, exit code 2
 
         self.cell = load_cell(p["cell_file"] or None)
         self.model = self.cell.model
@@ -80,49 +108,6 @@ class SimRobot(CalibNode):
         self.get_logger().info(
             f"{self.model.name}: {p['command_interface']} interface at {p['rate_hz']:g} Hz, start "
             f"[{', '.join(f'{v:.4f}' for v in self.follower.q)}] rad ({self._start_from})")
-
-    # ------------------------------------------------------------ parameters
-    def _declare_parameters(self) -> None:
-        d = {}
-        d["cell_file"] = declare(self, "cell_file", "", "sim cell YAML ('' = the packaged sim cell)", read_only=True)
-        d["rate_hz"] = declare(self, "rate_hz", 250.0, "simulation and joint_states publish rate [Hz]",
-                               lo=10.0, hi=2000.0, read_only=True)
-        d["command_interface"] = declare(self, "command_interface", "position", "which command topic to follow",
-                                         choices=("position", "trajectory"), read_only=True)
-        d["max_acceleration_rad_s2"] = declare(self, "max_acceleration_rad_s2", 30.0,
-                                               "acceleration limit of every joint [rad/s^2]",
-                                               lo=0.1, hi=1000.0, read_only=True)
-        d["velocity_scale"] = declare(self, "velocity_scale", 1.0,
-                                      "fraction of the model's rated joint speeds", lo=0.01, hi=1.0, read_only=True)
-        d["settle_time_s"] = declare(self, "settle_time_s", 0.2,
-                                     "after each stop the arm rings down for this long, like a real servo (a "
-                                     "damped 10 Hz oscillation from the move's tracking lag, 0.2 ms at its peak "
-                                     "speed), in the readings and the true positions [s]; 0 = stops dead",
-                                     lo=0.0, hi=5.0, read_only=True)
-        d["encoder_noise_rad"] = declare(self, "encoder_noise_rad", 1e-5,
-                                         "white noise std of each joint reading, per sample [rad]",
-                                         lo=0.0, hi=0.01, read_only=True)
-        d["encoder_bias_rad"] = declare(self, "encoder_bias_rad", 1.7453292519943295e-05,
-                                        "std of the reading bias, redrawn each time the arm comes to rest [rad]",
-                                        lo=0.0, hi=0.01, read_only=True)
-        d["encoder_resolution_rad"] = declare(self, "encoder_resolution_rad", 0.0,
-                                              "reading quantisation step [rad] (0 = none)",
-                                              lo=0.0, hi=0.01, read_only=True)
-        d["initial_placement"] = declare(self, "initial_placement", "",
-                                         "start at this sim-cell placement's start pose ('' = the first placement)",
-                                         read_only=True)
-        d["initial_positions"] = declare(self, "initial_positions", Parameter.Type.DOUBLE_ARRAY,
-                                         "six start joint readings [rad] (empty = the placement's start pose)",
-                                         read_only=True)
-        d["seed"] = declare(self, "seed", 0, "seed of the encoder noise generator", read_only=True)
-        d["max_command_step_rad"] = declare(self, "max_command_step_rad", 0.0,
-                                            "strict mode, like a real driver: a position command farther than "
-                                            "this from where the arm is is rejected (ERROR in /diagnostics) "
-                                            "[rad]; 0 = off, every set point is ramped to", lo=0.0, hi=10.0,
-                                            read_only=True)
-        if d["initial_positions"] is None:
-            d["initial_positions"] = []
-        self.params = d
 
     def _initial_positions(self, p: dict) -> np.ndarray:
         if len(p["initial_positions"]):
