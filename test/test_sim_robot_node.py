@@ -131,6 +131,26 @@ def test_trajectory_interface_by_name(ros):
     assert ros.procs.stop(p) == 0
 
 
+def test_empty_trajectory_stops_the_arm_only_when_it_names_the_joints(ros):
+    """ros2_control: an empty trajectory means stop and hold; one naming other joints is refused."""
+    p, states = start(ros, *EXACT, "-p", "command_interface:=trajectory")
+    q0 = states.position()
+    goal = q0 + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    pub = ros.node.create_publisher(JointTrajectory, common.TRAJECTORY_COMMANDS, common.STREAM)
+    slow = JointTrajectory(joint_names=NAMES, points=[JointTrajectoryPoint(positions=goal.tolist(),
+                                                                           time_from_start=Duration(sec=30))])
+    assert send_until(ros, pub, slow, lambda: abs(states.position()[0] - q0[0]) > 1e-3, 5.0)
+    for names in (NAMES[:5] + ["gripper"], NAMES[:5] + [NAMES[0]]):
+        pub.publish(JointTrajectory(joint_names=names))
+    was = states.position()[0]
+    assert ros.spin_until(lambda: states.position()[0] > was + 1e-3, 5.0), "the refused stops stopped the arm"
+    assert "command ignored: joint names" in ros.procs.log("sim_robot")        # (then throttled)
+    assert send_until(ros, pub, JointTrajectory(joint_names=NAMES[::-1]),
+                      lambda: np.abs(np.array(states.msg.velocity)).max() == 0.0, 5.0)
+    assert states.position()[0] < goal[0] - 0.1                          # stopped on the way
+    assert ros.procs.stop(p) == 0
+
+
 def test_noisy_readings_and_truth(ros):
     p, states = start(ros, "-p", "encoder_noise_rad:=1e-4", "-p", "seed:=3")
     truth = Latest(ros, JointState, common.SIM_TRUE_JOINT_STATES)

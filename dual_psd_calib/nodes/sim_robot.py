@@ -164,8 +164,11 @@ class SimRobot(CalibNode):
         self.n_received += 1
         names = list(msg.joint_names)
         if not msg.points:
-            if names and sorted(names) != sorted(self.joint_names):
-                return self._reject(f"joint names {names}, expected {self.joint_names}")
+            if names:
+                try:
+                    self._joints.index(names, len(names))
+                except JointStateError as exc:
+                    return self._reject(str(exc))
             self.follower.stop()            # ros2_control: an empty trajectory means stop and hold
             return
         times, points = [], []
