@@ -148,7 +148,7 @@ class AimerNode(CalibNode):
         self._joint_t = 0.0
         self._joint_stamp = 0
         self._arrived_stamp = 0
-        self._pending: dict[tuple[int, int], np.ndarray] = {}
+        self._pending: dict[tuple[int, int], tuple[int, np.ndarray]] = {}     # stamp: (PSD index, xy)
         # (arrival number, arrival time, pair, stamp [ns]): measure takes what came since by number, as
         # many pairs can arrive at one sim time.
         self._spots: deque[tuple[int, float, np.ndarray, int]] = deque(maxlen=1000)
