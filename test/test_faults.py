@@ -659,12 +659,17 @@ def test_item19_corrupt_bag_texts_say_what_is_wrong(tmp_path, cell, campaign_row
     with pytest.raises(BagError) as info:
         read_joint_sets(bag)
     assert "codec" not in str(info.value) and "not UTF-8" in str(info.value), info.value
-    # Python's own texts for a record cut short are replaced by what it means for the bag
-    from dual_psd_calib.io.bagfile import read_problem
-    for exc in (TypeError("ord() expected a character, but string of length 0 found"),
-                TypeError("'NoneType' object is not subscriptable"), IndexError("index out of range")):
+    # Python's own texts for a record cut short are replaced by what it means for the bag (the storage and
+    # decoding errors READ_ERRORS lets through; a TypeError is a bug of ours and is not dressed up as one)
+    import struct
+
+    from dual_psd_calib.io.bagfile import READ_ERRORS, read_problem
+    for exc in (IndexError("index out of range"), EOFError("Ran out of input"),
+                struct.error("unpack requires a buffer of 8 bytes")):
+        assert isinstance(exc, READ_ERRORS)
         text = read_problem(exc)
-        assert "cut short or damaged" in text and "ord()" not in text and "NoneType" not in text
+        assert "cut short or damaged" in text and "unpack" not in text and "Ran out" not in text, text
+    assert not isinstance(TypeError("'NoneType' object is not subscriptable"), READ_ERRORS)
 
 
 def test_item19_a_huge_spot_offset_is_printed_short():
