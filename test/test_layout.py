@@ -51,4 +51,4 @@ def test_no_ros_below_the_nodes():
 def test_the_checker_sees_relative_imports():
     """The checker itself: a relative import of the sim package from a core module would be caught."""
     mods = _imports(PKG / "sim" / "virtual_psd.py")
-    assert "dual_psd_calib.sim.simcell" in mods and "dual_psd_calib.core.sensors" in mods
+    assert "dual_psd_calib.sim.simcell" in mods and "dual_psd_calib.core.optics" in mods

@@ -1,16 +1,12 @@
-"""Sensor models of the two position-sensitive detectors (PSDs) of the device.
+"""The sensor model of the device's quadrant position-sensitive detectors (PSDs).
 
-Two kinds of detector are modelled, both in the PSD's own in-plane frame
-(x, y) with the origin at the centre of the active area, SI units (metres):
-
-* :class:`LateralPSD` -- a lateral-effect (continuous) PSD: its output is the
-  spot centroid itself, linear over the whole active area, plus Gaussian
-  noise.
-* :class:`QuadrantPSD` -- a segmented four-quadrant cell lit by a Gaussian
-  spot of 1/e^2 intensity radius w.  Quadrants follow the ``$PSQ`` frame of
-  the contract: A (+x,+y), B (-x,+y), C (-x,-y), D (+x,-y).  With no gap
-  X = erf(sqrt(2)*x0/w), hence x0 = (w/sqrt(2))*erfinv(X); with a dead strip
-  of width g between the quadrants the exact model is inverted numerically.
+In the PSD's own in-plane frame (x, y) with the origin at the centre of the
+active area, SI units (metres): :class:`QuadrantPSD`, a segmented
+four-quadrant cell lit by a Gaussian spot of 1/e^2 intensity radius w.
+Quadrants follow the ``$PSQ`` frame of the contract: A (+x,+y), B (-x,+y),
+C (-x,-y), D (+x,-y).  With no gap X = erf(sqrt(2)*x0/w), hence
+x0 = (w/sqrt(2))*erfinv(X); with a dead strip of width g between the
+quadrants the exact model is inverted numerically.
 
 Everything is plain numpy/scipy (no ROS) and vectorised over arrays of spots.
 Invalid *configuration* raises :class:`~dual_psd_calib.errors.InputError`;
@@ -31,7 +27,7 @@ from scipy.special import erf, erfc, erfcinv, log_ndtr
 from ..errors import InputError
 from .checks import non_negative, positive, real
 
-__all__ = ["LateralPSD", "QuadrantPSD", "spot_noise"]
+__all__ = ["QuadrantPSD", "spot_array", "spot_noise"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -46,7 +42,7 @@ def _check_rng(rng) -> None:
             f"rng must be a numpy.random.Generator or None, got {type(rng).__name__}")
 
 
-def _spots(spot_xy_m) -> np.ndarray:
+def spot_array(spot_xy_m) -> np.ndarray:
     """Spot array of shape (..., 2) as float."""
     try:
         s = np.asarray(spot_xy_m, dtype=float)
@@ -73,57 +69,6 @@ def spot_noise(rng: Optional[np.random.Generator], shape, std_m: float) -> np.nd
     if rng is None or std == 0.0:
         return np.zeros(shape)
     return rng.normal(0.0, std, size=shape)
-
-
-# --------------------------------------------------------------------------
-# lateral-effect PSD
-# --------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class LateralPSD:
-    """Lateral-effect PSD with a square active area of half side ``half_width_m``.
-
-    The reading is the spot position itself (ideal linear response) plus
-    independent Gaussian noise of ``noise_std_m`` per axis.  A spot outside
-    the active area (|x| or |y| > half_width_m, the edge itself counts as
-    inside) or with a non-finite coordinate reads NaN on both axes.  When
-    ``saturation_m`` is set the noisy reading is clipped to +-saturation_m.
-    """
-
-    half_width_m: float = 5.0e-3
-    noise_std_m: float = 2.0e-6
-    saturation_m: Optional[float] = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "half_width_m",
-                           positive("PSD half_width_m", self.half_width_m))
-        object.__setattr__(self, "noise_std_m",
-                           non_negative("PSD noise_std_m", self.noise_std_m))
-        if self.saturation_m is not None:
-            object.__setattr__(self, "saturation_m",
-                               positive("PSD saturation_m", self.saturation_m))
-
-    def inside(self, spot_xy_m) -> np.ndarray:
-        """Boolean (...,) mask: finite spot on the active area."""
-        s = _spots(spot_xy_m)
-        with np.errstate(invalid="ignore"):
-            return np.all(np.isfinite(s) & (np.abs(s) <= self.half_width_m), axis=-1)
-
-    def measure(self, spot_xy_m, rng: Optional[np.random.Generator] = None) -> np.ndarray:
-        """Reading (..., 2) in metres for true spot positions (..., 2).
-
-        Noise is added only when ``rng`` is given (a numpy Generator); the
-        noise is drawn for every spot, valid or not, so the stream consumed
-        from ``rng`` does not depend on which spots are valid.
-        """
-        s = _spots(spot_xy_m)
-        _check_rng(rng)
-        ok = self.inside(s)
-        out = s + spot_noise(rng, s.shape, self.noise_std_m)
-        if self.saturation_m is not None:
-            out = np.clip(out, -self.saturation_m, self.saturation_m)
-        out[~ok] = np.nan
-        return out
 
 
 # --------------------------------------------------------------------------
@@ -397,7 +342,7 @@ class QuadrantPSD:
         added to each quadrant when ``rng`` is given.  Spots whose true
         centre is off the active area or non-finite read NaN.
         """
-        s = _spots(spot_xy_m)
+        s = spot_array(spot_xy_m)
         _check_rng(rng)
         a, b, c, d = (np.asarray(v, dtype=float) for v in self.currents(s[..., 0], s[..., 1],
                                                                           power))

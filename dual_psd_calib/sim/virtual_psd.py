@@ -3,7 +3,7 @@
 Plain numpy, no ROS. The true beam comes from the cell's hidden truth (joint
 zero offsets and laser mount, :func:`kinematics.beam`), the true spots from
 the device as placed in the world (:func:`optics.spots`), and the readings
-from the lateral-effect sensor model of each PSD (:class:`sensors.LateralPSD`:
+from the lateral-effect sensor model of each PSD (:class:`lateral_psd.LateralPSD`:
 noise, NaN off the active area, optional saturation). No math is duplicated
 here: this module only composes the core functions.
 """
@@ -16,8 +16,8 @@ import numpy as np
 
 from ..core.kinematics import beam
 from ..core.optics import DualPSD, spots
-from ..core.sensors import LateralPSD
 from ..errors import InputError
+from .lateral_psd import LateralPSD
 from .simcell import Placement, SimCell
 
 __all__ = ["VirtualPSD"]
