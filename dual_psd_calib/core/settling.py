@@ -1,17 +1,83 @@
-"""When the spots where the arm stopped have settled: the aimer's measurement, as a plain estimator.
+"""When the arm has arrived and the spots where it stopped have settled: the aimer's decisions, plain.
 
-Spot pairs come in one by one (only those of the arm at rest: the caller filters by stamp). They
-are averaged in blocks of ``block``; two consecutive blocks that agree within ``tolerance_m`` (or
-2 % of the spot's size, far from the centre) are the measurement. Near the centre (within
-``fine_below_m``) the aimed/not-aimed decision is against the sensor noise, so three blocks are
-averaged. NaN blocks twice running mean the beam is off a sensor, once that has lasted
-``nan_confirm_s`` (a loaded machine can stall the joint states long enough for a driver to blank a
-few samples).
+:class:`ArrivalDetector` says when the arm is still at its goal, from the joint_states messages.
+:class:`SpotPairer` matches the two PSDs' spot messages of one sample by their stamp.
+:class:`SpotSettler` is the measurement: spot pairs come in one by one (only those of the arm
+at rest: the caller filters by stamp). They are averaged in blocks of ``block``; two consecutive
+blocks that agree within ``tolerance_m`` (or 2 % of the spot's size, far from the centre) are the
+measurement. Near the centre (within ``fine_below_m``) the aimed/not-aimed decision is against the
+sensor noise, so three blocks are averaged. NaN blocks twice running mean the beam is off a
+sensor, once that has lasted ``nan_confirm_s`` (a loaded machine can stall the joint states long
+enough for a driver to blank a few samples).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+
+class ArrivalDetector:
+    """The arm has arrived at ``goal``: ``needed`` consecutive joint_states messages with every
+    reading within ``tolerance_rad`` of it and every velocity below ``still_velocity_rad_s``.
+
+    One reading still is not enough: the arm passes through the goal at a reversal, or rings on past
+    it. Each message is judged once, by its stamp: a waiting side wakes up more often than messages
+    come, and the same message seen twice must not count as two.
+    """
+
+    def __init__(self, goal, tolerance_rad: float, still_velocity_rad_s: float, needed: int = 2):
+        if needed < 1:
+            raise ValueError("needed must be >= 1")
+        self.goal = np.asarray(goal, dtype=float)
+        self.tol, self.vtol, self.needed = float(tolerance_rad), float(still_velocity_rad_s), int(needed)
+        self._last: int | None = None               # stamp [ns] of the message judged last
+        self._still = 0                             # consecutive still messages at the goal
+
+    def judge(self, stamp_ns: int, q, qd) -> bool:
+        """The newest joint_states message (positions ``q``, None before any; velocities ``qd``):
+        whether the arm has now arrived."""
+        if stamp_ns != self._last:
+            self._last = stamp_ns
+            there = q is not None and np.max(np.abs(np.asarray(q, dtype=float) - self.goal)) < self.tol \
+                and np.max(np.abs(qd)) < self.vtol
+            self._still = self._still + 1 if there else 0
+        return self._still >= self.needed
+
+
+class SpotPairer:
+    """The PSD1 and PSD2 halves (``k`` 0 and 1) of one sample, matched by their stamp [ns].
+
+    A driver publishes both spots of a sample with one stamp, on two topics: they may arrive in
+    either order, interleaved with other samples. A half waits for its other half; past
+    ``max_pending`` waiting halves the oldest is given up (its other half lost: ``dropped``).
+    A second half of the same PSD and stamp while the first still waits is a duplicate: ignored
+    (``duplicates``), never paired with the first.
+    """
+
+    def __init__(self, max_pending: int = 100):
+        if max_pending < 1:
+            raise ValueError("max_pending must be >= 1")
+        self.max_pending = int(max_pending)
+        self._pending: dict[int, tuple[int, np.ndarray]] = {}     # stamp -> (k, xy), oldest first
+        self.dropped = self.duplicates = 0
+
+    def add(self, k: int, stamp_ns: int, x: float, y: float) -> np.ndarray | None:
+        """One half; the pair (x1, y1, x2, y2) [m] once both halves of its stamp are in, else None."""
+        if k not in (0, 1):
+            raise ValueError("k is 0 (PSD1) or 1 (PSD2)")
+        xy = np.array([x, y], dtype=float)
+        other = self._pending.get(stamp_ns)
+        if other is None:
+            self._pending[stamp_ns] = (k, xy)
+            if len(self._pending) > self.max_pending:
+                del self._pending[next(iter(self._pending))]
+                self.dropped += 1
+            return None
+        if other[0] == k:
+            self.duplicates += 1
+            return None
+        del self._pending[stamp_ns]
+        return np.concatenate([xy, other[1]] if k == 0 else [other[1], xy])
 
 
 class SpotSettler:

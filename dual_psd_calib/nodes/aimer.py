@@ -45,7 +45,7 @@ from ..core.model import load_model
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..core.predict import MovePredictor
 from ..core.refusals import TRANSIENT, Refusal, code_of
-from ..core.settling import SpotSettler
+from ..core.settling import ArrivalDetector, SpotPairer, SpotSettler
 from ..core.timebase import Timebase, WaitEnded
 from ..errors import AimingError, CalibError, InputError, one_line
 from . import common
@@ -147,7 +147,7 @@ class AimerNode(CalibNode):
         self._joint_t = 0.0
         self._joint_stamp = 0
         self._arrived_stamp = 0
-        self._pending: dict[tuple[int, int], tuple[int, np.ndarray]] = {}     # stamp: (PSD index, xy)
+        self._pairer = SpotPairer()                        # PSD1/PSD2 halves matched by stamp
         # (arrival number, arrival time, pair, stamp [ns]): measure takes what came since by number, as
         # many pairs can arrive at one sim time.
         self._spots: deque[tuple[int, float, np.ndarray, int]] = deque(maxlen=1000)
@@ -293,19 +293,14 @@ class AimerNode(CalibNode):
             self._q, self._qd, self._joint_t, self._joint_stamp = q, qd, self.time.now_s(), stamp
 
     def _on_spot(self, k: int, msg: PointStamped) -> None:
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with self._cond:
-            other = self._pending.pop(key, None)
-            xy = np.array([msg.point.x, msg.point.y])
-            if other is None:
-                self._pending[key] = (k, xy)
-                if len(self._pending) > 100:               # an unmatched half: drop the oldest
-                    self._pending.pop(next(iter(self._pending)))
+            pair = self._pairer.add(k, stamp, msg.point.x, msg.point.y)
+            if pair is None:
                 return
-            pair = np.concatenate([xy, other[1]] if k == 0 else [other[1], xy])
             # No notify: the waiting side polls (a wake-up per sample would starve the executor).
             self._n_spots += 1
-            self._spots.append((self._n_spots, self.time.now_s(), pair, key[0] * 1_000_000_000 + key[1]))
+            self._spots.append((self._n_spots, self.time.now_s(), pair, stamp))
 
     # -- what the core aimer drives -------------------------------------------------------
 
@@ -362,10 +357,9 @@ class AimerNode(CalibNode):
         """Command q and return once the arm is still there."""
         q = np.asarray(q, dtype=float)
         self._command(q)
-        tol, vtol = self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"]
+        arrival = ArrivalDetector(q, self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"])
         tb = self.time
         deadline = tb.now_s() + self.p["move_timeout_s"]
-        still, last = 0, None
         period = 1.0 / self.p["command_rate_hz"]
         next_hold = tb.now_s() + period
         with self._cond:
@@ -378,15 +372,9 @@ class AimerNode(CalibNode):
                     finally:
                         self._cond.acquire()
                     next_hold += period
-                if self._joint_stamp != last:              # judge each joint_states message once
-                    last = self._joint_stamp
-                    if self._q is not None and np.max(np.abs(self._q - q)) < tol and np.max(np.abs(self._qd)) < vtol:
-                        still += 1
-                        if still >= 2:
-                            self._arrived_stamp = self._joint_stamp
-                            break
-                    else:
-                        still = 0
+                if arrival.judge(self._joint_stamp, self._q, self._qd):
+                    self._arrived_stamp = self._joint_stamp
+                    break
                 now = tb.now_s()
                 left = deadline - now
                 self._halt_if_stopped()
@@ -698,7 +686,9 @@ class AimerNode(CalibNode):
             "largest_command_step_rad": f"{self.max_command_step_rad:.6f}",
             "joint_states_dropped": self.n_bad_joint_states,
             # Pairs matched from both PSDs per second of the steady clock: the PSD driver's rate_hz when none is lost.
-            "spot_pairs_received": n, "spot_pairs_per_s": f"{(n - n0) / max(t - t0, 1e-9):.1f}"}
+            "spot_pairs_received": n, "spot_pairs_per_s": f"{(n - n0) / max(t - t0, 1e-9):.1f}",
+            # Halves whose other half never came (given up), and halves that came twice.
+            "spot_halves_unpaired": self._pairer.dropped, "spot_halves_duplicated": self._pairer.duplicates}
 
 
 class Refused(AimingError):
