@@ -1,5 +1,6 @@
 """Stand-ins for the other processes of a graph, on the test's own node (a robot driver and PSD driver
-feeding the recorder; a psd_driver on a pty with the test's subscribers). Shared by the test files."""
+feeding the recorder; a psd_driver on a pty with the test's subscribers; a simulator's /clock).
+Shared by the test files."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from dual_psd_calib.device.fake import PtyDevice
@@ -18,6 +20,7 @@ from dual_psd_calib.nodes.common import STREAM
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 Q0 = np.array([0.05, 0.3, -0.2, 0.4, 0.6, -0.5])
 DEEP = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+SIM0_NS = 5_000 * 1_000_000_000         # sim time starts at 5000 s: decades before the wall clock
 
 
 class Feeder:
@@ -63,6 +66,35 @@ class Feeder:
             noisy = s + self.rng.normal(0, 0.5e-6, 2)
             m.point.x, m.point.y = float(noisy[0]), float(noisy[1])
             pub.publish(m)
+
+
+class SimClock:
+    """/clock from the test's node at 250 Hz (wall): SIM0 + ``rate`` x wall time while running;
+    standing (the same time, still published) while paused; nothing before ``running``."""
+
+    def __init__(self, node, rate=0.25):
+        self.rate = rate                          # sim seconds per wall second
+        self.sim_ns = SIM0_NS
+        self.running = self.paused = False
+        self._last = time.monotonic()
+        self.pub = node.create_publisher(Clock, "/clock", 10)
+        node.create_timer(1 / 250, self._tick)
+
+    def _tick(self):
+        now = time.monotonic()
+        if self.running and not self.paused:
+            self.sim_ns += int((now - self._last) * self.rate * 1e9)
+        self._last = now
+        if self.running:
+            c = Clock()
+            c.clock.sec, c.clock.nanosec = divmod(self.sim_ns, 1_000_000_000)
+            self.pub.publish(c)
+
+    def now_ns(self) -> int:
+        """Sim time now (between two ticks too)."""
+        if not self.running or self.paused:
+            return self.sim_ns
+        return self.sim_ns + int((time.monotonic() - self._last) * self.rate * 1e9)
 
 
 def settle(ros, seconds=0.35):

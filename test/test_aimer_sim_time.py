@@ -10,43 +10,13 @@ shutdown ends a wait on a standing clock.
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rosgraph_msgs.msg import Clock
+from feeds import SimClock
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from dual_psd_calib.core.refusals import Refusal, code_of
 
-SIM0_NS = 5_000 * 1_000_000_000         # sim time starts at 5000 s: decades before the wall clock
-RATE = 0.25                             # sim seconds per wall second
 PERIOD_S = 1 / 250                      # the aimer's command_rate_hz (default)
-
-
-class SimClock:
-    """/clock from the test's node at 250 Hz (wall): SIM0 + RATE x wall time while running; standing
-    (the same time, still published) while paused; nothing before ``start``."""
-
-    def __init__(self, node):
-        self.sim_ns = SIM0_NS
-        self.running = self.paused = False
-        self._last = time.monotonic()
-        self.pub = node.create_publisher(Clock, "/clock", 10)
-        node.create_timer(1 / 250, self._tick)
-
-    def _tick(self):
-        now = time.monotonic()
-        if self.running and not self.paused:
-            self.sim_ns += int((now - self._last) * RATE * 1e9)
-        self._last = now
-        if self.running:
-            c = Clock()
-            c.clock.sec, c.clock.nanosec = divmod(self.sim_ns, 1_000_000_000)
-            self.pub.publish(c)
-
-    def now_ns(self) -> int:
-        """Sim time now (between two ticks too)."""
-        if not self.running or self.paused:
-            return self.sim_ns
-        return self.sim_ns + int((time.monotonic() - self._last) * RATE * 1e9)
 
 
 class AimerView:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from feeds import DEEP, SimClock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -212,3 +213,53 @@ def test_strict_mode_rejects_a_set_point_too_far_from_the_arm(ros, cell):
     near = q0 + np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.005]
     assert send_until(ros, pub, Float64MultiArray(data=near.tolist()), at_rest_at(states, near))
     assert "over max_command_step_rad" in ros.procs.log("sim_robot")
+
+
+def _move_time_s(distance_rad, v_max, a_max):
+    """The time of the fastest rest-to-rest move under a speed and an acceleration limit."""
+    d = np.abs(distance_rad)
+    return float(np.max(np.where(d >= v_max ** 2 / a_max, d / v_max + v_max / a_max, 2 * np.sqrt(d / a_max))))
+
+
+def test_on_sim_time_the_arm_moves_in_sim_time_and_stands_while_it_stands(ros, cell):
+    """use_sim_time with a /clock at a quarter of wall speed: a move takes the sim time its limits
+    predict (on the wall clock it would take a quarter of it in sim time), and a standing clock holds the arm."""
+    clock = SimClock(ros.node, rate=0.25)
+    clock.running = True
+    p, states = start(ros, *EXACT, "-p", "use_sim_time:=true", "-p", "settle_time_s:=0.0",
+                      "-p", "velocity_scale:=0.1", "-p", "max_acceleration_rad_s2:=5.0")
+    heard = []                                   # (stamp [ns], positions) of every reading
+    ros.node.create_subscription(JointState, common.JOINT_STATES, lambda m: heard.append(
+        (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,
+         np.array(m.position)[[list(m.name).index(n) for n in NAMES]])), DEEP)
+    assert ros.spin_until(lambda: len(heard) >= 5, 10.0)
+    q0 = heard[-1][1]
+    step = np.array([0.3, -0.1, 0.0, 0.2, 0.0, 0.0])
+    goal = q0 + step
+    predicted_s = _move_time_s(step, np.asarray(cell.model.max_velocity_rad_s) * 0.1, 5.0)
+    assert predicted_s > 0.5                    # long enough to stop the clock in the middle of it
+    pub = ros.node.create_publisher(Float64MultiArray, common.POSITION_COMMANDS, common.STREAM)
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0, 5.0)
+    pub.publish(Float64MultiArray(data=goal.tolist()))
+    assert ros.spin_until(lambda: np.abs(heard[-1][1] - q0).max() > 0.05, 20.0), "the arm did not move"
+
+    # The clock stands: so does the arm (no step for the wall time that passes), and it goes on from there.
+    clock.paused = True
+    ros.spin_until(lambda: False, 0.3)          # what is in flight
+    n_paused, q_paused = len(heard), heard[-1][1]
+    ros.spin_until(lambda: False, 1.5)
+    assert all(np.abs(q - q_paused).max() == 0.0 for _t, q in heard[n_paused:])
+    clock.paused = False
+    assert ros.spin_until(lambda: any(np.abs(q - q_paused).max() > 0 for _t, q in heard[n_paused:]), 10.0)
+    first = next(q for _t, q in heard[n_paused:] if np.abs(q - q_paused).max() > 0)
+    # A few steps of the top speed at most (on the wall clock: 50 catch-up steps, 0.25 s of motion at once).
+    v_top = np.max(np.asarray(cell.model.max_velocity_rad_s) * 0.1)
+    assert np.abs(first - q_paused).max() < 4 * v_top / 200.0, np.abs(first - q_paused).max()
+
+    assert ros.spin_until(lambda: np.abs(heard[-1][1] - goal).max() <= 1e-9, 60.0), heard[-1][1] - goal
+    k_end = next(k for k, (_t, q) in enumerate(heard) if np.abs(q - goal).max() <= 1e-9)
+    k_start = next(k for k, (_t, q) in enumerate(heard) if np.abs(q - q0).max() > 0) - 1
+    span_s = (heard[k_end][0] - heard[k_start][0]) * 1e-9
+    # Within a few steps of 5 ms (200 Hz) of the limits' prediction; on the wall clock it measured a quarter.
+    assert abs(span_s - predicted_s) < 0.05 * predicted_s + 4 / 200.0, (span_s, predicted_s)
+    assert ros.procs.stop(p) == 0

@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from dual_psd_calib.core.timebase import Timebase, WaitEnded
+from dual_psd_calib.core.timebase import StepPacer, Timebase, WaitEnded
 
 
 class Fake:
@@ -86,3 +86,28 @@ def test_a_running_sim_clock_is_never_standing_and_stop_is_not_consulted_after_a
     with pytest.raises(WaitEnded, match="stopped"):
         tb.sleep_until(3.0, lambda: "stopped")
 
+
+
+def test_step_pacer_steps_on_elapsed_clock_time_not_on_calls():
+    p = StepPacer(0.004)
+    assert p.due(5000.0) == 0                   # the origin
+    assert p.due(5000.0) == 0                   # a standing clock: no step, however often asked
+    assert p.due(5000.0039) == 0
+    assert p.due(5000.0041) == 1
+    assert p.due(5000.0121) == 2                # a late call gets the steps it missed
+    total = 3 + sum(p.due(5000.0121 + k * 0.001) for k in range(1, 1001))    # 1 s later, in 1 ms calls
+    assert total == 253                         # 5000.0 .. 5001.0121: int(1.0121 / 0.004) steps
+
+
+def test_step_pacer_drops_a_backlog_and_restarts_on_a_clock_going_back():
+    p = StepPacer(0.01, max_steps=5)
+    p.due(10.0)
+    assert p.due(12.0) == 5                     # 200 owed: 5 taken, the rest dropped
+    assert p.due(12.03) == 3                    # counting on from there
+    assert p.due(3.0) == 0                      # back in time: a new origin
+    assert p.due(3.02) == 2
+    p.restart()
+    assert p.due(1e9) == 0                      # another clock: its first reading is the origin
+    assert p.due(1e9 + 0.05) == 5
+    with pytest.raises(ValueError):
+        StepPacer(0.0)

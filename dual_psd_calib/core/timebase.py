@@ -1,4 +1,5 @@
-"""The clock the aimer times itself on: the steady clock, or a node's sim time (``use_sim_time:=true``).
+"""The clock the aimer and sim_robot time themselves on: the steady clock, or a node's sim time
+(``use_sim_time:=true``).
 
 Ages, timeouts, settle times and the pace of the command stream are all read on one
 :class:`Timebase`. Without sim time it is the steady clock (``time.monotonic``), as it always was:
@@ -9,6 +10,9 @@ known in advance: waits look at it again every ``poll_s`` of wall time. (rclpy's
 A simulator may stop its clock (paused, or gone). Then nothing goes stale and no timeout runs out,
 in sim time that is the truth; :meth:`Timebase.standing` says the clock has not moved for
 ``stall_s`` of wall time, so that a cancel can end such a wait instead of leaving it forever.
+
+:class:`StepPacer` paces a fixed-step simulation on such a clock (sim_robot's arm): a slower clock
+gives a slower arm, a standing one a standing arm.
 """
 
 from __future__ import annotations
@@ -87,3 +91,40 @@ class Timebase:
 
     def sleep(self, dt_s: float, stop: Callable[[], str] | None = None) -> None:
         self.sleep_until(self.now_s() + dt_s, stop)
+
+
+class StepPacer:
+    """How many steps of ``dt_s`` a fixed-step simulation owes when its clock reads ``now_s``.
+
+    The steps follow the elapsed time of the clock, not the calls: a timer that fires late or early
+    changes nothing. The first reading is the origin. A backlog of more than ``max_steps`` (a
+    stalled process, a clock jumping ahead) is dropped instead of raced through; a clock that goes
+    back (a replay looping, a simulator reset) starts a new origin where it now is.
+    """
+
+    def __init__(self, dt_s: float, max_steps: int = 50):
+        if not (dt_s > 0 and max_steps >= 1):
+            raise ValueError("dt_s must be > 0 and max_steps >= 1")
+        self.dt_s, self.max_steps = float(dt_s), int(max_steps)
+        self.restart()
+
+    def restart(self) -> None:
+        """The next reading is a new origin (another clock from now on)."""
+        self._t0: float | None = None
+        self._last = 0.0
+        self._steps = 0
+
+    def due(self, now_s: float) -> int:
+        """The steps to take now (0 or more); they are counted as taken."""
+        if self._t0 is None or now_s < self._last:
+            self._t0, self._last, self._steps = now_s, now_s, 0
+            return 0
+        self._last = now_s
+        # (A thousandth of a step of slack: a timer firing on the step, in float seconds, must get it.)
+        due = int((now_s - self._t0) / self.dt_s + 1e-3)
+        n = due - self._steps
+        if n > self.max_steps:                      # the backlog beyond max_steps is dropped
+            self._steps = due - self.max_steps
+            n = self.max_steps
+        self._steps += n
+        return n

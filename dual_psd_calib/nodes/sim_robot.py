@@ -8,12 +8,15 @@ within its velocity, acceleration and joint limits (ringing down for
 encoder readings on ``joint_states`` and the noise-free positions on
 ``sim/true_joint_states`` (for the virtual PSD), at ``rate_hz``.
 The true joint offsets of the sim cell are not used here.
+
+The arm moves on the node's clock (:class:`~dual_psd_calib.core.timebase.StepPacer`): the steady
+clock, or with ``use_sim_time:=true`` sim time, so a slower ``/clock`` gives a slower arm and a
+standing one a standing arm (and before the first ``/clock`` it stands).
 """
 
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 from rclpy.parameter import Parameter
@@ -22,6 +25,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core.joint_state import JointStateError, JointStateMap
+from ..core.timebase import StepPacer, Timebase
 from ..errors import InputError
 from ..sim.robot_sim import EncoderModel, JointFollower
 from ..sim.simcell import load_cell
@@ -83,11 +87,15 @@ class SimRobot(CalibNode):
                                     seed=p["seed"])
 
         self.dt = 1.0 / p["rate_hz"]
+        # Motion, the command stream's pace and the publish rate: on the steady clock, or sim time.
+        self.time = self._make_timebase()
+        self._pacer = StepPacer(self.dt, MAX_CATCH_UP_STEPS)
+        self.add_post_set_parameters_callback(self._clock_changed)
         self.n_received = self.n_rejected = self.n_clamped = self.n_too_far = 0
         self.largest_step_rad = 0.0              # largest distance of a position command from the arm
-        self._last_command: tuple[float, np.ndarray] | None = None    # (monotonic time, set point)
+        self._last_command: tuple[float, np.ndarray] | None = None    # (time [s], set point)
         self._n_published = 0
-        self._last_diag = (time.monotonic(), 0, 0, 0)       # time, published, rejected, clamped
+        self._last_diag = (self.time.now_s(), 0, 0, 0)      # time, published, rejected, clamped
         self._too_far_seen = 0
 
         self.pub_states = self.create_publisher(JointState, common.JOINT_STATES, common.STREAM)
@@ -101,8 +109,6 @@ class SimRobot(CalibNode):
         self.diagnostics = common.Diagnostics(self, 1.0)
         self.diagnostics.add("robot", self._check)
 
-        self._t0 = time.monotonic()
-        self._steps = 0
         self._publish()
         self.timer = self.create_timer(self.dt, self._tick)
         self.get_logger().info(
@@ -151,7 +157,7 @@ class SimRobot(CalibNode):
             return self._reject(f"set point {step:.4f} rad from the arm, over max_command_step_rad {limit:g}")
         # A stream of set points moves: feed its velocity forward (for about one command period), so the
         # arm follows the stream rather than stopping at each set point.
-        velocity, hold, now = None, 0.0, time.monotonic()
+        velocity, hold, now = None, 0.0, self.time.now_s()
         if self._last_command is not None:
             gap = now - self._last_command[0]
             if 1e-4 < gap <= 0.1:
@@ -199,17 +205,29 @@ class SimRobot(CalibNode):
             self._clamped()
 
     # ------------------------------------------------------------ simulation
+    def _make_timebase(self) -> Timebase:
+        if self.get_parameter("use_sim_time").value:
+            clock = self.get_clock()
+            return Timebase(lambda: clock.now().nanoseconds, sim=True)
+        return Timebase.steady()
+
+    def _clock_changed(self, params) -> None:
+        """use_sim_time set at run time: rclpy switched the node's clock; the arm goes on from where it
+        is, on the new one (times taken on the old one mean nothing on it)."""
+        if any(p.name == "use_sim_time" for p in params):
+            self.time = self._make_timebase()
+            self._pacer.restart()
+            self._last_command = None
+            self._last_diag = (self.time.now_s(), self._n_published, *self._last_diag[2:])
+
     def _tick(self) -> None:
-        due = int((time.monotonic() - self._t0) / self.dt)
-        n = due - self._steps
+        if not self.time.started():            # sim time before the first /clock: nothing to step by
+            return
+        n = self._pacer.due(self.time.now_s())
         if n <= 0:
             return
-        if n > MAX_CATCH_UP_STEPS:
-            self._steps = due - MAX_CATCH_UP_STEPS
-            n = MAX_CATCH_UP_STEPS
         for _ in range(n):
             self.follower.step(self.dt)
-        self._steps += n
         self._publish()
 
     def _publish(self) -> None:
@@ -229,10 +247,11 @@ class SimRobot(CalibNode):
 
     # ----------------------------------------------------------- diagnostics
     def _check(self) -> tuple[int, str, dict]:
-        now = time.monotonic()
+        now = self.time.now_s()
         t, published, rejected, clamped = self._last_diag
         self._last_diag = (now, self._n_published, self.n_rejected, self.n_clamped)
-        rate = (self._n_published - published) / max(now - t, 1e-9)
+        # Per second of the node's clock; a mark at sim time 0 (before the first /clock) is no start.
+        rate = (self._n_published - published) / max(now - t, 1e-9) if t > 0 else 0.0
         new_rejected, new_clamped = self.n_rejected - rejected, self.n_clamped - clamped
         problems = []
         too_far = self.n_too_far - self._too_far_seen
