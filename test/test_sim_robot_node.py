@@ -7,6 +7,8 @@ import pytest
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from feeds import DEEP, SimClock
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -221,13 +223,19 @@ def _move_time_s(distance_rad, v_max, a_max):
     return float(np.max(np.where(d >= v_max ** 2 / a_max, d / v_max + v_max / a_max, 2 * np.sqrt(d / a_max))))
 
 
-def test_on_sim_time_the_arm_moves_in_sim_time_and_stands_while_it_stands(ros, cell):
+@pytest.mark.parametrize("when", ["at start", "at run time"])
+def test_on_sim_time_the_arm_moves_in_sim_time_and_stands_while_it_stands(ros, cell, when):
     """use_sim_time with a /clock at a quarter of wall speed: a move takes the sim time its limits
     predict (on the wall clock it would take a quarter of it in sim time), and a standing clock holds the arm."""
     clock = SimClock(ros.node, rate=0.25)
     clock.running = True
-    p, states = start(ros, *EXACT, "-p", "use_sim_time:=true", "-p", "settle_time_s:=0.0",
+    sim = ("-p", "use_sim_time:=true") if when == "at start" else ()
+    p, states = start(ros, *EXACT, *sim, "-p", "settle_time_s:=0.0",
                       "-p", "velocity_scale:=0.1", "-p", "max_acceleration_rad_s2:=5.0")
+    if not sim:
+        setp = ros.node.create_client(SetParameters, "/sim_robot/set_parameters")
+        req = SetParameters.Request(parameters=[Parameter("use_sim_time", value=True).to_parameter_msg()])
+        assert ros.call(setp, req).results[0].successful
     heard = []                                   # (stamp [ns], positions) of every reading
     ros.node.create_subscription(JointState, common.JOINT_STATES, lambda m: heard.append(
         (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,
