@@ -115,6 +115,9 @@ def test_campaign_across_joint_6_half_turn_with_best_effort_sensors_and_an_unrea
     v_limit = 0.2 * float(np.max(c.model.max_velocity_rad_s)) / 250.0
     assert 0 < float(aim["largest_command_step_rad"]) <= v_limit * (1 + 1e-6), aim
     assert int(aim["joint_states_dropped"]) > 10
+    # The campaign's poses and outcome as values of their own (what dual-psd-calib watch reads).
+    assert (aim["poses_recorded"], aim["poses_skipped"], aim["poses_total"]) == ("9", "3", "12"), aim
+    assert aim["state"] == "idle" and aim["last"] == res.message, aim
     assert ros.procs.procs[3][1].poll() is None                   # the aimer is alive
     assert "5 positions for 6 joint names; dropped" in ros.procs.log("aimer")
 

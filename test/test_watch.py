@@ -108,17 +108,25 @@ def test_a_joint_state_that_cannot_be_used_is_said_and_the_last_good_one_kept():
     assert f"{math.degrees(0.1):+11.4f}" in text
 
 
+def aimer_status(state="campaign", last="no aim yet", poses=(3, 1, 9), clock="steady", level=0):
+    """The aimer's servo status as /diagnostics carries it: the message is prose for people."""
+    values = [("state", state), ("last", last), ("clock", clock)]
+    values += list(zip(("poses_recorded", "poses_skipped", "poses_total"), (str(v) for v in poses)))
+    return ("aimer: servo", level, f"{state}, for people", values)
+
+
 def test_progress_and_the_aimer_state():
     w = watcher()
     for k in range(1, 5):
         w.progress(f"pose {k}/9 recorded (s = -0.120 m, phi = -90 deg)", t=float(k))
     w.progress("skipped s = +0.120 m, phi = +90 deg: \x1b[2Jjoint_5 limit", t=5.0)
-    w.diagnostics([("aimer: servo", 0, "campaign; last: no aim yet", [("state", "campaign")]),
-                   ("psd_driver: spots", 1, "spots invalid in 12 % of samples", [])], t=5.0)
+    w.diagnostics([aimer_status(), ("psd_driver: spots", 1, "spots invalid in 12 % of samples", [])], t=5.0)
     frame = render(w.snapshot(6.0))
     text = "\n".join(frame)
-    assert "aimer: campaign  [OK]  last: no aim yet" in text
-    bar = re.search(r"pose 4 of 9 recorded\s+(\S+)", text).group(1)
+    # State and last outcome from their own values, not from the message.
+    assert "aimer: campaign  [OK]  last: no aim yet  (1.0 s)" in text
+    # The poses from the status values (3 recorded, 1 skipped: 4 of the 9 points done), not the texts.
+    bar = re.search(r"campaign: 3 of 9 poses recorded, 1 skipped\s+(\S+)", text).group(1)
     assert bar == UNICODE.bar[0] * round(20 * 4 / 9) + UNICODE.bar[1] * (20 - round(20 * 4 / 9))
     # The newest three messages, newest last, with their ages; control characters shown escaped.
     assert [m.group(1) for m in re.finditer(r"(\d+\.\d) s ago", text)] == ["3.0", "2.0", "1.0"]
@@ -127,11 +135,32 @@ def test_progress_and_the_aimer_state():
     assert "pose 1/9" not in text
 
 
+def test_the_campaign_line_comes_from_the_status_values_only():
+    w = watcher()
+    w.progress("pose 4/9 recorded (s = -0.120 m, phi = -90 deg)", t=0.0)
+    w.diagnostics([aimer_status(state="idle", poses=(0, 0, 0))], t=0.0)
+    text = "\n".join(render(w.snapshot(0.0)))
+    assert "campaign:" not in text                          # no campaign yet, whatever the texts say
+    w.diagnostics([aimer_status(poses=(9, 0, 9))], t=0.0)
+    assert f"campaign: 9 of 9 poses recorded  {UNICODE.bar[0] * 20}" in "\n".join(render(w.snapshot(0.0)))
+    w.diagnostics([aimer_status(poses=("x", 0, 9))], t=0.0)   # garbled: no line, no crash
+    assert "campaign:" not in "\n".join(render(w.snapshot(0.0)))
+
+
+def test_an_aimer_on_sim_time_shows_its_clock_and_one_without_the_values_its_message():
+    w = watcher()
+    w.diagnostics([aimer_status(state="aim", clock="sim time 5012.345 s (standing still)")], t=0.0)
+    text = "\n".join(render(w.snapshot(0.0)))
+    assert "aimer: aim  [OK]  last: no aim yet  clock: sim time 5012.345 s (standing still)" in text
+    w.diagnostics([("aimer: servo", 1, "idle; something", [("state", "idle")])], t=0.0)
+    assert "aimer: idle  [WARN]  idle; something" in "\n".join(render(w.snapshot(0.0)))
+
+
 def test_the_aimer_not_heard_and_stale_diagnostics():
     w = watcher(stale_s=1.0)
     text = "\n".join(render(w.snapshot(0.0)))
     assert "aimer: not heard" in text and "nothing yet" in text
-    w.diagnostics([("aimer: servo", 2, "idle; last: x", [("state", "idle")])], t=0.0)
+    w.diagnostics([aimer_status(state="idle", last="x", level=2)], t=0.0)
     text = "\n".join(render(w.snapshot(2.0)))
     assert "[ERROR]" in text and "STALE" not in text        # /diagnostics comes once a second
     assert "STALE" in "\n".join(render(w.snapshot(3.5)))

@@ -103,7 +103,10 @@ def _publishers(ros, ns="", joint_states="/joint_states"):
         msg = DiagnosticArray()
         msg.status.append(DiagnosticStatus(level=DiagnosticStatus.OK, name="aimer: servo",
                                            message="campaign; last: no aim yet",
-                                           values=[KeyValue(key="state", value="campaign")]))
+                                           values=[KeyValue(key=k, value=v) for k, v in (
+                                               ("state", "campaign"), ("last", "no aim yet"),
+                                               ("poses_recorded", "2"), ("poses_skipped", "0"),
+                                               ("poses_total", "6"))]))
         diag.publish(msg)
 
     n.create_timer(0.02, streams)
@@ -126,7 +129,7 @@ def _wait_screen(ros, term, pred, timeout):
 def _shows_everything(term):
     text = term.text()
     return (len(squares(term.lines())) == 2 and bool(marks(squares(term.lines())[0], UNICODE.spot))
-            and "pose 2 of 6 recorded" in text and "aimer: campaign" in text
+            and "campaign: 2 of 6 poses recorded" in text and "aimer: campaign" in text
             and all(re.search(rf"{n}\s+[+-]\d", text) for n in NAMES))
 
 

@@ -5,6 +5,8 @@ Three parts, so that what is drawn can be tested without ROS or a terminal:
 * :class:`Watcher` collects what the graph says (joint states, spots, the aimer's
   progress, ``/diagnostics``), each with the time it arrived, and gives a
   :class:`WatchState` snapshot: plain data, ages computed at the snapshot's time.
+  The aimer's state, last outcome and campaign poses are values of its ``servo``
+  status (``state``, ``last``, ``poses_*``); its progress texts are only shown.
 * :func:`render` is a pure function of a snapshot: the screen as a list of text lines.
 * :class:`Screen` owns the terminal (ANSI: alternate screen, hidden cursor, no echo)
   and always gives it back; :func:`run` is the loop. The rclpy side that feeds the
@@ -18,7 +20,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import select
 import signal
 import sys
@@ -37,7 +38,6 @@ DIAGNOSTICS_STALE_S = 3.0
 # --once waits this long at least: each node publishes /diagnostics once a second.
 ONCE_MIN_WAIT_S = 1.2
 PROGRESS_LINES = 3                      # the aimer's newest progress messages kept on screen
-_POSE = re.compile(r"pose (\d+)/(\d+) recorded")
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,7 @@ class AimerView:
     progress_topic: str
     status: DiagLine | None = None      # its '<node>: servo' status on /diagnostics
     progress: tuple[tuple[str, float], ...] = ()    # newest last: (text, age [s])
-    pose: tuple[int, int] | None = None             # the newest 'pose k/n recorded'
+    poses: tuple[int, int, int] | None = None       # the campaign's (recorded, skipped, design points)
 
 
 @dataclass(frozen=True)
@@ -144,7 +144,6 @@ class Watcher:
         self.joints_dropped = 0
         self._spots: list[tuple | None] = [None, None]   # (x, y, t)
         self._progress: list[tuple[str, float]] = []
-        self._pose: tuple[int, int] | None = None
         self._diag: dict[str, tuple[int, str, tuple, float]] = {}
 
     def joint_state(self, names: Sequence[str], position: Sequence[float], velocity: Sequence[float],
@@ -164,9 +163,6 @@ class Watcher:
 
     def progress(self, text: str, t: float) -> None:
         self._progress = (self._progress + [(text, t)])[-PROGRESS_LINES:]
-        m = _POSE.search(text)
-        if m:
-            self._pose = (int(m.group(1)), int(m.group(2)))
 
     def diagnostics(self, statuses: Sequence[tuple[str, int, str, Sequence[tuple[str, str]]]], t: float) -> None:
         """One DiagnosticArray: (name, level, message, key-value pairs) per status."""
@@ -197,9 +193,21 @@ class Watcher:
         diag = tuple(DiagLine(name, lv, msg, now - t, vals) for name, (lv, msg, vals, t) in sorted(self._diag.items()))
         status = next((d for d in diag if d.name == self._aimer_status_name()), None)
         aimer = AimerView(self.aimer_node, self.topics["progress"], status,
-                          tuple((text, now - t) for text, t in self._progress), self._pose)
+                          tuple((text, now - t) for text, t in self._progress), _poses(status))
         return WatchState(clock, self.namespace, self.period_s, self.stale_s, joints, spots, aimer, diag,
                           self.topics.get("diagnostics", "/diagnostics"))
+
+
+def _poses(status: DiagLine | None) -> tuple[int, int, int] | None:
+    """The aimer's campaign (recorded, skipped, design points), None before one (or from an aimer
+    that does not say)."""
+    if status is None:
+        return None
+    try:
+        poses = tuple(int(status.value(k)) for k in ("poses_recorded", "poses_skipped", "poses_total"))
+    except ValueError:
+        return None
+    return poses if poses[2] > 0 else None
 
 
 # -- drawing ----------------------------------------------------------------------------------
@@ -286,16 +294,19 @@ def _aimer_block(a: AimerView, stale_s: float, g: Glyphs) -> list[str]:
     if s is None:
         lines = [f"{printable(a.node)}: not heard (no '{printable(a.node)}: servo' status on /diagnostics yet)"]
     else:
-        state = s.value("state", "?")
         stale = "  STALE" if s.age_s > max(stale_s, DIAGNOSTICS_STALE_S) else ""
-        message = s.message[len(state) + 2:] if s.message.startswith(f"{state}; ") else s.message
-        lines = [f"{printable(a.node)}: {printable(state)}  [{LEVELS.get(s.level, s.level)}]  "
-                 f"{printable(message)}  ({s.age_s:.1f} s){stale}"]
-    if a.pose is not None:
-        k, n = a.pose
+        values = dict(s.values)
+        text = f"last: {values['last']}" if "last" in values else s.message
+        if values.get("clock", "steady") != "steady":
+            text += f"  clock: {values['clock']}"
+        lines = [f"{printable(a.node)}: {printable(values.get('state', '?'))}  [{LEVELS.get(s.level, s.level)}]  "
+                 f"{printable(text)}  ({s.age_s:.1f} s){stale}"]
+    if a.poses is not None:
+        recorded, skipped, n = a.poses
         size = 20
-        done = 0 if n <= 0 else min(size, round(size * k / n))
-        lines.append(f"campaign: pose {k} of {n} recorded  {g.bar[0] * done}{g.bar[1] * (size - done)}")
+        done = min(size, round(size * (recorded + skipped) / n))
+        also = f", {skipped} skipped" if skipped else ""
+        lines.append(f"campaign: {recorded} of {n} poses recorded{also}  {g.bar[0] * done}{g.bar[1] * (size - done)}")
     if a.progress:
         lines.append(f"progress {printable(a.progress_topic)}:")
         lines += [f"  {age:6.1f} s ago  {printable(text)}" for text, age in a.progress]

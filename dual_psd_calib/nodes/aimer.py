@@ -164,6 +164,8 @@ class AimerNode(CalibNode):
         self.n_commands = 0
         self.max_command_step_rad = 0.0                    # largest step between consecutive position set points
         self._runs: list[dict] = []                        # campaign reports, for the bag's custom data
+        # (recorded, skipped, design points) of the running or last campaign, for the diagnostics.
+        self._poses = (0, 0, 0)
         # What the recorded poses say of the arm, across run_campaign calls (each one a placement).
         self._predictor = MovePredictor(self.model)
         self._last_sensitivity = None                      # the last placement's probed device sensitivity
@@ -591,14 +593,18 @@ class AimerNode(CalibNode):
             run = {"design": {"s_m": list(design.s_m), "phi_rad": list(design.phi_rad)}, "recorded": [],
                    "skipped": [], "cancelled": False, "stopped": ""}
             self._runs.append(run)
+            n_points = len(design.grid())
+            self._poses = (0, 0, n_points)
 
             def skipped(p):
                 run["skipped"].append(p.to_dict())
+                self._poses = (len(run["recorded"]), len(run["skipped"]), n_points)
                 self._say(f"skipped s = {p.s_m:+.3f} m, phi = {np.degrees(p.phi_rad):+.0f} deg: {p.reason}")
                 self._publish_campaign()
 
             def progress(k, total, sp):
                 run["recorded"].append({"s_m": sp[0], "phi_rad": sp[1]})
+                self._poses = (len(run["recorded"]), len(run["skipped"]), n_points)
                 self._say(f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg; "
                           f"{aimer.moves} moves, {aimer.probes} probe, {aimer.iterations} servo iterations so far)")
 
@@ -678,8 +684,13 @@ class AimerNode(CalibNode):
                 level, text = WARN, f"{text}; use_sim_time is true and no /clock has come yet: nothing is commanded"
             elif tb.standing():
                 clock += " (standing still)"
+        recorded, skipped, points = self._poses
         return level, text, {
-            "state": self.state, "joint_states_age_s": f"{age:.3f}", "spots_age_s": f"{spot_age:.3f}",
+            # What a display shows, as values of their own (the message is for people): the state, the
+            # last outcome, the running (or last) campaign's poses.
+            "state": self.state, "last": self.last,
+            "poses_recorded": recorded, "poses_skipped": skipped, "poses_total": points,
+            "joint_states_age_s": f"{age:.3f}", "spots_age_s": f"{spot_age:.3f}",
             "clock": clock,
             "command_interface": self.p["command_interface"], "velocity_scale": f"{self.p['velocity_scale']:g}",
             "position_commands_sent": self.n_commands,
