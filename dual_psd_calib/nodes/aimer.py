@@ -45,7 +45,7 @@ from ..core.model import load_model
 from ..core.motion import CommandStreamer, JointMove, MotionLimits
 from ..core.predict import MovePredictor
 from ..core.refusals import TRANSIENT, Refusal, code_of
-from ..core.settling import SpotSettler
+from ..core.settling import ArrivalDetector, SpotPairer, SpotSettler
 from ..core.timebase import Timebase, WaitEnded
 from ..errors import AimingError, CalibError, InputError, one_line
 from . import common
@@ -147,7 +147,7 @@ class AimerNode(CalibNode):
         self._joint_t = 0.0
         self._joint_stamp = 0
         self._arrived_stamp = 0
-        self._pending: dict[tuple[int, int], tuple[int, np.ndarray]] = {}     # stamp: (PSD index, xy)
+        self._pairer = SpotPairer()                        # PSD1/PSD2 halves matched by stamp
         # (arrival number, arrival time, pair, stamp [ns]): measure takes what came since by number, as
         # many pairs can arrive at one sim time.
         self._spots: deque[tuple[int, float, np.ndarray, int]] = deque(maxlen=1000)
@@ -164,6 +164,8 @@ class AimerNode(CalibNode):
         self.n_commands = 0
         self.max_command_step_rad = 0.0                    # largest step between consecutive position set points
         self._runs: list[dict] = []                        # campaign reports, for the bag's custom data
+        # (recorded, skipped, design points) of the running or last campaign, for the diagnostics.
+        self._poses = (0, 0, 0)
         # What the recorded poses say of the arm, across run_campaign calls (each one a placement).
         self._predictor = MovePredictor(self.model)
         self._last_sensitivity = None                      # the last placement's probed device sensitivity
@@ -293,19 +295,14 @@ class AimerNode(CalibNode):
             self._q, self._qd, self._joint_t, self._joint_stamp = q, qd, self.time.now_s(), stamp
 
     def _on_spot(self, k: int, msg: PointStamped) -> None:
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with self._cond:
-            other = self._pending.pop(key, None)
-            xy = np.array([msg.point.x, msg.point.y])
-            if other is None:
-                self._pending[key] = (k, xy)
-                if len(self._pending) > 100:               # an unmatched half: drop the oldest
-                    self._pending.pop(next(iter(self._pending)))
+            pair = self._pairer.add(k, stamp, msg.point.x, msg.point.y)
+            if pair is None:
                 return
-            pair = np.concatenate([xy, other[1]] if k == 0 else [other[1], xy])
             # No notify: the waiting side polls (a wake-up per sample would starve the executor).
             self._n_spots += 1
-            self._spots.append((self._n_spots, self.time.now_s(), pair, key[0] * 1_000_000_000 + key[1]))
+            self._spots.append((self._n_spots, self.time.now_s(), pair, stamp))
 
     # -- what the core aimer drives -------------------------------------------------------
 
@@ -362,10 +359,9 @@ class AimerNode(CalibNode):
         """Command q and return once the arm is still there."""
         q = np.asarray(q, dtype=float)
         self._command(q)
-        tol, vtol = self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"]
+        arrival = ArrivalDetector(q, self.p["arrive_tolerance_rad"], self.p["still_velocity_rad_s"])
         tb = self.time
         deadline = tb.now_s() + self.p["move_timeout_s"]
-        still, last = 0, None
         period = 1.0 / self.p["command_rate_hz"]
         next_hold = tb.now_s() + period
         with self._cond:
@@ -378,15 +374,9 @@ class AimerNode(CalibNode):
                     finally:
                         self._cond.acquire()
                     next_hold += period
-                if self._joint_stamp != last:              # judge each joint_states message once
-                    last = self._joint_stamp
-                    if self._q is not None and np.max(np.abs(self._q - q)) < tol and np.max(np.abs(self._qd)) < vtol:
-                        still += 1
-                        if still >= 2:
-                            self._arrived_stamp = self._joint_stamp
-                            break
-                    else:
-                        still = 0
+                if arrival.judge(self._joint_stamp, self._q, self._qd):
+                    self._arrived_stamp = self._joint_stamp
+                    break
                 now = tb.now_s()
                 left = deadline - now
                 self._halt_if_stopped()
@@ -603,14 +593,18 @@ class AimerNode(CalibNode):
             run = {"design": {"s_m": list(design.s_m), "phi_rad": list(design.phi_rad)}, "recorded": [],
                    "skipped": [], "cancelled": False, "stopped": ""}
             self._runs.append(run)
+            n_points = len(design.grid())
+            self._poses = (0, 0, n_points)
 
             def skipped(p):
                 run["skipped"].append(p.to_dict())
+                self._poses = (len(run["recorded"]), len(run["skipped"]), n_points)
                 self._say(f"skipped s = {p.s_m:+.3f} m, phi = {np.degrees(p.phi_rad):+.0f} deg: {p.reason}")
                 self._publish_campaign()
 
             def progress(k, total, sp):
                 run["recorded"].append({"s_m": sp[0], "phi_rad": sp[1]})
+                self._poses = (len(run["recorded"]), len(run["skipped"]), n_points)
                 self._say(f"pose {k}/{total} recorded (s = {sp[0]:+.3f} m, phi = {np.degrees(sp[1]):+.0f} deg; "
                           f"{aimer.moves} moves, {aimer.probes} probe, {aimer.iterations} servo iterations so far)")
 
@@ -690,15 +684,22 @@ class AimerNode(CalibNode):
                 level, text = WARN, f"{text}; use_sim_time is true and no /clock has come yet: nothing is commanded"
             elif tb.standing():
                 clock += " (standing still)"
+        recorded, skipped, points = self._poses
         return level, text, {
-            "state": self.state, "joint_states_age_s": f"{age:.3f}", "spots_age_s": f"{spot_age:.3f}",
+            # What a display shows, as values of their own (the message is for people): the state, the
+            # last outcome, the running (or last) campaign's poses.
+            "state": self.state, "last": self.last,
+            "poses_recorded": recorded, "poses_skipped": skipped, "poses_total": points,
+            "joint_states_age_s": f"{age:.3f}", "spots_age_s": f"{spot_age:.3f}",
             "clock": clock,
             "command_interface": self.p["command_interface"], "velocity_scale": f"{self.p['velocity_scale']:g}",
             "position_commands_sent": self.n_commands,
             "largest_command_step_rad": f"{self.max_command_step_rad:.6f}",
             "joint_states_dropped": self.n_bad_joint_states,
             # Pairs matched from both PSDs per second of the steady clock: the PSD driver's rate_hz when none is lost.
-            "spot_pairs_received": n, "spot_pairs_per_s": f"{(n - n0) / max(t - t0, 1e-9):.1f}"}
+            "spot_pairs_received": n, "spot_pairs_per_s": f"{(n - n0) / max(t - t0, 1e-9):.1f}",
+            # Halves whose other half never came (given up), and halves that came twice.
+            "spot_halves_unpaired": self._pairer.dropped, "spot_halves_duplicated": self._pairer.duplicates}
 
 
 class Refused(AimingError):
