@@ -347,6 +347,18 @@ def test_five_joint_names_in_every_message(tmp_path: Path) -> None:
     expect_bag_error(lambda: read_joint_sets(bag), "joint set 1 of 3", "5 joint names", "expected 6")
 
 
+def test_a_message_without_joint_names_is_refused_by_the_common_rule(tmp_path: Path) -> None:
+    """Six positions without names: JointStateMap's rule and words (a joint set names its joints), with
+    the model's order given or taken from the first message; before, "6 positions for 0 joint names"."""
+    unnamed = joint_state((), np.zeros(6))
+    bag = write_raw(tmp_path / "first", [unnamed, GOOD])
+    for wanted in (None, NAMES):
+        expect_bag_error(lambda: read_joint_sets(bag, joint_names=wanted), "joint set 1 of 2",
+                         "6 positions without joint names (need 6 named joints)")
+    bag = write_raw(tmp_path / "second", [GOOD, unnamed])
+    expect_bag_error(lambda: read_joint_sets(bag), "joint set 2 of 2", "6 positions without joint names")
+
+
 def test_requested_joint_names_not_in_bag(tmp_path: Path) -> None:
     bag = write_raw(tmp_path / "bag", [GOOD])
     wanted = ("j1", "j2", "j3", "j4", "j5", "j6")

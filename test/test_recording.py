@@ -195,6 +195,15 @@ def test_joint_state_map_rules():
         exact.positions(["gripper", *names], [0.0] * 7)                          # a joint set names exactly six
     with pytest.raises(JointStateError):
         exact.positions([], [0.0] * 6)
+    # A reader without a joint order of its own (a bag read without a model) takes the first message's.
+    first = JointStateMap.of_message(list(reversed(names)), 6, 6)
+    assert first.joint_names == tuple(reversed(names)) and first.exact
+    for bad_names, n, text in ((names[:5], 5, "5 joint names .* expected 6"),
+                               (names[:5] + ["joint_1"], 6, "duplicate joint names"),
+                               (names, 5, "5 positions for 6 joint names"),
+                               ([], 6, r"6 positions without joint names \(need 6 named joints\)")):
+        with pytest.raises(JointStateError, match=text):
+            JointStateMap.of_message(bad_names, n, 6)
 
 
 def test_the_readme_lists_every_refusal_code_and_no_other():

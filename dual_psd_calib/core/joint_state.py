@@ -33,6 +33,19 @@ class JointStateMap:
         self.exact = exact
         self._cache: tuple[tuple[str, ...], list[int]] | None = None
 
+    @classmethod
+    def of_message(cls, names: Sequence[str], n_positions: int, n_joints: int) -> "JointStateMap":
+        """The exact map of the joints a message names, in its order: for a reader that has no joint
+        order of its own and takes the first message's (a bag read without a model). JointStateError
+        unless the message names ``n_joints`` distinct joints, one position each."""
+        names = tuple(str(n) for n in names)
+        # Without names, index() refuses the message in its own words (it needs n_joints named joints).
+        joints = cls(names or ("",) * n_joints, exact=True)
+        joints.index(names, n_positions)
+        if len(names) != n_joints:
+            raise JointStateError(f"{len(names)} joint names {list(names)}, expected {n_joints}")
+        return joints
+
     def index(self, names: Sequence[str], n_positions: int) -> list[int]:
         """Where each of our joints is in a message with ``names`` and ``n_positions`` positions."""
         names = tuple(str(n) for n in names)

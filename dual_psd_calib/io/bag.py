@@ -25,6 +25,7 @@ import numpy as np
 from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
+from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
 from ..errors import BagError, DataError, one_line, printable
 from . import rosbags_compat as compat
@@ -136,9 +137,14 @@ def read_screened(path: str | Path, model, *, notes: list[str] | None = None) ->
 
 def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None,
                 limits=None, skipped: list[str] | None = None) -> JointSets:
-    """The joint sets of the CDR JointState records ``raw``, checked against the contract."""
+    """The joint sets of the CDR JointState records ``raw``, checked against the contract.
+
+    The names are mapped by core.joint_state.JointStateMap (exact: six named joints, one position
+    each), the rules and words of every node; without ``expected``, the first message's order.
+    """
     if not raw:
         raise BagError(f"bag {p}: no joint sets on {topic}")
+    joints = JointStateMap(expected, exact=True) if expected is not None else None
     keep: JointSetFilter | None = None
     rows: list[np.ndarray] = []
     labels: list[str] = []
@@ -153,21 +159,17 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
             stamp = int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
         except (SerdeError, struct.error, IndexError, ValueError) as exc:
             raise BagError(f"{where}: cannot decode: {read_problem(exc)}") from exc
-        if len(names) != len(set(names)):
-            raise BagError(f"{where}: duplicate joint names {names}")
-        if position.shape != (len(names),):
-            raise BagError(f"{where}: {position.size} positions for {len(names)} joint names")
-        if expected is None:
-            if len(names) != N_JOINTS:
-                raise BagError(f"{where}: {len(names)} joint names {names}, expected {N_JOINTS}")
-            expected = tuple(names)
-        if set(names) != set(expected):
-            raise BagError(f"{where}: joint names {names}, expected {list(expected)}")
-        row = position[[names.index(n) for n in expected]]
+        try:
+            if joints is None:
+                joints = JointStateMap.of_message(names, position.size, N_JOINTS)
+            # index, not positions: a non-finite reading is the filter's to skip, not an error of the bag.
+            row = position[joints.index(names, position.size)]
+        except JointStateError as exc:
+            raise BagError(f"{where}: {exc}") from None
         if not label.strip():
             raise BagError(f"{where}: empty header.frame_id (the placement label)")
         if keep is None:
-            keep = JointSetFilter(expected, *(limits or (None, None)))
+            keep = JointSetFilter(joints.joint_names, *(limits or (None, None)))
         problem = keep.check(stamp, label, row)
         if problem:
             if skipped is not None:
@@ -177,10 +179,10 @@ def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...]
         labels.append(label)
         stamps.append(stamp)
 
-    assert expected is not None  # raw is non-empty, so the loop set it
+    assert joints is not None  # raw is non-empty, so the loop set it
     return JointSets(
-        q_rad=np.vstack(rows) if rows else np.zeros((0, len(expected))), placements=tuple(labels),
-        joint_names=expected,
+        q_rad=np.vstack(rows) if rows else np.zeros((0, len(joints.joint_names))), placements=tuple(labels),
+        joint_names=joints.joint_names,
         stamps_ns=tuple(stamps))
 
 
