@@ -103,3 +103,24 @@ def spot_cdr(x: float, y: float) -> bytes:
     m.header.frame_id = "psd1"
     m.point.x, m.point.y = float(x), float(y)
     return serialize_message(m)
+
+
+def unclosed_mcap(path: Path, rows, names=NAMES) -> Path:
+    """A bag at ``path`` of joint sets from ``(label, stamp_ns, q)`` rows whose recording was interrupted
+    after its last commit (a recorder killed): a copy of a live MCAP bag (io.live_bag.LiveBag) taken
+    before it is closed, so without the MCAP summary."""
+    import shutil
+
+    from dual_psd_calib.io.live_bag import LiveBag
+    writer_dir = path.with_name(path.name + ".writer")
+    writer_dir.mkdir()
+    bag = LiveBag(writer_dir, storage="mcap")
+    bag.add_topic(JOINT_SETS_TOPIC, JOINT_STATE_TYPE, latched=True, depth=1000)
+    ts = typestore()
+    for label, stamp, q in rows:
+        bag.write(JOINT_SETS_TOPIC, stamp, ts.serialize_cdr(joint_state(names, q, frame_id=label, stamp_ns=stamp),
+                                                            JOINT_STATE_TYPE))
+    bag.commit()
+    shutil.copytree(bag.path, path)
+    bag.abort()
+    return path

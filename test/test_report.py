@@ -1,10 +1,12 @@
 """dual-psd-calib report: the HTML report and its figures, opened in a real headless browser."""
 
+import html
 import re
 import shutil
 import subprocess
 
 import pytest
+from bags import unclosed_mcap
 from cells import simulated
 
 from dual_psd_calib.errors import InputError
@@ -47,6 +49,23 @@ def test_report_files(report, cell):
     with pytest.raises(InputError, match="exists already"):
         build_report(bag, index.parent, cell.model)
     assert not any(p.name.startswith(".") for p in index.parent.parent.iterdir())   # no partial report left
+
+
+def test_a_report_of_an_interrupted_recording_says_so_as_identify_does(tmp_path, cell, capsys):
+    """A bag whose recording was interrupted: the report's warnings carry the note identify's (and
+    validate's) result carries, word for word."""
+    import json
+
+    from dual_psd_calib.cli.main import main
+    js = simulated(cell, 2).joint_sets
+    bag = unclosed_mcap(tmp_path / "bag", [(label, 10**9 * (j + 1), q)
+                                           for j, (label, q) in enumerate(zip(js.placements, js.q_rad))])
+    assert main(["identify", str(bag), "--json"]) == 0
+    (note,) = [w for w in json.loads(capsys.readouterr().out)["warnings"] if "not closed" in w]
+    assert "interrupted" in note
+    text = build_report(bag, tmp_path / "out", cell.model).read_text()
+    warnings = text.split("<h2>Warnings</h2>", 1)[1].split("</ul>", 1)[0]
+    assert f"<li>{html.escape(note)}</li>" in warnings
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)")

@@ -188,21 +188,16 @@ def _identify_bag(args):
     A bag whose recording was interrupted gives a result from what was committed: that is said in
     the result's warnings and on stderr.
     """
-    from ..core.identification import identify_screened
     from ..core.model import load_model
-    from ..io.bag import read_screened
+    from ..io.bag import identify_bag
     model = _with_reference_length(load_model(args.model), args)
     config = _config(args, model)
-    notes: list[str] = []
-    data, skipped = read_screened(args.bag, model, notes=notes)
-    res = identify_screened(model, data, skipped, config, args.model_scope)
-    for why in skipped:
+    screened, res = identify_bag(args.bag, model, config, args.model_scope)
+    for why in screened.skipped:
         print(f"dual-psd-calib: warning: bag {args.bag}: {why}", file=sys.stderr)
-    for note in notes:
-        res.warnings.append(f"the bag was not closed ({note}): the result uses the joint sets recorded "
-                            "before the interruption")
+    for note in screened.recovered:
         print(f"dual-psd-calib: note: bag {args.bag}: {note}", file=sys.stderr)
-    return model, config, data, res
+    return model, config, screened.data, res
 
 
 def cmd_validate(args) -> int:

@@ -53,7 +53,7 @@ def replay_identify(bag: str | Path, *, rate: float = 1.0, workdir=None, say=pri
         raise InputError(f"--rate must be a positive number, got {rate}")
     bag = Path(bag).resolve()
     # What the service must receive: the bag's usable sets, once each (the service's own rule).
-    n_sets = len(read_screened(bag, load_model())[0])
+    n_sets = len(read_screened(bag, load_model()).data)
     limit = bag_span_s(bag) / rate + MARGIN_S
     timeout_s = limit if timeout_s is None else min(timeout_s, limit)
     t0 = time.monotonic()

@@ -25,6 +25,7 @@ import numpy as np
 from rosbags.rosbag2 import Writer, WriterError
 from rosbags.serde import SerdeError
 
+from ..core.identification import IdentificationConfig, IdentificationResult, identify_screened
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
 from ..errors import BagError, DataError, one_line, printable
@@ -38,6 +39,8 @@ __all__ = [
     "JOINT_STATE_TYPE",
     "N_JOINTS",
     "BagSummary",
+    "Screened",
+    "identify_bag",
     "read_custom_data",
     "read_joint_sets",
     "read_screened",
@@ -126,13 +129,41 @@ def joint_sets_of(bag, *, topic: str = JOINT_SETS_TOPIC, joint_names: Sequence[s
     return _joint_sets(p, raw, topic, expected, limits, skipped)
 
 
-def read_screened(path: str | Path, model, *, notes: list[str] | None = None) -> tuple[JointSets, list[str]]:
+@dataclass(frozen=True)
+class Screened:
+    """A bag's joint sets read for a model (:func:`read_screened`), and what the reading said of them."""
+
+    data: JointSets
+    skipped: tuple[str, ...]          # each set left out, and why (the live service's rule)
+    recovered: tuple[str, ...]        # how an interrupted recording was read (open_bag); () if it was closed
+
+    @property
+    def notes(self) -> list[str]:
+        """The interrupted recording, in the words of a result's warnings."""
+        return [f"the bag was not closed ({note}): the result uses the joint sets recorded before the interruption"
+                for note in self.recovered]
+
+
+def read_screened(path: str | Path, model) -> Screened:
     """The joint sets of a bag for ``model`` (RobotModel): its joint order, and its limits screening
-    out sets that are no readings of the arm. Returns the sets and why each skipped one was skipped."""
+    out sets that are no readings of the arm; with why each skipped one was skipped and how an
+    interrupted recording was read."""
     skipped: list[str] = []
-    data = read_joint_sets(path, joint_names=model.joint_names, notes=notes,
+    recovered: list[str] = []
+    data = read_joint_sets(path, joint_names=model.joint_names, notes=recovered,
                            limits=(model.lower_rad, model.upper_rad), skipped=skipped)
-    return data, skipped
+    return Screened(data, tuple(skipped), tuple(recovered))
+
+
+def identify_bag(path: str | Path, model, config: IdentificationConfig | None = None,
+                 scope: str = "offsets") -> tuple[Screened, IdentificationResult]:
+    """The identification of a bag's joint sets, the one way identify, validate and the report make it:
+    :func:`read_screened`, then core.identification.identify_screened; the skipped sets and an
+    interrupted recording are warnings of the result."""
+    screened = read_screened(path, model)
+    res = identify_screened(model, screened.data, list(screened.skipped), config, scope)
+    res.warnings.extend(screened.notes)
+    return screened, res
 
 
 def _joint_sets(p: Path, raw: list[bytes], topic: str, expected: tuple[str, ...] | None,

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..core.identification import IdentificationConfig, bias_budget, identify_screened
+from ..core.identification import IdentificationConfig, bias_budget
 from ..core.model import RobotModel
 from ..core.validation import (
     cross_validate,
@@ -32,7 +32,7 @@ from ..core.validation import (
     validate,
 )
 from ..errors import CalibError, InputError, one_line
-from ..io.bag import read_custom_data, read_screened
+from ..io.bag import identify_bag, read_custom_data
 from ..io.outputs import Z95
 from ..io.streams import measure_noise
 from . import figures
@@ -68,7 +68,7 @@ def write_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         raise InputError(f"{out} exists already; not overwriting (choose another --output)")
     if not out.parent.is_dir():
         raise InputError(f"{out.parent}: no such directory for the report")
-    config = config or IdentificationConfig()
+    config = config or IdentificationConfig.from_options()
     step = [0]
 
     def tick():
@@ -76,14 +76,14 @@ def write_report(bag: str | Path, output: str | Path, model: RobotModel, config:
         if progress is not None:
             progress(step[0], STEPS)
 
-    data, skipped = read_screened(bag, model)
+    screened, res = identify_bag(bag, model, config)       # as identify and validate: the same warnings
+    data = screened.data
     custom = read_custom_data(bag)
     if noise is None:
         try:
             noise = measure_noise(bag)
         except CalibError as exc:             # a bag without raw streams is still a bag to report on
             noise = str(exc)
-    res = identify_screened(model, data, skipped, config)
     tick()
     rep = validate(model, data, res)
     rows = per_configuration(res, data)
