@@ -185,33 +185,54 @@ def test_pure_gauss_newton_on_normal_data(cell):
 
 
 def test_one_set_of_identification_options_for_cli_and_service():
-    """IdentificationConfig.from_options holds the defaults; the CLI and the service's parameters agree with it."""
+    """IdentificationConfig's defaults are the options' (OPTION_DEFAULTS); the CLI's defaults and help
+    texts and the calibration_service's declared defaults (its parameter table) agree with them."""
     import argparse
 
-    from dual_psd_calib.cli.main import _config, build_parser
-    from dual_psd_calib.core.identification import IdentificationConfig
+    from dual_psd_calib.cli.main import _config, _identification_options, build_parser
+    from dual_psd_calib.core.identification import OPTION_DEFAULTS, IdentificationConfig
     from dual_psd_calib.core.model import load_model
+    d = OPTION_DEFAULTS
     default = IdentificationConfig.from_options()
-    assert default == IdentificationConfig()
-    args = build_parser().parse_args(["identify", "bag"])
-    assert isinstance(args, argparse.Namespace) and _config(args, load_model()) == default
-    args = build_parser().parse_args(["identify", "bag", "--sigma-psd-um", "3", "--psd1-clearance-m", "0.2",
-                                      "--loss", "huber", "--loss-scale", "2"])
+    assert default == IdentificationConfig() == IdentificationConfig.from_options(**d)
+    assert (default.method, default.loss, default.sigma_psd_m, default.loss_scale, default.sigma_q_rad) == \
+        (d["method"], d["loss"], d["sigma_psd_m"], d["loss_scale"], d["sigma_q_rad"])
+    clearance = d["psd1_clearance_m"]
+    assert default.station_offsets_m == pytest.approx((clearance, clearance + d["separation_m"]))
+    parser = build_parser()
+    for command in ("identify", "validate", "report"):
+        args = parser.parse_args([command, "bag"] + (["--output", "out"] if command == "report" else []))
+        assert isinstance(args, argparse.Namespace) and _config(args, load_model()) == default
+        assert (args.method, args.loss, args.estimate_mount) == (d["method"], d["loss"], d["estimate_mount"])
+    # The help texts quote the same defaults (one line per option: no wrapping).
+    one = argparse.ArgumentParser(formatter_class=lambda prog: argparse.HelpFormatter(
+        prog, max_help_position=60, width=10_000))
+    _identification_options(one)
+    lines = {line.split()[0]: line for line in one.format_help().splitlines() if line.startswith("  --")}
+    sigma_q = "the model's" if d["sigma_q_rad"] is None else f"{np.degrees(d['sigma_q_rad']):g}"
+    for option, text in (("--method", f"(default {d['method']})"), ("--loss", f"(default {d['loss']})"),
+                         ("--sigma-q-deg", f"(default: {sigma_q})"),
+                         ("--sigma-psd-um", f"(default {d['sigma_psd_m'] * 1e6:g})"),
+                         ("--psd1-clearance-m", f"(default {clearance:g})"),
+                         ("--separation-m", f"(default {d['separation_m']:g})"),
+                         ("--loss-scale", f"(default {d['loss_scale']:g})")):
+        assert text in lines[option], lines[option]
+    args = parser.parse_args(["identify", "bag", "--sigma-psd-um", "3", "--psd1-clearance-m", "0.2",
+                              "--loss", "huber", "--loss-scale", "2"])
     cfg = _config(args, load_model())
     assert cfg == IdentificationConfig.from_options(sigma_psd_m=3e-6, psd1_clearance_m=0.2, loss="huber",
                                                     loss_scale=2.0)
     assert cfg.station_offsets_m == pytest.approx((0.2, 0.26))
-    from pathlib import Path
-
-    import yaml
-    raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml")
-                         .read_text())
-    p = next(iter(raw.values()))["ros__parameters"]
-    assert (p["sigma_psd_m"], p["psd1_clearance_m"], p["loss_scale"]) == \
-        (default.sigma_psd_m, default.station_offsets_m[0], default.loss_scale)
-    assert p["separation_m"] == pytest.approx(default.station_offsets_m[1] - default.station_offsets_m[0])
+    # The service's declared defaults: its parameter table (its params file is that table: test_params_files).
+    from dual_psd_calib.nodes.calibration_service import PARAMETERS, identification_config
+    p = {spec.name: spec.default for spec in PARAMETERS}
+    # sigma_q_rad < 0: the model's (a parameter cannot be None)
+    assert {k: p[k] for k in d} == {**d, "sigma_q_rad": -1.0 if d["sigma_q_rad"] is None else d["sigma_q_rad"]}
+    assert identification_config(**{k: p[k] for k in d}) == default
     with pytest.raises(Exception, match="separation_m must be a positive number"):
         IdentificationConfig.from_options(separation_m=0.0)
+    with pytest.raises(TypeError, match="unknown option"):
+        IdentificationConfig.from_options(sigma_psd=1e-6)
 
 
 # ---------------------------------------------------------------- the fast paths against plain numpy

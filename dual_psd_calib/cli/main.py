@@ -606,22 +606,28 @@ def cmd_simulate(args) -> int:
 
 
 def _identification_options(p: argparse.ArgumentParser) -> None:
-    """The options of an identification, shared by identify, validate and report."""
+    """The options of an identification, shared by identify, validate and report (defaults: core's)."""
+    from ..core.identification import LOSSES, METHODS, OPTION_DEFAULTS
+    d = OPTION_DEFAULTS
+    sigma_q = "the model's" if d["sigma_q_rad"] is None else f"{np.degrees(d['sigma_q_rad']):g}"
     p.add_argument("--model", help="robot model YAML (default: the packaged IRB120)")
-    p.add_argument("--estimate-mount", action="store_true", help="also identify the laser mount (b2, oy, oz)")
-    p.add_argument("--method", choices=("symmetric", "paper"), default="symmetric",
-                   help="residual: symmetric line deviations (default) or the paper's ratios")
-    p.add_argument("--sigma-q-deg", type=float, help="encoder noise per joint [deg] (default: the model's)")
-    p.add_argument("--sigma-psd-um", type=float, help="PSD spot noise [um] (default 2)")
+    p.add_argument("--estimate-mount", action="store_true", default=d["estimate_mount"],
+                   help="also identify the laser mount (b2, oy, oz)")
+    p.add_argument("--method", choices=METHODS, default=d["method"],
+                   help=f"residual: symmetric line deviations or the paper's ratios (default {d['method']})")
+    p.add_argument("--sigma-q-deg", type=float, help=f"encoder noise per joint [deg] (default: {sigma_q})")
+    p.add_argument("--sigma-psd-um", type=float, help=f"PSD spot noise [um] (default {d['sigma_psd_m'] * 1e6:g})")
     p.add_argument("--noise-from-bag", action="store_true", dest="noise_from_bag",
                    help="sigma_q and sigma_psd as measured in the bag's still windows (see the noise command)")
     p.add_argument("--psd1-clearance-m", type=float,
-                   help="PSD1 distance beyond the closest laser position [m] (default 0.18)")
-    p.add_argument("--separation-m", type=float, help="PSD1 to PSD2 distance of the device [m] (default 0.06)")
-    p.add_argument("--loss", choices=("linear", "huber", "cauchy"), default="linear",
-                   help="robust loss of each joint set's whitened residual (default linear: least squares)")
+                   help=f"PSD1 distance beyond the closest laser position [m] (default {d['psd1_clearance_m']:g})")
+    p.add_argument("--separation-m", type=float,
+                   help=f"PSD1 to PSD2 distance of the device [m] (default {d['separation_m']:g})")
+    p.add_argument("--loss", choices=LOSSES, default=d["loss"],
+                   help=f"robust loss of each joint set's whitened residual: linear (least squares), huber or "
+                        f"cauchy (default {d['loss']})")
     p.add_argument("--loss-scale", type=float, default=None,
-                   help="where the robust loss leaves the quadratic, in noise sigmas (default 3)")
+                   help=f"where the robust loss leaves the quadratic, in noise sigmas (default {d['loss_scale']:g})")
     p.add_argument("--model-scope", choices=("offsets", "full"), default="offsets", dest="model_scope",
                    help="offsets: the joint zero offsets (default); full: the identifiable base parameters of "
                         "the geometric model and the laser mount")

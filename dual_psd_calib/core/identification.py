@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Callable, Mapping
 
 import numpy as np
@@ -113,26 +114,47 @@ class IdentificationConfig:
         return model.encoder_noise_rad if self.sigma_q_rad is None else self.sigma_q_rad
 
     @classmethod
-    def from_options(cls, *, estimate_mount: bool = False, method: str = "symmetric", sigma_q_rad: float | None = None,
-                     sigma_psd_m: float = 2e-6, psd1_clearance_m: float = 0.18, separation_m: float = 0.06,
-                     loss: str = "linear", loss_scale: float = 3.0) -> "IdentificationConfig":
-        """The configuration of the user-facing options: the CLI's identify/validate/report and the
-        calibration_service's parameters build it here (one set of defaults and checks).
+    def from_options(cls, **options) -> "IdentificationConfig":
+        """The configuration of the user-facing options (:data:`OPTION_DEFAULTS` where not given): the
+        CLI's identify/validate/report and the calibration_service's parameters build it here (one set
+        of defaults and checks).
 
         ``sigma_q_rad`` None: the model's encoder noise. The residual's stations are PSD1
         (``psd1_clearance_m`` beyond the most forward laser position) and PSD2's mirror image
         ``separation_m`` further on.
         """
-        for name, v in (("sigma_psd_m", sigma_psd_m), ("psd1_clearance_m", psd1_clearance_m),
-                        ("separation_m", separation_m), ("loss_scale", loss_scale)):
+        unknown = sorted(set(options) - set(OPTION_DEFAULTS))
+        if unknown:
+            raise TypeError(f"from_options: unknown option(s) {', '.join(unknown)}")
+        o = {**OPTION_DEFAULTS, **options}
+        for name in ("sigma_psd_m", "psd1_clearance_m", "separation_m", "loss_scale"):
+            v = o[name]
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise DataError(f"{name} must be a positive number, got {v}")
+        sigma_q_rad = o["sigma_q_rad"]
         if sigma_q_rad is not None and not (np.isfinite(sigma_q_rad) and sigma_q_rad >= 0):
             raise DataError(f"sigma_q_rad must be a non-negative number, got {sigma_q_rad}")
-        return cls(parameters=MOUNT_PARAMETERS if estimate_mount else OFFSET_PARAMETERS, method=method,
-                   sigma_q_rad=None if sigma_q_rad is None else float(sigma_q_rad), sigma_psd_m=float(sigma_psd_m),
-                   station_offsets_m=(float(psd1_clearance_m), float(psd1_clearance_m) + float(separation_m)),
-                   loss=loss, loss_scale=float(loss_scale))
+        clearance = float(o["psd1_clearance_m"])
+        return cls(parameters=MOUNT_PARAMETERS if o["estimate_mount"] else OFFSET_PARAMETERS, method=o["method"],
+                   sigma_q_rad=None if sigma_q_rad is None else float(sigma_q_rad), sigma_psd_m=float(o["sigma_psd_m"]),
+                   station_offsets_m=(clearance, clearance + float(o["separation_m"])),
+                   loss=o["loss"], loss_scale=float(o["loss_scale"]))
+
+
+_FIELDS = {f.name: f.default for f in dataclasses.fields(IdentificationConfig)}
+# The user-facing options at the dataclass's defaults, so that these are the one place: from_options
+# fills in what is not given, the CLI's options and the calibration_service's parameters take theirs
+# (and their help texts) from here.
+OPTION_DEFAULTS: Mapping[str, object] = MappingProxyType({
+    "estimate_mount": set(MOUNT_PARAMETERS) <= set(_FIELDS["parameters"]),
+    "method": _FIELDS["method"],
+    "sigma_q_rad": _FIELDS["sigma_q_rad"],
+    "sigma_psd_m": _FIELDS["sigma_psd_m"],
+    "psd1_clearance_m": _FIELDS["station_offsets_m"][0],
+    "separation_m": round(_FIELDS["station_offsets_m"][1] - _FIELDS["station_offsets_m"][0], 12),
+    "loss": _FIELDS["loss"],
+    "loss_scale": _FIELDS["loss_scale"],
+})
 
 
 @dataclass

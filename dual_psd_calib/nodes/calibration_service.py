@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from ..core.identification import IdentificationConfig, identify_scope
+from ..core.identification import LOSSES, METHODS, OPTION_DEFAULTS, IdentificationConfig, identify_scope
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import JointSetFilter, JointSets
 from ..core.model import load_model
@@ -56,8 +56,8 @@ DEFAULT_OUTPUT_DIR = "~/.ros/dual_psd_calib/results"
 
 
 def identification_config(*, estimate_mount: bool, method: str, sigma_q_rad: float, sigma_psd_m: float,
-                          psd1_clearance_m: float, separation_m: float, loss: str = "linear",
-                          loss_scale: float = 3.0) -> IdentificationConfig:
+                          psd1_clearance_m: float, separation_m: float, loss: str,
+                          loss_scale: float) -> IdentificationConfig:
     """The IdentificationConfig of these parameters (sigma_q_rad < 0: the model's), as the CLI builds it."""
     if not math.isfinite(sigma_q_rad):
         raise InputError(f"parameter sigma_q_rad must be a number (< 0: the model's), got {sigma_q_rad}")
@@ -91,24 +91,26 @@ def summary(res, path: Path | None = None) -> str:
     return text
 
 
-_ID = IdentificationConfig.from_options()           # the defaults, shared with the CLI
+_ID = OPTION_DEFAULTS                              # the defaults, shared with the CLI
 
 PARAMETERS: ParameterTable = (
     ParameterSpec("model_file", "", "robot model YAML ('' = the packaged IRB120)", read_only=True),
-    ParameterSpec("estimate_mount", False, "also identify the laser mount (b2, oy, oz; b1 is absorbed by joint_6)"),
-    ParameterSpec("method", "symmetric", "residual: symmetric line deviations, or the paper's ratios",
-                  choices=("symmetric", "paper")),
-    ParameterSpec("sigma_q_rad", -1.0, "encoder noise per joint [rad] (< 0: the model's)", lo=-1.0, hi=0.1),
-    ParameterSpec("sigma_psd_m", _ID.sigma_psd_m, "PSD spot noise [m]", lo=1e-9, hi=1e-2),
-    ParameterSpec("psd1_clearance_m", _ID.station_offsets_m[0], "PSD1 distance beyond the closest laser position "
+    ParameterSpec("estimate_mount", _ID["estimate_mount"], "also identify the laser mount (b2, oy, oz; b1 is "
+                  "absorbed by joint_6)"),
+    ParameterSpec("method", _ID["method"], "residual: symmetric line deviations, or the paper's ratios",
+                  choices=METHODS),
+    # A parameter cannot be None: < 0 stands for "the model's".
+    ParameterSpec("sigma_q_rad", -1.0 if _ID["sigma_q_rad"] is None else _ID["sigma_q_rad"],
+                  "encoder noise per joint [rad] (< 0: the model's)", lo=-1.0, hi=0.1),
+    ParameterSpec("sigma_psd_m", _ID["sigma_psd_m"], "PSD spot noise [m]", lo=1e-9, hi=1e-2),
+    ParameterSpec("psd1_clearance_m", _ID["psd1_clearance_m"], "PSD1 distance beyond the closest laser position "
                   "[m]", lo=1e-3, hi=10.0),
-    ParameterSpec("separation_m", round(_ID.station_offsets_m[1] - _ID.station_offsets_m[0], 12),
-                  "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0),
+    ParameterSpec("separation_m", _ID["separation_m"], "PSD1 to PSD2 distance of the device [m]", lo=1e-3, hi=10.0),
     ParameterSpec("output_dir", DEFAULT_OUTPUT_DIR, "directory for the result YAML files, one new file per "
                   "identification (~ expanded; created if missing)"),
-    ParameterSpec("loss", "linear", "robust loss of each joint set's whitened residual (huber/cauchy: one bad aim "
-                  "cannot spoil the fit)", choices=("linear", "huber", "cauchy")),
-    ParameterSpec("loss_scale", _ID.loss_scale, "where the robust loss leaves the quadratic, in whitened units (1 = "
+    ParameterSpec("loss", _ID["loss"], "robust loss of each joint set's whitened residual (huber/cauchy: one bad "
+                  "aim cannot spoil the fit)", choices=LOSSES),
+    ParameterSpec("loss_scale", _ID["loss_scale"], "where the robust loss leaves the quadratic, in whitened units (1 = "
                   "one noise sigma)", lo=0.1, hi=100.0),
     ParameterSpec("model_scope", "offsets", "offsets: the joint zero offsets; full: the identifiable base "
                   "parameters of the geometric model and the laser mount", choices=("offsets", "full")),
