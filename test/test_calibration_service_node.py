@@ -148,6 +148,37 @@ def test_too_few_sets_and_malformed_messages(ros, tmp_path, cell):
     assert time.monotonic() - t_start < 30          # typically 3-8 s; a guard against hangs
 
 
+def test_a_bad_joint_set_is_rejected_and_a_fault_is_left_to_the_common_guard(ros, tmp_path, cell):
+    """A message that is no joint set is rejected and counted (diagnostics' "rejected"); a fault that is
+    nobody's input (here: the joint-set filter failing) is not called a rejected joint set but reaches
+    CalibNode's guard, which counts it as a callback error of the topic."""
+    from rclpy.parameter import Parameter
+
+    from dual_psd_calib.nodes.calibration_service import CalibrationService
+    from dual_psd_calib.nodes.common import JOINT_SETS, WARN
+
+    node = CalibrationService(context=ros.context, parameter_overrides=[Parameter("output_dir", value=str(tmp_path))])
+    try:
+        deliver = node.sub.callback                    # what the executor calls: the guarded callback
+        q = simulated(cell, 2).joint_sets.q_rad
+        deliver(joint_set_msg(q[0], "front", 1000, ["a", "b", "c", "d", "e", "f"]))
+        deliver(joint_set_msg(q[0], "front", 1001))
+        assert (node.rejected, len(node.rows), node.callback_errors) == (1, 1, {})
+        level, message, values = node._diagnose()
+        assert level == WARN and values["rejected"] == 1 and "1 malformed" in message
+
+        def broken(*_):
+            raise RuntimeError("the filter broke")
+        node._filter.check = broken
+        deliver(joint_set_msg(q[1], "front", 1002))
+        assert (node.rejected, len(node.rows)) == (1, 1)
+        assert node.callback_errors == {JOINT_SETS: 1}
+        assert "RuntimeError: the filter broke" in node.last_callback_error
+    finally:
+        node.shutdown()
+        node.destroy_node()
+
+
 def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
     from rclpy.parameter import Parameter
 

@@ -211,36 +211,35 @@ class CalibrationService(CalibNode):
                                   throttle_duration_sec=5.0)
 
     def _on_joint_set(self, msg: JointState) -> None:
+        # A message that is no joint set is rejected and counted here; anything else unforeseen is the
+        # common guard's (CalibNode: dropped, logged, counted as a callback error in /diagnostics).
+        label = str(msg.header.frame_id)
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
         try:
-            label = str(msg.header.frame_id)
-            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-            try:
-                # Non-finite readings are the filter's to judge, with bag reading's words.
-                row = np.asarray(msg.position, dtype=float)[self._joints.index(msg.name, len(msg.position))]
-            except JointStateError as exc:
-                return self._reject(str(exc))
-            if not label.strip():
-                return self._reject("empty header.frame_id (the placement label)")
-            with self._lock:
-                # The rule of bag reading: unusable readings rejected, repeats dropped and counted.
-                problem = self._filter.check(stamp, label, row)
-                if problem == JointSetFilter.DUPLICATE:
-                    self.duplicates += 1
-                    dup = self.duplicates
-                    self.get_logger().info(f"ignored a duplicate joint set ({label}; {dup} so far)",
-                                           throttle_duration_sec=5.0)
-                    return None
-            if problem:
-                return self._reject(problem)
-            with self._lock:
-                self.rows.append(row)
-                self.labels.append(label)
-                self.stamps.append(stamp)
-                n = len(self.rows)
-            self.get_logger().info(f"joint set {n} received ({label})")
-            self.view.joint_sets_changed()
-        except Exception as exc:  # noqa: BLE001 - a bad message must never take the node down
-            self._reject(f"cannot use it ({type(exc).__name__}: {exc})")
+            # Non-finite readings are the filter's to judge, with bag reading's words.
+            row = np.asarray(msg.position, dtype=float)[self._joints.index(msg.name, len(msg.position))]
+        except JointStateError as exc:
+            return self._reject(str(exc))
+        if not label.strip():
+            return self._reject("empty header.frame_id (the placement label)")
+        with self._lock:
+            # The rule of bag reading: unusable readings rejected, repeats dropped and counted.
+            problem = self._filter.check(stamp, label, row)
+            if problem == JointSetFilter.DUPLICATE:
+                self.duplicates += 1
+                dup = self.duplicates
+                self.get_logger().info(f"ignored a duplicate joint set ({label}; {dup} so far)",
+                                       throttle_duration_sec=5.0)
+                return None
+        if problem:
+            return self._reject(problem)
+        with self._lock:
+            self.rows.append(row)
+            self.labels.append(label)
+            self.stamps.append(stamp)
+            n = len(self.rows)
+        self.get_logger().info(f"joint set {n} received ({label})")
+        self.view.joint_sets_changed()
         return None
 
     def _data(self) -> JointSets | None:
