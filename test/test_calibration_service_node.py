@@ -19,7 +19,6 @@ from std_srvs.srv import Trigger
 from dual_psd_calib.nodes.common import LATCHED
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "calibration_service.params.yaml"
-BUILTIN = {"use_sim_time", "start_type_description_service"}
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 
 
@@ -176,26 +175,6 @@ def test_a_bad_joint_set_is_rejected_and_a_fault_is_left_to_the_common_guard(ros
         assert "RuntimeError: the filter broke" in node.last_callback_error
     finally:
         node.shutdown()
-        node.destroy_node()
-
-
-def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
-    from rclpy.parameter import Parameter
-
-    from dual_psd_calib.nodes.calibration_service import CalibrationService
-
-    node = CalibrationService(context=ros.context,
-                              parameter_overrides=[Parameter("output_dir", value=str(tmp_path))])
-    try:
-        params = yaml.safe_load(CONFIG.read_text())["/**/calibration_service"]["ros__parameters"]
-        declared = {n for n in node._parameters if n not in BUILTIN}
-        assert set(params) == declared
-        for k, v in params.items():
-            if k != "output_dir":
-                assert node.get_parameter(k).value == v, k
-            assert node.describe_parameter(k).description, k
-        assert params["output_dir"] == "~/.ros/dual_psd_calib/results"
-    finally:
         node.destroy_node()
 
 

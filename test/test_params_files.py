@@ -22,6 +22,7 @@ def test_params_file_matches_the_table(name):
     assert list(raw) == [f"/**/{name}"]
     values = raw[f"/**/{name}"]["ros__parameters"]
     assert list(values) == [spec.name for spec in specs]            # one row per name
+    assert all(spec.description for spec in specs), [spec.name for spec in specs if not spec.description]
     for spec in specs:
         default = spec.default if isinstance(spec.default, (bool, int, float, str, list, tuple)) else []
         v = values[spec.name]
@@ -33,10 +34,12 @@ def test_params_file_matches_the_table(name):
 
 def _declared_by(name, context, workdir: Path, overrides=()):
     """What node ``name`` declares (ParameterSpecs, in order), constructed in ``context`` (with overrides only
-    where it cannot start without them) and destroyed again."""
+    where it cannot start without them) and destroyed again; and that it has no parameter besides these (one
+    declared past declare_table would be missing from its params file without a word) and rclpy's own."""
     import importlib
 
     import numpy as np
+    from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from dual_psd_calib.core.jointsets import JointSets
@@ -49,10 +52,15 @@ def _declared_by(name, context, workdir: Path, overrides=()):
         overrides.append(Parameter("bag", value=str(bag)))
     if name in ("recorder", "calibration_service"):
         overrides.append(Parameter("output_dir", value=str(workdir / name)))
+    bare = Node("bare", context=context)
+    rclpy_own = set(bare.list_parameters([], 0).names)
+    bare.destroy_node()
     module, cls = NODES[name]
     node = getattr(importlib.import_module(module), cls)(context=context, parameter_overrides=overrides)
     try:
-        return list(declared(node).values())
+        specs = declared(node)
+        assert set(node.list_parameters([], 0).names) - rclpy_own == set(specs)
+        return list(specs.values())
     finally:
         if hasattr(node, "shutdown"):
             node.shutdown()

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from feeds import Feeder, settle
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -17,7 +16,6 @@ from dual_psd_calib.nodes.common import LATCHED
 NAMES = [f"joint_{i}" for i in range(1, 7)]
 Q0 = np.array([0.05, 0.3, -0.2, 0.4, 0.6, -0.5])
 TRANSIENT = ("stale", "not full", "too few joint_states")
-BUILTIN = {"use_sim_time", "start_type_description_service"}
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "recorder.params.yaml"
 
 
@@ -139,29 +137,6 @@ def test_recorder(ros, tmp_path):
     codes = ros.procs.stop_all()
     assert codes == {"recorder": 0}, ros.procs.log("recorder")
     assert time.monotonic() - t_start < 30          # typically 3-8 s; a guard against hangs
-
-
-def test_params_file_lists_every_parameter_with_its_default(ros, tmp_path):
-    """The packaged params file has every parameter of the node, at the node's default."""
-    from rclpy.parameter import Parameter
-
-    from dual_psd_calib.nodes.recorder import Recorder
-
-    node = Recorder(context=ros.context, parameter_overrides=[Parameter("output_dir", value=str(tmp_path))])
-    try:
-        doc = yaml.safe_load(CONFIG.read_text())
-        params = doc["/**/recorder"]["ros__parameters"]
-        declared = {n for n in node._parameters if n not in BUILTIN}
-        assert set(params) == declared
-        for k, v in params.items():
-            if k == "output_dir":
-                assert v == "~/.ros/dual_psd_calib/bags"
-                continue
-            value = node.get_parameter(k).value
-            assert (list(value) if isinstance(v, list) else value) == v, k
-            assert node.describe_parameter(k).description, k
-    finally:
-        node.destroy_node()
 
 
 def test_bad_parameter_exits_2(ros, tmp_path):
