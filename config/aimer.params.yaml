@@ -68,8 +68,8 @@
     # campaign: go to each design point in one move predicted from the poses recorded so far (an offsets
     # fit, kept across run_campaign calls, each a new placement) and reuse the last placement's device
     # sensitivity when the beam is near its line, else probe it by 4 moves (aim, acquire and campaign);
-    # false: walk every move in drift-measuring steps and probe every joint, 13 moves (the former
-    # strategy).
+    # false: walk every move in drift-measuring steps and probe every joint, 13 moves (the step-wise
+    # walk).
     predict_moves: true
     # run_campaign acquires first when the spots are not valid at its start.
     auto_acquire: true

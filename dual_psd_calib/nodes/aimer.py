@@ -113,7 +113,7 @@ PARAMETERS: ParameterTable = (
                   "recorded so far (an offsets fit, kept across run_campaign calls, each a new placement) and reuse "
                   "the last placement's device sensitivity when the beam is near its line, else probe it by 4 moves "
                   "(aim, acquire and campaign); false: walk every move in drift-measuring steps and probe every "
-                  "joint, 13 moves (the former strategy)"),
+                  "joint, 13 moves (the step-wise walk)"),
     ParameterSpec("auto_acquire", True, "run_campaign acquires first when the spots are not valid at its start"),
     ParameterSpec("acquire_radius_m", _ACQUIRE.radius_m, "acquire: the beam is within this of PSD1 at the start "
                   "[m]", lo=0.001, hi=0.2),
