@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.sqrt((v * v).sum(axis=-1, keepdims=True))      # np.linalg.norm, without its wrapper
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -43,23 +45,21 @@ def rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 def perpendicular_basis(u: np.ndarray) -> np.ndarray:
     """A deterministic 3x2 orthonormal basis of the plane normal to u (3,), or of each of u (..., 3):
-    (..., 3, 2)."""
+    (..., 3, 2). e1 = helper x u normalised, with helper z (or x when u is within ~26 deg of z); e2 = u x e1.
+
+    Vector by vector in plain floats: it is asked for one vector or a few (one per device placement),
+    where numpy's cost per call is many times the arithmetic.
+    """
     u = np.asarray(u, dtype=float)
-    v = u / np.sqrt((u * u).sum(axis=-1, keepdims=True))
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    near_z = np.abs(z) >= 0.9
-    # e1 = helper x u with helper = z (or x when u is near z); e2 = u x e1. Written into one array:
-    # at a few vectors numpy's call overhead is the cost.
-    B = np.zeros(u.shape + (2,))
-    e1, e2 = B[..., 0], B[..., 1]
-    e1[..., 0] = np.where(near_z, 0.0, -y)
-    e1[..., 1] = np.where(near_z, -z, x)
-    e1[..., 2] = np.where(near_z, y, 0.0)
-    e1 /= np.sqrt((e1 * e1).sum(axis=-1, keepdims=True))
-    e2[..., 0] = y * e1[..., 2] - z * e1[..., 1]
-    e2[..., 1] = z * e1[..., 0] - x * e1[..., 2]
-    e2[..., 2] = x * e1[..., 1] - y * e1[..., 0]
-    return B
+    rows = []
+    for ux, uy, uz in u.reshape(-1, 3).tolist():
+        n = math.sqrt(ux * ux + uy * uy + uz * uz) or math.nan        # a zero vector has no plane: NaN
+        x, y, z = ux / n, uy / n, uz / n
+        a, b, c = (0.0, -z, y) if abs(z) >= 0.9 else (-y, x, 0.0)
+        m = math.sqrt(a * a + b * b + c * c)
+        a, b, c = a / m, b / m, c / m
+        rows.append(((a, y * c - z * b), (b, z * a - x * c), (c, x * b - y * a)))
+    return np.array(rows).reshape(u.shape + (2,))
 
 
 def fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,21 +107,46 @@ def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, P
     return f.T, (None if Jf is None else Jf.transpose(2, 0, 1))
 
 
-def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None):
+def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None, axes=None):
     """:func:`line_deviation` component-major, the batch last: o, d, U, Pa, Pb (3, N), E (3, 2, N),
-    Jo, Jd (3, k, N) -> f (4, N) and Jf (4, k, N) (None without Jo)."""
+    Jo, Jd (3, k, N) -> f (4, N) and Jf (4, m + k, N) (None without Jo and axes).
+
+    ``axes`` = (z, p) (3, m, N): the first m columns of Jf are those of turning the beam about the unit
+    axes z through the points p (the joints of an arm: do = z x (o - p), dd = z x d), as the triple
+    product (PE_c x z) . (x_s - p) with x_s where the beam crosses station s (one cross product for
+    both stations instead of two for do and dd).
+    """
     du = (d * U).sum(axis=0)
-    want_jac = Jo is not None
     f = np.empty((4,) + du.shape)
-    Jf = np.empty((4,) + Jo.shape[1:]) if want_jac else None
-    if want_jac:
-        # (I - d u^T / (d.u)) projected on the plane axes: E^T - (E^T d) u^T / (d.u)
-        Ed = (E * d[:, None]).sum(axis=0)
-        PE = E.swapaxes(0, 1) - Ed[:, None] * (U / du)[None]        # (2, 3, N)
+    crossings = []
     for s, Ps in ((0, Pa), (2, Pb)):
         t = ((Ps - o) * U).sum(axis=0) / du
-        h = o + t * d - Ps
-        f[s:s + 2] = (E * h[:, None]).sum(axis=0)
-        if want_jac:
-            np.einsum("cin,ikn->ckn", PE, Jo + t * Jd, out=Jf[s:s + 2])
-    return f, Jf
+        xs = o + t * d
+        f[s:s + 2] = (E * (xs - Ps)[:, None]).sum(axis=0)
+        crossings.append((t, xs))
+    if Jo is None and axes is None:
+        return f, None
+    # (I - d u^T / (d.u)) projected on the plane axes, component-major: E - u (d^T E) / (d.u), (3, 2, N)
+    PE = E - (U / du)[:, None] * (E * d[:, None]).sum(axis=0)
+    m = 0 if axes is None else axes[0].shape[1]
+    k = 0 if Jo is None else Jo.shape[1]
+    Jf = np.empty((2, 2, m + k) + du.shape)                       # station, plane axis, column, N
+    if axes is not None:
+        z, p = axes
+        A = cross_cm(PE[:, :, None], z[:, None])                   # (3, 2, m, N)
+        for s, (_, xs) in enumerate(crossings):
+            np.einsum("icjn,ijn->cjn", A, xs[:, None] - p, out=Jf[s, :, :m])
+    if Jo is not None:
+        for s, (t, _) in enumerate(crossings):
+            np.einsum("icn,ikn->ckn", PE, Jo + t * Jd, out=Jf[s, :, m:])
+    return f, Jf.reshape((4, m + k) + du.shape)
+
+
+def cross_cm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the first axis (component-major arrays (3, ...)); written into one array, since
+    np.stack and np.cross cost more than the products at small batches."""
+    out = np.empty(np.broadcast(a, b).shape)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        np.multiply(a[j], b[k], out=out[i])
+        out[i] -= a[k] * b[j]
+    return out

@@ -11,18 +11,8 @@ import dataclasses
 import numpy as np
 
 from ..errors import KinematicsError
+from .geometry import cross_cm
 from .model import LaserMount, RobotModel
-
-
-def _cross0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the first axis (component-major arrays (3, ...)); written into one array, since
-    np.stack and np.cross cost more than the products at small batches."""
-    shape = np.broadcast_shapes(a.shape, b.shape)
-    out = np.empty(shape)
-    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        np.multiply(a[j], b[k], out=out[i])
-        out[i] -= a[k] * b[j]
-    return out
 
 
 def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
@@ -113,7 +103,7 @@ def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | Non
     q = np.asarray(q, dtype=float)
     F = _chain(model, q, delta)
     z = F[:6, 2].transpose(1, 0, 2)                       # joint axes z_0..z_5: (3, 6, N)
-    J = np.concatenate([_cross0(z, F[6, 3][:, None] - F[:6, 3].transpose(1, 0, 2)), z])
+    J = np.concatenate([cross_cm(z, F[6, 3][:, None] - F[:6, 3].transpose(1, 0, 2)), z])
     return np.moveaxis(J, -1, 0).reshape(q.shape[:-1] + (6, 6))
 
 
@@ -140,7 +130,7 @@ def _beam_joint_jacobians(F: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[
     z_(i-1) through p_(i-1): do = z x (o - p), dd = z x d."""
     z = F[:6, 2].transpose(1, 0, 2)
     p = F[:6, 3].transpose(1, 0, 2)
-    return _cross0(z, o[:, None] - p), _cross0(z, d[:, None])
+    return cross_cm(z, o[:, None] - p), cross_cm(z, d[:, None])
 
 
 def _batch_first(a: np.ndarray, lead: tuple) -> np.ndarray:
@@ -201,14 +191,14 @@ def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d
     J_d = np.zeros((3, 30, n))
     dd_ = d[:, None]
     dof = o[:, None] - pF
-    J_o[:, 0:6] = _cross0(z_prev, o[:, None] - p_prev)
-    J_d[:, 0:6] = _cross0(z_prev, dd_)
+    J_o[:, 0:6] = cross_cm(z_prev, o[:, None] - p_prev)
+    J_d[:, 0:6] = cross_cm(z_prev, dd_)
     J_o[:, 6:12] = xF
-    J_o[:, 12:18] = _cross0(xF, dof)
-    J_d[:, 12:18] = _cross0(xF, dd_)
+    J_o[:, 12:18] = cross_cm(xF, dof)
+    J_d[:, 12:18] = cross_cm(xF, dd_)
     J_o[:, 18:24] = z_prev
-    J_o[:, 24:30] = _cross0(yF, dof)
-    J_d[:, 24:30] = _cross0(yF, dd_)
+    J_o[:, 24:30] = cross_cm(yF, dof)
+    J_d[:, 24:30] = cross_cm(yF, dd_)
     return J_o, J_d
 
 
