@@ -214,6 +214,25 @@ def test_full_scope_on_random_robots_against_the_oracle():
         assert ang.max() < 5e-4
 
 
+def test_base_parameters_do_not_depend_on_rounding():
+    """d_6 and oz (and d_2, d_3 on the parallel axes 2-3) have the same effect on every beam: a tie. The first
+    candidate is chosen, whatever rounding-level noise (1e-14 rad) the readings carry; pivoted QR alone
+    broke the tie by rounding and named either."""
+    rng = np.random.default_rng(31)
+    truth = perturbed(rng)
+    data = exact_data(truth, TRUE_OFFSETS)
+    noisy = data.q_rad + rng.normal(0, MODEL.encoder_noise_rad, data.q_rad.shape)
+    cfg = IdentificationConfig(initial={f"delta_{i + 1}": v for i, v in enumerate(TRUE_OFFSETS)})
+    chosen = set()
+    for seed in range(12):
+        q = noisy + np.random.default_rng(seed).normal(0, 1e-14, noisy.shape)
+        base = select_base_parameters(MODEL, JointSets(q, data.placements, data.joint_names), cfg)
+        chosen.add(base.names)
+    assert len(chosen) == 1
+    names = chosen.pop()
+    assert "d_6" in names and "oz" not in names and "d_2" in names and "d_3" not in names
+
+
 def test_full_scope_monte_carlo_within_crlb():
     """Noisy readings of one perturbed robot: the spread of every base parameter (the offsets and the
     geometry) is within 20 % of its CRLB, over 200 runs (the spread's own standard error: 5 %).

@@ -987,6 +987,11 @@ def select_base_parameters(model: RobotModel, data: JointSets, config: Identific
         Qf = np.linalg.qr(Jn[:, chosen])[0]
     rest = [i for i in range(len(cand)) if i not in chosen and not dead[i]]
     if rest:
+        # Columns the same to within the tolerance (d_6 and oz both slide the beam along the flange z) are a
+        # tie that the pivoting breaks by rounding: the first candidate of each is offered, the others merge.
+        cos = np.abs(_gram(Jn[:, rest]))
+        sin = np.sqrt(np.maximum(1.0 - cos * cos, 0.0))
+        rest = [i for k, i in enumerate(rest) if not (sin[k, :k] < _QR_TOLERANCE).any()]
         A = Jn[:, rest]
         if chosen:
             A = A - Qf @ (Qf.T @ A)
