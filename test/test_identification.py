@@ -254,6 +254,60 @@ def test_scaled_decomposition_equals_svd(deficient):
         assert np.allclose(step, ls, rtol=1e-8, atol=1e-14)
 
 
+def test_line_deviation_axes_columns_equal_the_beam_jacobian_form():
+    """Columns of turning the beam about axes (the triple product) equal PE (do + t dd) with do = z x (o - p),
+    dd = z x d written out, the form of the other columns; and they come first."""
+    from dual_psd_calib.core.geometry import line_deviation_cm, perpendicular_basis, unit
+    rng = np.random.default_rng(5)
+    n = 40
+    d = unit(rng.normal(size=(n, 3)) * 0.1 + [0.2, 0.1, -1.0]).T
+    o = rng.normal(size=(3, n)) * 0.2
+    U = unit(d.T + rng.normal(size=(n, 3)) * 1e-3).T
+    E = perpendicular_basis(U.T).transpose(1, 2, 0)
+    Pa, Pb = o + 0.3 * U, o + 0.36 * U
+    z = unit(rng.normal(size=(n, 6, 3))).transpose(2, 1, 0)
+    p = rng.normal(size=(3, 6, n))
+    Jo = np.cross(z, o[:, None] - p, axis=0)
+    Jd = np.cross(z, np.broadcast_to(d[:, None], z.shape), axis=0)
+    f_ref, J_ref = line_deviation_cm(o, d, U, E, Pa, Pb, Jo, Jd)
+    f, J = line_deviation_cm(o, d, U, E, Pa, Pb, Jo[:, 4:], Jd[:, 4:], axes=(z, p))
+    np.testing.assert_array_equal(f, f_ref)
+    assert J.shape == (4, 8, n)
+    np.testing.assert_allclose(J[:, :6], J_ref, rtol=0, atol=1e-13 * np.abs(J_ref).max())
+    np.testing.assert_array_equal(J[:, 6:], J_ref[:, 4:])
+
+
+@pytest.mark.parametrize("scope", ["offsets", "mount", "geometry"])
+def test_residual_jacobian_matches_finite_differences(cell, scope):
+    """The whitened, line-eliminated Jacobian of the symmetric residual against central differences of the
+    residual itself (frames and weights held): joint offsets, the laser mount, and DH parameters (DH-error cell)."""
+    from pathlib import Path
+
+    from dual_psd_calib.core.identification import _Symmetric
+    from dual_psd_calib.sim.simcell import load_cell
+    if scope == "geometry":
+        cell = load_cell(Path(__file__).resolve().parent.parent / "config" / "sim_cell_dh_errors.yaml")
+        names = OFFSET_PARAMETERS + ("b2", "oy", "a_3", "alpha_4", "d_4", "beta_2")
+    else:
+        names = MOUNT_PARAMETERS if scope == "mount" else OFFSET_PARAMETERS
+    data = simulated(cell, 3).joint_sets
+    p = _Symmetric(cell.model, data, IdentificationConfig(parameters=names))
+    x = np.random.default_rng(2).normal(0, 1e-3, len(names))
+    frames = p.frame(x)
+    weights = p.weights(x, frames)
+    _, J, *_ = p.evaluate(x, frames, weights)
+    h = 1e-6
+    fd = np.empty_like(J)
+    for k in range(len(names)):
+        dx = np.zeros(len(names))
+        dx[k] = h
+        fd[:, k] = (p.evaluate(x + dx, frames, weights, want_jac=False)[0]
+                    - p.evaluate(x - dx, frames, weights, want_jac=False)[0]) / (2 * h)
+    assert J.shape == (4 * len(data), len(names))
+    assert np.abs(J - fd).max(axis=0).max() <= 1e-6 * np.abs(fd).max()
+    assert (np.abs(J - fd).max(axis=0) <= 1e-5 * np.abs(fd).max(axis=0)).all()
+
+
 def test_interleaved_placements_give_the_same_fit(cell):
     """Joint sets whose placements are interleaved (sums over each placement by index, not by runs)
     fit exactly as the same sets in placement order."""

@@ -16,6 +16,7 @@ solver:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
@@ -223,11 +224,16 @@ class IdentificationResult:
 # ---------------------------------------------------------------- residuals
 
 
-class _Frames(tuple):
-    """Per placement: line direction U (K, 3), in-plane bases E (K, 3, 2), station points Pa, Pb (K, 3);
-    ``per_set`` holds the same gathered to each joint set, component-major (what the residual uses)."""
+class _Frames:
+    """The stations of each placement, (15, K): line direction u (3), in-plane basis E (3 x 2, row-major),
+    station points Pa, Pb (3 each); ``per_set`` has (u, E (3, 2, N), Pa, Pb) gathered to each joint set,
+    component-major (what the residual uses)."""
 
-    per_set: tuple
+    __slots__ = ("placements", "per_set")
+
+    def __init__(self, placements: np.ndarray, gathered: np.ndarray):
+        self.placements = placements
+        self.per_set = (gathered[:3], gathered[3:9].reshape(3, 2, -1), gathered[9:12], gathered[12:])
 
 
 class _Problem:
@@ -251,14 +257,14 @@ class _Problem:
             base[_INDEX[k]] = float(v)
         self.base = base
         self.gi = data.placement_index()
-        self.groups = [np.flatnonzero(self.gi == k) for k in range(len(data.placement_labels))]
         self.labels = data.placement_labels
+        self.counts = np.bincount(self.gi, minlength=len(self.labels))
         self.sigma_q = config.sigma_q_for(model)
         # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
         # offsets/mount only keep the fast path.
-        self.geometric = bool((self.est >= _N_CORE).any())
-        self._fk = None            # (x, frames of the chain, o, d) of the last x
-        self._jac = None           # (joint Jacobians, other parameters' Jacobians) at that x
+        self.geometric = bool(self.est.max() >= _N_CORE)
+        self._fk = None            # (x, all parameters, frames of the chain, o, d) of the last x
+        self._extras = None        # the Jacobians of the parameters other than joint offsets there
         # The estimated parameters that are no joint offset, and each estimated parameter's column in
         # [6 joints | those].
         self._extra = [int(e) for e in self.est if e >= 6]
@@ -270,9 +276,9 @@ class _Problem:
         p[self.est] = x
         return p
 
-    def _mount(self, b1, b2, oy, oz) -> LaserMount:
-        """The mount of these parameters; the last one is kept (with offsets only it never changes)."""
-        key = (float(b1), float(b2), float(oy), float(oz))
+    def _mount(self, p: np.ndarray) -> LaserMount:
+        """The mount of all parameters p; the last one is kept (with offsets only it never changes)."""
+        key = tuple(p[6:_N_CORE].tolist())
         if self._mount_cache is None or self._mount_cache[0] != key:
             self._mount_cache = (key, LaserMount.from_params(*key))
         return self._mount_cache[1]
@@ -288,25 +294,30 @@ class _Problem:
         iteration's linearisation point), and its Jacobians are derived from it when asked for.
         """
         key = x.tobytes()
-        p = None
         if self._fk is None or self._fk[0] != key:
             p = self.full(x)
             F = kinematics._chain(self._model_at(p), self.q, p[:6])
-            o, d = kinematics._beam_of(F, self._mount(*p[6:_N_CORE]))
-            self._fk, self._jac = (key, F, o, d), None
-        _, F, o, d = self._fk
+            o, d = kinematics._beam_of(F, self._mount(p))
+            self._fk, self._extras = (key, p, F, o, d), None
+        _, _, F, o, d = self._fk
         if not jac:
             return o, d, None, None
-        Jq, Jx = self._jacobians_at(x, p)
+        Jq = kinematics._beam_joint_jacobians(F, o, d)
+        Jx = self._extra_jacobians()
         return o, d, Jq, tuple(np.concatenate([a, b], axis=1)[:, self._colmap] for a, b in zip(Jq, Jx))
 
-    def _jacobians_at(self, x, p=None):
-        """The Jacobians of the last beams (at x): w.r.t. the joints (J_o, J_d) (3, 6, N), and w.r.t. the
-        estimated parameters that are not joint offsets (3, n, N); a joint offset's column is its joint's."""
-        if self._jac is None:
-            p = self.full(x) if p is None else p
-            self._jac = self._jacobians(p, *self._fk[1:])
-        return self._jac
+    def _joint_axes(self):
+        """The joint axes z_0..z_5 and points p_0..p_5 on them (3, 6, N) of the last beams: joint i turns
+        everything beyond it about z_(i-1) through p_(i-1)."""
+        F = self._fk[2]
+        return F[:6, 2].transpose(1, 0, 2), F[:6, 3].transpose(1, 0, 2)
+
+    def _extra_jacobians(self):
+        """d o / d x and d d / d x (3, n, N) of the last beams for the estimated parameters that are not
+        joint offsets (a joint offset's column is its joint's); kept with the beams."""
+        if self._extras is None:
+            self._extras = self._jacobians(*self._fk[1:])
+        return self._extras
 
     def _jacobians(self, p, F, o, d):
         n = F.shape[-1]
@@ -314,9 +325,6 @@ class _Problem:
         Xd = np.zeros((3, len(self._extra), n))
         if self.geometric:
             Jo30, Jd30 = kinematics._beam_parameter_jacobians(self._model_at(p), F, o, d)
-            J_o, J_d = Jo30[:, :6], Jd30[:, :6]
-        else:
-            J_o, J_d = kinematics._beam_joint_jacobians(F, o, d)
         # b and o act through the mount (the flange axes R), the geometry through the DH parameters.
         for j, e in enumerate(self._extra):
             if e in (6, 7):
@@ -329,7 +337,7 @@ class _Problem:
             else:
                 Xo[:, j] = Jo30[:, e - _N_CORE + 6]
                 Xd[:, j] = Jd30[:, e - _N_CORE + 6]
-        return (J_o, J_d), (Xo, Xd)
+        return Xo, Xd
 
     def beams_batch_first(self, x: np.ndarray, jac: bool = True):
         """:meth:`beams` with the joint sets first: o, d (N, 3), J_x (N, 3, n_x) each."""
@@ -370,12 +378,12 @@ class _Symmetric(_Problem):
 
     def __init__(self, model, data, config):
         super().__init__(model, data, config)
-        self.counts = np.array([len(g) for g in self.groups], dtype=float)
         # Sums over each placement: np.add.reduceat over the joint sets ordered by placement.
-        self._order = None if (np.diff(self.gi) >= 0).all() else np.argsort(self.gi, kind="stable")
-        self._starts = np.r_[0, np.cumsum([len(g) for g in self.groups])[:-1]]
+        self._order = None if (self.gi[1:] >= self.gi[:-1]).all() else np.argsort(self.gi, kind="stable")
+        self._starts = np.concatenate(([0], np.cumsum(self.counts[:-1])))
         self._dev = None
         self._S = None             # (Lam, the inverse of its sum over each placement)
+        self._derivatives = None   # d e / d x (4, n_x, N) and d lines / d x (K, 4, n_x) at the last linearisation
 
     def _group_sum(self, A: np.ndarray) -> np.ndarray:
         """Sums over each placement of a component-major array (..., N) -> (..., K)."""
@@ -388,72 +396,83 @@ class _Symmetric(_Problem):
         """Per placement: line direction u, in-plane basis E and the two station points."""
         o, d, *_ = self.beams(x, jac=False)
         a_off, b_off = self.config.station_offsets_m
-        U = unit(self._group_sum(d).T)                               # (K, 3)
-        c0 = (self._group_sum(o) / self.counts).T
-        s = ((o - c0.T[:, self.gi]) * U.T[:, self.gi]).sum(axis=0)
+        sums = self._group_sum(np.concatenate((d, o)))                 # (6, K)
+        u = sums[:3] / np.sqrt((sums[:3] * sums[:3]).sum(axis=0))
+        c0 = sums[3:] / self.counts
+        s = ((o - c0[:, self.gi]) * u[:, self.gi]).sum(axis=0)
         s_max = np.maximum.reduceat(s if self._order is None else s[self._order], self._starts)
-        E = perpendicular_basis(U)                                   # (K, 3, 2)
-        Pa = c0 + (s_max + a_off)[:, None] * U
-        Pb = c0 + (s_max + b_off)[:, None] * U
-        fr = _Frames((U, E, Pa, Pb))
-        fr.per_set = (U.T[:, self.gi], E.transpose(1, 2, 0)[:, :, self.gi], Pa.T[:, self.gi], Pb.T[:, self.gi])
-        return fr
-
-    def _per_set(self, fr):
-        return fr.per_set
+        # u, E (3 x 2), Pa, Pb of each placement in one array, gathered to the joint sets in one go.
+        per = np.empty((15, len(self.counts)))
+        per[:3] = u
+        per[3:9] = perpendicular_basis(u.T).transpose(1, 2, 0).reshape(6, -1)
+        per[9:12] = c0 + (s_max + a_off) * u
+        per[12:] = c0 + (s_max + b_off) * u
+        return _Frames(per, per[:, self.gi])
 
     def _deviations(self, x, fr, want_jac):
         """Beam deviations f (4, N) from the stations of each row's placement and, with want_jac, their
-        Jacobians w.r.t. the joints (4, 6, N) and w.r.t. x (4, n_x, N); the last ones are kept."""
+        Jacobians w.r.t. the joints (4, 6, N) and [f | the Jacobian w.r.t. x] (4, 1 + n_x, N); the last
+        ones are kept."""
         key = x.tobytes()
         if self._dev is not None and self._dev[0] == key and self._dev[1] is fr \
                 and (self._dev[3] is not None or not want_jac):
             return self._dev[2:]
         o, d, *_ = self.beams(x, jac=False)
         if not want_jac:
-            f, _ = line_deviation_cm(o, d, *self._per_set(fr))
+            f, _ = line_deviation_cm(o, d, *fr.per_set)
             self._dev = (key, fr, f, None, None)
             return self._dev[2:]
-        Jq, Jx = self._jacobians_at(x)
         # One pass for both: the joint columns (the noise weights, and the offsets) and the others.
-        if Jx[0].shape[1]:
-            Jq = tuple(np.concatenate([a, b], axis=1) for a, b in zip(Jq, Jx))
-        f, Jf = line_deviation_cm(o, d, *self._per_set(fr), *Jq)
-        self._dev = (key, fr, f, Jf[:, :6], Jf[:, self._colmap])
+        Jx = self._extra_jacobians() if self._extra else (None, None)
+        f, Jf = line_deviation_cm(o, d, *fr.per_set, *Jx, axes=self._joint_axes())
+        self._dev = (key, fr, f, Jf[:, :6], np.concatenate((f[:, None], Jf[:, self._colmap]), axis=1))
         return self._dev[2:]
 
     def weights(self, x: np.ndarray, frames):
         """Per joint-set information matrices C_j^-1 and whitening W_j, component-major (4, 4, N)."""
-        C = np.zeros((4, 4, len(self.q)))
+        n = len(self.q)
+        C = np.empty((4, 4, n))
         if self.config.weighted and self.sigma_q > 0:
             _, Jq, _ = self._deviations(x, frames, True)
-            C += self.sigma_q ** 2 * np.einsum("ikn,jkn->ijn", Jq, Jq)
-        C[[0, 1, 2, 3], [0, 1, 2, 3]] += self.config.sigma_psd_m ** 2
+            np.einsum("ikn,jkn->ijn", Jq, Jq, out=C)
+            C *= self.sigma_q ** 2
+        else:
+            C[...] = 0.0
+        C.reshape(16, n)[::5] += self.config.sigma_psd_m ** 2              # the diagonal
         W = _whitening(C)
         return np.einsum("kin,kjn->ijn", W, W), W
 
     def evaluate(self, x, frames, weights, want_jac=True):
         """Whitened residual r (4 N,), its Jacobian (4 N, n_x), the deviations e (N, 4) from the
-        eliminated lines and those lines (K x (4,)); rows ordered joint set by joint set."""
+        eliminated lines and those lines (K, 4); rows ordered joint set by joint set."""
         Lam, W = weights
-        f, _, F = self._deviations(x, frames, want_jac)
+        f, _, X = self._deviations(x, frames, want_jac)
         # The lines' normal matrices depend on the weights alone: kept for the line search's points.
         if self._S is None or self._S[0] is not Lam:
             self._S = (Lam, np.linalg.inv(self._group_sum(Lam).transpose(2, 0, 1)))             # (K, 4, 4)
-        S = self._S[1]
-        ell = np.einsum("kij,jk->ki", S, self._group_sum(np.einsum("ijn,jn->in", Lam, f)))
-        e = f - ell.T[:, self.gi]
-        r = np.einsum("ijn,jn->ni", W, e)
+        # f and its Jacobian together (X), the lines eliminated from both in one pass: column 0 of L holds
+        # each placement's line parameters, the others their derivatives.
+        X = f[:, None] if X is None else X
+        L = self._S[1] @ self._group_sum(np.einsum("ijn,jpn->ipn", Lam, X)).transpose(2, 0, 1)   # (K, 4, 1 + n_x)
+        D = X - L.transpose(1, 2, 0)[:, :, self.gi]
+        R = np.einsum("ijn,jpn->nip", W, D)
         J = None
         if want_jac:
-            M = S @ self._group_sum(np.einsum("ijn,jpn->ipn", Lam, F)).transpose(2, 0, 1)   # (K, 4, p)
-            J = np.einsum("ijn,jpn->nip", W, F - M.transpose(1, 2, 0)[:, :, self.gi]).reshape(-1, len(x))
-        return r.reshape(-1), J, e.T, list(ell)
+            J = R[:, :, 1:].reshape(-1, len(x))
+            self._derivatives = (D[:, 1:], L[:, :, 1:])
+        return R[:, :, 0].reshape(-1), J, D[:, 0].T, L[:, :, 0]
 
-    def line_of(self, fr, ell):
-        u, E, Pa, Pb = fr
-        a = Pa + E @ ell[:2]
-        b = Pb + E @ ell[2:]
+    def moved(self, at, J, dx):
+        """The residual, deviations and lines of ``at`` (an evaluation with the last linearisation's frames
+        and weights) moved by dx, to first order along that linearisation."""
+        De, Dl = self._derivatives
+        return at[0] + J @ dx, at[2] + np.einsum("ipn,p->ni", De, dx), at[3] + Dl @ dx
+
+    def lines_of(self, fr, ell):
+        """Each placement's line, from its parameters ell (K, 4): points (K, 3) and unit directions (K, 3)."""
+        E = fr.placements[3:9].reshape(3, 2, -1)
+        a = (fr.placements[9:12] + (E * ell.T[:2]).sum(axis=1)).T
+        b = (fr.placements[12:] + (E * ell.T[2:]).sum(axis=1)).T
         return a, unit(b - a)
 
 
@@ -463,6 +482,7 @@ class _Paper(_Problem):
 
     def __init__(self, model, data, config):
         super().__init__(model, data, config)
+        self.groups = [np.flatnonzero(self.gi == k) for k in range(len(self.labels))]
         for label, g in zip(self.labels, self.groups):
             if len(g) < 2:
                 raise DataError(f"placement '{label}': the paper method needs at least 2 joint sets per placement")
@@ -507,6 +527,10 @@ class _Paper(_Problem):
         J = np.concatenate(Js).reshape(-1, len(x)) if want_jac else None
         return r, J, None, None
 
+    def moved(self, at, J, dx):
+        """The residual of ``at`` moved by dx, to first order along the last linearisation (J)."""
+        return at[0] + J @ dx, None, None
+
 
 # ------------------------------------------------------------------- solver
 
@@ -530,14 +554,20 @@ def _gram(J: np.ndarray) -> np.ndarray:
     return H
 
 
+# Where BLAS would thread a dot product (above 10 000 elements) or a matrix-vector product (see above),
+# einsum instead; below, BLAS, which costs less per call.
+_BLAS_SINGLE_THREAD_DOT = 10_000
+_BLAS_SINGLE_THREAD_GEMV = 9_216
+
+
 def _sumsq(r: np.ndarray) -> float:
-    """r . r without BLAS (its dot product runs threaded above 10 000 elements, see _gram)."""
-    return float(np.einsum("i,i->", r, r))
+    """r . r, on one thread (see _gram)."""
+    return float(r @ r if r.size <= _BLAS_SINGLE_THREAD_DOT else np.einsum("i,i->", r, r))
 
 
 def _tdot(J: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """J^T r without BLAS (see _gram)."""
-    return np.einsum("ij,i->j", J, r)
+    """J^T r, on one thread (see _gram)."""
+    return r @ J if J.size <= _BLAS_SINGLE_THREAD_GEMV else np.einsum("ij,i->j", J, r)
 
 
 # Below this ratio of the smallest to the largest singular value of the column-scaled Jacobian the SVD of J
@@ -551,13 +581,14 @@ def _decomposition(J: np.ndarray, r: np.ndarray):
     # Jacobi column scaling (parameters have different units), floored so that
     # a column that is ~0 (an unobservable parameter) is not blown up to 1.
     H = _gram(J)
-    scale = np.sqrt(np.diag(H))
-    scale = np.maximum(scale, 1e-6 * scale.max() if scale.max() > 0 else 1.0)
-    w, V = np.linalg.eigh(H / np.outer(scale, scale))
-    w, V = w[::-1], V[:, ::-1]
+    scale = np.sqrt(H.diagonal())
+    top = scale.max()
+    scale = np.maximum(scale, 1e-6 * top if top > 0 else 1.0)
+    w, V = np.linalg.eigh(H / (scale[:, None] * scale))
+    w, Vt = w[::-1], V.T[::-1]
     if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
         s = np.sqrt(w)
-        return s, V.T, scale, (V.T @ (_tdot(J, r) / scale)) / s, H      # U = (J / scale) V / s
+        return s, Vt, scale, (Vt @ (_tdot(J, r) / scale)) / s, H      # U = (J / scale) V / s
     U, s, Vt = np.linalg.svd(J / scale, full_matrices=False)
     return s, Vt, scale, U.T @ r, H
 
@@ -643,7 +674,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         frames = problem.frame(x)
         # The noise weights depend on x only through the joint Jacobians: re-use them once the
         # steps are below _WEIGHT_REFRESH (they then change by ~1e-7 relative; the estimate by far less).
-        if w_at is None or np.max(np.abs(x - w_at)) > _WEIGHT_REFRESH:
+        if w_at is None or abs(x - w_at).max() > _WEIGHT_REFRESH:
             noise_weights, w_at = problem.weights(x, frames), x.copy()
         weights = noise_weights
         if config.loss != "linear":
@@ -652,7 +683,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         cost = _sumsq(r)
         history.append(cost)
         dec = None
-        if not np.isfinite(cost):
+        if not math.isfinite(cost):
             raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
         if converged or it >= config.max_iterations:
             break
@@ -663,13 +694,13 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         else:
             step = _lm_step(J, r, mu)
         tried = None
-        if mu == 0 and np.max(np.abs(step)) < _TRUST_STEP:
+        if mu == 0 and abs(step).max() < _TRUST_STEP:
             pass        # a Gauss-Newton step this small is safe to take without a line search
         else:
             for _ in range(30):
                 tried = problem.evaluate(x + step, frames, weights, want_jac=False)
                 c_try = _sumsq(tried[0])
-                if np.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
+                if math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
                     mu = 0.0 if mu < 1e-6 else mu / 10
                     break
                 # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
@@ -681,24 +712,27 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 break           # no step lowers the cost: stuck, reported as not converged
         if progress is not None:
             progress(it, cost)
-        nxt = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if dec is not None else None
-        if nxt is not None and np.max(np.abs(nxt)) < config.step_tolerance:
-            # Converged without the linearisation that would confirm it: the residual at the solution
-            # with this linearisation's frames and weights; J and the covariance are this linearisation's.
+        nxt, tried = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if dec is not None \
+            else (None, tried)
+        if nxt is not None and abs(nxt).max() < config.step_tolerance:
+            # Converged without the linearisation that would confirm it; J and the covariance are this
+            # linearisation's. The residual at the solution from the one at x + step, moved by nxt along J:
+            # what that leaves out, ~|step| |nxt| times the curvature, is below 1e-9 of the noise (|step| is
+            # at most one sigma here, |nxt| below step_tolerance), and saves the beams of one more point.
             x = x + step + nxt
-            r, _, e, ells = problem.evaluate(x, frames, weights, want_jac=False)
+            r, e, ells = problem.moved(tried, J, nxt)
             history.append(_sumsq(r))
             converged = True
             break
         x = x + step
-        converged = bool(np.max(np.abs(step)) < config.step_tolerance)
+        converged = bool(abs(step).max() < config.step_tolerance)
     return _result(problem, x, it, converged, history, (frames, weights, r, J, e, ells, noise_weights), lm_steps,
                    dec)
 
 
 def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     """The Gauss-Newton step that would follow ``step``, without linearising again (from the residual at
-    x + step, ``tried`` or evaluated here), or None when it cannot be predicted so.
+    x + step, ``tried`` or evaluated here), or None when it cannot be predicted so; and ``tried``.
 
     From x + step the next step is -J'^+ r(x + step); with the Jacobian J of x instead of J' it is
     -J^+ (r(x + step) - r - J step) (J^+ (r + J step) = 0 for a Gauss-Newton step): the pseudo-inverse of
@@ -712,15 +746,15 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     """
     s, Vt, scale = dec[:3]
     if not (s[-1] > _NORMAL_EQUATIONS_MIN_SV * s[0] and scale.min() > _DEAD_COLUMN * scale.max()):
-        return None
+        return None, tried
     std = _std_of(dec, config.rank_tolerance)
-    if not (np.abs(step) <= std).all():
-        return None
+    if not (abs(step) <= std).all():
+        return None, tried
     if tried is None:
         tried = problem.evaluate(x + step, frames, weights, want_jac=False)
     keep = _kept(s, config.rank_tolerance)
     g = _tdot(J, tried[0] - r - J @ step) / scale
-    return -(Vt[keep].T @ ((Vt[keep] @ g) / s[keep] ** 2)) / scale
+    return -(Vt[keep].T @ ((Vt[keep] @ g) / s[keep] ** 2)) / scale, tried
 
 
 def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
@@ -749,7 +783,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
     config = problem.config
     # A joint offset is an angle: one a full turn away is the same offset.
     x = x.copy()
-    is_delta = np.array([p.startswith("delta_") for p in config.parameters])
+    is_delta = problem.est < 6
     x[is_delta] = (x[is_delta] + np.pi) % (2 * np.pi) - np.pi
     frames, weights, r, J, e, ells, noise_weights = lin
     names = config.parameters
@@ -767,22 +801,26 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
         # Unweighted ratio residuals: scale by the a-posteriori variance.
         dof = max(len(r) - len(x), 1)
         cov = cov * _sumsq(r) / dof
-    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    std = np.sqrt(np.maximum(cov.diagonal(), 0.0))
     if rank < len(names):
         for i in range(rank, len(s)):
             std[np.abs(Vt[i] / scale) > 1e-3 * np.abs(Vt[i] / scale).max()] = np.inf
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(std, std)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    m = J.shape[0]
+    den = std[:, None] * std
+    if np.isfinite(den).all() and den.all():
+        corr = cov / den
+    else:               # unidentifiable (inf) or degenerate (0) parameters: their correlations are NaN
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov / den
+    s_max, s_min = float(sv[0]), float(sv[-1])
+    cond = s_max / s_min if s_min > 0 else float("inf")
     observability = {
-        "O1": float(np.exp(np.mean(np.log(np.maximum(sv, 1e-300)))) / np.sqrt(m)),
-        "O3": float(sv[-1]),
-        "O4": float(sv[-1] ** 2 / sv[0]),
+        "O1": math.exp(math.fsum(math.log(max(v, 1e-300)) for v in sv.tolist()) / len(sv)) / math.sqrt(J.shape[0]),
+        "O3": s_min,
+        "O4": s_min ** 2 / s_max,
     }
     p = problem.full(x)
     mount_est = any(n in names for n in ("b1", "b2", "oy", "oz"))
-    n_lines = 4 * len(problem.groups) if config.method == "symmetric" else 0
+    n_lines = 4 * len(problem.labels) if config.method == "symmetric" else 0
     dof = max(len(r) - len(x) - n_lines, 1)
     warnings: list[str] = []
     if not converged:
@@ -795,15 +833,15 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
                                                                         else COND_WARNING):
         warnings.append(f"poorly conditioned design (condition number {cond:.0f}): the offsets amplify "
                         "reading noise; add poses spread further along and about the beam")
-    big = [f"delta_{i + 1}" for i in range(6) if abs(p[i]) > _MAX_PLAUSIBLE_OFFSET]
+    big = [f"delta_{i + 1}" for i, v in enumerate(p[:6].tolist()) if abs(v) > _MAX_PLAUSIBLE_OFFSET]
     if big:
         warnings.append(f"{', '.join(big)} came out beyond +-{np.degrees(_MAX_PLAUSIBLE_OFFSET):.0f} deg: far outside "
                         "what a zero offset can be; check the joint order and the robot model")
     if e is not None:
-        rms = float(np.sqrt(np.mean(e ** 2)))
-        lines = {lab: problem.line_of(tuple(a[k] for a in frames), ells[k]) for k, lab in enumerate(problem.labels)}
+        rms = math.sqrt(_sumsq(e.reshape(-1)) / e.size)
+        lines = dict(zip(problem.labels, zip(*problem.lines_of(frames, ells))))
     else:
-        rms = float(np.sqrt(np.mean(r ** 2)))
+        rms = math.sqrt(_sumsq(r) / r.size)
         lines = {}
     vf = _sumsq(r) / dof
     norms = rweights = None
@@ -813,7 +851,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
         W = noise_weights[1]
         norms = np.linalg.norm(np.einsum("ijn,nj->ni", W, e), axis=1)
         rweights = robust_weights(norms, config.loss, config.loss_scale)
-        outliers = [int(j) for j in np.flatnonzero(norms > config.outlier_threshold)]
+        outliers = np.flatnonzero(norms > config.outlier_threshold).tolist()
         if outliers and config.weighted:
             data = problem.data
             shown = ", ".join(f"{j + 1} ({data.placements[j]}, {norms[j]:.1f})" for j in outliers[:8])
@@ -827,7 +865,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
                         "an unmodelled error (laser mount? wrong robot model?) or a bad joint set")
     adequacy = None
     if config.method == "symmetric" and config.weighted and norms is not None:
-        adequacy = adequacy_test(norms, len(x), len(problem.groups),
+        adequacy = adequacy_test(norms, len(x), len(problem.labels),
                                  exclude=outliers if config.loss != "linear" else ())
         if not adequacy["passed"]:
             warnings.append(
@@ -839,12 +877,12 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
                 "(--model-scope full), --estimate-mount, or check --sigma-q-deg / --sigma-psd-um")
     return IdentificationResult(
         method=config.method, parameters=names, values=x.copy(), offsets_rad=p[:6].copy(),
-        mount=problem._mount(*p[6:_N_CORE]), mount_estimated=mount_est,
+        mount=problem._mount(p), mount_estimated=mount_est,
         converged=converged, iterations=iterations, covariance=cov, std=std, correlation=corr,
         singular_values=sv, condition_number=cond, observability=observability, rank=rank,
         unobservable=unobservable, residuals_m=(e if e is not None else r.reshape(-1, 4)), residual_rms_m=rms,
         variance_factor=vf, cost_history=history, lm_steps=lm_steps, lines=lines, n_joint_sets=len(problem.q),
-        n_placements=len(problem.groups), joint_names=problem.model.joint_names, warnings=warnings,
+        n_placements=len(problem.labels), joint_names=problem.model.joint_names, warnings=warnings,
         loss=config.loss, whitened_norms=norms, robust_weights=rweights, outliers=outliers,
         adequacy=adequacy, geometry=p[_N_CORE:].copy(), model=problem.model)
 
@@ -861,10 +899,12 @@ def adequacy_test(whitened_norms: np.ndarray, n_parameters: int, n_placements: i
     """
     from scipy.special import chdtri  # the chi-square quantile; scipy.stats' ppf costs 40x more
     z = np.asarray(whitened_norms, dtype=float)
-    keep = np.ones(len(z), dtype=bool)
-    keep[list(exclude)] = False
-    dof = int(4 * keep.sum() - n_parameters - 4 * n_placements)
-    stat = float(np.sum(z[keep] ** 2))
+    if len(exclude):
+        keep = np.ones(len(z), dtype=bool)
+        keep[list(exclude)] = False
+        z = z[keep]
+    dof = 4 * len(z) - n_parameters - 4 * n_placements
+    stat = _sumsq(z)
     if dof < 1:
         return {"passed": True, "statistic": stat, "dof": max(dof, 0), "threshold": float("inf")}
     threshold = float(chdtri(dof, 1.0 - ADEQUACY_LEVEL))
@@ -917,7 +957,7 @@ def residual_functions(model: RobotModel, data: JointSets, config: Identificatio
         ell = z[n:].reshape(-1, 4)
         return np.einsum("ijn,jn->ni", W, f - ell.T[:, problem.gi]).reshape(-1)
 
-    return reduced, full, 4 * len(problem.groups)
+    return reduced, full, 4 * len(problem.labels)
 
 
 # ------------------------------------------------------------ full model scope
