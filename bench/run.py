@@ -58,8 +58,14 @@ def bench_solver(cell) -> dict:
     return {
         "n_joint_sets": len(data), "n_placements": 3,
         "ours_s": t_ours, "ours_iterations": res.iterations,
-        "scipy_fd_full_s": t_full, "scipy_fd_full_nfev": int(sol_full.nfev),
+        # What the baseline's time is made of: its iterations end where rounding stops the progress (tolerances
+        # 1e-15), so a residual the same to rounding can take a few more or fewer; each FD Jacobian costs one
+        # residual evaluation per unknown.
+        "scipy_fd_full_s": t_full, "scipy_fd_full_nfev": int(sol_full.nfev), "scipy_fd_full_njev": int(sol_full.njev),
+        "scipy_fd_full_evaluations": int(sol_full.nfev) + int(sol_full.njev) * (5 + n_lines),
         "scipy_fd_reduced_s": t_red, "scipy_fd_reduced_nfev": int(sol_red.nfev),
+        "scipy_fd_reduced_njev": int(sol_red.njev),
+        "scipy_fd_reduced_evaluations": int(sol_red.nfev) + int(sol_red.njev) * 5,
         "ratio_vs_full": t_full / t_ours, "ratio_vs_reduced": t_red / t_ours,
         "max_solution_diff_rad_full": float(np.abs(sol_full.x[:5] - res.values).max()),
         "max_solution_diff_rad_reduced": float(np.abs(sol_red.x - res.values).max()),
@@ -132,12 +138,10 @@ def _print_solver_summary(s, scaling) -> None:
 def _print_solver(s) -> None:
     print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (median)")
     print(f"  ours (analytic GN, lines eliminated)   {s['ours_s'] * 1e3:9.2f} ms  {s['ours_iterations']} iterations")
-    print(f"  scipy FD, lines as unknowns (17 par.)  {s['scipy_fd_full_s'] * 1e3:9.2f} ms  "
-          f"{s['scipy_fd_full_nfev']} evaluations"
-          f"  ratio {s['ratio_vs_full']:6.1f}x  max |dx| {s['max_solution_diff_rad_full']:.1e} rad")
-    print(f"  scipy FD, lines eliminated (5 par.)    {s['scipy_fd_reduced_s'] * 1e3:9.2f} ms  "
-          f"{s['scipy_fd_reduced_nfev']} evaluations"
-          f"  ratio {s['ratio_vs_reduced']:6.1f}x  max |dx| {s['max_solution_diff_rad_reduced']:.1e} rad")
+    for key, what in (("full", "lines as unknowns (17 par.)"), ("reduced", "lines eliminated (5 par.)  ")):
+        print(f"  scipy FD, {what}  {s[f'scipy_fd_{key}_s'] * 1e3:9.2f} ms  {s[f'scipy_fd_{key}_evaluations']:4d} "
+              f"residual evaluations ({s[f'scipy_fd_{key}_nfev']} + {s[f'scipy_fd_{key}_njev']} Jacobians)"
+              f"  ratio {s[f'ratio_vs_{key}']:6.1f}x  max |dx| {s[f'max_solution_diff_rad_{key}']:.1e} rad")
     print(f"  same weights as ours: max |dx| {s['max_solution_diff_rad_same_weights']:.1e} rad")
 
 

@@ -601,22 +601,22 @@ def _singular_values(J: np.ndarray, H: np.ndarray | None = None) -> np.ndarray:
     return np.linalg.svd(J, compute_uv=False)
 
 
-def _kept(s, rank_tol):
-    return s > rank_tol * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
+def _rank(s, rank_tol) -> int:
+    """How many of the (descending) singular values s are kept: those above rank_tol times the largest."""
+    return int(np.count_nonzero(s > rank_tol * s[0])) if s.size and s[0] > 0 else 0
 
 
 def _gn_step(J, r, rank_tol, dec=None):
     s, Vt, scale, Utr = (dec or _decomposition(J, r))[:4]
-    keep = _kept(s, rank_tol)
-    y = Utr[keep] / s[keep]
-    return -(Vt[keep].T @ y) / scale
+    k = _rank(s, rank_tol)
+    return -(Vt[:k].T @ (Utr[:k] / s[:k])) / scale
 
 
 def _std_of(dec, rank_tol) -> np.ndarray:
     """The parameters' 1-sigma of a whitened J from its decomposition (the identifiable part)."""
     s, Vt, scale = dec[:3]
-    keep = _kept(s, rank_tol)
-    return np.sqrt(((Vt[keep] / s[keep, None]) ** 2).sum(axis=0)) / scale
+    k = _rank(s, rank_tol)
+    return np.sqrt(((Vt[:k] / s[:k, None]) ** 2).sum(axis=0)) / scale
 
 
 def _lm_step(J, r, mu):
@@ -752,9 +752,9 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
         return None, tried
     if tried is None:
         tried = problem.evaluate(x + step, frames, weights, want_jac=False)
-    keep = _kept(s, config.rank_tolerance)
+    k = _rank(s, config.rank_tolerance)
     g = _tdot(J, tried[0] - r - J @ step) / scale
-    return -(Vt[keep].T @ ((Vt[keep] @ g) / s[keep] ** 2)) / scale, tried
+    return -(Vt[:k].T @ ((Vt[:k] @ g) / s[:k] ** 2)) / scale, tried
 
 
 def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
@@ -789,7 +789,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
     names = config.parameters
     # The decomposition of J the last step was computed from, if there is one (J is the same).
     s, Vt, scale, _, H = dec if dec is not None else _decomposition(J, r)
-    rank = int((s > config.rank_tolerance * s[0]).sum()) if s[0] > 0 else 0
+    rank = _rank(s, config.rank_tolerance)
     unobservable = [_describe(Vt[i] / scale, names) for i in range(rank, len(s))]
     sv = _singular_values(J, H)
     if rank == len(names) and sv[-1] ** 2 > config.rank_tolerance ** 2 * sv[0] ** 2:
