@@ -308,6 +308,31 @@ def test_residual_jacobian_matches_finite_differences(cell, scope):
     assert (np.abs(J - fd).max(axis=0) <= 1e-5 * np.abs(fd).max(axis=0)).all()
 
 
+def test_residual_moved_along_the_linearisation_is_the_one_evaluated_there(cell):
+    """What a fit ending on the predicted step reports at x + step + next: the line search's residual at
+    x + step moved by next along J. Against the residual, deviations and lines evaluated there, for a step of
+    one sigma and a next step at step_tolerance: within 1e-9 of the noise."""
+    from dual_psd_calib.core.identification import _Symmetric
+    data = simulated(cell, 3).joint_sets
+    cfg = IdentificationConfig()
+    res = identify(cell.model, data, cfg)
+    p = _Symmetric(cell.model, data, cfg)
+    frames = p.frame(res.values)
+    weights = p.weights(res.values, frames)
+    _, J, *_ = p.evaluate(res.values, frames, weights)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        step = res.std * rng.choice([-1.0, 1.0], len(res.std))
+        nxt = cfg.step_tolerance * rng.uniform(-1, 1, len(res.std))
+        at = p.evaluate(res.values + step, frames, weights, want_jac=False)
+        r, e, lines = p.moved(at, J, nxt)
+        r_ref, _, e_ref, lines_ref = p.evaluate(res.values + step + nxt, frames, weights, want_jac=False)
+        assert np.abs(r - r_ref).max() < 1e-9                       # whitened: the noise is 1
+        assert np.abs(e - e_ref).max() < 1e-9 * res.residual_rms_m  # metres: the deviations' noise
+        assert np.abs(lines - lines_ref).max() < 1e-9 * res.residual_rms_m
+        assert np.abs(r - at[0]).max() > 1e-6                       # nxt moves it by more than that
+
+
 def test_interleaved_placements_give_the_same_fit(cell):
     """Joint sets whose placements are interleaved (sums over each placement by index, not by runs)
     fit exactly as the same sets in placement order."""
