@@ -269,6 +269,9 @@ class _Problem:
         # [6 joints | those].
         self._extra = [int(e) for e in self.est if e >= 6]
         self._colmap = np.array([e if e < 6 else 6 + self._extra.index(e) for e in self.est])
+        # The geometry parameters among those: where they are, and their columns of the 30 DH parameters'.
+        self._geometry_at = [j for j, e in enumerate(self._extra) if e >= _N_CORE]
+        self._geometry_columns = [e - _N_CORE + 6 for e in self._extra if e >= _N_CORE]
         self._mount_cache = None
 
     def full(self, x: np.ndarray) -> np.ndarray:
@@ -323,8 +326,6 @@ class _Problem:
         n = F.shape[-1]
         Xo = np.zeros((3, len(self._extra), n))
         Xd = np.zeros((3, len(self._extra), n))
-        if self.geometric:
-            Jo30, Jd30 = kinematics._beam_parameter_jacobians(self._model_at(p), F, o, d)
         # b and o act through the mount (the flange axes R), the geometry through the DH parameters.
         for j, e in enumerate(self._extra):
             if e in (6, 7):
@@ -334,9 +335,10 @@ class _Problem:
                 Xd[:, j] = kinematics._combine(df[:, e - 5], F[6, :3])
             elif e in (8, 9):
                 Xo[:, j] = F[6, e - 7]
-            else:
-                Xo[:, j] = Jo30[:, e - _N_CORE + 6]
-                Xd[:, j] = Jd30[:, e - _N_CORE + 6]
+        if self.geometric:
+            Jo30, Jd30 = kinematics._beam_parameter_jacobians(self._model_at(p), F, o, d)
+            Xo[:, self._geometry_at] = Jo30[:, self._geometry_columns]
+            Xd[:, self._geometry_at] = Jd30[:, self._geometry_columns]
         return Xo, Xd
 
     def beams_batch_first(self, x: np.ndarray, jac: bool = True):
