@@ -264,7 +264,7 @@ class _Problem:
         # offsets/mount only keep the fast path.
         self.geometric = bool(self.est.max() >= _N_CORE)
         self._fk = None            # (x, all parameters, frames of the chain, o, d) of the last x
-        self._extras = None        # the Jacobians of the parameters other than joint offsets there
+        self._extra_jac = None     # the Jacobians of the parameters other than joint offsets there
         # The estimated parameters that are no joint offset, and each estimated parameter's column in
         # [6 joints | those].
         self._extra = [int(e) for e in self.est if e >= 6]
@@ -301,7 +301,7 @@ class _Problem:
             p = self.full(x)
             F = kinematics._chain(self._model_at(p), self.q, p[:6])
             o, d = kinematics._beam_of(F, self._mount(p))
-            self._fk, self._extras = (key, p, F, o, d), None
+            self._fk, self._extra_jac = (key, p, F, o, d), None
         _, _, F, o, d = self._fk
         if not jac:
             return o, d, None, None
@@ -318,9 +318,9 @@ class _Problem:
     def _extra_jacobians(self):
         """d o / d x and d d / d x (3, n, N) of the last beams for the estimated parameters that are not
         joint offsets (a joint offset's column is its joint's); kept with the beams."""
-        if self._extras is None:
-            self._extras = self._jacobians(*self._fk[1:])
-        return self._extras
+        if self._extra_jac is None:
+            self._extra_jac = self._jacobians(*self._fk[1:])
+        return self._extra_jac
 
     def _jacobians(self, p, F, o, d):
         n = F.shape[-1]
