@@ -1,5 +1,6 @@
 """The driver's spot sources without ROS: the sample schedule, the sampling thread, the simulated
-device (spots as the optics predict), the serial device (frames parsed, bad lines counted)."""
+device (spots as the optics predict, sampled on the steady clock or on sim time), the serial device
+(frames parsed, bad lines counted)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 from oracles import framed, poses_near, spots_by_hand
 
+from dual_psd_calib.core.timebase import Timebase
 from dual_psd_calib.device.sampling import SampleSchedule, SampleTimer
 from dual_psd_calib.device.serial_source import SerialSpotSource
 from dual_psd_calib.device.spots import DeviceConfig
@@ -77,6 +79,17 @@ def test_schedule_a_stall_longer_than_the_backlog_re_phases():
     np.testing.assert_allclose(s.due(later), grid(stalled, rate, later, after=stalled), atol=1e-9)
 
 
+def test_schedule_a_clock_going_back_starts_a_new_grid():
+    """A sim clock reset (or a replay looping): the samples go on from where the clock now is, at once,
+    rather than waiting for it to come back to where it was."""
+    s = SampleSchedule(100.0)
+    s.due(50.0)
+    s.due(50.0301)
+    assert list(s.due(20.0)) == [20.0]
+    np.testing.assert_allclose(s.due(20.025), grid(20.0, 100.0, 20.025, after=20.0), atol=1e-9)
+    assert s.n_dropped == 0
+
+
 def test_schedule_a_new_rate_starts_a_new_grid_and_bad_rates_are_refused():
     s = SampleSchedule(100.0)
     s.due(1.0)
@@ -133,8 +146,18 @@ def _sim(cell, **kw):
     out = []
     steady, clock = FakeSteady(), FakeSteady(1_000_000.0)
     src = SimSpotSource(cell, lambda s1, s2, stamp: out.append((np.array(s1), np.array(s2), stamp)),
-                        steady=steady, clock_ns=lambda: int(clock.t * 1e9), **kw)
+                        timebase=Timebase(wall=steady), clock_ns=lambda: int(clock.t * 1e9), **kw)
     return src, out, steady, clock
+
+
+def _on_sim_time(cell, **kw):
+    """A source whose schedule, ages and stamps are on one fake sim clock [ns] (wall: a fake steady one)."""
+    out = []
+    sim_ns, wall = [0], FakeSteady()
+    tb = Timebase(lambda: sim_ns[0], sim=True, wall=wall)
+    src = SimSpotSource(cell, lambda s1, s2, stamp: out.append((np.array(s1), np.array(s2), stamp)),
+                        timebase=tb, clock_ns=lambda: sim_ns[0], **kw)
+    return src, out, sim_ns, wall
 
 
 def test_sim_source_gives_the_spots_the_optics_predict(cell, rng):
@@ -189,6 +212,84 @@ def test_sim_source_emits_nothing_before_its_clock_starts(cell):
     src.tick()
     assert len(out) == 1 and src.health().ok
     assert abs(out[0][2] - (5000e9 - 0.1e6)) < 1e3          # due 0.1 ms before the tick, on the new clock
+
+
+def test_sim_source_on_sim_time_samples_per_second_of_it(cell, rng):
+    """On sim time: rate_hz samples per sim second however the wall clock runs, none before the clock
+    starts, none while it stands (and nothing goes stale then), no burst when it goes on; a clock jumping
+    ahead gets one sample, not the backlog."""
+    rate = 100.0
+    src, out, sim_ns, wall = _on_sim_time(cell, noise_m=0.0, rate_hz=rate, stale_timeout_s=0.2)
+    src.on_joint_state(cell.model.joint_names, cell.first_aimed_pose(cell.placements[0]))
+    for _ in range(50):                              # no /clock yet: nothing is due, nothing is counted
+        wall.t += 0.01
+        assert 0 < src.tick() <= 0.001               # wall time to the next look: a poll
+    assert out == [] and src.before_clock == 0 and not src.health().ok
+
+    q = cell.first_aimed_pose(cell.placements[0])
+
+    def run(sim_s: float, feed: bool = True) -> None:
+        """Sim time goes on by sim_s in random steps of up to 3 ms (at a quarter of wall speed), a tick
+        each, with a joint state each (``feed``: like sim_robot's on sim time)."""
+        end = sim_ns[0] + int(sim_s * 1e9)
+        while sim_ns[0] < end:
+            dt = min(int(rng.uniform(0, 3e6)), end - sim_ns[0])
+            sim_ns[0] += dt
+            wall.t += 4 * dt * 1e-9
+            if feed:
+                src.on_joint_state(cell.model.joint_names, q)
+            assert 0 <= src.tick() <= 0.001
+
+    sim_ns[0] = 5000 * 10**9                         # the first /clock
+    src.on_joint_state(cell.model.joint_names, cell.first_aimed_pose(cell.placements[0]))
+    src.tick()                                       # the grid starts here
+    run(2.0)
+    stamps = np.array([s for _, _, s in out])
+    np.testing.assert_allclose(stamps, grid(5000.0, rate, 5001.999) * 1e9, rtol=0, atol=2e3)   # 200 in 2 s
+    assert np.isfinite(out[-1][0]).all()
+
+    n, t_stand = len(out), sim_ns[0]
+    for _ in range(1000):                            # 10 s of wall time on a standing clock
+        wall.t += 0.01
+        src.tick()
+    assert len(out) == n and src.n_dropped == 0
+    assert src.age_s() <= 0.2 and src.health().ok    # no joint state came, none went stale in sim time
+
+    run(0.1)                                         # goes on from where it stood, at the rate
+    new = np.array([s for _, _, s in out[n:]])
+    assert 9 <= len(new) <= 11 and new.min() > t_stand, (len(new), new.min() - t_stand)
+    assert np.isfinite(out[-1][0]).all()
+    run(0.25, feed=False)                            # no joint state for 0.25 s of sim time: NaN spots
+    assert np.isnan(out[-1][0]).all() and not src.health().ok
+
+    n = len(out)
+    sim_ns[0] += 10 * 10**9                          # a clock jumping 10 s ahead: one sample, no backlog
+    src.tick()
+    assert len(out) == n + 1 and src.n_dropped == pytest.approx(10 * rate, abs=2)
+
+
+def test_sim_source_follows_a_change_of_clock(cell):
+    """use_sim_time set at run time: the schedule, the ages and the stamps go over to sim time, even back
+    from the wall clock's far later times; a joint state taken on the old clock is not used on the new."""
+    src, out, steady, clock = _sim(cell, noise_m=0.0, rate_hz=100.0)
+    src.on_joint_state(cell.model.joint_names, cell.first_aimed_pose(cell.placements[0]))
+    src.tick()
+    assert np.isfinite(out[-1][0]).all() and out[-1][2] == pytest.approx(1_000_000e9, abs=1e3)
+    sim_ns = [0]
+    src.use_timebase(Timebase(lambda: sim_ns[0], sim=True, wall=steady))
+    clock.t = 0.0                                    # the node's clock, now sim time before its /clock
+    n = len(out)
+    steady.t += 0.5
+    src.tick()
+    assert len(out) == n and src.age_s() is None
+    sim_ns[0], clock.t = 5000 * 10**9, 5000.0      # the first /clock: both read it
+    src.tick()
+    assert out[-1][2] == 5000 * 10**9 and np.isnan(out[-1][0]).all()      # no joint state on this clock yet
+    src.on_joint_state(cell.model.joint_names, cell.first_aimed_pose(cell.placements[0]))
+    sim_ns[0] += 10**7
+    clock.t += 0.01
+    src.tick()
+    assert out[-1][2] == 5000 * 10**9 + 10**7 and np.isfinite(out[-1][0]).all()
 
 
 def test_sim_source_noise_is_the_one_asked_for(cell):

@@ -5,15 +5,15 @@ Plain Python, no ROS. A spot source calls ``emit(spot1 (2,), spot2 (2,), stamp_n
 health, checks and applies its run-time settings, and is closed at shutdown. The ROS glue (parameters,
 subscriptions, ``/diagnostics``) is ``nodes/spot_sources.py``.
 
-:class:`SampleSchedule` says which samples of a fixed rate are due on a steady clock (a late caller
-gets the ones it missed, a long stall re-phases it); :class:`SampleTimer` calls a callback when it
-wants to be called, in a thread of its own.
+:class:`SampleSchedule` says which samples of a fixed rate are due on a clock (the steady one, or sim
+time: a late caller gets the ones it missed, a long stall re-phases it); :class:`SampleTimer` calls a
+callback when it wants to be called, in a thread of its own.
 """
 
 from __future__ import annotations
 
+import math
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -74,18 +74,21 @@ class SpotSource:
 
 
 class SampleSchedule:
-    """Which samples of a fixed rate are due, on a steady clock [s].
+    """Which samples of a fixed rate are due, on one clock [s] (the steady clock, or sim time).
 
     The first call to :meth:`due` starts the grid at its ``now``; each later call returns the scheduled
-    times of the samples whose time has come since (none before the next one is due). A caller more than
-    ``max_backlog_s`` late gets one sample, at ``now``, and the grid starts again there (re-phased); the
-    samples skipped are counted in ``n_dropped``.
+    times of the samples whose time has come since (none before the next one is due, none while the
+    clock stands). A caller more than ``max_backlog_s`` late, or a clock jumping ahead by more, gets one
+    sample, at ``now``, and the grid starts again there (re-phased); the samples skipped are counted in
+    ``n_dropped``. A clock that goes back (a simulator reset, a replay looping) starts a new grid where
+    it now is.
     """
 
     def __init__(self, rate_hz: float, max_backlog_s: float = MAX_BACKLOG_S):
         self.max_backlog_s = float(max_backlog_s)
         self.n_dropped = 0
         self._next: float | None = None
+        self._last = -math.inf             # the latest ``now`` seen
         self.rate_hz = rate_hz
 
     @property
@@ -98,7 +101,12 @@ class SampleSchedule:
         if not np.isfinite(value) or value <= 0:
             raise InputError(f"rate_hz must be a positive number, got {value!r}")
         self._rate = value
-        self._next = None                  # a new rate starts a new grid at the next call
+        self.restart()                     # a new rate starts a new grid at the next call
+
+    def restart(self) -> None:
+        """The next call starts a new grid (another clock from now on, or another rate)."""
+        self._next = None
+        self._last = -math.inf
 
     @property
     def next_s(self) -> float | None:
@@ -108,8 +116,9 @@ class SampleSchedule:
     def due(self, now: float) -> np.ndarray:
         """The scheduled times [s] of the samples due at ``now`` (oldest first; possibly none)."""
         period = 1.0 / self._rate
-        if self._next is None:
+        if self._next is None or now < self._last:
             self._next = now
+        self._last = now
         if now < self._next:
             return np.empty(0)
         k = int((now - self._next) // period) + 1        # samples whose time has passed
@@ -123,11 +132,12 @@ class SampleSchedule:
 
 
 class SampleTimer:
-    """Calls ``callback()`` in a thread of its own when it asks to be called, on a steady clock.
+    """Calls ``callback()`` in a thread of its own when it asks to be called.
 
-    ``callback()`` does the work due and returns the steady time [s] it wants to be called next. An
-    exception in it is reported to ``on_error(exc)`` (once per distinct message, the thread must not die
-    silently) and the call is retried 0.1 s later, unless ``alive()`` says the owner is shutting down.
+    ``callback()`` does the work due and returns how long [s of wall time] to wait before calling it
+    again (on whatever clock its work is due: the callback knows, the thread only waits). An exception in
+    it is reported to ``on_error(exc)`` (once per distinct message, the thread must not die silently)
+    and the call is retried 0.1 s later, unless ``alive()`` says the owner is shutting down.
 
     Why a thread of its own and not the executor's timer: under a loaded executor a 500 Hz rclpy timer is
     dispatched 5-100 ms late at a time (measured 30-460 Hz of 500 on a loaded 2-core machine), where this
@@ -137,12 +147,10 @@ class SampleTimer:
     RETRY_S = 0.1
 
     def __init__(self, callback: Callable[[], float], name: str = "sampler", *,
-                 on_error: Callable[[BaseException], None] | None = None, alive: Callable[[], bool] = lambda: True,
-                 steady: Callable[[], float] = time.monotonic):
+                 on_error: Callable[[BaseException], None] | None = None, alive: Callable[[], bool] = lambda: True):
         self._callback = callback
         self._on_error = on_error or (lambda exc: None)
         self._alive = alive
-        self._steady = steady
         self._stop = threading.Event()
         self.n_errors = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -152,11 +160,11 @@ class SampleTimer:
         return self
 
     def _run(self) -> None:
-        due = self._steady()
+        wait_s = 0.0
         last_error = None
-        while not self._stop.wait(max(0.0, due - self._steady())):
+        while not self._stop.wait(max(0.0, wait_s)):
             try:
-                due = self._callback()
+                wait_s = self._callback()
             except Exception as exc:            # noqa: BLE001 -- a sampling thread must not die silently
                 if self._stop.is_set() or not self._alive():
                     return                      # shutting down: what the callback used is gone
@@ -164,7 +172,7 @@ class SampleTimer:
                 if str(exc) != last_error:
                     self._on_error(exc)
                     last_error = str(exc)
-                due = self._steady() + self.RETRY_S
+                wait_s = self.RETRY_S
 
     def running(self) -> bool:
         return self._thread.is_alive()

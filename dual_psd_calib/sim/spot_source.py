@@ -6,6 +6,11 @@ at every tick of its :class:`~dual_psd_calib.device.sampling.SampleTimer` emits 
 that joint state, one ``measure`` call per tick, each stamped at its scheduled time. With no joint
 state yet, or one older than ``stale_timeout_s``, it emits NaN spots (never stale ones). Used by
 psd_driver (mode sim) and by fake_psd_device, which writes the same samples to a pty.
+
+The schedule and the joint states' ages are on a :class:`~dual_psd_calib.core.timebase.Timebase`:
+the steady clock, or the node's sim time (``use_sim_time``), so that the virtual device gives
+``rate_hz`` samples per second of the simulation however fast its clock runs, none while it stands
+and none before it starts.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..core.joint_state import JointStateError, JointStateMap
+from ..core.timebase import Timebase
 from ..device.sampling import MAX_BACKLOG_S, Emit, Health, Log, SampleSchedule, SampleTimer, SpotSource, quiet
 from ..errors import InputError
 from .simcell import SimCell
@@ -42,7 +48,8 @@ class SimSpotSource(SpotSource):
         seed: seed of the reading noise (< 0: the cell's seed).
         saturation_m: readings clip at +-this [m] (0: none).
         clock_ns: the clock the samples are stamped on [ns] (a node's clock; default the system clock).
-        steady: the steady clock [s] that schedules the samples and ages the joint states.
+        timebase: the clock that schedules the samples and ages the joint states (default the steady
+            clock; with sim time, the one ``clock_ns`` reads).
         log: ``log(level, text)`` for changes of state and settings.
         alive: False once the owner is shutting down (a failing emit is then not an error).
         topic: where the joint states come from, for messages and diagnostics (their topic).
@@ -54,11 +61,12 @@ class SimSpotSource(SpotSource):
     def __init__(self, cell: SimCell, emit: Emit, *, placement: str = "", noise_m: float = -1.0,
                  rate_hz: float = 500.0, stale_timeout_s: float = 0.5, joint_names: Sequence[str] | None = None,
                  seed: int = -1, saturation_m: float = 0.0, clock_ns: Callable[[], int] = time.time_ns,
-                 steady: Callable[[], float] = time.monotonic, log: Log = quiet,
+                 timebase: Timebase | None = None, log: Log = quiet,
                  topic: str = "", max_backlog_s: float = MAX_BACKLOG_S, alive: Callable[[], bool] = lambda: True):
         self.cell = cell
         self._emit = emit
-        self._clock_ns, self._steady, self._log, self._alive = clock_ns, steady, log, alive
+        self._clock_ns, self._log, self._alive = clock_ns, log, alive
+        self._time = Timebase.steady() if timebase is None else timebase
         self.topic = topic
         self._what = f"joint states on {topic}" if topic else "joint states"
         self.labels = tuple(p.label for p in cell.placements)
@@ -77,7 +85,7 @@ class SimSpotSource(SpotSource):
         self.stale_timeout_s = float(stale_timeout_s)
         self.schedule = SampleSchedule(rate_hz, max_backlog_s)
 
-        # Latest usable joint state: (q (6,), steady receive time); one reference, swapped atomically.
+        # Latest usable joint state: (q (6,), receive time on the timebase); one reference, swapped atomically.
         self._latest: tuple[np.ndarray, float] | None = None
         self._joints = JointStateMap(self.joint_names)
         self.n_rejected = 0
@@ -113,31 +121,48 @@ class SimSpotSource(SpotSource):
                 self._log("warning", f"ignoring {self._what}: {exc}")
             self.reject_reason = str(exc)
             return False
-        self._latest = (q, self._steady())
+        self._latest = (q, self._time.now_s())
         return True
 
     def age_s(self) -> float | None:
-        """How old the latest usable joint state is [s] (None: none yet)."""
+        """How old the latest usable joint state is [s on the timebase] (None: none yet)."""
         latest = self._latest
-        return None if latest is None else self._steady() - latest[1]
+        return None if latest is None else self._time.now_s() - latest[1]
+
+    # -- time ------------------------------------------------------------
+
+    def use_timebase(self, timebase: Timebase) -> None:
+        """Schedule and age on ``timebase`` from now on (the node's clock changed: use_sim_time set at run
+        time). Times taken on the old clock mean nothing on the new one: the grid starts again, the latest
+        joint state is dropped (the next one replaces it), and the stamps follow the new clock (even back)."""
+        with self._lock:
+            self._time = timebase
+            self.schedule.restart()
+            self._latest = None
+            self._last_stamp_ns = 0
 
     # -- sampling --------------------------------------------------------
 
     def tick(self) -> float:
-        """Emit the sample(s) due (one, unless called late); return the steady time the next is due."""
+        """Emit the sample(s) due (one, unless called late); return how long to wait [s, wall] before the
+        next tick."""
         with self._lock:
-            now = self._steady()
+            tb = self._time
+            if not tb.started():
+                # Sim time before the first /clock: nothing is due on it; look again soon.
+                return tb.wall_timeout(math.inf)
+            now = tb.now_s()
             sched = self.schedule.due(now)
-            k = len(sched)
-            if k:
-                self._emit_due(now, sched)
-            return self.schedule.next_s
+            if len(sched):
+                self._emit_due(tb, now, sched)
+            return tb.wall_timeout(self.schedule.next_s - tb.now_s())
 
-    def _emit_due(self, now: float, sched: np.ndarray) -> None:
+    def _emit_due(self, tb: Timebase, now: float, sched: np.ndarray) -> None:
         k = len(sched)
         clock = self._clock_ns()
         if clock == 0:
-            # A clock at 0 has not started (sim time before the first /clock): no time to stamp with.
+            # A stamping clock at 0 has not started (sim time before the first /clock, while the schedule is
+            # still on the steady clock: use_sim_time just set): no time to stamp with.
             self.before_clock += k
             return
         latest = self._latest
@@ -149,11 +174,11 @@ class SimSpotSource(SpotSource):
             s1, s2 = self.vpsd.measure(latest[0] if k == 1 else np.broadcast_to(latest[0], (k, 6)))
             s1, s2 = np.reshape(s1, (k, 2)), np.reshape(s2, (k, 2))
             self._note("fresh")
-        # Each sample at its scheduled time, on the stamping clock (read next to the steady one),
+        # Each sample at its scheduled time, on the stamping clock (read next to the timebase),
         # strictly increasing whatever the jitter between the two reads.
-        steady, clock = self._steady(), self._clock_ns()
+        now, clock = tb.now_s(), self._clock_ns()
         for i in range(k):
-            stamp = max(clock - int((steady - sched[i]) * 1e9), self._last_stamp_ns + 1)
+            stamp = max(clock - int((now - sched[i]) * 1e9), self._last_stamp_ns + 1)
             self._last_stamp_ns = stamp
             self._emit(s1[i], s2[i], stamp)
 
@@ -171,7 +196,7 @@ class SimSpotSource(SpotSource):
     def start(self) -> None:
         if self._timer is None:
             self._timer = SampleTimer(self.tick, "psd_sim_sampler", on_error=self._sampling_failed,
-                                      alive=self._alive, steady=self._steady).start()
+                                      alive=self._alive).start()
 
     def _sampling_failed(self, exc: BaseException) -> None:
         self._log("error", f"sampling failed: {type(exc).__name__}: {exc}")
