@@ -1,11 +1,15 @@
 """Nodes on sim time (use_sim_time:=true): the recorder's bag times and staleness, psd_driver's stamps
-follow /clock, not the wall clock."""
+and sampling follow /clock, not the wall clock."""
 
 import time
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from feeds import SimClock
 from geometry_msgs.msg import PointStamped
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
@@ -176,10 +180,105 @@ def test_psd_driver_on_sim_time_stamps_by_clock(ros, cell):
     assert ros.procs.stop_all() == {"psd_driver": 0}, ros.procs.log("psd_driver")
 
 
-def test_recorder_follows_use_sim_time_set_at_run_time(ros, tmp_path):
-    from rcl_interfaces.srv import SetParameters
-    from rclpy.parameter import Parameter
+def _stamp_ns(m) -> int:
+    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
 
+
+@pytest.mark.parametrize("when", ["at start", "at run time"])
+def test_psd_driver_on_sim_time_samples_at_its_rate_per_sim_second(ros, cell, when):
+    """use_sim_time with a /clock at a quarter of wall speed: rate_hz spots per second of sim time (on the
+    wall clock's schedule it was four times as many), none while the clock stands, no burst after it,
+    and /diagnostics give the rate per second of sim time."""
+    rate = 200.0
+    clock = SimClock(ros.node, rate=0.25)
+    clock.running = True
+    sim = ("-p", "use_sim_time:=true") if when == "at start" else ()
+    proc = ros.procs.start("psd_driver", *sim, "-p", "noise_m:=0.0", "-p", f"rate_hz:={rate}")
+    q = [float(v) for v in cell.first_aimed_pose(cell.placements[0])]
+    js = ros.node.create_publisher(JointState, "/sim/true_joint_states", STREAM)
+    ros.node.create_timer(0.02, lambda: js.publish(JointState(name=NAMES, position=q)))
+    got = []                                     # stamps of psd1/spot [ns], in sim time (< 1e17)
+    ros.node.create_subscription(PointStamped, "/psd1/spot", lambda m: got.append(_stamp_ns(m)), DEEP)
+    diag = []
+    ros.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.extend(
+        s for s in m.status if s.name.startswith("psd_driver")), 10)
+    if not sim:
+        assert ros.spin_until(lambda: got or proc.poll() is not None, 20), ros.procs.log("psd_driver")
+        setp = ros.node.create_client(SetParameters, "/psd_driver/set_parameters")
+        req = SetParameters.Request(parameters=[Parameter("use_sim_time", value=True).to_parameter_msg()])
+        assert ros.call(setp, req).results[0].successful
+        assert ros.spin_until(lambda: got[-1] < 10**17, 20), ("not on sim time", got[-3:], ros.procs.log("psd_driver"))
+        del got[:]
+
+    # One second of sim time (four of wall time): the samples stamped in it.
+    assert ros.spin_until(lambda: len(got) >= 10 or proc.poll() is not None, 30), ros.procs.log("psd_driver")
+    assert proc.poll() is None, ros.procs.log("psd_driver")
+    t_a = got[-1]
+    assert ros.spin_until(lambda: got[-1] > t_a + 1_200_000_000, 30)
+    n = sum(t_a <= t < t_a + 1_000_000_000 for t in got)
+    assert 0.7 * rate <= n <= 1.3 * rate, n
+
+    # The clock stands: once what is in flight has come, nothing more.
+    clock.paused = True
+    t_stand = clock.sim_ns
+    seen = [len(got), time.monotonic()]
+
+    def quiet():
+        if len(got) != seen[0]:
+            seen[:] = [len(got), time.monotonic()]
+        return time.monotonic() - seen[1] > 0.5
+    assert ros.spin_until(quiet, 10.0), f"still publishing with sim time standing ({len(got)})"
+    n_stand = len(got)
+    _wall_wait(ros, 2.0)
+    assert len(got) == n_stand and max(got) <= t_stand, (len(got) - n_stand, max(got) - t_stand)
+
+    # It goes on: from where it stood, at the rate (no catch-up burst).
+    clock.paused = False
+    assert ros.spin_until(lambda: got[-1] > t_stand + 300_000_000, 30)
+    after = got[n_stand:]
+    assert min(after) > t_stand
+    first = sum(t <= t_stand + 200_000_000 for t in after)
+    assert first <= 0.2 * rate * 1.3 + 2, first
+
+    # /diagnostics: the rate per second of sim time (a window on another clock, or unstarted, gives none).
+    def rated():
+        return [s for s in diag if next(kv.value for kv in s.values if kv.key == "publish_rate_hz") != "n/a"]
+    assert ros.spin_until(lambda: rated(), 30), [(s.message, s.values) for s in diag]
+    st = rated()[-1]
+    values = {kv.key: kv.value for kv in st.values}
+    assert 0.7 * rate <= float(values["publish_rate_hz"]) <= 1.3 * rate, values
+    assert "below" not in st.message, st.message
+    if not sim:
+        # Back on the wall clock: its stamps, and no jump of decades counted as dropped samples.
+        req = SetParameters.Request(parameters=[Parameter("use_sim_time", value=False).to_parameter_msg()])
+        assert ros.call(setp, req).results[0].successful
+        assert ros.spin_until(lambda: got[-1] > 10**17, 20), "not back on the wall clock"
+        n_diag = len(diag)
+        assert ros.spin_until(lambda: len(diag) > n_diag + 1, 20)
+        values = {kv.key: kv.value for kv in diag[-1].values}
+        assert int(values["dropped_samples"]) < rate, values
+    assert ros.procs.stop_all() == {"psd_driver": 0}, ros.procs.log("psd_driver")
+
+
+def test_a_sim_timebase_of_a_node_stops_when_the_node_leaves_sim_time(ros):
+    """use_sim_time set false: until the source has its new timebase, the old one says 'not started'
+    rather than read the system clock as sim time (a jump of decades: every sample in it dropped)."""
+    from dual_psd_calib.nodes.spot_sources import node_timebase
+
+    node = ros.node
+    assert node.set_parameters([Parameter("use_sim_time", value=True)])[0].successful
+    tb = node_timebase(node)
+    assert tb.sim and not tb.started()                  # no /clock yet
+    pub = node.create_publisher(Clock, "/clock", 10)
+    c = Clock()
+    c.clock.sec = SIM0_NS // 1_000_000_000
+    assert ros.spin_until(lambda: pub.publish(c) or tb.started(), 10)
+    assert tb.now_s() == SIM0_NS * 1e-9
+    assert node.set_parameters([Parameter("use_sim_time", value=False)])[0].successful
+    assert not tb.started() and not node_timebase(node).sim
+
+
+def test_recorder_follows_use_sim_time_set_at_run_time(ros, tmp_path):
     out = tmp_path / "bags"
     ros.procs.start("recorder", "-p", f"output_dir:={out}", "-p", "spot_max_age_s:=0.6",
                     "-p", "joint_states_max_age_s:=0.6", "-p", "settle_window_s:=0.2")

@@ -5,19 +5,23 @@ Spot sources (parameter ``mode``):
 * ``sim`` -- a :class:`~dual_psd_calib.sim.virtual_psd.VirtualPSD` in the
   simulated cell, driven by the arm's true joint positions
   (``sim/true_joint_states`` from sim_robot), sampled at ``rate_hz`` by a
-  steady-clock timer thread (:class:`~dual_psd_calib.sim.spot_source.SimSpotSource`),
-  one ``measure`` call per tick. With no joint state yet, or one older than ``stale_timeout_s``, it
+  timer thread (:class:`~dual_psd_calib.sim.spot_source.SimSpotSource`),
+  one ``measure`` call per tick, on the node's clock: the steady clock, or with
+  ``use_sim_time:=true`` sim time (``rate_hz`` per second of it, none while it stands).
+  With no joint state yet, or one older than ``stale_timeout_s``, it
   publishes NaN spots (never stale ones).
 * ``serial`` -- the real device over a serial line (contract: ``$PSD2`` /
   ``$PSQ`` frames, :class:`~dual_psd_calib.device.serial_source.SerialSpotSource`):
   a reader thread that reconnects by itself, one sample per valid line stamped at reception,
-  every dropped line counted by cause in ``/diagnostics``.
+  every dropped line counted by cause in ``/diagnostics``. The device samples in real time,
+  whatever the node's clock.
 
 The sources (plain Python, built from the node's parameters by
 :mod:`.spot_sources`) call ``emit(spot1, spot2, stamp_ns)`` once per sample,
 stamped on the node's clock (sim time with ``use_sim_time:=true``); this node
 owns the publishers, the shared stamp, the rate and validity statistics and
-``/diagnostics``. A new source registers in ``SOURCES``.
+``/diagnostics`` (the publish rate per second of the clock the source samples on).
+A new source registers in ``SOURCES``.
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ from __future__ import annotations
 import math
 import sys
 import threading
-import time
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -68,7 +71,6 @@ class PSDDriver(CalibNode):
         self._lock = threading.Lock()
         self._n = 0                 # samples published since the last diagnostics
         self._n_valid = 0
-        self._window_start = time.monotonic()
         self.source: NodeSource | None = None
         p = declare_table(self, DRIVER)
         self.mode = p["mode"]
@@ -81,6 +83,7 @@ class PSDDriver(CalibNode):
         self.source = SOURCES[self.mode](self, self._emit, p)
         self.add_on_set_parameters_callback(self.source.check_parameters)
         self.add_post_set_parameters_callback(self.source.apply_parameters)
+        self._window = (self.source.time, self.source.time.now_s())   # (clock, its time) the rate window began
         self._diag = Diagnostics(self, 1.0, hardware_id="dual_psd_device")
         self._diag.add("spots", self._check)
         self.source.start()
@@ -109,13 +112,16 @@ class PSDDriver(CalibNode):
     # -- diagnostics -----------------------------------------------------
 
     def _check(self) -> tuple[int, str, dict]:
-        now = time.monotonic()
+        tb = self.source.time
+        now = tb.now_s()
         with self._lock:
             n, n_valid = self._n, self._n_valid
             self._n = self._n_valid = 0
-        elapsed = max(now - self._window_start, 1e-9)
-        self._window_start = now
-        rate = n / elapsed
+        start_tb, start = self._window
+        self._window = (tb, now)
+        # Per second of the source's clock. No rate: the clock changed (use_sim_time set), has not started
+        # (a mark at sim time 0 is no start), or stood still all along.
+        rate = n / (now - start) if start_tb is tb and start > 0 and now > start else None
         level, msg, src_values = self.source.status()
         msgs = [msg] if msg else []
         frac = n_valid / n if n else 0.0
@@ -123,11 +129,11 @@ class PSDDriver(CalibNode):
             level = WARN
             msgs.append("no valid spot" if n_valid == 0 else f"spots invalid in {100 * (1 - frac):.0f} % of samples")
         expected = self.source.expected_rate_hz()
-        if expected and rate < 0.8 * expected:
+        if expected and rate is not None and rate < 0.8 * expected:
             level = max(level, WARN)
             msgs.append(f"publishing at {rate:.0f} Hz, below the {expected:g} Hz asked for")
         values = {"mode": self.mode, "placement": src_values.pop("placement", ""),
-                  "publish_rate_hz": f"{rate:.1f}", "valid_fraction": f"{frac:.3f}",
+                  "publish_rate_hz": "n/a" if rate is None else f"{rate:.1f}", "valid_fraction": f"{frac:.3f}",
                   "joint_state_age_s": src_values.pop("joint_state_age_s", "n/a"),
                   "rate_hz": expected if expected else "device", **src_values}
         return level, "; ".join(msgs) if msgs else "spots valid", values

@@ -5,6 +5,10 @@ The sources themselves are plain Python: the virtual device of the sim cell
 (:class:`~dual_psd_calib.device.serial_source.SerialSpotSource`). Here: their parameter tables, declared
 and read, the joint-state subscription of the sim source, the node's clock and logger handed to them,
 their run-time parameters through the node's parameter callbacks, their health as a diagnostic level.
+
+The sim source samples on the node's clock (sim time with ``use_sim_time:=true``, followed when it is
+set at run time); the serial source on the device's own time (a real device samples in real time),
+stamped on the node's clock.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from ..core.sensors import QuadrantPSD
+from ..core.timebase import Timebase
 from ..device.sampling import Emit, SpotSource
 from ..device.serial_source import SerialSpotSource
 from ..device.spots import DeviceConfig
@@ -117,6 +122,18 @@ def node_clock_ns(node: Node) -> Callable[[], int]:
     return lambda: clock.now().nanoseconds
 
 
+def node_timebase(node: Node) -> Timebase:
+    """The node's clock as a timebase: sim time with use_sim_time:=true, else the steady clock.
+
+    The sim timebase reads 0 (not started) once the node's clock is off sim time: use_sim_time set false
+    at run time, until the post-set callback replaces it (read as sim time, the system clock would be a
+    jump of decades)."""
+    if node.get_parameter("use_sim_time").value:
+        clock = node.get_clock()
+        return Timebase(lambda: clock.now().nanoseconds if clock.ros_time_is_active else 0, sim=True)
+    return Timebase.steady()
+
+
 class NodeSource:
     """A core spot source on a node.
 
@@ -124,11 +141,16 @@ class NodeSource:
     one of the source's run-time parameters (or of ``extra_runtime``, the node's own) is checked against
     its declaration and by the source, then applied; a change of any other declared parameter is
     refused (e.g. a serial one in mode sim), so a change is never accepted and then ignored.
+
+    ``time`` is the clock the source samples on (its rate is per second of it): the steady clock, unless
+    the source is on the node's clock; replaced, not changed, when that clock changes.
     """
 
-    def __init__(self, node: Node, source: SpotSource, extra_runtime: frozenset[str] = frozenset()):
+    def __init__(self, node: Node, source: SpotSource, extra_runtime: frozenset[str] = frozenset(),
+                 time: Timebase | None = None):
         self._node = node
         self.source = source
+        self.time = Timebase.steady() if time is None else time
         self.mode = source.mode
         self.runtime_parameters = frozenset(source.runtime_parameters) | frozenset(extra_runtime)
 
@@ -170,16 +192,26 @@ class NodeSource:
 
 def sim_source(node: Node, emit: Emit, extra_runtime: frozenset[str] = frozenset()) -> NodeSource:
     """The virtual dual-PSD of the sim cell, looking at the arm's true joint positions (its parameters,
-    :data:`SIM_SOURCE`, declared on ``node``; its joint states subscribed)."""
+    :data:`SIM_SOURCE`, declared on ``node``; its joint states subscribed), sampled on the node's clock."""
     cell = load_cell(declare_table(node, _SIM_CELL)["cell_file"] or None)
     p = declare_table(node, _SIM_SPOTS, defaults={"joint_names": list(cell.model.joint_names)})
+    tb = node_timebase(node)
     source = SimSpotSource(cell, emit, placement=p["placement"], noise_m=p["noise_m"], rate_hz=p["rate_hz"],
                            stale_timeout_s=p["stale_timeout_s"], joint_names=p["joint_names"], seed=p["seed"],
-                           saturation_m=p["saturation_m"], clock_ns=node_clock_ns(node), log=node_log(node),
-                           topic=node.resolve_topic_name(p["joint_states_topic"]), alive=node.context.ok)
+                           saturation_m=p["saturation_m"], clock_ns=node_clock_ns(node), timebase=tb,
+                           log=node_log(node), topic=node.resolve_topic_name(p["joint_states_topic"]),
+                           alive=node.context.ok)
     node.create_subscription(JointState, p["joint_states_topic"],
                              lambda m: source.on_joint_state(m.name, m.position), STREAM_IN)
-    return NodeSource(node, source, extra_runtime)
+    ns = NodeSource(node, source, extra_runtime, time=tb)
+
+    def clock_changed(params: list[Parameter]) -> None:
+        # use_sim_time set at run time: rclpy has switched the node's clock (in its on-set callback).
+        if any(q.name == "use_sim_time" for q in params):
+            ns.time = node_timebase(node)
+            source.use_timebase(ns.time)
+    node.add_post_set_parameters_callback(clock_changed)
+    return ns
 
 
 def serial_source(node: Node, emit: Emit, p: dict) -> NodeSource:
