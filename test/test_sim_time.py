@@ -263,7 +263,7 @@ def test_psd_driver_on_sim_time_samples_at_its_rate_per_sim_second(ros, cell, wh
 def test_a_sim_timebase_of_a_node_stops_when_the_node_leaves_sim_time(ros):
     """use_sim_time set false: until the source has its new timebase, the old one says 'not started'
     rather than read the system clock as sim time (a jump of decades: every sample in it dropped)."""
-    from dual_psd_calib.nodes.spot_sources import node_timebase
+    from dual_psd_calib.nodes.common import node_timebase
 
     node = ros.node
     assert node.set_parameters([Parameter("use_sim_time", value=True)])[0].successful

@@ -139,7 +139,7 @@ class AimerNode(CalibNode):
             apply=self._apply_parameters, validate=self._validate_parameters)
 
         # Ages, timeouts and the command stream's pace: the steady clock, or sim time (use_sim_time).
-        self.time = self._make_timebase()
+        self.time = common.node_timebase(self)
         self.add_post_set_parameters_callback(self._clock_changed)
         self._cond = threading.Condition()
         self._q: np.ndarray | None = None
@@ -246,17 +246,11 @@ class AimerNode(CalibNode):
 
     # -- time -----------------------------------------------------------------------------
 
-    def _make_timebase(self) -> Timebase:
-        if self.get_parameter("use_sim_time").value:
-            clock = self.get_clock()
-            return Timebase(lambda: clock.now().nanoseconds, sim=True)
-        return Timebase.steady()
-
     def _clock_changed(self, params) -> None:
         """use_sim_time set at run time: rclpy switched the node's clock; from the next wait on, this one.
         (Arrival times taken on the other clock look stale until new messages come.)"""
         if any(p.name == "use_sim_time" for p in params):
-            self.time = self._make_timebase()
+            self.time = common.node_timebase(self)
 
     def _stop_reason(self) -> str:
         """Why a wait must end now ('' = it goes on): the node shuts down, or a cancel came while sim

@@ -21,6 +21,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from ..core.timebase import Timebase
 from ..errors import CalibError, InputError, one_line
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
@@ -307,6 +308,18 @@ class Diagnostics:
                 level=bytes([level]) if isinstance(level, int) else level, name=name, message=text,
                 hardware_id=self._hw, values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()]))
         self._pub.publish(msg)
+
+
+def node_timebase(node: Node) -> Timebase:
+    """The node's clock as a timebase: sim time with use_sim_time:=true, else the steady clock.
+
+    The sim timebase reads 0 (not started) once the node's clock is off sim time: use_sim_time set false
+    at run time, until the post-set callback replaces it (read as sim time, the system clock would be a
+    jump of decades)."""
+    if node.get_parameter("use_sim_time").value:
+        clock = node.get_clock()
+        return Timebase(lambda: clock.now().nanoseconds if clock.ros_time_is_active else 0, sim=True)
+    return Timebase.steady()
 
 
 def take_waiting(sub) -> list[tuple]:

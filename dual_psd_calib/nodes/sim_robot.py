@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core.joint_state import JointStateError, JointStateMap
-from ..core.timebase import StepPacer, Timebase
+from ..core.timebase import StepPacer
 from ..errors import InputError
 from ..sim.robot_sim import EncoderModel, JointFollower
 from ..sim.simcell import load_cell
@@ -88,7 +88,7 @@ class SimRobot(CalibNode):
 
         self.dt = 1.0 / p["rate_hz"]
         # Motion, the command stream's pace and the publish rate: on the steady clock, or sim time.
-        self.time = self._make_timebase()
+        self.time = common.node_timebase(self)
         self._pacer = StepPacer(self.dt, MAX_CATCH_UP_STEPS)
         self.add_post_set_parameters_callback(self._clock_changed)
         self.n_received = self.n_rejected = self.n_clamped = self.n_too_far = 0
@@ -205,17 +205,11 @@ class SimRobot(CalibNode):
             self._clamped()
 
     # ------------------------------------------------------------ simulation
-    def _make_timebase(self) -> Timebase:
-        if self.get_parameter("use_sim_time").value:
-            clock = self.get_clock()
-            return Timebase(lambda: clock.now().nanoseconds, sim=True)
-        return Timebase.steady()
-
     def _clock_changed(self, params) -> None:
         """use_sim_time set at run time: rclpy switched the node's clock; the arm goes on from where it
         is, on the new one (times taken on the old one mean nothing on it)."""
         if any(p.name == "use_sim_time" for p in params):
-            self.time = self._make_timebase()
+            self.time = common.node_timebase(self)
             self._pacer.restart()
             self._last_command = None
             self._last_diag = (self.time.now_s(), self._n_published, *self._last_diag[2:])

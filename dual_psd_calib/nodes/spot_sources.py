@@ -37,6 +37,7 @@ from .common import (
     ParameterTable,
     declare_table,
     declared,
+    node_timebase,
     value_problem,
 )
 
@@ -120,18 +121,6 @@ def node_clock_ns(node: Node) -> Callable[[], int]:
     """The node's clock [ns]: sim time with use_sim_time:=true, else the system clock."""
     clock = node.get_clock()
     return lambda: clock.now().nanoseconds
-
-
-def node_timebase(node: Node) -> Timebase:
-    """The node's clock as a timebase: sim time with use_sim_time:=true, else the steady clock.
-
-    The sim timebase reads 0 (not started) once the node's clock is off sim time: use_sim_time set false
-    at run time, until the post-set callback replaces it (read as sim time, the system clock would be a
-    jump of decades)."""
-    if node.get_parameter("use_sim_time").value:
-        clock = node.get_clock()
-        return Timebase(lambda: clock.now().nanoseconds if clock.ros_time_is_active else 0, sim=True)
-    return Timebase.steady()
 
 
 class NodeSource:
