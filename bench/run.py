@@ -170,7 +170,7 @@ def _print_campaign(campaign) -> None:
           f"moves x (settle {tm['settle_s']:g} s + measure {tm['measure_s']:g} s) + poses x record "
           f"{tm['record_s']:g} s")
     for c in campaign:
-        what = f"  {c['velocity_scale']:4g} {'predicted' if c['predict_moves'] else 'walked (former)'}"
+        what = f"  {c['velocity_scale']:4g} {'predicted' if c['predict_moves'] else 'walked step-wise'}"
         if not c["ok"]:
             print(f"{what}: FAILED {c['message']}")
             continue
