@@ -95,3 +95,14 @@ def test_cli_report(tmp_path, report, capsys):
     assert "huber" in (tmp_path / "r" / "index.html").read_text()
     assert main(["report", str(bag), "--output", str(tmp_path / "r")]) == 2
     assert "exists already" in capsys.readouterr().err
+
+
+def test_cli_report_refuses_the_options_it_would_not_use(tmp_path, report, capsys):
+    """The page shows an offsets fit: --model-scope full or a reference length are refused, not dropped."""
+    from dual_psd_calib.cli.main import main
+    bag, _, _ = report
+    for extra in (["--model-scope", "full"], ["--reference-length-m", "0.27"]):
+        assert main(["report", str(bag), "--output", str(tmp_path / "r"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert "offsets only" in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "r").exists()

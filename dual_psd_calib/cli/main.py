@@ -279,6 +279,10 @@ def cmd_report(args) -> int:
     from ..core.model import load_model
     from ..report.html import STEPS, write_report
     from .progress import Progress
+    # The page shows an offsets fit; an option it would not use is refused, not silently dropped.
+    if args.model_scope != "offsets" or args.reference_length_m is not None:
+        raise InputError("report fits the joint offsets only: --model-scope full and --reference-length-m are for "
+                         "identify and validate")
     model = load_model(args.model)
     config = _config(args, model)
     with Progress("report", STEPS) as bar:
