@@ -21,7 +21,11 @@ def _graph(ros, cell_path, tmp_path, *, relay: bool, design=None, extra_aimer=()
     ages = ["-p", "joint_states_max_age_s:=1.0", "-p", "spot_max_age_s:=1.0"] if relay else []
     ros.procs.start("recorder", "-p", f"output_dir:={tmp_path / 'bags'}", "-p", "still_tolerance_rad:=4e-5",
                     "-p", "settle_window_s:=0.2", *ages)
-    args = ["-p", "spot_samples:=5", "-p", "record_settle_s:=0.22", "-p", "drift_limit_m:=0.002",
+    # The recorder judges the newest settle window it has heard: behind the relay, on a loaded machine, that
+    # can still be from before the aimer's last servo correction ([off_centre] once at load 7). Longer still
+    # before asking, the relay has caught up.
+    settle = "0.6" if relay else "0.22"
+    args = ["-p", "spot_samples:=5", "-p", f"record_settle_s:={settle}", "-p", "drift_limit_m:=0.002",
             "-p", "max_iterations:=20", "-p", "velocity_scale:=0.2", "-p", "acceleration_scale:=1.0",
             *extra_aimer]
     if design is not None:

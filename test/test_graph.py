@@ -145,8 +145,10 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     ros.procs.start("psd_driver", "-p", "rate_hz:=125.0")
     ros.procs.start("aimer")
     got = _spot_listener(ros)
-    assert ros.spin_until(lambda: any(np.isfinite(x) for _, x, _ in got), 30.0)
-    start = np.array([[x, y] for k, x, y in got[-20:] if k == 1 and np.isfinite(x)]).mean(axis=0)
+    # PSD1's own samples: the two subscriptions are discovered one after the other, PSD2's can come first.
+    psd1 = lambda: [(x, y) for k, x, y in got if k == 1 and np.isfinite(x)]      # noqa: E731
+    assert ros.spin_until(lambda: len(psd1()) >= 10, 30.0), got[-5:]
+    start = np.array(psd1()[-10:]).mean(axis=0)
     assert np.hypot(*start) > 200e-6                       # the operator's start: a few hundred um off
     aim = ros.node.create_client(Trigger, "/aimer/aim")
     res = ros.call(aim, Trigger.Request(), 60.0)
