@@ -140,7 +140,7 @@ class AimerNode(CalibNode):
 
         # Ages, timeouts and the command stream's pace: the steady clock, or sim time (use_sim_time).
         self.time = common.node_timebase(self)
-        self.add_post_set_parameters_callback(self._clock_changed)
+        common.on_clock_change(self, self._clock_changed)
         self._cond = threading.Condition()
         self._q: np.ndarray | None = None
         self._qd = np.zeros(6)
@@ -246,11 +246,10 @@ class AimerNode(CalibNode):
 
     # -- time -----------------------------------------------------------------------------
 
-    def _clock_changed(self, params) -> None:
+    def _clock_changed(self) -> None:
         """use_sim_time set at run time: rclpy switched the node's clock; from the next wait on, this one.
         (Arrival times taken on the other clock look stale until new messages come.)"""
-        if any(p.name == "use_sim_time" for p in params):
-            self.time = common.node_timebase(self)
+        self.time = common.node_timebase(self)
 
     def _stop_reason(self) -> str:
         """Why a wait must end now ('' = it goes on): the node shuts down, or a cancel came while sim

@@ -322,6 +322,13 @@ def node_timebase(node: Node) -> Timebase:
     return Timebase.steady()
 
 
+def on_clock_change(node: Node, callback: Callable[[], None]) -> None:
+    """``callback()`` after ``use_sim_time`` is set at run time: rclpy has switched the node's clock
+    (in its own on-set callback) by then, so the callback reads the clock now in force."""
+    node.add_post_set_parameters_callback(
+        lambda params: callback() if any(p.name == "use_sim_time" for p in params) else None)
+
+
 def take_waiting(sub) -> list[tuple]:
     """Every (message, MessageInfo) waiting on ``sub``, oldest first, taken without spinning: for
     subscriptions nothing spins, read at a display's rate instead of a callback per message."""

@@ -58,6 +58,7 @@ from .common import (
     ParameterTable,
     RuntimeParameters,
     declare_table,
+    on_clock_change,
     run,
 )
 
@@ -166,7 +167,7 @@ class Recorder(CalibNode):
         self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters)
         self._now_ns = self._make_now_ns()
         self.before_clock = 0                        # stream messages not recorded: sim time, no /clock yet
-        self.add_post_set_parameters_callback(self._clock_changed)
+        on_clock_change(self, self._clock_changed)
         self.bag: LiveBag | None = None
         self.bags: list[Path] = []
         self.recorded: list[str] = []                # placement label of each joint set recorded
@@ -241,10 +242,9 @@ class Recorder(CalibNode):
             return lambda: clock.now().nanoseconds
         return time.time_ns
 
-    def _clock_changed(self, params) -> None:
+    def _clock_changed(self) -> None:
         """use_sim_time set at run time: rclpy switched the node's clock; read the one now in force."""
-        if any(p.name == "use_sim_time" for p in params):
-            self._now_ns = self._make_now_ns()
+        self._now_ns = self._make_now_ns()
 
     def _waiting_for_clock(self) -> bool:
         """Sim time, and no /clock yet: the node's clock reads 0, no time to put a message at."""

@@ -90,7 +90,7 @@ class SimRobot(CalibNode):
         # Motion, the command stream's pace and the publish rate: on the steady clock, or sim time.
         self.time = common.node_timebase(self)
         self._pacer = StepPacer(self.dt, MAX_CATCH_UP_STEPS)
-        self.add_post_set_parameters_callback(self._clock_changed)
+        common.on_clock_change(self, self._clock_changed)
         self.n_received = self.n_rejected = self.n_clamped = self.n_too_far = 0
         self.largest_step_rad = 0.0              # largest distance of a position command from the arm
         self._last_command: tuple[float, np.ndarray] | None = None    # (time [s], set point)
@@ -205,14 +205,13 @@ class SimRobot(CalibNode):
             self._clamped()
 
     # ------------------------------------------------------------ simulation
-    def _clock_changed(self, params) -> None:
+    def _clock_changed(self) -> None:
         """use_sim_time set at run time: rclpy switched the node's clock; the arm goes on from where it
         is, on the new one (times taken on the old one mean nothing on it)."""
-        if any(p.name == "use_sim_time" for p in params):
-            self.time = common.node_timebase(self)
-            self._pacer.restart()
-            self._last_command = None
-            self._last_diag = (self.time.now_s(), self._n_published, *self._last_diag[2:])
+        self.time = common.node_timebase(self)
+        self._pacer.restart()
+        self._last_command = None
+        self._last_diag = (self.time.now_s(), self._n_published, *self._last_diag[2:])
 
     def _tick(self) -> None:
         if not self.time.started():            # sim time before the first /clock: nothing to step by

@@ -38,6 +38,7 @@ from .common import (
     declare_table,
     declared,
     node_timebase,
+    on_clock_change,
     value_problem,
 )
 
@@ -194,12 +195,10 @@ def sim_source(node: Node, emit: Emit, extra_runtime: frozenset[str] = frozenset
                              lambda m: source.on_joint_state(m.name, m.position), STREAM_IN)
     ns = NodeSource(node, source, extra_runtime, time=tb)
 
-    def clock_changed(params: list[Parameter]) -> None:
-        # use_sim_time set at run time: rclpy has switched the node's clock (in its on-set callback).
-        if any(q.name == "use_sim_time" for q in params):
-            ns.time = node_timebase(node)
-            source.use_timebase(ns.time)
-    node.add_post_set_parameters_callback(clock_changed)
+    def clock_changed() -> None:
+        ns.time = node_timebase(node)
+        source.use_timebase(ns.time)
+    on_clock_change(node, clock_changed)
     return ns
 
 
