@@ -102,14 +102,15 @@ def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, P
     residual of the identification and the sensor model of the aimer.
     """
     o, d, U, Pa, Pb = (np.asarray(a, dtype=float).T for a in (o, d, U, Pa, Pb))
-    f, Jf = line_deviation_cm(o, d, U, np.asarray(E, dtype=float).transpose(1, 2, 0), Pa, Pb,
+    f, Jf = line_deviation_cm(o, d, U, np.asarray(E, dtype=float).transpose(1, 2, 0), np.stack((Pa, Pb)),
                               *((None, None) if Jo is None else (Jo.transpose(1, 2, 0), Jd.transpose(1, 2, 0))))
     return f.T, (None if Jf is None else Jf.transpose(2, 0, 1))
 
 
-def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None, axes=None):
-    """:func:`line_deviation` component-major, the batch last: o, d, U, Pa, Pb (3, N), E (3, 2, N),
-    Jo, Jd (3, k, N) -> f (4, N) and Jf (4, m + k, N) (None without Jo and axes).
+def line_deviation_cm(o, d, U, E, P, Jo=None, Jd=None, axes=None):
+    """:func:`line_deviation` component-major, the batch last: o, d, U (3, N), E (3, 2, N), the two
+    stations' points P (2, 3, N), Jo, Jd (3, k, N) -> f (4, N) and Jf (4, m + k, N) (None without Jo and
+    axes). Both stations in each numpy operation: at a few dozen joint sets its cost is per call.
 
     ``axes`` = (z, p) (3, m, N): the first m columns of Jf are those of turning the beam about the unit
     axes z through the points p (the joints of an arm: do = z x (o - p), dd = z x d), as the triple
@@ -117,13 +118,10 @@ def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None, axes=None):
     both stations instead of two for do and dd).
     """
     du = (d * U).sum(axis=0)
-    f = np.empty((4,) + du.shape)
-    crossings = []
-    for s, Ps in ((0, Pa), (2, Pb)):
-        t = ((Ps - o) * U).sum(axis=0) / du
-        xs = o + t * d
-        f[s:s + 2] = (E * (xs - Ps)[:, None]).sum(axis=0)
-        crossings.append((t, xs))
+    t = ((P - o) * U).sum(axis=1) / du                             # (2, N): along the beam to each station
+    xs = t[:, None] * d
+    xs += o                                                        # the crossings (2, 3, N)
+    f = (E * (xs - P)[:, :, None]).sum(axis=1).reshape((4,) + du.shape)
     if Jo is None and axes is None:
         return f, None
     # (I - d u^T / (d.u)) projected on the plane axes, component-major: E - u (d^T E) / (d.u), (3, 2, N)
@@ -134,11 +132,9 @@ def line_deviation_cm(o, d, U, E, Pa, Pb, Jo=None, Jd=None, axes=None):
     if axes is not None:
         z, p = axes
         A = cross_cm(PE[:, :, None], z[:, None])                   # (3, 2, m, N)
-        for s, (_, xs) in enumerate(crossings):
-            np.einsum("icjn,ijn->cjn", A, xs[:, None] - p, out=Jf[s, :, :m])
+        np.einsum("icjn,sijn->scjn", A, xs[:, :, None] - p, out=Jf[:, :, :m])
     if Jo is not None:
-        for s, (t, _) in enumerate(crossings):
-            np.einsum("icn,ikn->ckn", PE, Jo + t * Jd, out=Jf[s, :, m:])
+        np.einsum("icn,sikn->sckn", PE, Jo + t[:, None, None] * Jd, out=Jf[:, :, m:])
     return f, Jf.reshape((4, m + k) + du.shape)
 
 

@@ -44,6 +44,13 @@ class JointSets:
         object.__setattr__(self, "placements", tuple(self.placements))
         object.__setattr__(self, "joint_names", tuple(self.joint_names))
         object.__setattr__(self, "stamps_ns", tuple(int(s) for s in self.stamps_ns))
+        # Asked at every identification (and the data are frozen): worked out once.
+        labels = tuple(dict.fromkeys(self.placements))
+        lookup = {p: i for i, p in enumerate(labels)}
+        index = np.array([lookup[p] for p in self.placements], dtype=int)
+        index.setflags(write=False)
+        object.__setattr__(self, "_labels", labels)
+        object.__setattr__(self, "_index", index)
 
     def __len__(self) -> int:
         return self.q_rad.shape[0]
@@ -51,12 +58,11 @@ class JointSets:
     @property
     def placement_labels(self) -> tuple[str, ...]:
         """Distinct labels in order of first appearance."""
-        return tuple(dict.fromkeys(self.placements))
+        return self._labels
 
     def placement_index(self) -> np.ndarray:
-        """Index into ``placement_labels`` for every joint set."""
-        lookup = {p: i for i, p in enumerate(self.placement_labels)}
-        return np.array([lookup[p] for p in self.placements], dtype=int)
+        """Index into ``placement_labels`` for every joint set (read-only)."""
+        return self._index
 
     def subset(self, mask: np.ndarray) -> "JointSets":
         idx = np.flatnonzero(np.asarray(mask)) if np.asarray(mask).dtype == bool else np.asarray(mask)

@@ -16,8 +16,8 @@ from .model import LaserMount, RobotModel
 
 
 def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.ndarray:
-    theta = np.asarray(q, dtype=float) + model.theta_home_rad + model.zero_offsets_rad
-    return theta if delta is None else theta + np.asarray(delta, dtype=float)
+    theta = np.asarray(q, dtype=float) + model._theta_zero_rad          # theta_home + zero_offsets
+    return theta if delta is None else theta + delta
 
 
 # The kinematics is computed component-major: the batch is the last, contiguous axis, so every numpy
@@ -27,30 +27,13 @@ def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.nda
 
 def _dh_columns(model: RobotModel, theta_t: np.ndarray) -> np.ndarray:
     """Link transforms of joint angles theta_t (6, N), component-major, without the constant last row
-    (0, 0, 0, 1): (6, 3 rows, 4 columns, N)."""
-    ct, st = np.cos(theta_t), np.sin(theta_t)
-    ca, sa = np.cos(model.alpha_rad)[:, None], np.sin(model.alpha_rad)[:, None]
-    a = model.a_m[:, None]
-    A = np.empty((6, 3, 4, theta_t.shape[-1]))
-    A[:, 0, 0] = ct
-    A[:, 0, 1] = -st * ca
-    A[:, 0, 2] = st * sa
-    A[:, 0, 3] = a * ct
-    A[:, 1, 0] = st
-    A[:, 1, 1] = ct * ca
-    A[:, 1, 2] = -ct * sa
-    A[:, 1, 3] = a * st
-    A[:, 2, 0] = 0.0
-    A[:, 2, 1] = sa
-    A[:, 2, 2] = ca
-    A[:, 2, 3] = model.d_m[:, None]
-    if model.has_beta:
-        # Hayati: A_i <- A_i Ry(beta_i); only the rotation columns x and z change.
-        cb, sb = np.cos(model.beta_rad)[:, None, None], np.sin(model.beta_rad)[:, None, None]
-        x, z = A[:, :, 0].copy(), A[:, :, 2].copy()
-        A[:, :, 0] = x * cb - z * sb
-        A[:, :, 2] = x * sb + z * cb
-    return A
+    (0, 0, 0, 1): (6, 3 rows, 4 columns, N). Linear in cos and sin of theta, with the model's constant
+    parts (``model._dh_basis``): five numpy operations instead of one per matrix entry."""
+    Kc, Ks, K0 = model._dh_basis
+    A = np.cos(theta_t)[:, None] * Kc
+    A += np.sin(theta_t)[:, None] * Ks
+    A += K0
+    return A.reshape(6, 3, 4, -1)
 
 
 def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
@@ -63,13 +46,16 @@ def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
     return out.reshape(theta.shape + (4, 4))
 
 
+_BASE_FRAME = np.eye(4, 3)[:, :, None]           # T_0: axes x, y, z and the origin, component-major
+
+
 def _chain(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
     """Frames T_0 (identity) .. T_6 (flange) of configurations q (..., 6), component-major:
     (7, 4, 3, N) = frame, column (x, y, z axes and origin), coordinate, configuration."""
     A = _dh_columns(model, _theta(model, q, delta).reshape(-1, 6).T)
     n = A.shape[-1]
     F = np.empty((7, 4, 3, n))
-    F[0] = np.eye(4, 3)[:, :, None]
+    F[0] = _BASE_FRAME
     for i in range(6):
         # T_(i+1) = T_i A_i: column j of it is sum_k (column k of T_i) A_i[k, j], plus T_i's origin for j = 3.
         np.einsum("kcn,kjn->jcn", F[i, :3], A[i], out=F[i + 1])
@@ -109,8 +95,10 @@ def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | Non
 
 def _beam_of(F: np.ndarray, mount: LaserMount) -> tuple[np.ndarray, np.ndarray]:
     """Beam origin and direction (3, N) of component-major frames F (from _chain)."""
-    R = F[6, :3]                                          # flange axes (3 columns, 3, N)
-    return F[6, 3] + _combine(mount.origin_m, R), _combine(mount.direction, R)
+    # Both vectors in one pass over the flange axes R (3 columns, 3, N).
+    od = np.einsum("vc,cin->vin", mount._vectors, F[6, :3])
+    od[0] += F[6, 3]
+    return od[0], od[1]
 
 
 def _combine(v: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -64,6 +64,7 @@ class LaserMount:
             raise ModelError("laser mount: origin and direction must be finite, direction non-zero")
         object.__setattr__(self, "origin_m", _frozen(o))
         object.__setattr__(self, "direction", _frozen(d / n))
+        object.__setattr__(self, "_vectors", _frozen(np.stack((self.origin_m, self.direction))))
 
     @classmethod
     def from_params(cls, b1: float = 0.0, b2: float = 0.0, oy_m: float = 0.0, oz_m: float = 0.0) -> "LaserMount":
@@ -77,6 +78,24 @@ class LaserMount:
             raise ModelError("laser mount: beam direction must have a +X component")
         o = self.origin_m - self.origin_m[0] / d[0] * d
         return {"b1": d[1] / d[0], "b2": d[2] / d[0], "oy": float(o[1]), "oz": float(o[2])}
+
+
+def _dh_basis(model: "RobotModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The link transforms' constant parts: A_i = cos(theta_i) Kc_i + sin(theta_i) Ks_i + K0_i (the top
+    3 x 4 of Rz(theta) Tz(d) Tx(a) Rx(alpha) Ry(beta) is linear in cos and sin theta), each (6, 12, 1)
+    (rows x columns flattened; the last axis broadcasts over configurations)."""
+    ca, sa, a, d = np.cos(model.alpha_rad), np.sin(model.alpha_rad), model.a_m, model.d_m
+    Kc, Ks, K0 = np.zeros((3, 6, 3, 4))
+    Kc[:, 0, 0], Kc[:, 0, 3], Kc[:, 1, 1], Kc[:, 1, 2] = 1.0, a, ca, -sa
+    Ks[:, 0, 1], Ks[:, 0, 2], Ks[:, 1, 0], Ks[:, 1, 3] = -ca, sa, 1.0, a
+    K0[:, 2, 1], K0[:, 2, 2], K0[:, 2, 3] = sa, ca, d
+    if model.has_beta:
+        # Hayati: A_i <- A_i Ry(beta_i), a constant rotation on the right: only columns x and z change.
+        cb, sb = np.cos(model.beta_rad)[:, None], np.sin(model.beta_rad)[:, None]
+        for K in (Kc, Ks, K0):
+            x, z = K[:, :, 0].copy(), K[:, :, 2].copy()
+            K[:, :, 0], K[:, :, 2] = x * cb - z * sb, x * sb + z * cb
+    return tuple(_frozen(K.reshape(6, 12, 1)) for K in (Kc, Ks, K0))
 
 
 @dataclass(frozen=True)
@@ -111,6 +130,8 @@ class RobotModel:
                 raise ModelError(f"model {self.name}: '{k}' must have {N_JOINTS} values")
         # Asked at every FK call: the Hayati rotation is skipped (the fast path) when all are 0.
         object.__setattr__(self, "_has_beta", bool(np.any(self.beta_rad != 0.0)))
+        object.__setattr__(self, "_dh_basis", _dh_basis(self))
+        object.__setattr__(self, "_theta_zero_rad", _frozen(self.theta_home_rad + self.zero_offsets_rad))
         if len(self.joint_names) != N_JOINTS or len(set(self.joint_names)) != N_JOINTS:
             raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
         if not (self.lower_rad < self.upper_rad).all():
