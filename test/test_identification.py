@@ -238,10 +238,14 @@ def test_one_set_of_identification_options_for_cli_and_service():
 # ---------------------------------------------------------------- the fast paths against plain numpy
 
 
-def test_whitening_equals_inverse_cholesky():
-    from dual_psd_calib.core.identification import _whitening
+@pytest.mark.parametrize("n", [5, 47, 48, 200])
+def test_whitening_equals_inverse_cholesky(n):
+    """Both ways of computing it (numpy's batched LAPACK below _LAPACK_WHITENING_MAX_N joint sets, written
+    out above) equal numpy's inverse Cholesky factor."""
+    from dual_psd_calib.core.identification import _LAPACK_WHITENING_MAX_N, _whitening
+    assert 5 < _LAPACK_WHITENING_MAX_N <= 200
     rng = np.random.default_rng(3)
-    J = rng.normal(size=(4, 6, 50)) * 1e-3
+    J = rng.normal(size=(4, 6, n)) * 1e-3
     C = 4e-12 * np.eye(4)[:, :, None] + 3e-10 * np.einsum("ikn,jkn->ijn", J, J)
     W = _whitening(C)
     ref = np.linalg.inv(np.linalg.cholesky(C.transpose(2, 0, 1)))
@@ -290,8 +294,8 @@ def test_line_deviation_axes_columns_equal_the_beam_jacobian_form():
     p = rng.normal(size=(3, 6, n))
     Jo = np.cross(z, o[:, None] - p, axis=0)
     Jd = np.cross(z, np.broadcast_to(d[:, None], z.shape), axis=0)
-    f_ref, J_ref = line_deviation_cm(o, d, U, E, Pa, Pb, Jo, Jd)
-    f, J = line_deviation_cm(o, d, U, E, Pa, Pb, Jo[:, 4:], Jd[:, 4:], axes=(z, p))
+    f_ref, J_ref = line_deviation_cm(o, d, U, E, np.stack((Pa, Pb)), Jo, Jd)
+    f, J = line_deviation_cm(o, d, U, E, np.stack((Pa, Pb)), Jo[:, 4:], Jd[:, 4:], axes=(z, p))
     np.testing.assert_array_equal(f, f_ref)
     assert J.shape == (4, 8, n)
     np.testing.assert_allclose(J[:, :6], J_ref, rtol=0, atol=1e-13 * np.abs(J_ref).max())

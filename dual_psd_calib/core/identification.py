@@ -248,14 +248,14 @@ class IdentificationResult:
 
 class _Frames:
     """The stations of each placement, (15, K): line direction u (3), in-plane basis E (3 x 2, row-major),
-    station points Pa, Pb (3 each); ``per_set`` has (u, E (3, 2, N), Pa, Pb) gathered to each joint set,
-    component-major (what the residual uses)."""
+    station points Pa, Pb (3 each); ``per_set`` has (u, E (3, 2, N), the station points (2, 3, N)) gathered
+    to each joint set, component-major (what the residual uses)."""
 
     __slots__ = ("placements", "per_set")
 
     def __init__(self, placements: np.ndarray, gathered: np.ndarray):
         self.placements = placements
-        self.per_set = (gathered[:3], gathered[3:9].reshape(3, 2, -1), gathered[9:12], gathered[12:])
+        self.per_set = (gathered[:3], gathered[3:9].reshape(3, 2, -1), gathered[9:].reshape(2, 3, -1))
 
 
 class _Problem:
@@ -369,10 +369,17 @@ class _Problem:
         return o.T, d.T, None if Jx is None else tuple(np.moveaxis(a, -1, 0) for a in Jx)
 
 
+# Below this many joint sets numpy's batched cholesky and inv (a few calls, each costing per call) are
+# faster than the whitening written out over all N (some 40 operations, each costing per element).
+_LAPACK_WHITENING_MAX_N = 48
+
+
 def _whitening(C: np.ndarray) -> np.ndarray:
     """The lower-triangular W with W C W^T = I of symmetric positive definite C (4, 4, N): the inverse
     of its Cholesky factor, written out over all N at once (numpy's batched cholesky and inv take ten
-    times longer at 10 000 joint sets)."""
+    times longer at 10 000 joint sets; below _LAPACK_WHITENING_MAX_N they take less)."""
+    if C.shape[-1] < _LAPACK_WHITENING_MAX_N:
+        return np.linalg.inv(np.linalg.cholesky(C.transpose(2, 0, 1))).transpose(1, 2, 0)
     # Cholesky factor L, column by column.
     l00 = np.sqrt(C[0, 0])
     l10, l20, l30 = C[1, 0] / l00, C[2, 0] / l00, C[3, 0] / l00
@@ -692,6 +699,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
     lm_steps = 0
     w_at = noise_weights = None
     dec = None
+    last = None                  # (|what the linear model missed|, |step|) of the last Gauss-Newton step
     while True:
         # Linearise at x. The last linearisation is also the one the covariance and the report are
         # computed from.
@@ -717,6 +725,17 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             step = _gn_step(J, r, config.rank_tolerance, dec)
         else:
             step = _lm_step(J, r, mu)
+        if dec is not None and _settled(dec, step, last, config):
+            # Converged: the step that would follow is bounded below step_tolerance by the curvature the
+            # last step showed. The residual at x + step is this one moved along J: what that leaves out
+            # is of the order of that bound. Saves the beams and residual of one more point.
+            if progress is not None:
+                progress(it, cost)
+            x = x + step
+            r, e, ells = problem.moved((r, J, e, ells), J, step)
+            history.append(_sumsq(r))
+            converged = True
+            break
         tried = None
         if mu == 0 and abs(step).max() < _TRUST_STEP:
             pass        # a Gauss-Newton step this small is safe to take without a line search
@@ -736,6 +755,9 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 break           # no step lowers the cost: stuck, reported as not converged
         if progress is not None:
             progress(it, cost)
+        # The curvature this step showed, for judging the next one (a Gauss-Newton step only).
+        last = (math.sqrt(_sumsq(tried[0] - r - J @ step)), math.sqrt(_sumsq(step))) \
+            if dec is not None and tried is not None else None
         nxt, tried = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if dec is not None \
             else (None, tried)
         if nxt is not None and abs(nxt).max() < config.step_tolerance:
@@ -754,6 +776,35 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                    dec)
 
 
+# How much more the next step may be than the curvature of the last step predicts (the second derivative
+# along this step's direction is not the one along the last's).
+_CURVATURE_MARGIN = 100.0
+
+
+def _well_posed(dec) -> bool:
+    """A J neither near rank deficiency nor with a nearly dead column (see _next_step)."""
+    s, _, scale = dec[:3]
+    return bool(s[-1] > _NORMAL_EQUATIONS_MIN_SV * s[0] and scale.min() > _DEAD_COLUMN * scale.max())
+
+
+def _settled(dec, step, last, config) -> bool:
+    """Whether the step that would follow ``step`` is bounded below step_tolerance, from the last step.
+
+    What the linear model misses along a step grows as its square: the last Gauss-Newton step left
+    |rho| = |r(x' + s') - r' - J' s'| for |s'|, so this one leaves about |rho| (|step| / |s'|)^2, and the
+    step that would correct it is at most that over J's smallest singular value (s_min min(scale) bounds
+    it from below). Judged only where _next_step would judge: |step| within one sigma, J well posed.
+    """
+    if last is None or not _well_posed(dec) or not (abs(step) <= _std_of(dec, config.rank_tolerance)).all():
+        return False
+    rho, size = last
+    s, _, scale = dec[:3]
+    if not size > 0:
+        return False
+    bound = rho * (math.sqrt(_sumsq(step)) / size) ** 2 / (float(s[-1]) * float(scale.min()))
+    return _CURVATURE_MARGIN * bound < config.step_tolerance
+
+
 def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     """The Gauss-Newton step that would follow ``step``, without linearising again (from the residual at
     x + step, ``tried`` or evaluated here), or None when it cannot be predicted so; and ``tried``.
@@ -769,7 +820,7 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     the solution itself: the residual left at x makes a column such as delta_1's look observable).
     """
     s, Vt, scale = dec[:3]
-    if not (s[-1] > _NORMAL_EQUATIONS_MIN_SV * s[0] and scale.min() > _DEAD_COLUMN * scale.max()):
+    if not _well_posed(dec):
         return None, tried
     std = _std_of(dec, config.rank_tolerance)
     if not (abs(step) <= std).all():
