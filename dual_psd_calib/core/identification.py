@@ -415,6 +415,7 @@ class _Symmetric(_Problem):
         self._dev = None
         self._S = None             # (Lam, the inverse of its sum over each placement)
         self._derivatives = None   # d e / d x (4, n_x, N) and d lines / d x (K, 4, n_x) at the last linearisation
+        self._station_offsets = np.array(config.station_offsets_m)[:, None]       # (2, 1): a, b
 
     def _group_sum(self, A: np.ndarray) -> np.ndarray:
         """Sums over each placement of a component-major array (..., N) -> (..., K)."""
@@ -426,7 +427,6 @@ class _Symmetric(_Problem):
     def frame(self, x: np.ndarray):
         """Per placement: line direction u, in-plane basis E and the two station points."""
         o, d, *_ = self.beams(x, jac=False)
-        a_off, b_off = self.config.station_offsets_m
         sums = self._group_sum(np.concatenate((d, o)))                 # (6, K)
         u = sums[:3] / np.sqrt((sums[:3] * sums[:3]).sum(axis=0))
         c0 = sums[3:] / self.counts
@@ -436,8 +436,7 @@ class _Symmetric(_Problem):
         per = np.empty((15, len(self.counts)))
         per[:3] = u
         per[3:9] = perpendicular_basis(u.T).transpose(1, 2, 0).reshape(6, -1)
-        per[9:12] = c0 + (s_max + a_off) * u
-        per[12:] = c0 + (s_max + b_off) * u
+        per[9:].reshape(2, 3, -1)[:] = c0 + (s_max + self._station_offsets)[:, None] * u     # Pa, Pb
         return _Frames(per, per[:, self.gi])
 
     def _deviations(self, x, fr, want_jac):
@@ -502,9 +501,8 @@ class _Symmetric(_Problem):
     def lines_of(self, fr, ell):
         """Each placement's line, from its parameters ell (K, 4): points (K, 3) and unit directions (K, 3)."""
         E = fr.placements[3:9].reshape(3, 2, -1)
-        a = (fr.placements[9:12] + (E * ell.T[:2]).sum(axis=1)).T
-        b = (fr.placements[12:] + (E * ell.T[2:]).sum(axis=1)).T
-        return a, unit(b - a)
+        ab = fr.placements[9:].reshape(2, 3, -1) + (E * ell.T.reshape(2, 1, 2, -1)).sum(axis=2)    # (2, 3, K)
+        return ab[0].T, unit((ab[1] - ab[0]).T)
 
 
 class _Paper(_Problem):
@@ -634,7 +632,9 @@ def _singular_values(J: np.ndarray, H: np.ndarray | None = None) -> np.ndarray:
 
 def _rank(s, rank_tol) -> int:
     """How many of the (descending) singular values s are kept: those above rank_tol times the largest."""
-    return int(np.count_nonzero(s > rank_tol * s[0])) if s.size and s[0] > 0 else 0
+    if not (s.size and s[0] > 0):
+        return 0
+    return len(s) if s[-1] > rank_tol * s[0] else int(np.count_nonzero(s > rank_tol * s[0]))
 
 
 def _gn_step(J, r, rank_tol, dec=None):
@@ -725,7 +725,9 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             step = _gn_step(J, r, config.rank_tolerance, dec)
         else:
             step = _lm_step(J, r, mu)
-        if dec is not None and _settled(dec, step, last, config):
+        # Within one sigma of a well-posed J, the fit may end without linearising again (see _next_step).
+        within = dec is not None and _well_posed(dec) and bool((abs(step) <= _std_of(dec, config.rank_tolerance)).all())
+        if within and _settled(dec, step, last, config):
             # Converged: the step that would follow is bounded below step_tolerance by the curvature the
             # last step showed. The residual at x + step is this one moved along J: what that leaves out
             # is of the order of that bound. Saves the beams and residual of one more point.
@@ -750,7 +752,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 mu = 1e-3 if mu == 0 else mu * 10
                 lm_steps += 1
                 step = _lm_step(J, r, mu)
-                dec = None
+                dec, within = None, False
             else:
                 break           # no step lowers the cost: stuck, reported as not converged
         if progress is not None:
@@ -758,7 +760,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         # The curvature this step showed, for judging the next one (a Gauss-Newton step only).
         last = (math.sqrt(_sumsq(tried[0] - r - J @ step)), math.sqrt(_sumsq(step))) \
             if dec is not None and tried is not None else None
-        nxt, tried = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if dec is not None \
+        nxt, tried = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if within \
             else (None, tried)
         if nxt is not None and abs(nxt).max() < config.step_tolerance:
             # Converged without the linearisation that would confirm it; J and the covariance are this
@@ -793,9 +795,9 @@ def _settled(dec, step, last, config) -> bool:
     What the linear model misses along a step grows as its square: the last Gauss-Newton step left
     |rho| = |r(x' + s') - r' - J' s'| for |s'|, so this one leaves about |rho| (|step| / |s'|)^2, and the
     step that would correct it is at most that over J's smallest singular value (s_min min(scale) bounds
-    it from below). Judged only where _next_step would judge: |step| within one sigma, J well posed.
+    it from below). Asked only where _next_step would judge: |step| within one sigma, J well posed.
     """
-    if last is None or not _well_posed(dec) or not (abs(step) <= _std_of(dec, config.rank_tolerance)).all():
+    if last is None:
         return False
     rho, size = last
     s, _, scale = dec[:3]
@@ -818,13 +820,9 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     linearisation, change by a fraction ~ the step of what they are, and can move the minimum by more),
     and a J near rank deficiency or with a nearly dead column (what is identifiable is then decided at
     the solution itself: the residual left at x makes a column such as delta_1's look observable).
+    Asked only for a step within one sigma of a well-posed J (``within`` in identify).
     """
     s, Vt, scale = dec[:3]
-    if not _well_posed(dec):
-        return None, tried
-    std = _std_of(dec, config.rank_tolerance)
-    if not (abs(step) <= std).all():
-        return None, tried
     if tried is None:
         tried = problem.evaluate(x + step, frames, weights, want_jac=False)
     k = _rank(s, config.rank_tolerance)
@@ -924,7 +922,8 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
     if config.method == "symmetric" and e is not None:
         # Whitened by the noise model alone (not the loss's weights): comparable across losses.
         W = noise_weights[1]
-        norms = np.linalg.norm(np.einsum("ijn,nj->ni", W, e), axis=1)
+        z = np.einsum("ijn,nj->ni", W, e)
+        norms = np.sqrt(np.einsum("ni,ni->n", z, z))
         rweights = robust_weights(norms, config.loss, config.loss_scale)
         outliers = np.flatnonzero(norms > config.outlier_threshold).tolist()
         if outliers and config.weighted:
