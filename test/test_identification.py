@@ -392,3 +392,53 @@ def test_ending_on_the_predicted_step_is_a_minimum(cell, mount):
     cov = np.linalg.inv(J.T @ J)
     assert (np.abs(cov - res.covariance) / np.outer(res.std, res.std)).max() < 1e-5
     assert abs(float(r @ r) - res.cost_history[-1]) < 1e-6 * res.cost_history[-1]
+
+
+@pytest.mark.parametrize("seed", [11, 21, 33])
+def test_a_fit_ends_without_its_last_point_only_where_the_curvature_bounds_the_next_step(cell, seed, monkeypatch):
+    """The early stop (the next step bounded below step_tolerance by the curvature the previous step
+    showed) saves the beams of one point, and ends where the fit that evaluates that point ends: to
+    1e-12 rad, far below step_tolerance's 1e-10, its residuals (moved along J instead of evaluated) within
+    1e-8 of the noise. With the bound made useless (an infinite margin), the fit evaluates that point and
+    predicts its next step as before."""
+    import dual_psd_calib.core.identification as ident
+    from dual_psd_calib.core import kinematics
+    data = simulate_campaign(cell, np.random.default_rng(seed)).joint_sets
+    chains = []
+    chain = kinematics._chain
+    monkeypatch.setattr(kinematics, "_chain", lambda *a: chains.append(1) or chain(*a))
+    early = identify(cell.model, data)
+    n_early, chains[:] = len(chains), []
+    monkeypatch.setattr(ident, "_CURVATURE_MARGIN", float("inf"))
+    full = identify(cell.model, data)
+    assert early.ok and full.ok and early.iterations == full.iterations
+    # One forward kinematics per linearisation, one per line-search point: the early stop has one fewer.
+    assert n_early == len(chains) - 1 == early.iterations
+    assert np.abs(early.values - full.values).max() < 1e-12
+    np.testing.assert_allclose(early.std, full.std, rtol=1e-9)
+    assert np.abs(early.residuals_m - full.residuals_m).max() < 1e-8 * early.residual_rms_m
+
+
+def test_the_curvature_bound_needs_a_previous_step_and_scales_with_the_step_squared():
+    """_settled: no previous Gauss-Newton step, no judgement; the bound is |rho| (|step| / |s'|)^2 over
+    J's smallest singular value (of the scaled J, times the smallest column scale), times the margin."""
+    from dual_psd_calib.core.identification import _CURVATURE_MARGIN, _decomposition, _settled
+    rng = np.random.default_rng(2)
+    J = rng.normal(size=(40, 5)) * [1.0, 2.0, 0.5, 1.0, 3.0]
+    dec = _decomposition(J, rng.normal(size=40))
+    cfg = IdentificationConfig()
+    step = np.full(5, 1e-7)
+    assert not _settled(dec, step, None, cfg)
+    s_min = dec[0][-1] * dec[2].min()
+    # rho that makes the bound exactly step_tolerance / margin for |s'| = 1e-3:
+    rho = cfg.step_tolerance / _CURVATURE_MARGIN * s_min * (1e-3 / np.linalg.norm(step)) ** 2
+    assert _settled(dec, step, (0.99 * rho, 1e-3), cfg)
+    assert not _settled(dec, step, (1.01 * rho, 1e-3), cfg)
+    assert not _settled(dec, 2 * step, (0.99 * rho, 1e-3), cfg)     # twice the step: four times the bound
+    assert not _settled(dec, step, (0.0, 0.0), cfg)                  # no previous step size: no judgement
+    # A J so stiff that any such step bound passes: settled only while the residual moved along J to the
+    # end leaves less than 1e-6 of the noise out (rho (|step| / |s'|)^2, whitened units).
+    stiff = _decomposition(J * 1e12, rng.normal(size=40))
+    per_rho = (np.linalg.norm(step) / 1e-3) ** 2
+    assert _settled(stiff, step, (0.5e-6 / per_rho, 1e-3), cfg)
+    assert not _settled(stiff, step, (2e-6 / per_rho, 1e-3), cfg)

@@ -730,7 +730,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         if within and _settled(dec, step, last, config):
             # Converged: the step that would follow is bounded below step_tolerance by the curvature the
             # last step showed. The residual at x + step is this one moved along J: what that leaves out
-            # is of the order of that bound. Saves the beams and residual of one more point.
+            # is below 1e-6 of the noise (_settled). Saves the beams and residual of one more point.
             if progress is not None:
                 progress(it, cost)
             x = x + step
@@ -781,6 +781,8 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
 # How much more the next step may be than the curvature of the last step predicts (the second derivative
 # along this step's direction is not the one along the last's).
 _CURVATURE_MARGIN = 100.0
+# What the residual moved along J to the end of the fit may leave out, in units of the noise.
+_MOVED_RESIDUAL_MAX = 1e-6
 
 
 def _well_posed(dec) -> bool:
@@ -803,8 +805,10 @@ def _settled(dec, step, last, config) -> bool:
     s, _, scale = dec[:3]
     if not size > 0:
         return False
-    bound = rho * (math.sqrt(_sumsq(step)) / size) ** 2 / (float(s[-1]) * float(scale.min()))
-    return _CURVATURE_MARGIN * bound < config.step_tolerance
+    missed = rho * (math.sqrt(_sumsq(step)) / size) ** 2           # whitened: the noise is 1
+    bound = missed / (float(s[-1]) * float(scale.min()))
+    # The residual the fit then reports is this one moved along J: it leaves ``missed`` out.
+    return _CURVATURE_MARGIN * bound < config.step_tolerance and missed < _MOVED_RESIDUAL_MAX
 
 
 def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
