@@ -43,14 +43,41 @@ def median_time(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
+def paired_ratios(ours, baseline, rounds: int, ours_repeats: int) -> dict:
+    """The baseline's time over ours, measured in turns: each round times one baseline run, then the
+    median of ``ours_repeats`` of ours (ours is ~20x shorter), so that both see the same machine; the
+    ratio of each round, and their median and range. On a shared machine the load changes between
+    seconds: timing all of one and then all of the other let that change land in the ratio."""
+    ours(), baseline()                       # warm-up (imports, caches)
+    t_ours, t_base, ratios = [], [], []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        baseline()
+        t_base.append(time.perf_counter() - t)
+        times = []
+        for _ in range(ours_repeats):
+            t = time.perf_counter()
+            ours()
+            times.append(time.perf_counter() - t)
+        t_ours.append(statistics.median(times))
+        ratios.append(t_base[-1] / t_ours[-1])
+    return {"ours_s": statistics.median(t_ours), "baseline_s": statistics.median(t_base),
+            "ratio": statistics.median(ratios), "ratio_min": min(ratios), "ratio_max": max(ratios),
+            "rounds": rounds}
+
+
 def bench_solver(cell) -> dict:
     data = simulate_campaign(cell, np.random.default_rng(11)).joint_sets
-    t_ours, res = median_time(lambda: identify(cell.model, data), 50)
+    res = identify(cell.model, data)
     reduced, full, n_lines = residual_functions(cell.model, data)
     x0 = np.zeros(5)
     opts = dict(method="trf", jac="2-point", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
-    t_red, sol_red = median_time(lambda: least_squares(reduced, x0, **opts), 10)
-    t_full, sol_full = median_time(lambda: least_squares(full, np.zeros(5 + n_lines), **opts), 10)
+    sol_red = least_squares(reduced, x0, **opts)
+    sol_full = least_squares(full, np.zeros(5 + n_lines), **opts)
+    pair_full = paired_ratios(lambda: identify(cell.model, data),
+                              lambda: least_squares(full, np.zeros(5 + n_lines), **opts), 20, 9)
+    pair_red = paired_ratios(lambda: identify(cell.model, data), lambda: least_squares(reduced, x0, **opts), 10, 5)
+    t_ours, t_full, t_red = pair_full["ours_s"], pair_full["baseline_s"], pair_red["baseline_s"]
     # The scipy runs minimise with frames/weights frozen at the nominal model; ours
     # re-weights every iteration. Compare solutions at the same weighting too:
     reduced_at, _, _ = residual_functions(cell.model, data, at=res.values)
@@ -66,7 +93,10 @@ def bench_solver(cell) -> dict:
         "scipy_fd_reduced_s": t_red, "scipy_fd_reduced_nfev": int(sol_red.nfev),
         "scipy_fd_reduced_njev": int(sol_red.njev),
         "scipy_fd_reduced_evaluations": int(sol_red.nfev) + int(sol_red.njev) * 5,
-        "ratio_vs_full": t_full / t_ours, "ratio_vs_reduced": t_red / t_ours,
+        # Median of the paired rounds' ratios, with their range (see paired_ratios).
+        "ratio_vs_full": pair_full["ratio"], "ratio_vs_full_min": pair_full["ratio_min"],
+        "ratio_vs_full_max": pair_full["ratio_max"], "ratio_rounds": pair_full["rounds"],
+        "ratio_vs_reduced": pair_red["ratio"],
         "max_solution_diff_rad_full": float(np.abs(sol_full.x[:5] - res.values).max()),
         "max_solution_diff_rad_reduced": float(np.abs(sol_red.x - res.values).max()),
         "max_solution_diff_rad_same_weights": float(np.abs(sol_same.x - res.values).max()),
@@ -136,7 +166,9 @@ def _print_solver_summary(s, scaling) -> None:
 
 
 def _print_solver(s) -> None:
-    print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (median)")
+    print(f"identification, {s['n_placements']} placements x 9 = {s['n_joint_sets']} joint sets (medians of "
+          f"{s['ratio_rounds']} rounds, each one scipy run and then ours; ratio range "
+          f"{s['ratio_vs_full_min']:.1f}-{s['ratio_vs_full_max']:.1f}x)")
     print(f"  ours (analytic GN, lines eliminated)   {s['ours_s'] * 1e3:9.2f} ms  {s['ours_iterations']} iterations")
     for key, what in (("full", "lines as unknowns (17 par.)"), ("reduced", "lines eliminated (5 par.)  ")):
         print(f"  scipy FD, {what}  {s[f'scipy_fd_{key}_s'] * 1e3:9.2f} ms  {s[f'scipy_fd_{key}_evaluations']:4d} "
