@@ -442,3 +442,18 @@ def test_the_curvature_bound_needs_a_previous_step_and_scales_with_the_step_squa
     per_rho = (np.linalg.norm(step) / 1e-3) ** 2
     assert _settled(stiff, step, (0.5e-6 / per_rho, 1e-3), cfg)
     assert not _settled(stiff, step, (2e-6 / per_rho, 1e-3), cfg)
+
+
+def test_eigh_through_lapack_is_numpys():
+    """_eigh (LAPACK's dsyevd called directly) gives numpy's eigenvalues and, up to sign, eigenvectors."""
+    from dual_psd_calib.core.identification import _eigh
+    rng = np.random.default_rng(6)
+    for n in (1, 5, 21):
+        A = rng.normal(size=(n, n))
+        A = A @ A.T + np.diag(np.logspace(-8, 2, n))
+        w, V = _eigh(A)
+        w_ref, V_ref = np.linalg.eigh(A)
+        np.testing.assert_allclose(w, w_ref, rtol=1e-12, atol=1e-12 * w_ref.max())
+        np.testing.assert_allclose(np.abs(V.T @ V_ref), np.eye(n), atol=1e-8)
+        np.testing.assert_allclose(_eigh(A, vectors=False), np.linalg.eigvalsh(A), rtol=1e-12,
+                                   atol=1e-12 * w_ref.max())

@@ -605,6 +605,16 @@ def _tdot(J: np.ndarray, r: np.ndarray) -> np.ndarray:
 _NORMAL_EQUATIONS_MIN_SV = 1e-4
 
 
+def _eigh(A: np.ndarray, vectors: bool = True):
+    """np.linalg.eigh (or eigvalsh) of a small symmetric matrix, through LAPACK's dsyevd itself: numpy's
+    wrapper costs more than the decomposition of a 5 x 5 (three of them in a fit of 27 joint sets)."""
+    from scipy.linalg.lapack import dsyevd      # here: importing scipy.linalg costs a node 0.25 s at start
+    w, V, info = dsyevd(A, compute_v=int(vectors))
+    if info != 0:                               # numpy's own path, and its error
+        return np.linalg.eigh(A) if vectors else np.linalg.eigvalsh(A)
+    return (w, V) if vectors else w
+
+
 def _decomposition(J: np.ndarray, r: np.ndarray):
     """The column-scaled J / scale = U diag(s) Vt: returns s, Vt, scale, U^T r and J^T J."""
     # Jacobi column scaling (parameters have different units), floored so that
@@ -613,7 +623,7 @@ def _decomposition(J: np.ndarray, r: np.ndarray):
     scale = np.sqrt(H.diagonal())
     top = scale.max()
     scale = np.maximum(scale, 1e-6 * top if top > 0 else 1.0)
-    w, V = np.linalg.eigh(H / (scale[:, None] * scale))
+    w, V = _eigh(H / (scale[:, None] * scale))
     w, Vt = w[::-1], V.T[::-1]
     if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
         s = np.sqrt(w)
@@ -624,7 +634,7 @@ def _decomposition(J: np.ndarray, r: np.ndarray):
 
 def _singular_values(J: np.ndarray, H: np.ndarray | None = None) -> np.ndarray:
     """Singular values of J, descending (from J^T J where that is accurate, see above)."""
-    w = np.linalg.eigvalsh(_gram(J) if H is None else H)[::-1]
+    w = _eigh(_gram(J) if H is None else H, vectors=False)[::-1]
     if w[0] > 0 and w[-1] > _NORMAL_EQUATIONS_MIN_SV ** 2 * w[0]:
         return np.sqrt(w)
     return np.linalg.svd(J, compute_uv=False)
