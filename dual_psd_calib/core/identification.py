@@ -270,7 +270,8 @@ class _Problem:
         self.data = data
         self.q = data.q_rad
         self.config = config
-        self.est = np.array([_INDEX[p] for p in config.parameters])
+        est = [_INDEX[p] for p in config.parameters]         # (Python ints: the set-up below is per fit)
+        self.est = np.array(est)
         base = np.zeros(len(ALL_PARAMETERS))
         mp = model.laser.params
         for k in ("b1", "b2", "oy", "oz"):
@@ -284,13 +285,13 @@ class _Problem:
         self.sigma_q = config.sigma_q_for(model)
         # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
         # offsets/mount only keep the fast path.
-        self.geometric = bool(self.est.max() >= _N_CORE)
+        self.geometric = max(est) >= _N_CORE
         self._fk = None            # (x, all parameters, frames of the chain, o, d) of the last x
         self._extra_jac = None     # the Jacobians of the parameters other than joint offsets there
         # The estimated parameters that are no joint offset, and each estimated parameter's column in
         # [6 joints | those].
-        self._extra = [int(e) for e in self.est if e >= 6]
-        self._colmap = np.array([e if e < 6 else 6 + self._extra.index(e) for e in self.est])
+        self._extra = [e for e in est if e >= 6]
+        self._colmap = np.array([e if e < 6 else 6 + self._extra.index(e) for e in est])
         # The geometry parameters among those: where they are, and their columns of the 30 DH parameters'.
         self._geometry_at = [j for j, e in enumerate(self._extra) if e >= _N_CORE]
         self._geometry_columns = [e - _N_CORE + 6 for e in self._extra if e >= _N_CORE]
@@ -608,7 +609,8 @@ _NORMAL_EQUATIONS_MIN_SV = 1e-4
 def _eigh(A: np.ndarray, vectors: bool = True):
     """np.linalg.eigh (or eigvalsh) of a small symmetric matrix, through LAPACK's dsyevd itself: numpy's
     wrapper costs more than the decomposition of a 5 x 5 (three of them in a fit of 27 joint sets)."""
-    from scipy.linalg.lapack import dsyevd      # here: importing scipy.linalg costs a node 0.25 s at start
+    # Imported here: importing scipy.linalg costs a node 0.25 s at its start.
+    from scipy.linalg.lapack import dsyevd
     w, V, info = dsyevd(A, compute_v=int(vectors))
     if info != 0:                               # numpy's own path, and its error
         return np.linalg.eigh(A) if vectors else np.linalg.eigvalsh(A)
@@ -851,7 +853,7 @@ def robust_weights(z: np.ndarray, loss: str, scale: float) -> np.ndarray:
         return np.where(z <= scale, 1.0, scale / np.maximum(z, 1e-300))
     if loss == "cauchy":
         return 1.0 / (1.0 + (z / scale) ** 2)
-    return np.ones_like(z)
+    return np.ones(z.shape)
 
 
 def _reweighted(problem: _Problem, x, frames, weights, config):
@@ -939,7 +941,7 @@ def _result(problem: _Problem, x, iterations, converged, history, lin, lm_steps,
         z = np.einsum("ijn,nj->ni", W, e)
         norms = np.sqrt(np.einsum("ni,ni->n", z, z))
         rweights = robust_weights(norms, config.loss, config.loss_scale)
-        outliers = np.flatnonzero(norms > config.outlier_threshold).tolist()
+        outliers = (norms > config.outlier_threshold).nonzero()[0].tolist()
         if outliers and config.weighted:
             data = problem.data
             shown = ", ".join(f"{j + 1} ({data.placements[j]}, {norms[j]:.1f})" for j in outliers[:8])

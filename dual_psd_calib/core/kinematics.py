@@ -27,13 +27,15 @@ def _theta(model: RobotModel, q: np.ndarray, delta: np.ndarray | None) -> np.nda
 
 def _dh_columns(model: RobotModel, theta_t: np.ndarray) -> np.ndarray:
     """Link transforms of joint angles theta_t (6, N), component-major, without the constant last row
-    (0, 0, 0, 1): (6, 3 rows, 4 columns, N). Linear in cos and sin of theta, with the model's constant
-    parts (``model._dh_basis``): five numpy operations instead of one per matrix entry."""
-    Kc, Ks, K0 = model._dh_basis
-    A = np.cos(theta_t)[:, None] * Kc
-    A += np.sin(theta_t)[:, None] * Ks
-    A += K0
-    return A.reshape(6, 3, 4, -1)
+    (0, 0, 0, 1): (6, 3 rows, 4 columns, N). Rows x and y are linear in cos and sin of theta, row z is
+    constant (``model._dh_basis``): a few numpy operations instead of one per matrix entry."""
+    Kc, Ks, row_z = model._dh_basis
+    A = np.empty((6, 3, 4, theta_t.shape[-1]))
+    top = A[:, :2].reshape(6, 8, -1)                 # rows x and y: cos theta Kc + sin theta Ks
+    np.multiply(np.cos(theta_t)[:, None], Kc, out=top)
+    top += np.sin(theta_t)[:, None] * Ks
+    A[:, 2] = row_z                                  # row z does not depend on theta
+    return A
 
 
 def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:

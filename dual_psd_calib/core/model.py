@@ -81,9 +81,10 @@ class LaserMount:
 
 
 def _dh_basis(model: "RobotModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The link transforms' constant parts: A_i = cos(theta_i) Kc_i + sin(theta_i) Ks_i + K0_i (the top
-    3 x 4 of Rz(theta) Tz(d) Tx(a) Rx(alpha) Ry(beta) is linear in cos and sin theta), each (6, 12, 1)
-    (rows x columns flattened; the last axis broadcasts over configurations)."""
+    """The link transforms' constant parts. Rows x and y of the top 3 x 4 of Rz(theta) Tz(d) Tx(a)
+    Rx(alpha) Ry(beta) are cos(theta) Kc + sin(theta) Ks, row z does not depend on theta: Kc and Ks
+    (6, 8, 1) (rows x, y by columns, flattened; the last axis broadcasts over configurations), row z
+    (6, 4, 1)."""
     ca, sa, a, d = np.cos(model.alpha_rad), np.sin(model.alpha_rad), model.a_m, model.d_m
     Kc, Ks, K0 = np.zeros((3, 6, 3, 4))
     Kc[:, 0, 0], Kc[:, 0, 3], Kc[:, 1, 1], Kc[:, 1, 2] = 1.0, a, ca, -sa
@@ -95,7 +96,8 @@ def _dh_basis(model: "RobotModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for K in (Kc, Ks, K0):
             x, z = K[:, :, 0].copy(), K[:, :, 2].copy()
             K[:, :, 0], K[:, :, 2] = x * cb - z * sb, x * sb + z * cb
-    return tuple(_frozen(K.reshape(6, 12, 1)) for K in (Kc, Ks, K0))
+    assert not (Kc[:, 2].any() or Ks[:, 2].any() or K0[:, :2].any())
+    return _frozen(Kc[:, :2].reshape(6, 8, 1)), _frozen(Ks[:, :2].reshape(6, 8, 1)), _frozen(K0[:, 2, :, None])
 
 
 @dataclass(frozen=True)
