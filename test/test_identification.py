@@ -420,28 +420,31 @@ def test_a_fit_ends_without_its_last_point_only_where_the_curvature_bounds_the_n
 
 
 def test_the_curvature_bound_needs_a_previous_step_and_scales_with_the_step_squared():
-    """_settled: no previous Gauss-Newton step, no judgement; the bound is |rho| (|step| / |s'|)^2 over
-    J's smallest singular value (of the scaled J, times the smallest column scale), times the margin."""
+    """_settled: no previous Gauss-Newton step, no judgement; the estimate is |rho| (|step| / |s'|)^2 (the
+    sizes with the columns scaled) over J's smallest singular value (of the scaled J, times the smallest
+    column scale), times the margin."""
     from dual_psd_calib.core.identification import _CURVATURE_MARGIN, _decomposition, _settled
     rng = np.random.default_rng(2)
     J = rng.normal(size=(40, 5)) * [1.0, 2.0, 0.5, 1.0, 3.0]
     dec = _decomposition(J, rng.normal(size=40))
     cfg = IdentificationConfig()
     step = np.full(5, 1e-7)
+    last = np.full(5, 1e-3) * [1.0, -2.0, 1.0, 0.5, 1.0]           # the previous step
     assert not _settled(dec, step, None, cfg)
     s_min = dec[0][-1] * dec[2].min()
-    # rho that makes the bound exactly step_tolerance / margin for |s'| = 1e-3:
-    rho = cfg.step_tolerance / _CURVATURE_MARGIN * s_min * (1e-3 / np.linalg.norm(step)) ** 2
-    assert _settled(dec, step, (0.99 * rho, 1e-3), cfg)
-    assert not _settled(dec, step, (1.01 * rho, 1e-3), cfg)
-    assert not _settled(dec, 2 * step, (0.99 * rho, 1e-3), cfg)     # twice the step: four times the bound
-    assert not _settled(dec, step, (0.0, 0.0), cfg)                  # no previous step size: no judgement
+    ratio = np.linalg.norm(step * dec[2]) / np.linalg.norm(last * dec[2])
+    # rho that makes the estimate exactly step_tolerance / margin:
+    rho = cfg.step_tolerance / _CURVATURE_MARGIN * s_min / ratio ** 2
+    assert _settled(dec, step, (0.99 * rho, last), cfg)
+    assert not _settled(dec, step, (1.01 * rho, last), cfg)
+    assert not _settled(dec, 2 * step, (0.99 * rho, last), cfg)     # twice the step: four times the estimate
+    assert not _settled(dec, step, (0.0, 0 * last), cfg)             # no previous step size: no judgement
     # A J so stiff that any such step bound passes: settled only while the residual moved along J to the
     # end leaves less than 1e-6 of the noise out (rho (|step| / |s'|)^2, whitened units).
     stiff = _decomposition(J * 1e12, rng.normal(size=40))
-    per_rho = (np.linalg.norm(step) / 1e-3) ** 2
-    assert _settled(stiff, step, (0.5e-6 / per_rho, 1e-3), cfg)
-    assert not _settled(stiff, step, (2e-6 / per_rho, 1e-3), cfg)
+    per_rho = (np.linalg.norm(step * stiff[2]) / np.linalg.norm(last * stiff[2])) ** 2
+    assert _settled(stiff, step, (0.5e-6 / per_rho, last), cfg)
+    assert not _settled(stiff, step, (2e-6 / per_rho, last), cfg)
 
 
 def test_eigh_through_lapack_is_numpys():
@@ -457,3 +460,40 @@ def test_eigh_through_lapack_is_numpys():
         np.testing.assert_allclose(np.abs(V.T @ V_ref), np.eye(n), atol=1e-8)
         np.testing.assert_allclose(_eigh(A, vectors=False), np.linalg.eigvalsh(A), rtol=1e-12,
                                    atol=1e-12 * w_ref.max())
+
+
+@pytest.mark.parametrize("weighted", [True, False])
+@pytest.mark.parametrize("mount", [False, True])
+def test_what_the_early_stops_leave_is_far_below_the_1_sigma(cell, weighted, mount):
+    """Both early stops (on the predicted step, on the curvature estimate) judge the next step from this
+    linearisation; they do not see J change along the step where a residual is left, nor the weights and
+    frames re-derived at the next point. What a fresh linearisation at the result still finds: below
+    5e-10 rad (5 x step_tolerance) and 3e-5 of the reported 1-sigma, weighted or not (these seeds: 5e-12
+    to 4e-10 rad; up to 1.4e-5 of the 1-sigma unweighted, 2.4e-6 weighted)."""
+    from dual_psd_calib.core.identification import _gn_step, _Symmetric
+    for seed in (11, 21, 33):
+        data = simulate_campaign(cell, np.random.default_rng(seed)).joint_sets
+        cfg = IdentificationConfig(parameters=MOUNT_PARAMETERS if mount else OFFSET_PARAMETERS, weighted=weighted)
+        res = identify(cell.model, data, cfg)
+        assert res.converged and res.lm_steps == 0
+        p = _Symmetric(cell.model, data, cfg)
+        frames = p.frame(res.values)
+        r, J, *_ = p.evaluate(res.values, frames, p.weights(res.values, frames))
+        left = np.abs(_gn_step(J, r, cfg.rank_tolerance))
+        assert left.max() < 5 * cfg.step_tolerance, (seed, left.max())
+        assert (left < 3e-5 * res.std).all(), (seed, left / res.std)
+
+
+@pytest.mark.parametrize("bad", ["inf", "nan"])
+def test_whitening_of_a_non_finite_covariance_is_not_finite_and_raises_nothing(bad):
+    """A joint set's covariance with an inf in a row and column (an infinite Jacobian entry: a beam along
+    a station plane) or a NaN: a non-finite whitening on both of its ways, nothing raised, so that
+    identify says the residual is not finite."""
+    from dual_psd_calib.core.identification import _whitening
+    for n in (5, 200):
+        C = np.repeat((4e-12 * np.eye(4))[:, :, None], n, axis=2)
+        C[1, :, 2] = C[:, 1, 2] = np.inf if bad == "inf" else np.nan
+        with np.errstate(invalid="ignore"):
+            W = _whitening(C)
+        assert not np.isfinite(W[:, :, 2]).all()
+        assert np.isfinite(np.delete(W, 2, axis=2)).all()

@@ -464,3 +464,12 @@ def test_ik_near_returns_the_unwrapped_branch():
     plain = ik(MODEL, fk(MODEL, q_true))                          # wrapped: joint 6 a turn away
     assert np.min(np.abs(plain - q_true).max(axis=1)) > 1.0
     assert np.min(np.abs(plain - (q_true + [0, 0, 0, 0, 0, 2 * np.pi])).max(axis=1)) < 1e-9
+
+
+@pytest.mark.parametrize("key", ["a_m", "alpha_rad", "d_m", "theta_home_rad"])
+def test_a_model_built_with_a_dh_vector_of_the_wrong_length_is_a_model_error(key):
+    """Built in code (not from YAML, which checks first): a DH vector of 5 values is refused as a
+    ModelError naming it, before anything is derived from it."""
+    model = load_model(config_path("irb120.yaml"))
+    with pytest.raises(ModelError, match=key):
+        dataclasses.replace(model, **{key: getattr(model, key)[:5]})

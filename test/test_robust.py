@@ -79,3 +79,20 @@ def test_config_errors():
         IdentificationConfig(loss="l1")
     with pytest.raises(DataError, match="positive"):
         IdentificationConfig(loss="huber", loss_scale=0.0)
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_a_robust_fit_ends_where_its_weights_reweighted_there_leave_no_step(cell, campaign, loss):
+    """With a robust loss the next point re-derives the weights from its residuals, so the fit may not
+    end on a step predicted with this point's weights (it used to: cauchy ended with 0.01 sigma still to
+    go): it ends where a fresh linearisation, reweighted at the result, finds a step below
+    step_tolerance."""
+    from dual_psd_calib.core.identification import _gn_step, _reweighted, _Symmetric
+    bad = corrupted(campaign)
+    cfg = IdentificationConfig(loss=loss)
+    r = identify(cell.model, bad, cfg)
+    assert r.converged
+    p = _Symmetric(cell.model, bad, cfg)
+    frames = p.frame(r.values)
+    res, J, *_ = p.evaluate(r.values, frames, _reweighted(p, r.values, frames, p.weights(r.values, frames), cfg))
+    assert np.abs(_gn_step(J, res, cfg.rank_tolerance)).max() < cfg.step_tolerance

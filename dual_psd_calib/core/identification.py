@@ -380,7 +380,10 @@ def _whitening(C: np.ndarray) -> np.ndarray:
     of its Cholesky factor, written out over all N at once (numpy's batched cholesky and inv take ten
     times longer at 10 000 joint sets; below _LAPACK_WHITENING_MAX_N they take less)."""
     if C.shape[-1] < _LAPACK_WHITENING_MAX_N:
-        return np.linalg.inv(np.linalg.cholesky(C.transpose(2, 0, 1))).transpose(1, 2, 0)
+        try:
+            return np.linalg.inv(np.linalg.cholesky(C.transpose(2, 0, 1))).transpose(1, 2, 0)
+        except np.linalg.LinAlgError:
+            pass        # a non-finite C (a beam along a station plane): the NaN of the written-out way
     # Cholesky factor L, column by column.
     l00 = np.sqrt(C[0, 0])
     l10, l20, l30 = C[1, 0] / l00, C[2, 0] / l00, C[3, 0] / l00
@@ -437,7 +440,7 @@ class _Symmetric(_Problem):
         per = np.empty((15, len(self.counts)))
         per[:3] = u
         per[3:9] = perpendicular_basis(u.T).transpose(1, 2, 0).reshape(6, -1)
-        per[9:].reshape(2, 3, -1)[:] = c0 + (s_max + self._station_offsets)[:, None] * u     # Pa, Pb
+        per[9:] = (c0 + (s_max + self._station_offsets)[:, None] * u).reshape(6, -1)      # Pa, Pb
         return _Frames(per, per[:, self.gi])
 
     def _deviations(self, x, fr, want_jac):
@@ -737,12 +740,14 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             step = _gn_step(J, r, config.rank_tolerance, dec)
         else:
             step = _lm_step(J, r, mu)
-        # Within one sigma of a well-posed J, the fit may end without linearising again (see _next_step).
-        within = dec is not None and _well_posed(dec) and bool((abs(step) <= _std_of(dec, config.rank_tolerance)).all())
+        # Within one sigma of a well-posed J, the fit may end without linearising again (see _next_step);
+        # not with a robust loss, whose weights the next point re-derives from its residuals.
+        within = dec is not None and config.loss == "linear" and _well_posed(dec) \
+            and bool((abs(step) <= _std_of(dec, config.rank_tolerance)).all())
         if within and _settled(dec, step, last, config):
-            # Converged: the step that would follow is bounded below step_tolerance by the curvature the
-            # last step showed. The residual at x + step is this one moved along J: what that leaves out
-            # is below 1e-6 of the noise (_settled). Saves the beams and residual of one more point.
+            # Converged: the step that would follow is estimated below step_tolerance from the curvature
+            # the last step showed (_settled). The residual at x + step is this one moved along J: what
+            # that leaves out is below 1e-6 of the noise. Saves the beams and residual of one more point.
             if progress is not None:
                 progress(it, cost)
             x = x + step
@@ -770,8 +775,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         if progress is not None:
             progress(it, cost)
         # The curvature this step showed, for judging the next one (a Gauss-Newton step only).
-        last = (math.sqrt(_sumsq(tried[0] - r - J @ step)), math.sqrt(_sumsq(step))) \
-            if dec is not None and tried is not None else None
+        last = (math.sqrt(_sumsq(tried[0] - r - J @ step)), step) if dec is not None and tried is not None else None
         nxt, tried = _next_step(problem, x, step, tried, r, J, dec, frames, weights, config) if within \
             else (None, tried)
         if nxt is not None and abs(nxt).max() < config.step_tolerance:
@@ -804,20 +808,28 @@ def _well_posed(dec) -> bool:
 
 
 def _settled(dec, step, last, config) -> bool:
-    """Whether the step that would follow ``step`` is bounded below step_tolerance, from the last step.
+    """Whether the step that would follow ``step`` is estimated below step_tolerance from the curvature
+    the last Gauss-Newton step showed: the early stop that saves the line search's point.
 
-    What the linear model misses along a step grows as its square: the last Gauss-Newton step left
-    |rho| = |r(x' + s') - r' - J' s'| for |s'|, so this one leaves about |rho| (|step| / |s'|)^2, and the
-    step that would correct it is at most that over J's smallest singular value (s_min min(scale) bounds
-    it from below). Asked only where _next_step would judge: |step| within one sigma, J well posed.
+    What the linear model misses along a step grows as its square: the last step s' left
+    |rho| = |r(x' + s') - r' - J' s'|, so this one leaves about |rho| (|step| / |s'|)^2 (the sizes with
+    the columns scaled, so that rad and m compare by their effect), and the step that would correct it
+    is at most that over J's smallest singular value (s_min min(scale) bounds it from below); with a
+    margin for the curvature along this step's direction not being the last's. An estimate, like
+    _next_step's prediction: both leave out that J itself changes along the step (J'^T r != 0 where the
+    residual is not zero) and the weights and frames re-derived at the next point. A fresh linearisation
+    at the result finds 5e-12 to 1.2e-10 rad left in the weighted fits of the default cell, up to 4e-10
+    unweighted (below 3e-5 of the 1-sigma; a test). Asked only where _next_step would judge: |step|
+    within one sigma, J well posed, the linear loss.
     """
     if last is None:
         return False
-    rho, size = last
+    rho, last_step = last
     s, _, scale = dec[:3]
+    size = math.sqrt(_sumsq(last_step * scale))
     if not size > 0:
         return False
-    missed = rho * (math.sqrt(_sumsq(step)) / size) ** 2           # whitened: the noise is 1
+    missed = rho * (math.sqrt(_sumsq(step * scale)) / size) ** 2   # whitened: the noise is 1
     bound = missed / (float(s[-1]) * float(scale.min()))
     # The residual the fit then reports is this one moved along J: it leaves ``missed`` out.
     return _CURVATURE_MARGIN * bound < config.step_tolerance and missed < _MOVED_RESIDUAL_MAX
@@ -830,7 +842,9 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     From x + step the next step is -J'^+ r(x + step); with the Jacobian J of x instead of J' it is
     -J^+ (r(x + step) - r - J step) (J^+ (r + J step) = 0 for a Gauss-Newton step): the pseudo-inverse of
     what the linear model missed, known from the line search's residual at x + step. Its error is
-    of order |J' - J| |next step|, so when the next step is below step_tolerance the fit ends at
+    of order |J' - J| |next step|, plus J'^+ (J' - J)^T of the residual the step leaves, which it does not
+    see (small where the fit explains the data; see _settled), so when the next step is below
+    step_tolerance the fit ends at
     x + step + next step (a simplified-Newton step) without the linearisation that would confirm it.
     Not judged so: steps over one sigma (the noise weights and frames, re-derived at the next
     linearisation, change by a fraction ~ the step of what they are, and can move the minimum by more),

@@ -31,10 +31,9 @@ def _dh_columns(model: RobotModel, theta_t: np.ndarray) -> np.ndarray:
     constant (``model._dh_basis``): a few numpy operations instead of one per matrix entry."""
     Kc, Ks, row_z = model._dh_basis
     A = np.empty((6, 3, 4, theta_t.shape[-1]))
-    top = A[:, :2].reshape(6, 8, -1)                 # rows x and y: cos theta Kc + sin theta Ks
-    np.multiply(np.cos(theta_t)[:, None], Kc, out=top)
-    top += np.sin(theta_t)[:, None] * Ks
-    A[:, 2] = row_z                                  # row z does not depend on theta
+    np.multiply(np.cos(theta_t)[:, None, None], Kc, out=A[:, :2])     # rows x and y: cos Kc + sin Ks
+    A[:, :2] += np.sin(theta_t)[:, None, None] * Ks
+    A[:, 2] = row_z                                                    # row z does not depend on theta
     return A
 
 

@@ -83,8 +83,7 @@ class LaserMount:
 def _dh_basis(model: "RobotModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The link transforms' constant parts. Rows x and y of the top 3 x 4 of Rz(theta) Tz(d) Tx(a)
     Rx(alpha) Ry(beta) are cos(theta) Kc + sin(theta) Ks, row z does not depend on theta: Kc and Ks
-    (6, 8, 1) (rows x, y by columns, flattened; the last axis broadcasts over configurations), row z
-    (6, 4, 1)."""
+    (6, 2, 4, 1) (rows x, y by columns; the last axis broadcasts over configurations), row z (6, 4, 1)."""
     ca, sa, a, d = np.cos(model.alpha_rad), np.sin(model.alpha_rad), model.a_m, model.d_m
     Kc, Ks, K0 = np.zeros((3, 6, 3, 4))
     Kc[:, 0, 0], Kc[:, 0, 3], Kc[:, 1, 1], Kc[:, 1, 2] = 1.0, a, ca, -sa
@@ -96,8 +95,7 @@ def _dh_basis(model: "RobotModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for K in (Kc, Ks, K0):
             x, z = K[:, :, 0].copy(), K[:, :, 2].copy()
             K[:, :, 0], K[:, :, 2] = x * cb - z * sb, x * sb + z * cb
-    assert not (Kc[:, 2].any() or Ks[:, 2].any() or K0[:, :2].any())
-    return _frozen(Kc[:, :2].reshape(6, 8, 1)), _frozen(Ks[:, :2].reshape(6, 8, 1)), _frozen(K0[:, 2, :, None])
+    return _frozen(Kc[:, :2, :, None]), _frozen(Ks[:, :2, :, None]), _frozen(K0[:, 2, :, None])
 
 
 @dataclass(frozen=True)
@@ -127,17 +125,17 @@ class RobotModel:
         for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s",
                   "max_acceleration_rad_s2", "zero_offsets_rad", "beta_rad"):
             object.__setattr__(self, k, _frozen(getattr(self, k)))
-        for k in ("zero_offsets_rad", "beta_rad"):
+        for k in ("a_m", "alpha_rad", "d_m", "theta_home_rad", "zero_offsets_rad", "beta_rad"):
             if getattr(self, k).shape != (N_JOINTS,):
                 raise ModelError(f"model {self.name}: '{k}' must have {N_JOINTS} values")
-        # Asked at every FK call: the Hayati rotation is skipped (the fast path) when all are 0.
-        object.__setattr__(self, "_has_beta", bool(np.any(self.beta_rad != 0.0)))
-        object.__setattr__(self, "_dh_basis", _dh_basis(self))
-        object.__setattr__(self, "_theta_zero_rad", _frozen(self.theta_home_rad + self.zero_offsets_rad))
         if len(self.joint_names) != N_JOINTS or len(set(self.joint_names)) != N_JOINTS:
             raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
         if not (self.lower_rad < self.upper_rad).all():
             raise ModelError(f"model {self.name}: every lower joint limit must be below its upper limit")
+        # Asked at every FK call: the Hayati rotation is skipped (the fast path) when all are 0.
+        object.__setattr__(self, "_has_beta", bool(np.any(self.beta_rad != 0.0)))
+        object.__setattr__(self, "_dh_basis", _dh_basis(self))
+        object.__setattr__(self, "_theta_zero_rad", _frozen(self.theta_home_rad + self.zero_offsets_rad))
 
     def within_limits(self, q: np.ndarray, margin_rad: float = 0.0) -> np.ndarray:
         q = np.asarray(q, dtype=float)
