@@ -61,6 +61,11 @@ class NodeProcesses:
         return self.graph.stop(grace_s=10.0)
 
 
+# The parameter services of every node: asking them again changes nothing (see call).
+_PARAMETER_SERVICES = ("SetParameters", "GetParameters", "DescribeParameters", "ListParameters",
+                       "GetParameterTypes", "SetParametersAtomically")
+
+
 @pytest.fixture
 def ros(tmp_path, monkeypatch):
     """An isolated ROS environment, a Context + node for the test, and a process starter.
@@ -93,8 +98,21 @@ def ros(tmp_path, monkeypatch):
 
     def call(client, request, timeout: float = 30.0):
         assert client.wait_for_service(timeout_sec=timeout), f"service {client.srv_name} not available"
-        fut = client.call_async(request)
-        assert spin_until(fut.done, timeout), f"service {client.srv_name} did not answer in {timeout} s"
+        # rmw_fastrtps drops a response whose client it has not matched yet ("failed to send response
+        # (timeout): client will not receive response", ros2/ros2#1253, rmw_fastrtps#842): a service can
+        # be available before its response reaches us, and the first answer is lost. A parameter service
+        # is asked again after 5 s without an answer (setting or reading a parameter twice is the same);
+        # any other request once, as the test would make it.
+        idempotent = type(request).__name__.split("_")[0] in _PARAMETER_SERVICES
+        end = time.monotonic() + timeout
+        while True:
+            fut = client.call_async(request)
+            left = end - time.monotonic()
+            if spin_until(fut.done, min(left, 5.0) if idempotent else left) or time.monotonic() >= end \
+                    or not idempotent:
+                break
+            client.remove_pending_request(fut)
+        assert fut.done(), f"service {client.srv_name} did not answer in {timeout} s"
         return fut.result()
 
     r.spin_until = spin_until

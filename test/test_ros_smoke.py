@@ -134,3 +134,48 @@ def test_aimer_serves_its_quick_services_while_an_aim_blocks_and_a_fault_in_one_
         ros.executor.remove_node(aimer)
         aimer.shutdown()
         aimer.destroy_node()
+
+
+def test_call_asks_a_parameter_service_again_when_its_answer_is_lost_and_nothing_else(ros):
+    """rostest's call: a parameter service that has not answered in 5 s (rmw_fastrtps can drop the first
+    response of a client it has not matched yet) is asked again, and the answer to that is returned; a
+    Trigger is asked once, however long it takes."""
+    import threading
+
+    import rclpy
+    from rcl_interfaces.msg import SetParametersResult
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.executors import SingleThreadedExecutor
+    from std_srvs.srv import Trigger
+
+    server = rclpy.create_node("slow_server", context=ros.context, start_parameter_services=False)
+    asked = {"set": 0, "trigger": 0}
+
+    def on_set(request, response):
+        asked["set"] += 1
+        if asked["set"] == 1:
+            time.sleep(5.5)                  # the first answer comes too late: as good as lost
+        response.results = [SetParametersResult(successful=True, reason=f"answer {asked['set']}")]
+        return response
+
+    def on_trigger(request, response):
+        asked["trigger"] += 1
+        time.sleep(5.5)
+        response.success, response.message = True, "once"
+        return response
+
+    server.create_service(SetParameters, "/slow_server/set_parameters", on_set)
+    server.create_service(Trigger, "/slow_server/trigger", on_trigger)
+    ex = SingleThreadedExecutor(context=ros.context)
+    ex.add_node(server)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    try:
+        r = ros.call(ros.node.create_client(SetParameters, "/slow_server/set_parameters"), SetParameters.Request())
+        assert r.results[0].reason == "answer 2" and asked["set"] == 2
+        r = ros.call(ros.node.create_client(Trigger, "/slow_server/trigger"), Trigger.Request())
+        assert r.message == "once" and asked["trigger"] == 1
+    finally:
+        ex.shutdown()
+        spinner.join(timeout=10)
+        server.destroy_node()
