@@ -179,3 +179,23 @@ def test_call_asks_a_parameter_service_again_when_its_answer_is_lost_and_nothing
         ex.shutdown()
         spinner.join(timeout=10)
         server.destroy_node()
+
+
+def test_an_rclpy_error_while_the_context_goes_down_is_the_end_of_the_spin_not_a_fault(monkeypatch):
+    """common.run's judgement of a RuntimeError out of the executor: a context that goes down within the
+    grace (a signal's shutdown racing the read; seen once in a fresh-clone run: sim_robot exit 1 with
+    "Unable to convert call argument '0'") is the end of the spin; one that stays up is a fault."""
+    from dual_psd_calib.nodes import common
+
+    calls = []
+
+    def going_down():
+        calls.append(1)
+        return len(calls) < 5                  # down after a few polls (some 40 ms)
+
+    monkeypatch.setattr(common.rclpy, "ok", going_down)
+    assert not common._stays_running(0.5)
+    monkeypatch.setattr(common.rclpy, "ok", lambda: True)
+    t = time.monotonic()
+    assert common._stays_running(0.2)
+    assert time.monotonic() - t >= 0.2

@@ -8,6 +8,7 @@ import math
 import os
 import re
 import sys
+import time
 from dataclasses import dataclass, replace
 from typing import Callable, Mapping, Sequence
 
@@ -354,6 +355,20 @@ def side_node(parent: Node, suffix: str, **kwargs) -> Node:
                              cli_args=["--ros-args", "-r", f"__node:={name}"], **kwargs)
 
 
+# How long a context shut down by a signal may still read as running (see run).
+_SHUTDOWN_GRACE_S = 0.5
+
+
+def _stays_running(grace_s: float, step_s: float = 0.01) -> bool:
+    """Whether rclpy's default context is still running after grace_s (False as soon as it is down)."""
+    end = time.monotonic() + grace_s
+    while rclpy.ok():
+        if time.monotonic() >= end:
+            return True
+        time.sleep(step_s)
+    return False
+
+
 def _rcl_text(exc: BaseException) -> str:
     """rcl's error on one line, without its C source locations (", at /project/src/parse.c:841")."""
     text = re.sub(r",? at /\S+:\d+", "", str(exc))
@@ -425,9 +440,10 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
         code = exc.exit_code
     except RuntimeError as exc:
         # SIGINT shuts the context down under a running executor: taking a message at that moment can
-        # fail inside rclpy ("Unable to convert call argument '0' ..." seen at shutdown under sim time).
-        # After shutdown that is the end of the spin; before, a fault of ours, reported in one line.
-        if rclpy.ok():
+        # fail inside rclpy ("Unable to convert call argument '0' ..." seen at shutdown under sim time),
+        # and the context can still read as running for a moment after. A context that goes down within
+        # _SHUTDOWN_GRACE_S: the end of the spin; one that stays up: a fault of ours, in one line.
+        if _stays_running(_SHUTDOWN_GRACE_S):
             print(f"[{name}] fatal: internal error: {one_line(exc)}", file=sys.stderr)
             code = 1
     finally:
