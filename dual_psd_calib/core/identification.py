@@ -714,7 +714,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
     lm_steps = 0
     w_at = noise_weights = None
     dec = None
-    last = None                  # (|what the linear model missed|, |step|) of the last Gauss-Newton step
+    last = None                  # (|what the linear model missed|, the step) of the last Gauss-Newton step
     while True:
         # Linearise at x. The last linearisation is also the one the covariance and the report are
         # computed from.
@@ -844,8 +844,8 @@ def _next_step(problem, x, step, tried, r, J, dec, frames, weights, config):
     what the linear model missed, known from the line search's residual at x + step. Its error is
     of order |J' - J| |next step|, plus J'^+ (J' - J)^T of the residual the step leaves, which it does not
     see (small where the fit explains the data; see _settled), so when the next step is below
-    step_tolerance the fit ends at
-    x + step + next step (a simplified-Newton step) without the linearisation that would confirm it.
+    step_tolerance the fit ends at x + step + next step (a simplified-Newton step) without the
+    linearisation that would confirm it.
     Not judged so: steps over one sigma (the noise weights and frames, re-derived at the next
     linearisation, change by a fraction ~ the step of what they are, and can move the minimum by more),
     and a J near rank deficiency or with a nearly dead column (what is identifiable is then decided at
