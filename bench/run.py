@@ -47,8 +47,9 @@ def paired_ratios(ours, baseline, rounds: int, ours_repeats: int) -> dict:
     """The baseline's time over ours, measured in turns: each round times one baseline run, then the
     median of ``ours_repeats`` of ours (ours is ~20x shorter), so that both see the same machine; the
     ratio of each round, and their median and range. On a shared machine the load changes between
-    seconds: timing all of one and then all of the other let that change land in the ratio."""
-    ours(), baseline()                       # warm-up (imports, caches)
+    seconds: timing all of one and then all of the other let that change land in the ratio. Also returns
+    the outputs of the untimed warm-up runs."""
+    ours_out, baseline_out = ours(), baseline()          # warm-up (imports, caches)
     t_ours, t_base, ratios = [], [], []
     for _ in range(rounds):
         t = time.perf_counter()
@@ -63,20 +64,18 @@ def paired_ratios(ours, baseline, rounds: int, ours_repeats: int) -> dict:
         ratios.append(t_base[-1] / t_ours[-1])
     return {"ours_s": statistics.median(t_ours), "baseline_s": statistics.median(t_base),
             "ratio": statistics.median(ratios), "ratio_min": min(ratios), "ratio_max": max(ratios),
-            "rounds": rounds}
+            "rounds": rounds, "ours_out": ours_out, "baseline_out": baseline_out}
 
 
 def bench_solver(cell) -> dict:
     data = simulate_campaign(cell, np.random.default_rng(11)).joint_sets
-    res = identify(cell.model, data)
     reduced, full, n_lines = residual_functions(cell.model, data)
     x0 = np.zeros(5)
     opts = dict(method="trf", jac="2-point", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
-    sol_red = least_squares(reduced, x0, **opts)
-    sol_full = least_squares(full, np.zeros(5 + n_lines), **opts)
     pair_full = paired_ratios(lambda: identify(cell.model, data),
                               lambda: least_squares(full, np.zeros(5 + n_lines), **opts), 20, 9)
     pair_red = paired_ratios(lambda: identify(cell.model, data), lambda: least_squares(reduced, x0, **opts), 10, 5)
+    res, sol_full, sol_red = pair_full["ours_out"], pair_full["baseline_out"], pair_red["baseline_out"]
     t_ours, t_full, t_red = pair_full["ours_s"], pair_full["baseline_s"], pair_red["baseline_s"]
     # The scipy runs minimise with frames/weights frozen at the nominal model; ours
     # re-weights every iteration. Compare solutions at the same weighting too:
