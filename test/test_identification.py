@@ -372,22 +372,30 @@ def test_interleaved_placements_give_the_same_fit(cell):
     assert np.allclose(a.residuals_m[order], b.residuals_m, atol=1e-15)
 
 
+def fresh_linearisation(cell, data, cfg, values):
+    """The whitened residual and Jacobian of a linearisation at ``values``, with the frames and the noise
+    weights re-derived there (what a fit that went on would see next)."""
+    from dual_psd_calib.core.identification import _Symmetric
+    p = _Symmetric(cell.model, data, cfg)
+    frames = p.frame(values)
+    r, J, *_ = p.evaluate(values, frames, p.weights(values, frames))
+    return r, J
+
+
 @pytest.mark.parametrize("mount", [False, True])
 def test_ending_on_the_predicted_step_is_a_minimum(cell, mount):
     """A fit that ends on the predicted next step (no confirming linearisation) ends where a fresh
     linearisation at the result, with weights and frames re-derived there, finds nothing left to do:
     its Gauss-Newton step is below step_tolerance, and its covariance is the result's (to 1e-5 of the
     1-sigma products: the result's comes from the linearisation one step before)."""
-    from dual_psd_calib.core.identification import _gn_step, _Symmetric
+    from dual_psd_calib.core.identification import _gn_step
     data = simulate_campaign(cell, np.random.default_rng(21)).joint_sets
     cfg = IdentificationConfig(parameters=MOUNT_PARAMETERS if mount else OFFSET_PARAMETERS)
     res = identify(cell.model, data, cfg)
     assert res.ok and res.lm_steps == 0
     # The history holds one cost per linearisation plus the final residual's: none to confirm.
     assert len(res.cost_history) == res.iterations + 1
-    p = _Symmetric(cell.model, data, cfg)
-    frames = p.frame(res.values)
-    r, J, *_ = p.evaluate(res.values, frames, p.weights(res.values, frames))
+    r, J = fresh_linearisation(cell, data, cfg, res.values)
     assert np.abs(_gn_step(J, r, cfg.rank_tolerance)).max() < cfg.step_tolerance
     cov = np.linalg.inv(J.T @ J)
     assert (np.abs(cov - res.covariance) / np.outer(res.std, res.std)).max() < 1e-5
@@ -470,15 +478,13 @@ def test_what_the_early_stops_leave_is_far_below_the_1_sigma(cell, weighted, mou
     frames re-derived at the next point. What a fresh linearisation at the result still finds: below
     5e-10 rad (5 x step_tolerance) and 3e-5 of the reported 1-sigma, weighted or not (these seeds: 5e-12
     to 4e-10 rad; up to 1.4e-5 of the 1-sigma unweighted, 2.4e-6 weighted)."""
-    from dual_psd_calib.core.identification import _gn_step, _Symmetric
+    from dual_psd_calib.core.identification import _gn_step
     for seed in (11, 21, 33):
         data = simulate_campaign(cell, np.random.default_rng(seed)).joint_sets
         cfg = IdentificationConfig(parameters=MOUNT_PARAMETERS if mount else OFFSET_PARAMETERS, weighted=weighted)
         res = identify(cell.model, data, cfg)
         assert res.converged and res.lm_steps == 0
-        p = _Symmetric(cell.model, data, cfg)
-        frames = p.frame(res.values)
-        r, J, *_ = p.evaluate(res.values, frames, p.weights(res.values, frames))
+        r, J = fresh_linearisation(cell, data, cfg, res.values)
         left = np.abs(_gn_step(J, r, cfg.rank_tolerance))
         assert left.max() < 5 * cfg.step_tolerance, (seed, left.max())
         assert (left < 3e-5 * res.std).all(), (seed, left / res.std)
