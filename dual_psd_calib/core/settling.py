@@ -6,9 +6,10 @@
 at rest: the caller filters by stamp). They are averaged in blocks of ``block``; two consecutive
 blocks that agree within ``tolerance_m`` (or 2 % of the spot's size, far from the centre) are the
 measurement. Near the centre (within ``fine_below_m``) the aimed/not-aimed decision is against the
-sensor noise, so three blocks are averaged. NaN blocks twice running mean the beam is off a
-sensor, once that has lasted ``nan_confirm_s`` (a loaded machine can stall the joint states long
-enough for a driver to blank a few samples).
+sensor noise, so three blocks are averaged. A sensor has lost the beam when the newest blocks,
+two or more and NaN alike, are NaN on it and their samples span ``nan_confirm_s`` by their stamps.
+By the stamps, not by when they arrived: a stalled driver or device (a loaded machine) delivers a
+burst of NaN samples at once, or goes quiet after one; neither is a beam off a sensor for that long.
 """
 
 from __future__ import annotations
@@ -87,12 +88,17 @@ class SpotSettler:
         self.block, self.tol = int(block), float(tolerance_m)
         self.fine, self.nan_confirm_s = fine_below_m, nan_confirm_s
         self._fresh: list[np.ndarray] = []
+        self._stamps: list[float] = []
         self._blocks: list[np.ndarray] = []
-        self._nan_since: float | None = None
 
-    def add(self, pairs) -> None:
-        """More spot pairs (4 values each: x1, y1, x2, y2 [m]; NaN where a PSD sees nothing)."""
+    def add(self, pairs, stamps_s) -> None:
+        """More spot pairs (4 values each: x1, y1, x2, y2 [m]; NaN where a PSD sees nothing) and the
+        stamps of their samples [s], in order."""
+        pairs, stamps_s = list(pairs), list(stamps_s)
+        if len(pairs) != len(stamps_s):
+            raise ValueError("one stamp per spot pair")
         self._fresh.extend(np.asarray(p, dtype=float) for p in pairs)
+        self._stamps.extend(float(t) for t in stamps_s)
         n = self.block
         while len(self._fresh) >= (len(self._blocks) + 1) * n:
             k = len(self._blocks)
@@ -103,16 +109,17 @@ class SpotSettler:
         """(spot pairs taken, blocks made): what a timeout message reports."""
         return len(self._fresh), len(self._blocks)
 
-    def result(self, now_s: float) -> np.ndarray | None:
-        """The settled spots (NaN where lost), or None while they are still settling."""
+    def result(self) -> np.ndarray | None:
+        """The settled spots (NaN where lost), or None while they are still settling.
+
+        Lost is judged on the newest blocks only: samples of the arm before it stopped can lead the
+        fresh ones (stamped at reception, computed or read earlier) and be NaN where the move swept
+        the beam off a sensor; a block NaN elsewhere after them (finite, or the other PSD lost)
+        ends that run.
+        """
         blocks = self._blocks
         for k in range(1, len(blocks)):
             a, b = blocks[k - 1], blocks[k]
-            if not (np.isfinite(a).all() or np.isfinite(b).all()):
-                self._nan_since = self._nan_since if self._nan_since is not None else now_s
-                if now_s - self._nan_since >= self.nan_confirm_s:
-                    return b
-                continue
             if np.isfinite(a).all() and np.isfinite(b).all() and \
                     np.max(np.abs(b - a)) <= max(self.tol, 0.02 * np.max(np.abs(b))):
                 if np.max(np.abs(b)) > self.fine:
@@ -120,4 +127,16 @@ class SpotSettler:
                 if len(blocks) >= k + 3:
                     return np.mean(blocks[k:k + 3], axis=0)
                 return None                              # settled near the centre: wait for more samples
+        if not blocks or np.isfinite(blocks[-1]).all():
+            return None
+        # The newest run of blocks NaN where the newest is (one PSD lost, or both): blocks[first:].
+        lost = np.isnan(blocks[-1])
+        first = len(blocks) - 1
+        while first > 0 and np.array_equal(np.isnan(blocks[first - 1]), lost):
+            first -= 1
+        if len(blocks) - first >= 2:
+            n = self.block
+            span = self._stamps[len(blocks) * n - 1] - self._stamps[first * n]
+            if span >= self.nan_confirm_s:
+                return blocks[-1]
         return None

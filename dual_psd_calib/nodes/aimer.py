@@ -51,7 +51,7 @@ from ..errors import AimingError, CalibError, InputError, one_line
 from . import common
 from .common import ERROR, OK, WARN, CalibNode, ParameterSpec, ParameterTable, declare_table, run
 
-# Spots NaN for this long (not just a blanked sample or two) mean the beam is off a sensor.
+# Spots NaN over this long by their stamps (not just a blanked sample or two) mean the beam is off a sensor.
 NAN_CONFIRM_S = 0.3
 
 # The defaults of the core's configurations, so the node's cannot drift from them.
@@ -382,7 +382,9 @@ class AimerNode(CalibNode):
         """The spots where the arm now is (core.settling.SpotSettler over fresh pairs).
 
         Only pairs stamped after the arm was seen still count, so a sample the PSD computed from an
-        older joint state (transport latency under load) cannot slip in.
+        older joint state (transport latency under load) cannot slip in. A serial device's samples are
+        stamped at reception, so a few of the arm before it stopped can lead: the settler's agreeing
+        blocks, and its lost verdict on the newest blocks only, keep them out.
         """
         settler = SpotSettler(self.p["spot_samples"], self.p["stable_tolerance_m"], self.fine_below_m,
                               NAN_CONFIRM_S)
@@ -396,13 +398,13 @@ class AimerNode(CalibNode):
                     if n <= seen:
                         break
                     if st > self._arrived_stamp:
-                        new.append((n, pair))
+                        new.append((n, pair, st))
                 new.reverse()
             if new:
                 seen = new[-1][0]
-                settler.add(pair for _n, pair in new)
+                settler.add((pair for _n, pair, _st in new), (st * 1e-9 for _n, _pair, st in new))
             now = tb.now_s()
-            out = settler.result(now)
+            out = settler.result()
             if out is not None:
                 return out
             self._halt_if_stopped()
