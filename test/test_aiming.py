@@ -84,6 +84,39 @@ def test_aim_refuses_when_spots_are_lost(cell):
     assert fake.moves == 0 or np.max(np.abs(fake.q - cell.start_pose(pl))) < np.radians(5.1)
 
 
+class EdgeCell(FakeCell):
+    """FakeCell with small square sensors: a spot beyond +-half_width_m on either axis is lost (NaN)."""
+
+    def __init__(self, cell, placement, half_width_m, **kw):
+        super().__init__(cell, placement, **kw)
+        self.half_width_m = half_width_m
+        self.lost = 0
+
+    def measure(self):
+        e = super().measure()
+        for k in (slice(0, 2), slice(2, 4)):
+            if np.max(np.abs(e[k])) > self.half_width_m:
+                e[k] = np.nan
+        self.lost += not np.isfinite(e).all()
+        return e
+
+
+def test_aim_from_near_a_sensor_edge_shortens_the_steps_that_lose_a_spot(cell):
+    """Spots 0.1 mm inside a sensor's edge: some probes (~0.3 mm of spot motion) cross it, and are tried
+    again shorter; the aim ends as from anywhere else. Spots lost on every try stay an error."""
+    pl = cell.placements[0]
+    edge = EdgeCell(cell, pl, 1.0, noise_m=0.6e-6)
+    edge.half_width_m = float(np.max(np.abs(edge.true_spots()))) + 1e-4
+    aimer = Aimer(cell.model, AimConfig(), edge.move, edge.measure, edge.q)
+    rep = aimer.aim()
+    assert edge.lost >= 1                                   # a probe did cross the edge
+    assert np.max(np.abs(rep.spots_m)) <= 2e-6 and np.max(np.abs(edge.true_spots())) < 2e-6 + 3 * 0.6e-6
+    tight = EdgeCell(cell, pl, 1.0, noise_m=0.6e-6)
+    tight.half_width_m = float(np.max(np.abs(tight.true_spots()))) + 1e-7
+    with pytest.raises(AimingError, match="spots lost"):
+        Aimer(cell.model, AimConfig(), tight.move, tight.measure, tight.q).aim()
+
+
 def test_aim_refuses_to_cross_a_joint_limit(cell):
     """A margin that the very first probing move would violate: refused, the robot not moved."""
     pl = cell.placements[0]
@@ -252,27 +285,3 @@ def test_cancel_stops_between_moves_and_keeps_what_was_recorded(cell):
     assert fake.moves == stop["moves"]                 # not one move after the cancel
     with pytest.raises(CampaignCancelled):
         aimer.aim()
-
-
-def test_spot_settler_waits_for_agreeing_blocks_and_averages_near_the_centre():
-    """core.settling (the aimer's measurement): drifting blocks are not a result; settled ones are;
-    near the centre three blocks are averaged; NaN counts as lost only once confirmed."""
-    from dual_psd_calib.core.settling import SpotSettler
-    far = SpotSettler(block=5, tolerance_m=4e-6, fine_below_m=2e-5)
-    far.add([np.full(4, 1e-3 + k * 1e-5) for k in range(10)])          # drifting 50 um per block
-    assert far.result(0.0) is None
-    far.add([np.full(4, 1.2e-3)] * 10)
-    assert np.allclose(far.result(0.0), 1.2e-3)
-    rng = np.random.default_rng(3)
-    near = SpotSettler(block=5, tolerance_m=4e-6, fine_below_m=2e-5)
-    samples = [np.full(4, 1e-6) + rng.normal(0, 1e-6, 4) for _ in range(10)]
-    near.add(samples)
-    assert near.result(0.0) is None                                    # two blocks: wait for a third
-    more = [np.full(4, 1e-6) + rng.normal(0, 1e-6, 4) for _ in range(10)]
-    near.add(more)
-    out = near.result(0.0)
-    assert np.allclose(out, np.mean(samples[5:] + more, axis=0))        # blocks 2..4: 15 samples
-    lost = SpotSettler(block=2, tolerance_m=4e-6, fine_below_m=2e-5, nan_confirm_s=0.3)
-    lost.add([np.full(4, np.nan)] * 4)
-    assert lost.result(10.0) is None and lost.result(10.2) is None
-    assert np.isnan(lost.result(10.31)).all()

@@ -87,6 +87,8 @@ def broyden_update(J: np.ndarray, dq: np.ndarray, de: np.ndarray) -> np.ndarray:
 PREDICTED_WALK_STEPS = 8
 # The deviation probe shifts the beam by this at the stations: ~0.3 mm of spot motion, as probe_step_rad.
 PROBE_DEVIATION_M = 3e-4
+# A probe or servo step that loses a spot is tried this many more times, each at half the step.
+SHORTENED_TRIES = 2
 # A placement's first aim tries the last placement's device sensitivity (instead of probing) when the
 # nominal beam is within these of that placement's line: the device moved little.
 CARRY_ANGLE_RAD = np.radians(3.0)
@@ -281,18 +283,37 @@ class Aimer:
 
     # -- image Jacobian -----------------------------------------------------------------
 
+    def _spots_or_none(self) -> np.ndarray | None:
+        """The spots here, or None where they are lost (a NaN spot)."""
+        try:
+            return self._spots()
+        except CampaignCancelled:
+            raise
+        except AimingError:
+            return None
+
     def probe(self) -> np.ndarray:
-        """Measure the image Jacobian by moving each joint +-probe_step (central differences)."""
-        h = self.cfg.probe_step_rad
+        """Measure the image Jacobian by moving each joint +-probe_step (central differences).
+
+        A probe that loses a spot (the beam near a sensor's edge, as an acquire may leave it) is
+        tried again at half the step, twice at most.
+        """
         q0 = self.q.copy()
         J = np.empty((4, 6))
         for i in range(6):
-            dq = np.zeros(6)
-            dq[i] = h
-            self._go(q0 + dq)
-            ep = self._spots()
-            self._go(q0 - dq)
-            em = self._spots()
+            h = self.cfg.probe_step_rad
+            for shorten in range(SHORTENED_TRIES + 1):
+                dq = np.zeros(6)
+                dq[i] = h
+                self._go(q0 + dq)
+                ep = self._spots() if shorten == SHORTENED_TRIES else self._spots_or_none()
+                em = None
+                if ep is not None:
+                    self._go(q0 - dq)
+                    em = self._spots() if shorten == SHORTENED_TRIES else self._spots_or_none()
+                if em is not None:
+                    break
+                h /= 2
             J[:, i] = (ep - em) / (2 * h)
         self._go(q0)
         if np.linalg.matrix_rank(J, tol=1e-6 * max(np.abs(J).max(), 1e-300)) < 4:
@@ -418,8 +439,13 @@ class Aimer:
             self.iterations += 1
             q_before = self.q.copy()
             dq = self._servo(e)
-            self._go(self.q + dq)
-            e_new = self._spots()
+            # A step that loses a spot (from near a sensor's edge) is tried at half its length, twice at most.
+            for shorten in range(SHORTENED_TRIES + 1):
+                self._go(q_before + dq)
+                e_new = self._spots() if shorten == SHORTENED_TRIES else self._spots_or_none()
+                if e_new is not None:
+                    break
+                dq = dq / 2
             if self.cfg.broyden and np.max(np.abs(e_new - e)) > self.broyden_min_m:
                 self.sensitivity.update(q_before, dq, e_new - e)
             e = e_new
