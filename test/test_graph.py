@@ -169,6 +169,17 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     assert not res.success and "spots" in res.message
 
 
+def _demo(cell, workdir, **kw):
+    """run_demo; when it fails, the failure says what the nodes logged last (CI keeps no workdir)."""
+    from dual_psd_calib.cli.demo import DemoError, run_demo
+    try:
+        return run_demo(cell, workdir=workdir, **kw)
+    except DemoError as exc:
+        tails = [f"--- {log.name}:\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:])
+                 for log in sorted(workdir.glob("*.log"))]
+        raise AssertionError(f"{exc}\n" + "\n".join(tails)) from exc
+
+
 def _small_cell(tmp_path, cell):
     """One placement, a 3 x 2 design: the default cell cut down for the end-to-end tests."""
     from dual_psd_calib.sim.simcell import load_cell
@@ -183,10 +194,8 @@ def _small_cell(tmp_path, cell):
 
 def test_end_to_end_small_cell_through_the_serial_driver(tmp_path, cell):
     """demo --psd serial: fake_psd_device writes frames to a pty, psd_driver reads them in mode serial."""
-    from dual_psd_calib.cli.demo import run_demo
     said = []
-    doc = run_demo(_small_cell(tmp_path, cell), say=said.append, workdir=tmp_path / "run", psd="serial",
-                   optimise_design=True)
+    doc = _demo(_small_cell(tmp_path, cell), tmp_path / "run", say=said.append, psd="serial", optimise_design=True)
     assert doc["psd"] == "serial" and doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
     # The aimer chose the design from the first aimed pose, said so, and the bag records it.
     assert any("optimised design (A)" in m for m in said), said
@@ -201,8 +210,7 @@ def test_end_to_end_small_cell_through_the_serial_driver(tmp_path, cell):
 
 def test_end_to_end_small_cell(tmp_path, cell):
     """The graph in separate processes calibrates a one-placement cell and recovers its offsets."""
-    from dual_psd_calib.cli.demo import run_demo
-    doc = run_demo(_small_cell(tmp_path, cell), say=lambda _m: None, workdir=tmp_path / "run")
+    doc = _demo(_small_cell(tmp_path, cell), tmp_path / "run", say=lambda _m: None)
     assert doc["result"]["converged"] and doc["result"]["n_joint_sets"] == 6
     # sim_robot ran strict (a real driver's check): the aimer's and the jog's streams never tripped it,
     # and no two consecutive set points were more than one period's motion apart.
@@ -251,7 +259,6 @@ def test_end_to_end_small_dh_error_cell_full_scope(tmp_path, cell):
     """Issue 11: the graph on a robot off its DH table (one placement of the packaged DH-error cell, a
     3 x 3 design): calibration_service with model_scope full recovers the offsets and passes its adequacy
     test; the offsets-only fit of the same joint sets is reported beside it."""
-    from dual_psd_calib.cli.demo import run_demo
     from dual_psd_calib.sim.simcell import load_cell
     raw = yaml.safe_load((cell.path.parent / "sim_cell_dh_errors.yaml").read_text())
     raw["placements"] = raw["placements"][:1]
@@ -259,7 +266,7 @@ def test_end_to_end_small_dh_error_cell_full_scope(tmp_path, cell):
     raw["robot_model"] = str(cell.path.parent / "irb120.yaml")
     small = tmp_path / "small_dh_cell.yaml"
     small.write_text(yaml.safe_dump(raw))
-    doc = run_demo(load_cell(small), say=lambda _m: None, workdir=tmp_path / "run", model_scope="full")
+    doc = _demo(load_cell(small), tmp_path / "run", say=lambda _m: None, model_scope="full")
     r = doc["result"]
     assert r["model_scope"] == "full" and r["converged"] and r["n_joint_sets"] == 9 and r["adequacy"]["passed"]
     for j, err in doc["errors_deg"].items():
