@@ -88,10 +88,15 @@ def test_bad_arguments(make):
         make()
 
 
+def ns(t_s):
+    """Header stamps [ns] of sample times t_s [s] after a wall-clock epoch (as a driver stamps them)."""
+    return 1_798_000_000_000_000_000 + np.round(np.asarray(t_s) * 1e9).astype(np.int64)
+
+
 def test_spot_settler_waits_for_agreeing_blocks_and_averages_near_the_centre():
     """core.settling (the aimer's measurement): drifting blocks are not a result; settled ones are;
     near the centre three blocks are averaged."""
-    t = iter(np.arange(1000) * 0.004)                                  # 250 Hz sample stamps [s]
+    t = iter(ns(np.arange(1000) * 0.004))                              # 250 Hz sample stamps
 
     def stamps(n):
         return [next(t) for _ in range(n)]
@@ -122,28 +127,28 @@ def test_spot_settler_calls_the_beam_lost_by_the_stamps_of_the_newest_blocks():
     def settler():
         return SpotSettler(block=2, tolerance_m=4e-6, fine_below_m=2e-5, nan_confirm_s=0.3)
     lost = settler()
-    lost.add([nan] * 60, np.arange(60) * 0.004)                        # 0.236 s of NaN samples
+    lost.add([nan] * 60, ns(np.arange(60) * 0.004))                    # 0.236 s of NaN samples
     assert lost.result() is None
-    lost.add([nan] * 20, 0.24 + np.arange(20) * 0.004)                 # 0.316 s
+    lost.add([nan] * 20, ns(0.24 + np.arange(20) * 0.004))             # 0.316 s
     assert np.isnan(lost.result()).all()
     burst = settler()
-    burst.add([nan] * 200, 5.0 + np.arange(200) * 1e-6)                # read at once: 0.2 ms of stamps
+    burst.add([nan] * 200, ns(5.0 + np.arange(200) * 1e-6))            # read at once: 0.2 ms of stamps
     assert burst.result() is None                                      # whenever it is asked
     lead = settler()
-    lead.add([nan] * 80, np.arange(80) * 0.004)                        # stamps over 0.32 s ...
-    lead.add([np.full(4, 1e-3 + k * 1e-4) for k in range(4)], 0.32 + np.arange(4) * 0.004)
+    lead.add([nan] * 80, ns(np.arange(80) * 0.004))                    # stamps over 0.32 s ...
+    lead.add([np.full(4, 1e-3 + k * 1e-4) for k in range(4)], ns(0.32 + np.arange(4) * 0.004))
     assert lead.result() is None                                       # ... but finite ones follow
-    lead.add([lit] * 4, 0.34 + np.arange(4) * 0.004)
+    lead.add([lit] * 4, ns(0.34 + np.arange(4) * 0.004))
     assert np.allclose(lead.result(), 1e-3)
     again = settler()                                                  # NaN, finite, then NaN again:
-    again.add([nan] * 80 + [lit] * 2 + [nan] * 62, np.arange(144) * 0.004)
+    again.add([nan] * 80 + [lit] * 2 + [nan] * 62, ns(np.arange(144) * 0.004))
     assert again.result() is None                                      # 0.244 s of the newest run
-    again.add([nan] * 20, 0.576 + np.arange(20) * 0.004)
+    again.add([nan] * 20, ns(0.576 + np.arange(20) * 0.004))
     assert np.isnan(again.result()).all()                              # 0.324 s of it
     one = settler()                       # PSD1 lit, PSD2 not (an acquire's first find), then a NaN burst
     psd1 = np.array([1e-3, 2e-3, np.nan, np.nan])
-    one.add([psd1] * 80 + [nan] * 6, np.r_[np.arange(80) * 0.004, 1.5 + np.arange(6) * 1e-4])
+    one.add([psd1] * 80 + [nan] * 6, ns(np.r_[np.arange(80) * 0.004, 1.5 + np.arange(6) * 1e-4]))
     assert one.result() is None                                        # not both lost: 0.5 ms of that
-    one.add([psd1] * 80, 1.51 + np.arange(80) * 0.004)
+    one.add([psd1] * 80, ns(1.51 + np.arange(80) * 0.004))
     out = one.result()
     assert np.allclose(out[:2], psd1[:2]) and np.isnan(out[2:]).all()

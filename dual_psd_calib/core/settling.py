@@ -88,17 +88,17 @@ class SpotSettler:
         self.block, self.tol = int(block), float(tolerance_m)
         self.fine, self.nan_confirm_s = fine_below_m, nan_confirm_s
         self._fresh: list[np.ndarray] = []
-        self._stamps: list[float] = []
+        self._stamps: list[int] = []
         self._blocks: list[np.ndarray] = []
 
-    def add(self, pairs, stamps_s) -> None:
+    def add(self, pairs, stamps_ns) -> None:
         """More spot pairs (4 values each: x1, y1, x2, y2 [m]; NaN where a PSD sees nothing) and the
-        stamps of their samples [s], in order."""
-        pairs, stamps_s = list(pairs), list(stamps_s)
-        if len(pairs) != len(stamps_s):
+        stamps of their samples [ns] (the messages' header stamps), in order."""
+        pairs, stamps_ns = list(pairs), list(stamps_ns)
+        if len(pairs) != len(stamps_ns):
             raise ValueError("one stamp per spot pair")
         self._fresh.extend(np.asarray(p, dtype=float) for p in pairs)
-        self._stamps.extend(float(t) for t in stamps_s)
+        self._stamps.extend(int(t) for t in stamps_ns)
         n = self.block
         while len(self._fresh) >= (len(self._blocks) + 1) * n:
             k = len(self._blocks)
@@ -136,7 +136,7 @@ class SpotSettler:
             first -= 1
         if len(blocks) - first >= 2:
             n = self.block
-            span = self._stamps[len(blocks) * n - 1] - self._stamps[first * n]
-            if span >= self.nan_confirm_s:
+            span_ns = self._stamps[len(blocks) * n - 1] - self._stamps[first * n]
+            if span_ns >= self.nan_confirm_s * 1e9:
                 return blocks[-1]
         return None

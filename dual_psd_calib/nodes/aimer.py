@@ -402,7 +402,7 @@ class AimerNode(CalibNode):
                 new.reverse()
             if new:
                 seen = new[-1][0]
-                settler.add((pair for _n, pair, _st in new), (st * 1e-9 for _n, _pair, st in new))
+                settler.add((pair for _n, pair, _st in new), (st for _n, _pair, st in new))
             now = tb.now_s()
             out = settler.result()
             if out is not None:
