@@ -103,13 +103,22 @@ class EdgeCell(FakeCell):
 
 def test_aim_from_near_a_sensor_edge_shortens_the_steps_that_lose_a_spot(cell):
     """Spots 0.1 mm inside a sensor's edge: some probes (~0.3 mm of spot motion) cross it, and are tried
-    again shorter; the aim ends as from anywhere else. Spots lost on every try stay an error."""
+    again shorter (or the other way); the aim ends as from anywhere else. Spots lost on every try stay
+    an error."""
     pl = cell.placements[0]
     edge = EdgeCell(cell, pl, 1.0, noise_m=0.6e-6)
     edge.half_width_m = float(np.max(np.abs(edge.true_spots()))) + 1e-4
     aimer = Aimer(cell.model, AimConfig(), edge.move, edge.measure, edge.q)
     rep = aimer.aim()
     assert edge.lost >= 1                                   # a probe did cross the edge
+    assert np.max(np.abs(rep.spots_m)) <= 2e-6 and np.max(np.abs(edge.true_spots())) < 2e-6 + 3 * 0.6e-6
+    # The 4-move deviation probe (the aimer node's, with predict_moves) the same way: a move that crosses
+    # the edge is tried the other way, then at half.
+    edge = EdgeCell(cell, pl, 1.0, noise_m=0.6e-6)
+    edge.half_width_m = float(np.max(np.abs(edge.true_spots()))) + 1e-4
+    aimer = Aimer(cell.model, AimConfig(), edge.move, edge.measure, edge.q, probe_mode="deviations")
+    rep = aimer.aim()
+    assert edge.lost >= 1 and aimer.probes == 1
     assert np.max(np.abs(rep.spots_m)) <= 2e-6 and np.max(np.abs(edge.true_spots())) < 2e-6 + 3 * 0.6e-6
     tight = EdgeCell(cell, pl, 1.0, noise_m=0.6e-6)
     tight.half_width_m = float(np.max(np.abs(tight.true_spots()))) + 1e-7

@@ -89,6 +89,9 @@ PREDICTED_WALK_STEPS = 8
 PROBE_DEVIATION_M = 3e-4
 # A probe or servo step that loses a spot is tried this many more times, each at half the step.
 SHORTENED_TRIES = 2
+# A deviation probe's move that loses a spot is tried again as these multiples of it (S's column k is
+# the spot change over the deviation change, whichever way and however far the move went).
+DEVIATION_PROBE_FALLBACKS = (1.0, -1.0, 0.5, -0.5)
 # A placement's first aim tries the last placement's device sensitivity (instead of probing) when the
 # nominal beam is within these of that placement's line: the device moved little.
 CARRY_ANGLE_RAD = np.radians(3.0)
@@ -339,9 +342,14 @@ class Aimer:
         e0 = self._spots()
         dE, dV = np.empty((4, 4)), np.empty((4, 4))
         for k in range(4):
-            q = q0 + step[:, k]
-            self._go(q)
-            dE[:, k] = self._spots() - e0
+            # A move that loses a spot (the beam near a sensor's edge) is tried the other way, then at half.
+            for t, f in enumerate(DEVIATION_PROBE_FALLBACKS):
+                q = q0 + f * step[:, k]
+                self._go(q)
+                e = self._spots() if t == len(DEVIATION_PROBE_FALLBACKS) - 1 else self._spots_or_none()
+                if e is not None:
+                    break
+            dE[:, k] = e - e0
             # The deviation the step really made on the nominal model: a shift at one station alone tilts
             # the beam, and the arm's second-order motion is a few % of the shift.
             dV[:, k] = frame.deviation(q) - v0
