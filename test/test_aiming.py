@@ -126,6 +126,19 @@ def test_aim_from_near_a_sensor_edge_shortens_the_steps_that_lose_a_spot(cell):
         Aimer(cell.model, AimConfig(), tight.move, tight.measure, tight.q).aim()
 
 
+def test_a_measurement_that_fails_is_not_retried_as_a_lost_spot(cell):
+    """Only a NaN spot is tried again shorter: the measurement's own error (the driver's timeout) ends the
+    aim at once, from the first probe move."""
+    fake, aimer = make(cell, cell.placements[0])
+
+    def silent():
+        raise AimingError("no settled spots from the PSD driver within 2.0 s")
+    aimer._measure = silent
+    with pytest.raises(AimingError, match="no settled spots"):
+        aimer.aim()
+    assert fake.moves == 1
+
+
 def test_aim_refuses_to_cross_a_joint_limit(cell):
     """A margin that the very first probing move would violate: refused, the robot not moved."""
     pl = cell.placements[0]

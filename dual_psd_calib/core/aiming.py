@@ -220,6 +220,11 @@ class DeviceSensitivity:
         self.S = broyden_update(self.S, dv, de)
 
 
+def _spots_lost() -> AimingError:
+    return AimingError("spots lost: the beam is not on both PSDs (a NaN spot); jog the robot back so the beam "
+                       "hits both sensors, then aim again")
+
+
 class Aimer:
     """Aiming and campaigns over a robot reached through ``move`` and ``measure``."""
 
@@ -257,10 +262,17 @@ class Aimer:
     # -- primitives ---------------------------------------------------------------------
 
     def _spots(self) -> np.ndarray:
+        e = self._spots_or_none()
+        if e is None:
+            raise _spots_lost()
+        return e
+
+    def _spots_or_none(self) -> np.ndarray | None:
+        """The spots here, or None where they are lost (a NaN spot); the measurement's own errors (a
+        timeout, a cancel) go through."""
         e = np.asarray(self._measure(), dtype=float)
         if e.shape != (4,) or not np.isfinite(e).all():
-            raise AimingError("spots lost: the beam is not on both PSDs (a NaN spot); jog the robot back "
-                              "so the beam hits both sensors, then aim again")
+            return None
         if self.predictor is not None and self.sensitivity is not None:
             self.predictor.observe(self.q, e)        # every stop tells of the arm's drift
         return e
@@ -286,15 +298,6 @@ class Aimer:
 
     # -- image Jacobian -----------------------------------------------------------------
 
-    def _spots_or_none(self) -> np.ndarray | None:
-        """The spots here, or None where they are lost (a NaN spot)."""
-        try:
-            return self._spots()
-        except CampaignCancelled:
-            raise
-        except AimingError:
-            return None
-
     def probe(self) -> np.ndarray:
         """Measure the image Jacobian by moving each joint +-probe_step (central differences).
 
@@ -305,18 +308,19 @@ class Aimer:
         J = np.empty((4, 6))
         for i in range(6):
             h = self.cfg.probe_step_rad
-            for shorten in range(SHORTENED_TRIES + 1):
+            for _ in range(SHORTENED_TRIES + 1):
                 dq = np.zeros(6)
                 dq[i] = h
                 self._go(q0 + dq)
-                ep = self._spots() if shorten == SHORTENED_TRIES else self._spots_or_none()
-                em = None
+                ep, em = self._spots_or_none(), None
                 if ep is not None:
                     self._go(q0 - dq)
-                    em = self._spots() if shorten == SHORTENED_TRIES else self._spots_or_none()
+                    em = self._spots_or_none()
                 if em is not None:
                     break
                 h /= 2
+            else:
+                raise _spots_lost()
             J[:, i] = (ep - em) / (2 * h)
         self._go(q0)
         if np.linalg.matrix_rank(J, tol=1e-6 * max(np.abs(J).max(), 1e-300)) < 4:
@@ -343,12 +347,13 @@ class Aimer:
         dE, dV = np.empty((4, 4)), np.empty((4, 4))
         for k in range(4):
             # A move that loses a spot (the beam near a sensor's edge) is tried the other way, then at half.
-            for t, f in enumerate(DEVIATION_PROBE_FALLBACKS):
+            for f in DEVIATION_PROBE_FALLBACKS:
                 q = q0 + f * step[:, k]
                 self._go(q)
-                e = self._spots() if t == len(DEVIATION_PROBE_FALLBACKS) - 1 else self._spots_or_none()
-                if e is not None:
+                if (e := self._spots_or_none()) is not None:
                     break
+            else:
+                raise _spots_lost()
             dE[:, k] = e - e0
             # The deviation the step really made on the nominal model: a shift at one station alone tilts
             # the beam, and the arm's second-order motion is a few % of the shift.
@@ -448,12 +453,13 @@ class Aimer:
             q_before = self.q.copy()
             dq = self._servo(e)
             # A step that loses a spot (from near a sensor's edge) is tried at half its length, twice at most.
-            for shorten in range(SHORTENED_TRIES + 1):
+            for _ in range(SHORTENED_TRIES + 1):
                 self._go(q_before + dq)
-                e_new = self._spots() if shorten == SHORTENED_TRIES else self._spots_or_none()
-                if e_new is not None:
+                if (e_new := self._spots_or_none()) is not None:
                     break
                 dq = dq / 2
+            else:
+                raise _spots_lost()
             if self.cfg.broyden and np.max(np.abs(e_new - e)) > self.broyden_min_m:
                 self.sensitivity.update(q_before, dq, e_new - e)
             e = e_new
