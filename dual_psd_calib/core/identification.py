@@ -375,13 +375,22 @@ class _Problem:
 _LAPACK_WHITENING_MAX_N = 48
 
 
-def _whitening(C: np.ndarray) -> np.ndarray:
-    """The lower-triangular W with W C W^T = I of symmetric positive definite C (4, 4, N): the inverse
-    of its Cholesky factor, written out over all N at once (numpy's batched cholesky and inv take ten
-    times longer at 10 000 joint sets; below _LAPACK_WHITENING_MAX_N they take less)."""
+def _whitening(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The information matrices Lam = C^-1 and a whitening W with W C W^T = I (so W^T W = Lam) of symmetric
+    positive definite C (4, 4, N), both component-major and C-ordered.
+
+    Below _LAPACK_WHITENING_MAX_N joint sets numpy's batched LAPACK: Lam = inv(C) and W = L^T of Lam's
+    Cholesky factor L (upper-triangular; L^T C L = I), two calls. Above, the inverse of C's own Cholesky
+    factor, written out over all N at once (lower-triangular; numpy's batched calls take ten times longer at
+    10 000 joint sets). Both are a square root of Lam: the whitened residual of a joint set differs between
+    them by a rotation, its norm and everything the fit computes from it do not.
+    """
     if C.shape[-1] < _LAPACK_WHITENING_MAX_N:
         try:
-            return np.linalg.inv(np.linalg.cholesky(C.transpose(2, 0, 1))).transpose(1, 2, 0)
+            Lam = np.linalg.inv(C.transpose(2, 0, 1))
+            W = np.linalg.cholesky(Lam).transpose(2, 1, 0)
+            # C order: the einsums over Lam and W run twice as fast as over these transposed views.
+            return np.ascontiguousarray(Lam.transpose(1, 2, 0)), np.ascontiguousarray(W)
         except np.linalg.LinAlgError:
             pass        # a non-finite C (a beam along a station plane): the NaN of the written-out way
     # Cholesky factor L, column by column.
@@ -405,7 +414,7 @@ def _whitening(C: np.ndarray) -> np.ndarray:
     W[3, 2] = -l32 * w22 * w33
     W[3, 1] = -(l31 * w11 + l32 * w21) * w33
     W[3, 0] = -(l30 * w00 + l31 * w10 + l32 * w20) * w33
-    return W
+    return np.einsum("kin,kjn->ijn", W, W), W
 
 
 class _Symmetric(_Problem):
@@ -473,8 +482,7 @@ class _Symmetric(_Problem):
         else:
             C[...] = 0.0
         C.reshape(16, n)[::5] += self.config.sigma_psd_m ** 2              # the diagonal
-        W = _whitening(C)
-        return np.einsum("kin,kjn->ijn", W, W), W
+        return _whitening(C)
 
     def evaluate(self, x, frames, weights, want_jac=True):
         """Whitened residual r (4 N,), its Jacobian (4 N, n_x), the deviations e (N, 4) from the
