@@ -203,6 +203,33 @@ def test_beam_jacobians_match_finite_differences_with_odd_mount():
         assert np.max(np.abs(Jd[i] - Jd_fd)) <= 1e-6 * np.max(np.abs(Jd_fd))
 
 
+@pytest.mark.parametrize("beta2_deg", [0.0, 0.3])
+def test_dh_parameter_jacobians_match_finite_differences(beta2_deg):
+    """The beam's derivatives w.r.t. the 30 DH parameters (theta, a, alpha, d, beta of each link) against
+    central differences of the FK of the corrected model, on a model with and without a Hayati beta; a
+    subset of the columns, in any order, is those columns."""
+    from dual_psd_calib.core.kinematics import _beam_of, _beam_parameter_jacobians, _chain, corrected_model
+    model = dataclasses.replace(MODEL, beta_rad=np.array([0.0, beta2_deg * DEG, 0.0, 0.0, 0.0, 0.0]),
+                                alpha_rad=MODEL.alpha_rad + 0.01)
+    Q = random_q(np.random.default_rng(21), 12)
+    F = _chain(model, Q)
+    o, d = _beam_of(F, ODD_MOUNT)
+    Jo, Jd = _beam_parameter_jacobians(model, F, o, d)
+    assert Jo.shape == Jd.shape == (3, 30, 12)
+    h = 1e-7
+    for c in range(30):
+        e = np.zeros(30)
+        e[c] = h
+        op, dp = (beam(corrected_model(model, e), Q, mount=ODD_MOUNT))
+        om, dm = (beam(corrected_model(model, -e), Q, mount=ODD_MOUNT))
+        np.testing.assert_allclose(Jo[:, c].T, (op - om) / (2 * h), rtol=0, atol=1e-7)
+        np.testing.assert_allclose(Jd[:, c].T, (dp - dm) / (2 * h), rtol=0, atol=1e-7)
+    cols = [25, 7, 13, 0, 19, 14]
+    So, Sd = _beam_parameter_jacobians(model, F, o, d, cols)
+    np.testing.assert_array_equal(So, Jo[:, cols])
+    np.testing.assert_array_equal(Sd, Jd[:, cols])
+
+
 def test_beam_jacobians_consistent_with_flange_jacobian():
     """J_o = J_v - [o - p_e]x J_w and J_d = -[d]x J_w (rigid-body transport)."""
     rng = np.random.default_rng(8)

@@ -286,7 +286,7 @@ class _Problem:
         # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
         # offsets/mount only keep the fast path.
         self.geometric = max(est) >= _N_CORE
-        self._fk = None            # (x, all parameters, frames of the chain, o, d) of the last x
+        self._fk = None            # (x, all parameters, frames of the chain, o, d, model) of the last x
         self._extra_jac = None     # the Jacobians of the parameters other than joint offsets there
         # The estimated parameters that are no joint offset, and each estimated parameter's column in
         # [6 joints | those].
@@ -322,10 +322,11 @@ class _Problem:
         key = x.tobytes()
         if self._fk is None or self._fk[0] != key:
             p = self.full(x)
-            F = kinematics._chain(self._model_at(p), self.q, p[:6])
+            model = self._model_at(p)      # kept: the full scope's Jacobians need it, and it costs ~0.1 ms
+            F = kinematics._chain(model, self.q, p[:6])
             o, d = kinematics._beam_of(F, self._mount(p))
-            self._fk, self._extra_jac = (key, p, F, o, d), None
-        _, _, F, o, d = self._fk
+            self._fk, self._extra_jac = (key, p, F, o, d, model), None
+        _, _, F, o, d, _ = self._fk
         if not jac:
             return o, d, None, None
         Jq = kinematics._beam_joint_jacobians(F, o, d)
@@ -345,7 +346,7 @@ class _Problem:
             self._extra_jac = self._jacobians(*self._fk[1:])
         return self._extra_jac
 
-    def _jacobians(self, p, F, o, d):
+    def _jacobians(self, p, F, o, d, model):
         n = F.shape[-1]
         Xo = np.zeros((3, len(self._extra), n))
         Xd = np.zeros((3, len(self._extra), n))
@@ -359,9 +360,8 @@ class _Problem:
             elif e in (8, 9):
                 Xo[:, j] = F[6, e - 7]
         if self.geometric:
-            Jo30, Jd30 = kinematics._beam_parameter_jacobians(self._model_at(p), F, o, d)
-            Xo[:, self._geometry_at] = Jo30[:, self._geometry_columns]
-            Xd[:, self._geometry_at] = Jd30[:, self._geometry_columns]
+            Xo[:, self._geometry_at], Xd[:, self._geometry_at] = kinematics._beam_parameter_jacobians(
+                model, F, o, d, self._geometry_columns)
         return Xo, Xd
 
     def beams_batch_first(self, x: np.ndarray, jac: bool = True):

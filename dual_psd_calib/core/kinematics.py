@@ -158,36 +158,44 @@ def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = 
 GEOMETRY_KINDS = ("delta", "a", "alpha", "d", "beta")
 
 
-def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d: np.ndarray):
-    """d o / d p and d d / d p for the 30 DH parameters (theta_i, a_i, alpha_i, d_i, beta_i), component-major
-    (3, 30, N), columns grouped as GEOMETRY_KINDS x joints 1..6.
+def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d: np.ndarray,
+                              columns=range(30)):
+    """d o / d p and d d / d p for the DH parameters (theta_i, a_i, alpha_i, d_i, beta_i), component-major
+    (3, len(columns), N): ``columns`` index the 30 of them, grouped as GEOMETRY_KINDS x joints 1..6 (the
+    full scope asks for the ~15 it estimates; each kind's columns are computed together).
 
     Link i is Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) Ry(beta_i): theta_i turns about z_(i-1),
     d_i slides along it, a_i slides along x of the link's DH frame F_i = T_i Ry(-beta_i), alpha_i
     and beta_i turn about x and y of F_i through its origin.
     """
-    z_prev = F[:6, 2].transpose(1, 0, 2)                  # (3, 6, N)
-    p_prev = F[:6, 3].transpose(1, 0, 2)
-    xT, yF, zT = (F[1:, k].transpose(1, 0, 2) for k in range(3))
-    if model.has_beta:
-        cb, sb = np.cos(model.beta_rad)[:, None], np.sin(model.beta_rad)[:, None]
-        xF = xT * cb + zT * sb                            # x of T_i Ry(-beta_i)
-    else:
-        xF = xT
-    pF = F[1:, 3].transpose(1, 0, 2)
+    columns = np.asarray(columns, dtype=int)
     n = F.shape[-1]
-    J_o = np.zeros((3, 30, n))
-    J_d = np.zeros((3, 30, n))
-    dd_ = d[:, None]
-    dof = o[:, None] - pF
-    J_o[:, 0:6] = cross_cm(z_prev, o[:, None] - p_prev)
-    J_d[:, 0:6] = cross_cm(z_prev, dd_)
-    J_o[:, 6:12] = xF
-    J_o[:, 12:18] = cross_cm(xF, dof)
-    J_d[:, 12:18] = cross_cm(xF, dd_)
-    J_o[:, 18:24] = z_prev
-    J_o[:, 24:30] = cross_cm(yF, dof)
-    J_d[:, 24:30] = cross_cm(yF, dd_)
+    J_o = np.zeros((3, len(columns), n))
+    J_d = np.zeros((3, len(columns), n))
+    kinds, joints = np.divmod(columns, 6)
+    for kind in np.unique(kinds).tolist():
+        at = np.flatnonzero(kinds == kind)
+        i = joints[at]
+        if kind in (0, 3):                                # theta_i, d_i: about / along z_(i-1)
+            z_prev = F[i, 2].transpose(1, 0, 2)
+            if kind == 0:
+                J_o[:, at] = cross_cm(z_prev, o[:, None] - F[i, 3].transpose(1, 0, 2))
+                J_d[:, at] = cross_cm(z_prev, d[:, None])
+            else:
+                J_o[:, at] = z_prev
+            continue
+        if kind == 4:
+            axis = F[i + 1, 1].transpose(1, 0, 2)         # y of F_i (= y of T_i)
+        else:
+            axis = F[i + 1, 0].transpose(1, 0, 2)         # x of F_i: x of T_i Ry(-beta_i)
+            if model.has_beta:
+                b = model.beta_rad[i][:, None]
+                axis = axis * np.cos(b) + F[i + 1, 2].transpose(1, 0, 2) * np.sin(b)
+        if kind == 1:
+            J_o[:, at] = axis
+        else:                                             # alpha_i, beta_i: turns through F_i's origin
+            J_o[:, at] = cross_cm(axis, o[:, None] - F[i + 1, 3].transpose(1, 0, 2))
+            J_d[:, at] = cross_cm(axis, d[:, None])
     return J_o, J_d
 
 
