@@ -241,17 +241,16 @@ def test_one_set_of_identification_options_for_cli_and_service():
 @pytest.mark.parametrize("n", [5, 47, 48, 200])
 def test_whitening_is_a_square_root_of_the_inverse_covariance(n):
     """Both ways of computing it (numpy's batched LAPACK below _LAPACK_WHITENING_MAX_N joint sets, written
-    out above) give Lam = inv(C) and a W with W C W^T = I and W^T W = Lam, C-ordered; above, W is
-    numpy's inverse Cholesky factor of C itself."""
+    out above) give a C-ordered W with W C W^T = I and W^T W = inv(C); above, W is numpy's inverse
+    Cholesky factor of C itself."""
     from dual_psd_calib.core.identification import _LAPACK_WHITENING_MAX_N, _whitening
     assert 5 < _LAPACK_WHITENING_MAX_N <= 200
     rng = np.random.default_rng(3)
     J = rng.normal(size=(4, 6, n)) * 1e-3
     C = 4e-12 * np.eye(4)[:, :, None] + 3e-10 * np.einsum("ikn,jkn->ijn", J, J)
-    Lam, W = _whitening(C)
+    W = _whitening(C)
     inv = np.linalg.inv(C.transpose(2, 0, 1))
-    assert Lam.flags.c_contiguous and W.flags.c_contiguous
-    assert np.allclose(Lam.transpose(2, 0, 1), inv, rtol=1e-9, atol=1e-9 * np.abs(inv).max())
+    assert W.flags.c_contiguous
     assert np.allclose(np.einsum("kin,kjn->nij", W, W), inv, rtol=1e-9, atol=1e-9 * np.abs(inv).max())
     assert np.allclose(np.einsum("ikn,kln,jln->nij", W, C, W), np.eye(4), atol=1e-10)
     if n >= _LAPACK_WHITENING_MAX_N:
@@ -506,6 +505,6 @@ def test_whitening_of_a_non_finite_covariance_is_not_finite_and_raises_nothing(b
         C = np.repeat((4e-12 * np.eye(4))[:, :, None], n, axis=2)
         C[1, :, 2] = C[:, 1, 2] = np.inf if bad == "inf" else np.nan
         with np.errstate(invalid="ignore"):
-            Lam, W = _whitening(C)
+            W = _whitening(C)
         assert not np.isfinite(W[:, :, 2]).all()
         assert np.isfinite(np.delete(W, 2, axis=2)).all()

@@ -375,22 +375,20 @@ class _Problem:
 _LAPACK_WHITENING_MAX_N = 48
 
 
-def _whitening(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The information matrices Lam = C^-1 and a whitening W with W C W^T = I (so W^T W = Lam) of symmetric
-    positive definite C (4, 4, N), both component-major and C-ordered.
+def _whitening(C: np.ndarray) -> np.ndarray:
+    """A W with W C W^T = I (so W^T W = C^-1) of symmetric positive definite C (4, 4, N), component-major
+    and C-ordered.
 
-    Below _LAPACK_WHITENING_MAX_N joint sets numpy's batched LAPACK: Lam = inv(C) and W = L^T of Lam's
-    Cholesky factor L (upper-triangular; L^T C L = I), two calls. Above, the inverse of C's own Cholesky
-    factor, written out over all N at once (lower-triangular; numpy's batched calls take ten times longer at
-    10 000 joint sets). Both are a square root of Lam: the whitened residual of a joint set differs between
-    them by a rotation, its norm and everything the fit computes from it do not.
+    Below _LAPACK_WHITENING_MAX_N joint sets numpy's batched LAPACK, two calls: W = L^T of the Cholesky
+    factor L of inv(C) (upper-triangular; L^T C L = I). Above, the inverse of C's own Cholesky factor,
+    written out over all N at once (lower-triangular; numpy's batched calls take ten times longer at
+    10 000 joint sets). Both are a square root of C^-1: the whitened residual of a joint set differs
+    between them by a rotation, its norm and everything the fit computes from it do not.
     """
     if C.shape[-1] < _LAPACK_WHITENING_MAX_N:
         try:
-            Lam = np.linalg.inv(C.transpose(2, 0, 1))
-            W = np.linalg.cholesky(Lam).transpose(2, 1, 0)
-            # C order: the einsums over Lam and W run twice as fast as over these transposed views.
-            return np.ascontiguousarray(Lam.transpose(1, 2, 0)), np.ascontiguousarray(W)
+            # C order: the einsums over W run twice as fast as over the transposed view.
+            return np.ascontiguousarray(np.linalg.cholesky(np.linalg.inv(C.transpose(2, 0, 1))).transpose(2, 1, 0))
         except np.linalg.LinAlgError:
             pass        # a non-finite C (a beam along a station plane): the NaN of the written-out way
     # Cholesky factor L, column by column.
@@ -414,7 +412,7 @@ def _whitening(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     W[3, 2] = -l32 * w22 * w33
     W[3, 1] = -(l31 * w11 + l32 * w21) * w33
     W[3, 0] = -(l30 * w00 + l31 * w10 + l32 * w20) * w33
-    return np.einsum("kin,kjn->ijn", W, W), W
+    return W
 
 
 class _Symmetric(_Problem):
@@ -482,7 +480,10 @@ class _Symmetric(_Problem):
         else:
             C[...] = 0.0
         C.reshape(16, n)[::5] += self.config.sigma_psd_m ** 2              # the diagonal
-        return _whitening(C)
+        W = _whitening(C)
+        # Lam from W itself, not inv(C): the lines' elimination and the whitened residual then agree to
+        # rounding (with inv(C), scipy's minimum of the same residual came out 5e-13 rad away, not 3e-16).
+        return np.einsum("kin,kjn->ijn", W, W), W
 
     def evaluate(self, x, frames, weights, want_jac=True):
         """Whitened residual r (4 N,), its Jacobian (4 N, n_x), the deviations e (N, 4) from the
