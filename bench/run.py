@@ -142,10 +142,15 @@ def bench_full_scope() -> list[dict]:
                                            at=np.array([init.get(p, 0.0) for p in res.parameters]))
         x0 = np.array([init.get(p, 0.0) for p in res.parameters])
         t_sp, sol = median_time(lambda: least_squares(reduced, x0, **opts), 3)
+        # One residual evaluation as scipy makes them (a new x each time: nothing cached), the unit to count
+        # ours in: scipy's FD fit costs nfev of them and its own overhead.
+        moved = iter(range(1, 10 ** 6))
+        t_eval, _ = median_time(lambda: reduced(x0 + 1e-12 * next(moved)), 30)
         rows.append({"n_joint_sets": len(sub), "n_parameters": len(res.parameters),
                      "ours_full_scope_s": t_all, "ours_gn_only_s": t_gn, "ours_iterations": res_gn.iterations,
                      "scipy_fd_s": t_sp, "scipy_fd_nfev": int(sol.nfev) + int(sol.njev) * len(x0),
-                     "ratio_vs_gn": t_sp / t_gn,
+                     "ratio_vs_gn": t_sp / t_gn, "residual_evaluation_s": t_eval,
+                     "ours_gn_in_evaluations": t_gn / t_eval,
                      "ratio_vs_full_scope": t_sp / t_all,
                      "max_solution_diff_deg": float(np.degrees(np.abs(sol.x[:5] - res_gn.values[:5]).max())),
                      "max_offset_error_deg": float(np.degrees(np.abs(res.offsets_rad - cell.offsets_rad)).max())})
@@ -185,6 +190,8 @@ def _print_full_scope(rows) -> None:
               f"ratio {r['ratio_vs_gn']:5.1f}x "
               f"vs GN, {r['ratio_vs_full_scope']:5.1f}x vs all in; max |d delta| {r['max_solution_diff_deg']:.1e} deg, "
               f"max error {r['max_offset_error_deg']:.4f} deg")
+        print(f"            one residual evaluation {r['residual_evaluation_s'] * 1e3:.3f} ms: our GN costs "
+              f"{r['ours_gn_in_evaluations']:.1f} of them, scipy's fit {r['scipy_fd_nfev']} and its overhead")
 
 
 def _campaign_runs(graph_bench) -> list[dict]:
