@@ -432,6 +432,53 @@ def test_a_fit_ends_without_its_last_point_only_where_the_curvature_bounds_the_n
     assert np.abs(early.residuals_m - full.residuals_m).max() < 1e-8 * early.residual_rms_m
 
 
+def _counted_fit(monkeypatch, cell, data, cfg, defer):
+    """identify with the first step's line search deferred or not; the result and how many evaluations with
+    (linearisations) and without Jacobian (line-search points) it made."""
+    import dual_psd_calib.core.identification as ident
+    monkeypatch.setattr(ident, "_DEFER_FIRST_LINE_SEARCH", defer)
+    calls = []
+    evaluate = ident._Symmetric.evaluate
+    monkeypatch.setattr(ident._Symmetric, "evaluate",
+                        lambda self, *a, want_jac=True: calls.append(want_jac) or evaluate(self, *a, want_jac=want_jac))
+    res = identify(cell.model, data, cfg)
+    return res, calls.count(True), calls.count(False)
+
+
+@pytest.mark.parametrize("seed", [11, 21])
+def test_the_first_step_from_the_nominal_model_is_judged_by_the_next_linearisation(cell, seed, monkeypatch):
+    """From the nominal model (1.4 deg off), the first Gauss-Newton step is taken without its line-search point
+    (the cost at the next linearisation, 1/1800 of the first, judges it): one residual evaluation fewer, and
+    the fit that evaluates that point ends at the same bits."""
+    data = simulate_campaign(cell, np.random.default_rng(seed)).joint_sets
+    cfg = IdentificationConfig()
+    fast, lin, trials = _counted_fit(monkeypatch, cell, data, cfg, True)
+    ref, lin_ref, trials_ref = _counted_fit(monkeypatch, cell, data, cfg, False)
+    assert fast.ok and fast.lm_steps == ref.lm_steps == 0
+    assert (lin, trials) == (lin_ref, trials_ref - 1)
+    np.testing.assert_array_equal(fast.values, ref.values)
+    assert fast.cost_history == ref.cost_history and fast.iterations == ref.iterations
+
+
+@pytest.mark.parametrize("span_deg, seed, overshoots", [(50, 18, False), (50, 28, False), (90, 0, True), (90, 3, True)])
+def test_a_first_step_that_raises_the_cost_is_taken_back(cell, span_deg, seed, overshoots, monkeypatch):
+    """Far starts, where the first Gauss-Newton step's cost at the next linearisation is not half the first:
+    the line search's own test of that point decides, and where it fails too (``overshoots``) the fit goes
+    back and damps the step, one linearisation later than the fit without the deferral. Either way every
+    decision, iteration and bit of the result is that fit's."""
+    truth = np.radians(TRUE_DEG)
+    init = np.radians(np.random.default_rng(seed).uniform(-span_deg, span_deg, 5))
+    cfg = IdentificationConfig(initial={f"delta_{i + 2}": v for i, v in enumerate(init)})
+    data = exact_sets(cell, truth, cell.model.laser)
+    res, lin, trials = _counted_fit(monkeypatch, cell, data, cfg, True)
+    ref, lin_ref, trials_ref = _counted_fit(monkeypatch, cell, data, cfg, False)
+    assert res.converged and np.abs(np.degrees(res.offsets_rad - truth)).max() < 1e-8
+    assert (res.iterations, res.lm_steps, res.cost_history) == (ref.iterations, ref.lm_steps, ref.cost_history)
+    np.testing.assert_array_equal(res.values, ref.values)
+    # The point is evaluated once either way; an overshot step costs the linearisation made at its end.
+    assert (lin, trials) == ((lin_ref + 1, trials_ref) if overshoots else (lin_ref, trials_ref))
+
+
 def test_the_curvature_bound_needs_a_previous_step_and_scales_with_the_step_squared():
     """_settled: no previous Gauss-Newton step, no judgement; the estimate is |rho| (|step| / |s'|)^2 (the
     sizes with the columns scaled) over J's smallest singular value (of the scaled J, times the smallest

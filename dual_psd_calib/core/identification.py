@@ -55,6 +55,11 @@ COND_WARNING_FULL = 1000.0
 _MAX_PLAUSIBLE_OFFSET = np.radians(20.0)
 # Steps below this (rad or m) are taken without a line search.
 _TRUST_STEP = 1e-8
+# A first step from afar is taken without its line search (the switch, for the tests that compare with the
+# fit without it), judged by the cost at the next linearisation where that is at most this fraction of the one
+# before (see identify).
+_DEFER_FIRST_LINE_SEARCH = True
+_DECISIVE_DECREASE = 0.5
 # The noise weights are recomputed when the parameters moved more than this since (rad or m).
 _WEIGHT_REFRESH = 1e-7
 
@@ -724,6 +729,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
     w_at = noise_weights = None
     dec = None
     last = None                  # (|what the linear model missed|, the step) of the last Gauss-Newton step
+    pending = None               # the point and linearisation a first step was taken from without its line search
     while True:
         # Linearise at x. The last linearisation is also the one the covariance and the report are
         # computed from.
@@ -737,43 +743,63 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             weights = _reweighted(problem, x, frames, weights, config)
         r, J, e, ells = problem.evaluate(x, frames, weights)
         cost = _sumsq(r)
-        history.append(cost)
-        dec = None
-        if not math.isfinite(cost):
-            raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
-        if converged or it >= config.max_iterations:
-            break
-        it += 1
-        if mu == 0:
-            dec = _decomposition(J, r)
-            step = _gn_step(J, r, config.rank_tolerance, dec)
-        else:
-            step = _lm_step(J, r, mu)
-        # Within one sigma of a well-posed J, the fit may end without linearising again (see _next_step);
-        # not with a robust loss, whose weights the next point re-derives from its residuals.
-        within = dec is not None and config.loss == "linear" and _well_posed(dec) \
-            and bool((abs(step) <= _std_of(dec, config.rank_tolerance)).all())
-        if within and _settled(dec, step, last, config):
-            # Converged: the step that would follow is estimated below step_tolerance from the curvature
-            # the last step showed (_settled). The residual at x + step is this one moved along J: what
-            # that leaves out is below 1e-6 of the noise. Saves the beams and residual of one more point.
-            if progress is not None:
-                progress(it, cost)
-            x = x + step
-            r, e, ells = problem.moved((r, J, e, ells), J, step)
-            history.append(_sumsq(r))
-            converged = True
-            break
+        # A first step taken without its line search (below) is judged here: by the cost at its end where that
+        # is at most half the cost where it started (frames and weights differ between the two linearisations,
+        # by far less than that factor for a step that is not a gross one), else by the line search's own test
+        # of the point. If that fails too: back to where the step was taken, for the line search it skipped,
+        # damped from the start (what the fit did without this shortcut, one linearisation later).
+        overshot = False
+        if pending is not None and not (math.isfinite(cost) and cost <= _DECISIVE_DECREASE * pending[-1]):
+            c_try = _sumsq(problem.evaluate(x, pending[1], pending[4], want_jac=False)[0])
+            overshot = not (math.isfinite(c_try) and c_try <= pending[-1] * (1 + 1e-12) + 1e-300)
+        if overshot:
+            x, frames, noise_weights, w_at, weights, r, J, e, ells, step, cost = pending
+        pending = None
+        if not overshot:
+            history.append(cost)
+            dec = None
+            if not math.isfinite(cost):
+                raise IdentificationError("the residual is not finite at the current estimate; check the joint sets")
+            if converged or it >= config.max_iterations:
+                break
+            it += 1
+            if mu == 0:
+                dec = _decomposition(J, r)
+                step = _gn_step(J, r, config.rank_tolerance, dec)
+            else:
+                step = _lm_step(J, r, mu)
+            # Within one sigma of a well-posed J, the fit may end without linearising again (see _next_step);
+            # not with a robust loss, whose weights the next point re-derives from its residuals.
+            within = dec is not None and config.loss == "linear" and _well_posed(dec) \
+                and bool((abs(step) <= _std_of(dec, config.rank_tolerance)).all())
+            if within and _settled(dec, step, last, config):
+                # Converged: the step that would follow is estimated below step_tolerance from the curvature
+                # the last step showed (_settled). The residual at x + step is this one moved along J: what
+                # that leaves out is below 1e-6 of the noise. Saves the beams and residual of one more point.
+                if progress is not None:
+                    progress(it, cost)
+                x = x + step
+                r, e, ells = problem.moved((r, J, e, ells), J, step)
+                history.append(_sumsq(r))
+                converged = True
+                break
         tried = None
-        if mu == 0 and abs(step).max() < _TRUST_STEP:
+        if not overshot and mu == 0 and abs(step).max() < _TRUST_STEP:
             pass        # a Gauss-Newton step this small is safe to take without a line search
+        elif _DEFER_FIRST_LINE_SEARCH and not overshot and it == 1 and dec is not None and not within \
+                and config.loss == "linear":
+            # The first Gauss-Newton step from a start further than one sigma (the nominal model): taken
+            # without its line search, whose point would be linearised next anyway; the next cost judges it.
+            # Saves a residual evaluation a fit (3 % of one of 27 joint sets).
+            pending = (x, frames, noise_weights, w_at, weights, r, J, e, ells, step, cost)
         else:
-            for _ in range(30):
-                tried = problem.evaluate(x + step, frames, weights, want_jac=False)
-                c_try = _sumsq(tried[0])
-                if math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
-                    mu = 0.0 if mu < 1e-6 else mu / 10
-                    break
+            for k in range(30):
+                if not (overshot and k == 0):
+                    tried = problem.evaluate(x + step, frames, weights, want_jac=False)
+                    c_try = _sumsq(tried[0])
+                    if math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
+                        mu = 0.0 if mu < 1e-6 else mu / 10
+                        break
                 # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
                 mu = 1e-3 if mu == 0 else mu * 10
                 lm_steps += 1
@@ -781,7 +807,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 dec, within = None, False
             else:
                 break           # no step lowers the cost: stuck, reported as not converged
-        if progress is not None:
+        if progress is not None and not overshot:      # (an overshot first step was reported when taken)
             progress(it, cost)
         # The curvature this step showed, for judging the next one (a Gauss-Newton step only).
         last = (math.sqrt(_sumsq(tried[0] - r - J @ step)), step) if dec is not None and tried is not None else None
