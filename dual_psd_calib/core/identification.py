@@ -288,7 +288,7 @@ class _Problem:
         self.labels = data.placement_labels
         self.counts = np.bincount(self.gi, minlength=len(self.labels))
         self.sigma_q = config.sigma_q_for(model)
-        # Geometry estimated: the beams come from the corrected model (the slower 30-column Jacobian);
+        # Geometry estimated: the beams come from the corrected model (and the DH-parameter Jacobian);
         # offsets/mount only keep the fast path.
         self.geometric = max(est) >= _N_CORE
         self._fk = None            # (x, all parameters, frames of the chain, o, d, model) of the last x
@@ -750,8 +750,9 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         # damped from the start (what the fit did without this shortcut, one linearisation later).
         overshot = False
         if pending is not None and not (math.isfinite(cost) and cost <= _DECISIVE_DECREASE * pending[-1]):
-            c_try = _sumsq(problem.evaluate(x, pending[1], pending[4], want_jac=False)[0])
-            overshot = not (math.isfinite(c_try) and c_try <= pending[-1] * (1 + 1e-12) + 1e-300)
+            _, frames_then, _, _, weights_then, *_, cost_then = pending
+            c_try = _sumsq(problem.evaluate(x, frames_then, weights_then, want_jac=False)[0])
+            overshot = not (math.isfinite(c_try) and c_try <= cost_then * (1 + 1e-12) + 1e-300)
         if overshot:
             x, frames, noise_weights, w_at, weights, r, J, e, ells, step, cost = pending
         pending = None
@@ -790,7 +791,7 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 and config.loss == "linear":
             # The first Gauss-Newton step from a start further than one sigma (the nominal model): taken
             # without its line search, whose point would be linearised next anyway; the next cost judges it.
-            # Saves a residual evaluation a fit (3 % of one of 27 joint sets).
+            # Saves a residual evaluation a fit (about 4 % of a fit of 27 joint sets).
             pending = (x, frames, noise_weights, w_at, weights, r, J, e, ells, step, cost)
         else:
             for k in range(30):
