@@ -453,7 +453,9 @@ class _Symmetric(_Problem):
         per[:3] = u
         per[3:9] = perpendicular_basis(u.T).transpose(1, 2, 0).reshape(6, -1)
         per[9:] = (c0 + (s_max + self._station_offsets)[:, None] * u).reshape(6, -1)      # Pa, Pb
-        return _Frames(per, per[:, self.gi])
+        # take, not per[:, gi]: that comes out with the joint sets outermost in memory, and every operation of
+        # the residual over the stations then strides through it.
+        return _Frames(per, per.take(self.gi, axis=1))
 
     def _deviations(self, x, fr, want_jac):
         """Beam deviations f (4, N) from the stations of each row's placement and, with want_jac, their
