@@ -756,7 +756,12 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             c_try = _sumsq(problem.evaluate(x, frames_then, weights_then, want_jac=False)[0])
             overshot = not (math.isfinite(c_try) and c_try <= cost_then * (1 + 1e-12) + 1e-300)
         if overshot:
-            x, frames, noise_weights, w_at, weights, r, J, e, ells, step, cost = pending
+            # Damped from where the step was taken; the line search below goes on from there as it would
+            # have after a failed trial of that step (which the point's test above was), so one try fewer.
+            x, frames, noise_weights, w_at, weights, r, J, e, ells, cost = pending
+            mu, lm_steps = 1e-3, lm_steps + 1
+            step = _lm_step(J, r, mu)
+            dec, within = None, False
         pending = None
         if not overshot:
             history.append(cost)
@@ -787,22 +792,20 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
                 converged = True
                 break
         tried = None
-        if not overshot and mu == 0 and abs(step).max() < _TRUST_STEP:
+        if mu == 0 and abs(step).max() < _TRUST_STEP:
             pass        # a Gauss-Newton step this small is safe to take without a line search
-        elif _DEFER_FIRST_LINE_SEARCH and not overshot and it == 1 and dec is not None and not within \
-                and config.loss == "linear":
+        elif _DEFER_FIRST_LINE_SEARCH and it == 1 and dec is not None and not within and config.loss == "linear":
             # The first Gauss-Newton step from a start further than one sigma (the nominal model): taken
             # without its line search, whose point would be linearised next anyway; the next cost judges it.
             # Saves a residual evaluation a fit (about 4 % of a fit of 27 joint sets).
-            pending = (x, frames, noise_weights, w_at, weights, r, J, e, ells, step, cost)
+            pending = (x, frames, noise_weights, w_at, weights, r, J, e, ells, cost)
         else:
-            for k in range(30):
-                if not (overshot and k == 0):
-                    tried = problem.evaluate(x + step, frames, weights, want_jac=False)
-                    c_try = _sumsq(tried[0])
-                    if math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
-                        mu = 0.0 if mu < 1e-6 else mu / 10
-                        break
+            for _ in range(29 if overshot else 30):
+                tried = problem.evaluate(x + step, frames, weights, want_jac=False)
+                c_try = _sumsq(tried[0])
+                if math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
+                    mu = 0.0 if mu < 1e-6 else mu / 10
+                    break
                 # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
                 mu = 1e-3 if mu == 0 else mu * 10
                 lm_steps += 1
