@@ -386,8 +386,8 @@ class Aimer:
         dq = cap(dls_step(cand.image_jacobian(q0), e0, self.cfg.gain, self.cfg.damping_m_per_rad),
                  self.cfg.max_step_rad)
         self._go(q0 + dq)
-        e1 = np.asarray(self._measure(), dtype=float)
-        if e1.shape == (4,) and np.isfinite(e1).all() and np.max(np.abs(e1)) <= 0.5 * np.max(np.abs(e0)):
+        e1 = self._spots_or_none()           # (no sensitivity yet: the predictor is not told of this stop)
+        if e1 is not None and np.max(np.abs(e1)) <= 0.5 * np.max(np.abs(e0)):
             if self.cfg.broyden:
                 cand.update(q0, dq, e1 - e0)
             self.sensitivity = cand
@@ -396,7 +396,7 @@ class Aimer:
                      f"{dist * 1e3:.1f} mm from its line): no probe")
             return True
         self.log("the last placement's device sensitivity does not fit here: probing")
-        if not (e1.shape == (4,) and np.isfinite(e1).all()):
+        if e1 is None:
             self._go(q0)
         return False
 
