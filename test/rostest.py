@@ -127,6 +127,26 @@ def ros(tmp_path, monkeypatch):
         r.exit_codes = codes
 
 
+def wait_aimer_hears_its_streams(ros, timeout: float = 60.0) -> None:
+    """Wait for a new report of the aimer's own diagnostics saying its joint states and spots (NaN ones
+    too) are fresh: discovery done on its side, not only on the test's. On a loaded machine the aimer
+    can hear the PSD driver seconds after the test does, and an aim called meanwhile is refused
+    (no_spots), as it should be."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    seen: dict = {}
+
+    def diag(msg):
+        for st in msg.status:
+            if st.name == "aimer: servo":
+                seen.update({v.key: v.value for v in st.values})
+    sub = ros.node.create_subscription(DiagnosticArray, "/diagnostics", diag, 50)
+    try:
+        assert ros.spin_until(lambda: float(seen.get("spots_age_s", "inf")) < 0.5
+                              and float(seen.get("joint_states_age_s", "inf")) < 0.5, timeout), seen
+    finally:
+        ros.node.destroy_subscription(sub)
+
+
 @contextmanager
 def timeout_guard(seconds: float):
     start = time.monotonic()

@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+from rostest import wait_aimer_hears_its_streams
 
 
 def _graph(ros, cell, placement, q0, *aimer_args):
@@ -24,21 +25,6 @@ def _joints(ros):
     return state
 
 
-def _aimer_hears_its_streams(ros, timeout=60.0):
-    """Wait until the aimer's own diagnostics say its joint states and spots (NaN ones too) are fresh:
-    discovery done on its side, not only on the test's."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    seen = {}
-
-    def diag(msg):
-        for st in msg.status:
-            if st.name == "aimer: servo":
-                seen.update({v.key: v.value for v in st.values})
-    ros.node.create_subscription(DiagnosticArray, "/diagnostics", diag, 50)
-    assert ros.spin_until(lambda: float(seen.get("spots_age_s", "inf")) < 0.5
-                          and float(seen.get("joint_states_age_s", "inf")) < 0.5, timeout), seen
-
-
 def _spots(ros, seconds=1.0):
     from geometry_msgs.msg import PointStamped
     got = {1: [], 2: []}
@@ -57,7 +43,7 @@ def test_acquire_from_rough_poses_over_ros(ros, cell, k, offset_m, tilt_deg):
     _graph(ros, cell, pl, q0)
     state = _joints(ros)
     assert ros.spin_until(lambda: state["q"] is not None, 30.0)
-    _aimer_hears_its_streams(ros)
+    wait_aimer_hears_its_streams(ros)
     res = ros.call(ros.node.create_client(Trigger, "/aimer/acquire"), Trigger.Request(), 180.0)
     assert res.success, res.message
     assert res.message.startswith("acquired: acquired in")
@@ -75,7 +61,7 @@ def test_acquire_that_finds_nothing_returns_to_its_start_over_ros(ros, cell):
     _graph(ros, cell, pl, q0, "-p", "acquire_radius_m:=0.012")
     state = _joints(ros)
     assert ros.spin_until(lambda: state["q"] is not None, 30.0)
-    _aimer_hears_its_streams(ros)
+    wait_aimer_hears_its_streams(ros)
     t0 = time.monotonic()
     res = ros.call(ros.node.create_client(Trigger, "/aimer/acquire"), Trigger.Request(), 180.0)
     assert not res.success and res.message.startswith("[failed]"), res.message

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 from cells import cell_around_pose
+from rostest import wait_aimer_hears_its_streams
 
 STRICT = "0.05"          # sim_robot's max_command_step_rad: the aimer at velocity_scale 0.2 leads by <= 0.025 rad
 
@@ -93,6 +94,7 @@ def test_campaign_across_joint_6_half_turn_with_best_effort_sensors_and_an_unrea
                                                               position=[0.1] * 5)))
     run = ros.node.create_client(Trigger, "/aimer/run_campaign")
     assert ros.spin_until(lambda: seen["spot"], 60.0)           # discovery done, the beam on the device
+    wait_aimer_hears_its_streams(ros)
     # The recorder hears the relay too (its diagnostics no longer say no_data/stale), as an operator
     # would check before a campaign; on a loaded machine its discovery of the relay can take seconds.
     assert ros.spin_until(lambda: _hears_streams(seen), 60.0), seen["diag"].get("recorder: recording")
@@ -138,6 +140,7 @@ def test_cancel_mid_campaign_keeps_what_was_recorded_and_services_answer_meanwhi
     res = ros.call(cancel, Trigger.Request(), 30.0)
     assert not res.success and res.message.startswith("[idle]")
     assert ros.spin_until(lambda: seen["spot"], 60.0)
+    wait_aimer_hears_its_streams(ros)
     assert run.wait_for_service(timeout_sec=30.0)
     fut = run.call_async(Trigger.Request())
     assert ros.spin_until(lambda: len(seen["sets"]) >= 2, 120.0), seen["progress"]
@@ -222,6 +225,7 @@ def test_trajectory_interface_times_its_points_from_the_limits(ros, cell):
     trajs = []
     ros.node.create_subscription(JointTrajectory, "/joint_trajectory_controller/joint_trajectory", trajs.append, 100)
     assert ros.spin_until(lambda: seen["spot"], 60.0)
+    wait_aimer_hears_its_streams(ros)
     res = ros.call(ros.node.create_client(Trigger, "/aimer/aim"), Trigger.Request(), 120.0)
     assert res.success, res.message
     assert len(trajs) >= 5                                      # the 4 probing moves, then the servo steps
@@ -293,11 +297,7 @@ def test_two_placements_over_ros_take_at_most_3_moves_per_pose_after_the_first_p
             assert ros.call(ros.node.create_client(Trigger, "/recorder/next_placement"), Trigger.Request(),
                             10.0).success
             _jog(ros, cell.start_pose(pl, near=np.array(seen["sets"][-1].position)))
-        # The aimer itself hears both streams (its diagnostics say so): discovery can lag the test's own.
-        seen["diag"].pop("aimer: servo", None)
-        assert ros.spin_until(lambda: "aimer: servo" in seen["diag"]
-                              and float(seen["diag"]["aimer: servo"][2]["spots_age_s"]) < 0.5
-                              and float(seen["diag"]["aimer: servo"][2]["joint_states_age_s"]) < 0.5, 60.0)
+        wait_aimer_hears_its_streams(ros)
         res = ros.call(run, Trigger.Request(), 300.0)
         assert res.success and "9 of 9 poses recorded" in res.message, res.message
         answers.append(_counts(res.message))

@@ -140,6 +140,7 @@ def _spot_listener(ros):
 
 
 def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
+    from rostest import wait_aimer_hears_its_streams
     from std_srvs.srv import Trigger
     ros.procs.start("sim_robot", "-p", "rate_hz:=125.0", "-p", "max_acceleration_rad_s2:=60.0")
     ros.procs.start("psd_driver", "-p", "rate_hz:=125.0")
@@ -150,6 +151,7 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     assert ros.spin_until(lambda: len(psd1()) >= 10, 30.0), got[-5:]
     start = np.array(psd1()[-10:]).mean(axis=0)
     assert np.hypot(*start) > 200e-6                       # the operator's start: a few hundred um off
+    wait_aimer_hears_its_streams(ros)
     aim = ros.node.create_client(Trigger, "/aimer/aim")
     res = ros.call(aim, Trigger.Request(), 60.0)
     assert res.success, res.message
