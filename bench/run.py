@@ -138,10 +138,12 @@ def bench_full_scope() -> list[dict]:
         init = {p: start.value(p) for p in start.parameters}
         cfg = IdentificationConfig(parameters=res.parameters, initial=init)
         t_gn, res_gn = median_time(lambda: identify(cell.model, sub, cfg), 5)
-        reduced, _, _ = residual_functions(cell.model, sub, cfg,
-                                           at=np.array([init.get(p, 0.0) for p in res.parameters]))
+        reduced, full, n_lines = residual_functions(cell.model, sub, cfg,
+                                                    at=np.array([init.get(p, 0.0) for p in res.parameters]))
         x0 = np.array([init.get(p, 0.0) for p in res.parameters])
         t_sp, sol = median_time(lambda: least_squares(reduced, x0, **opts), 3)
+        # Also the baseline of the 27-set figure: the lines as unknowns (4 per placement, from 0).
+        t_sp_lines, sol_lines = median_time(lambda: least_squares(full, np.r_[x0, np.zeros(n_lines)], **opts), 3)
         # One residual evaluation as scipy makes them (a new x each time: nothing cached), the unit to count
         # ours in: scipy's FD fit costs nfev of them and its own overhead.
         moved = iter(range(1, 10 ** 6))
@@ -150,6 +152,11 @@ def bench_full_scope() -> list[dict]:
                      "ours_full_scope_s": t_all, "ours_gn_only_s": t_gn, "ours_iterations": res_gn.iterations,
                      "scipy_fd_s": t_sp, "scipy_fd_nfev": int(sol.nfev) + int(sol.njev) * len(x0),
                      "ratio_vs_gn": t_sp / t_gn, "residual_evaluation_s": t_eval,
+                     "scipy_fd_lines_s": t_sp_lines, "scipy_fd_lines_parameters": len(x0) + n_lines,
+                     "scipy_fd_lines_nfev": int(sol_lines.nfev) + int(sol_lines.njev) * (len(x0) + n_lines),
+                     "ratio_vs_gn_lines": t_sp_lines / t_gn,
+                     "max_solution_diff_deg_lines":
+                         float(np.degrees(np.abs(sol_lines.x[:5] - res_gn.values[:5]).max())),
                      "ours_gn_in_evaluations": t_gn / t_eval,
                      "ratio_vs_full_scope": t_sp / t_all,
                      "max_solution_diff_deg": float(np.degrees(np.abs(sol.x[:5] - res_gn.values[:5]).max())),
@@ -190,6 +197,10 @@ def _print_full_scope(rows) -> None:
               f"ratio {r['ratio_vs_gn']:5.1f}x "
               f"vs GN, {r['ratio_vs_full_scope']:5.1f}x vs all in; max |d delta| {r['max_solution_diff_deg']:.1e} deg, "
               f"max error {r['max_offset_error_deg']:.4f} deg")
+        print(f"            scipy FD with the lines as unknowns ({r['scipy_fd_lines_parameters']} parameters, the "
+              f"27-set figure's baseline) {r['scipy_fd_lines_s'] * 1e3:8.1f} ms ({r['scipy_fd_lines_nfev']} "
+              f"evaluations), ratio {r['ratio_vs_gn_lines']:5.1f}x vs GN; max |d delta| "
+              f"{r['max_solution_diff_deg_lines']:.1e} deg")
         print(f"            one residual evaluation {r['residual_evaluation_s'] * 1e3:.3f} ms: our GN costs "
               f"{r['ours_gn_in_evaluations']:.1f} of them, scipy's fit {r['scipy_fd_nfev']} and its overhead")
 
