@@ -138,9 +138,8 @@ def bench_full_scope() -> list[dict]:
         init = {p: start.value(p) for p in start.parameters}
         cfg = IdentificationConfig(parameters=res.parameters, initial=init)
         t_gn, res_gn = median_time(lambda: identify(cell.model, sub, cfg), 5)
-        reduced, full, n_lines = residual_functions(cell.model, sub, cfg,
-                                                    at=np.array([init.get(p, 0.0) for p in res.parameters]))
         x0 = np.array([init.get(p, 0.0) for p in res.parameters])
+        reduced, full, n_lines = residual_functions(cell.model, sub, cfg, at=x0)
         t_sp, sol = median_time(lambda: least_squares(reduced, x0, **opts), 3)
         # Also the baseline of the 27-set figure: the lines as unknowns (4 per placement, from 0).
         t_sp_lines, sol_lines = median_time(lambda: least_squares(full, np.r_[x0, np.zeros(n_lines)], **opts), 3)

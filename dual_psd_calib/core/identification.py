@@ -19,7 +19,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Callable, Mapping
+from typing import Callable, Mapping, NamedTuple
 
 import numpy as np
 
@@ -709,6 +709,25 @@ def check_data(data: JointSets, config: IdentificationConfig) -> None:
                         f"({len(config.parameters)} parameters + 4 per placement line); record more joint sets")
 
 
+def _no_higher(c_try: float, cost: float) -> bool:
+    """The line search's test of a point: its cost finite and not above ``cost`` (to rounding)."""
+    return math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300
+
+
+class _Linearised(NamedTuple):
+    """A point and its linearisation, kept where a first step was taken without its line search."""
+    x: np.ndarray
+    frames: object
+    noise_weights: tuple
+    w_at: np.ndarray
+    weights: tuple
+    r: np.ndarray
+    J: np.ndarray
+    e: np.ndarray
+    ells: np.ndarray
+    cost: float
+
+
 def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | None = None,
              *, progress: Callable[[int, float], None] | None = None) -> IdentificationResult:
     """Identify the configured parameters from aimed joint sets.
@@ -751,10 +770,9 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
         # of the point. If that fails too: back to where the step was taken, for the line search it skipped,
         # damped from the start (what the fit did without this shortcut, one linearisation later).
         overshot = False
-        if pending is not None and not (math.isfinite(cost) and cost <= _DECISIVE_DECREASE * pending[-1]):
-            _, frames_then, _, _, weights_then, *_, cost_then = pending
-            c_try = _sumsq(problem.evaluate(x, frames_then, weights_then, want_jac=False)[0])
-            overshot = not (math.isfinite(c_try) and c_try <= cost_then * (1 + 1e-12) + 1e-300)
+        if pending is not None and not (math.isfinite(cost) and cost <= _DECISIVE_DECREASE * pending.cost):
+            c_try = _sumsq(problem.evaluate(x, pending.frames, pending.weights, want_jac=False)[0])
+            overshot = not _no_higher(c_try, pending.cost)
         if overshot:
             # Damped from where the step was taken; the line search below goes on from there as it would
             # have after a failed trial of that step (which the point's test above was), so one try fewer.
@@ -798,12 +816,12 @@ def identify(model: RobotModel, data: JointSets, config: IdentificationConfig | 
             # The first Gauss-Newton step from a start further than one sigma (the nominal model): taken
             # without its line search, whose point would be linearised next anyway; the next cost judges it.
             # Saves a residual evaluation a fit (about 4 % of a fit of 27 joint sets).
-            pending = (x, frames, noise_weights, w_at, weights, r, J, e, ells, cost)
+            pending = _Linearised(x, frames, noise_weights, w_at, weights, r, J, e, ells, cost)
         else:
             for _ in range(29 if overshot else 30):
                 tried = problem.evaluate(x + step, frames, weights, want_jac=False)
                 c_try = _sumsq(tried[0])
-                if math.isfinite(c_try) and c_try <= cost * (1 + 1e-12) + 1e-300:
+                if _no_higher(c_try, cost):
                     mu = 0.0 if mu < 1e-6 else mu / 10
                     break
                 # Gauss-Newton overshot: fall back to Levenberg-Marquardt damping.
