@@ -68,8 +68,13 @@ class Driver:
             return np.allclose(_xy(m1), e1, rtol=0, atol=1e-12, equal_nan=True) and \
                 np.allclose(_xy(m2), e2, rtol=0, atol=1e-12, equal_nan=True)
 
-        assert self.ros.spin_until(lambda: bool(self.pairs()) and matches(*self.pairs()[-1]), timeout), \
-            f"spots never became {e1}, {e2}; last {self.pairs()[-1:]}"
+        # The wait looks at the newest spot of each stream only, in O(1): pairing the whole buffer after
+        # every callback made the test fall behind a 500 Hz driver (CI saw 5 s of the previous pose's spots).
+        self.s1.clear()
+        self.s2.clear()
+        assert self.ros.spin_until(lambda: bool(self.s1) and bool(self.s2) and matches(self.s1[-1], self.s2[-1]),
+                                   timeout), \
+            f"spots never became {e1}, {e2}; last {[_xy(m) for m in (self.s1[-1:] + self.s2[-1:])]}"
         self.s1.clear()
         self.s2.clear()
         assert self.ros.spin_until(lambda: len(self.s1) > n and len(self.s2) > n, timeout)

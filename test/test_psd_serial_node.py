@@ -200,7 +200,7 @@ def test_fake_device_drives_the_serial_driver_like_mode_sim(ros, tmp_path, cell,
         def settled():
             if len(drv.s1) < 50 or len(drv.s2) < 50:
                 return False
-            both = {t: (x, y) for t, x, y in drv.s2}
+            both = {t: (x, y) for t, x, y in drv.s2[-100:]}     # the recent ones: O(1) per callback
             lit = [(t, x, y) for t, x, y in drv.s1[-20:] if np.isfinite(x) and t in both and np.isfinite(both[t][0])]
             return len(lit) >= 10
         assert ros.spin_until(settled, 15), (len(drv.s1), drv.diag)
