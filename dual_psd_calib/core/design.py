@@ -15,7 +15,7 @@ from ..errors import CalibError, InputError, KinematicsError
 from .geometry import rotation, unit
 from .identification import IdentificationConfig, predicted_covariance
 from .jointsets import JointSets
-from .kinematics import beam, fk, geometric_jacobian, ik
+from .kinematics import beam, fk, ik, pose_beam_jacobian
 from .model import LaserMount, RobotModel
 
 
@@ -130,12 +130,14 @@ def beam_twist_step(model: RobotModel, q: np.ndarray, ds_m: float, dphi_rad: flo
     Linearised through the robot Jacobian of the given kinematics (the
     nominal model on a real cell: no device pose is needed).
     """
-    mount = model.laser if mount is None else mount
-    T = fk(model, q, delta)
-    o, d = beam(model, q, delta, mount)
+    return _twist_step(*pose_beam_jacobian(model, q, delta, model.laser if mount is None else mount), ds_m, dphi_rad)
+
+
+def _twist_step(T, o, d, J, ds_m, dphi_rad) -> np.ndarray:
+    """beam_twist_step from the flange pose T, the beam o, d and the Jacobian J of q."""
     w = dphi_rad * d
     v = ds_m * d + np.cross(w, T[:3, 3] - o)      # rolling about the axis through o moves the flange
-    dq, *_ = np.linalg.lstsq(geometric_jacobian(model, q, delta), np.concatenate([v, w]), rcond=None)
+    dq, *_ = np.linalg.lstsq(J, np.concatenate([v, w]), rcond=None)
     return dq
 
 
@@ -148,13 +150,11 @@ def beam_motion(model: RobotModel, q: np.ndarray, ds_m: float, dphi_rad: float, 
     q, so the beam of these kinematics stays on its line to round-off even
     for large steps (a linearised step leaves it at second order).
     """
-    mount = model.laser if mount is None else mount
-    T = fk(model, q, delta)
-    o, d = beam(model, q, delta, mount)
+    T, o, d, J = pose_beam_jacobian(model, q, delta, model.laser if mount is None else mount)
     M = np.eye(4)
     M[:3, :3] = rotation(d, dphi_rad)
     M[:3, 3] = o + ds_m * d - M[:3, :3] @ o
-    guess = q + beam_twist_step(model, q, ds_m, dphi_rad, delta=delta, mount=mount)
+    guess = q + _twist_step(T, o, d, J, ds_m, dphi_rad)
     # Branches compared in unwrapped readings: joint 6 may have to cross +-180 deg.
     sols = ik(model, M @ T, delta, near=guess)
     if not len(sols):

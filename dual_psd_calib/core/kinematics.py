@@ -47,6 +47,18 @@ def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
     return out.reshape(theta.shape + (4, 4))
 
 
+def _link(model: RobotModel, i: int, theta: float) -> np.ndarray:
+    """Link transform A_(i+1) (4, 4) of one DH angle: dh_transforms' numbers for one link, without building
+    all six (the analytic IK asks for 14 of them a pose)."""
+    Kc, Ks, row_z = model._dh_basis
+    A = np.zeros((4, 4))
+    A[:2] = np.cos(theta) * Kc[i, :, :, 0]
+    A[:2] += np.sin(theta) * Ks[i, :, :, 0]
+    A[2] = row_z[i, :, 0]
+    A[3, 3] = 1.0
+    return A
+
+
 _BASE_FRAME = np.eye(4, 3)[:, :, None]           # T_0: axes x, y, z and the origin, component-major
 
 
@@ -88,10 +100,25 @@ def fk(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.
 def geometric_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
     """Flange Jacobian [v; w] (base frame) w.r.t. the six joint angles: (..., 6, 6)."""
     q = np.asarray(q, dtype=float)
-    F = _chain(model, q, delta)
+    return _geometric_jacobian_of(_chain(model, q, delta), q.shape[:-1])
+
+
+def _geometric_jacobian_of(F: np.ndarray, lead: tuple) -> np.ndarray:
     z = F[:6, 2].transpose(1, 0, 2)                       # joint axes z_0..z_5: (3, 6, N)
     J = np.concatenate([cross_cm(z, F[6, 3][:, None] - F[:6, 3].transpose(1, 0, 2)), z])
-    return np.moveaxis(J, -1, 0).reshape(q.shape[:-1] + (6, 6))
+    return np.moveaxis(J, -1, 0).reshape(lead + (6, 6))
+
+
+def pose_beam_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
+                       mount: LaserMount | None = None):
+    """fk, beam and geometric_jacobian of q (..., 6) from one forward-kinematics chain (the same numbers
+    as the three calls, at a third of the cost: a servo or design walk asks for all three every step)."""
+    q = np.asarray(q, dtype=float)
+    lead = q.shape[:-1]
+    F = _chain(model, q, delta)
+    o, d = _beam_of(F, model.laser if mount is None else mount)
+    return (_to_matrices(F[6:], lead)[..., 0, :, :], _batch_first(o, lead), _batch_first(d, lead),
+            _geometric_jacobian_of(F, lead))
 
 
 def _beam_of(F: np.ndarray, mount: LaserMount) -> tuple[np.ndarray, np.ndarray]:
@@ -258,7 +285,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
     sols = []
     base = np.arctan2(pw[1], pw[0])
     for th1 in (base, base + np.pi):
-        A1 = dh_transforms(model, np.array([th1, 0, 0, 0, 0, 0]))[0]
+        A1 = _link(model, 0, th1)
         pw1 = A1[:3, :3].T @ (pw - A1[:3, 3])    # wrist centre in frame 1 (arm plane x1-y1)
         r2 = pw1[0] ** 2 + pw1[1] ** 2
         k = (r2 - a2 ** 2 - rho ** 2) / (2 * a2)
@@ -269,11 +296,7 @@ def ik(model: RobotModel, T: np.ndarray, delta: np.ndarray | None = None,
             u = a2 + a3 * np.cos(th3) + d4 * np.sin(th3)
             v = a3 * np.sin(th3) - d4 * np.cos(th3)
             th2 = np.arctan2(pw1[1], pw1[0]) - np.arctan2(v, u)
-            th123 = np.array([th1, th2, th3, 0.0, 0.0, 0.0])
-            T3 = np.eye(4)
-            A = dh_transforms(model, th123)
-            for i in range(3):
-                T3 = T3 @ A[i]
+            T3 = A1 @ _link(model, 1, th2) @ _link(model, 2, th3)
             # R36 = Rz(th4) Rx(alpha4) Rz(th5) Rx(alpha5) Rz(th6); for alpha4 = -alpha5
             # = -90 deg this is Rz(th4) Ry(th5) Rz(th6) (ZYZ Euler angles).
             R36 = T3[:3, :3].T @ R
