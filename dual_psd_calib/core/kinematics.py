@@ -49,7 +49,7 @@ def dh_transforms(model: RobotModel, theta: np.ndarray) -> np.ndarray:
 
 def _link(model: RobotModel, i: int, theta: float) -> np.ndarray:
     """Link transform A_(i+1) (4, 4) of one DH angle: dh_transforms' numbers for one link, without building
-    all six (the analytic IK asks for 14 of them a pose)."""
+    all six (the analytic IK asks for 10 of them a pose)."""
     Kc, Ks, row_z = model._dh_basis
     A = np.zeros((4, 4))
     A[:2] = np.cos(theta) * Kc[i, :, :, 0]
