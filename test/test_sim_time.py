@@ -1,6 +1,7 @@
 """Nodes on sim time (use_sim_time:=true): the recorder's bag times and staleness, psd_driver's stamps
 and sampling follow /clock, not the wall clock."""
 
+import math
 import time
 
 import numpy as np
@@ -153,26 +154,40 @@ def test_psd_driver_on_sim_time_stamps_by_clock(ros, cell):
     pl = cell.placements[0]
     q = cell.first_aimed_pose(pl)
     expected = np.concatenate(VirtualPSD(cell, pl.label, noise_m=0.0).measure(q))
-    ros.procs.start("psd_driver", "-p", "use_sim_time:=true", "-p", "noise_m:=0.0", "-p", "rate_hz:=200.0")
+    # stale_timeout_s well above any stall of this test's process (sim time jumps by the stall when the
+    # test's timer comes back, and the driver would rightly call the last joint state stale): staleness is
+    # test_psd_driver_node's; this test is about stamps and values.
+    ros.procs.start("psd_driver", "-p", "use_sim_time:=true", "-p", "noise_m:=0.0", "-p", "rate_hz:=200.0",
+                    "-p", "stale_timeout_s:=5.0")
     # Its own spots stay off the test's spot topics: the sim world publishes true joint states only.
     world = SimWorld(ros.node, np.random.default_rng(1), joint_states="/sim/true_joint_states", q=q, noise_rad=0.0)
     world.spot_pubs = []
     got = {1: [], 2: []}
+    lit = {1: 0, 2: 0}
+
+    def on_spot(k, m):
+        got[k].append(m)
+        lit[k] += math.isfinite(m.point.x)
     for k in (1, 2):
-        ros.node.create_subscription(PointStamped, f"/psd{k}/spot", got[k].append, DEEP)
+        ros.node.create_subscription(PointStamped, f"/psd{k}/spot", lambda m, k=k: on_spot(k, m), DEEP)
     world.feeding = True
     # No /clock yet: no time to stamp a sample with, so none is published.
     _wall_wait(ros, 1.5)
     assert got == {1: [], 2: []}, (len(got[1]), ros.procs.log("psd_driver"))
     world.running = True
-    assert ros.spin_until(lambda: min(len(got[1]), len(got[2])) >= 100, 30), ros.procs.log("psd_driver")
+    assert ros.spin_until(lambda: min(lit.values()) >= 100, 30), ros.procs.log("psd_driver")
     t_now = world.sim_ns
     stamps = {k: [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in got[k]] for k in (1, 2)}
     for k in (1, 2):
         assert SIM0_NS <= min(stamps[k]) and max(stamps[k]) <= t_now + 100_000_000, (k, min(stamps[k]), t_now)
         assert all(b > a for a, b in zip(stamps[k], stamps[k][1:]))
+        # The joint states that came before the clock were received at no time: at its first tick they are
+        # 5000 s old, and the samples before the next joint state comes are NaN. Only there: a NaN prefix.
+        finite = [math.isfinite(m.point.x) for m in got[k]]
+        first = finite.index(True)
+        assert all(finite[first:]), (k, first, finite.count(False))
     pairs = dict(zip(stamps[2], got[2]))
-    both = [(m, pairs[t]) for t, m in zip(stamps[1], got[1]) if t in pairs]
+    both = [(m, pairs[t]) for t, m in zip(stamps[1], got[1]) if t in pairs and math.isfinite(m.point.x)]
     assert len(both) >= 90
     for m1, m2 in both:
         xy = np.array([m1.point.x, m1.point.y, m2.point.x, m2.point.y])
