@@ -148,6 +148,27 @@ def test_batch_shapes_equal_stacked_singles():
     np.testing.assert_array_equal(fk(MODEL, Q[:16].reshape(4, 4, 6)), T[:16].reshape(4, 4, 4, 4))
 
 
+def test_one_chain_and_one_link_give_the_full_calls_numbers():
+    """pose_beam_jacobian and _link are shortcuts for the servo, the design walk and the IK: bit for bit
+    what fk, beam, geometric_jacobian and dh_transforms give, also with offsets, an odd mount and a batch."""
+    from dual_psd_calib.core.kinematics import _link, dh_transforms, pose_beam_jacobian
+    rng = np.random.default_rng(12)
+    Q, D = random_q(rng, 9), random_delta(rng, 9)
+    for q, delta in [(Q[0], None), (Q[1], D[1]), (Q, D[2])]:
+        T, o, d, J = pose_beam_jacobian(MODEL, q, delta, ODD_MOUNT)
+        np.testing.assert_array_equal(T, fk(MODEL, q, delta))
+        ob, db = beam(MODEL, q, delta, mount=ODD_MOUNT)
+        np.testing.assert_array_equal(o, ob)
+        np.testing.assert_array_equal(d, db)
+        np.testing.assert_array_equal(J, geometric_jacobian(MODEL, q, delta))
+    hayati = dataclasses.replace(MODEL, beta_rad=np.radians([0.0, 0.3, -0.2, 0.0, 0.1, 0.0]))
+    for model in (MODEL, hayati):
+        for theta in rng.uniform(-7.0, 7.0, (20, 6)):
+            A = dh_transforms(model, theta)
+            for i in range(6):
+                np.testing.assert_array_equal(_link(model, i, theta[i]), A[i])
+
+
 # ---------------------------------------------------------- Jacobians
 
 def fd_flange_jacobian(model, q, delta=None, h=1e-6):

@@ -111,8 +111,8 @@ def _geometric_jacobian_of(F: np.ndarray, lead: tuple) -> np.ndarray:
 
 def pose_beam_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = None,
                        mount: LaserMount | None = None):
-    """fk, beam and geometric_jacobian of q (..., 6) from one forward-kinematics chain (the same numbers
-    as the three calls, at a third of the cost: a servo or design walk asks for all three every step)."""
+    """fk, beam and geometric_jacobian of q (..., 6) from one forward-kinematics chain (the same numbers as
+    the three calls, which build three chains: a servo or design walk asks for all three every step)."""
     q = np.asarray(q, dtype=float)
     lead = q.shape[:-1]
     F = _chain(model, q, delta)
