@@ -290,6 +290,42 @@ def test_campaign_fails_below_min_poses_and_when_the_first_pose_fails(cell):
         aimer.run_campaign(PoseDesign(), refuse)
 
 
+def test_campaign_aims_again_once_when_the_recorder_finds_the_spots_off_centre(cell):
+    """The arm creeps after the aim (or the recorder's window lags behind the aim's last correction): the
+    recorder refuses off centre; the campaign aims again and asks once more. Other refusals, or a second
+    one, skip the pose as before."""
+    from dual_psd_calib.core.aiming import RecordRefused
+    pl = cell.placements[0]
+    fake, _ = make(cell, pl)
+    said = []
+    aimer = Aimer(cell.model, AimConfig(), fake.move, fake.measure, fake.q, log=said.append)
+    asked, recorded = [], []
+    points = cell.design.grid()
+
+    def record(sp):
+        asked.append(sp)
+        k = points.index(sp)
+        if k == 2 and asked.count(sp) == 1:       # the third pose, first ask: the arm crept by ~10 um
+            fake.q = fake.q + np.array([0.0, 4e-5, -4e-5, 0.0, 0.0, 0.0])
+            off = np.abs(fake.true_spots()).max()
+            assert off > 5e-6, off
+            raise RecordRefused(f"[off_centre] not recorded: {off * 1e6:.1f} um off", spots=True)
+        if k == 4 and asked.count(sp) == 1:       # the fifth: the bag cannot be written, nothing to aim for
+            raise RecordRefused("[bag] not recorded: disk full", spots=False)
+        if k == 5:                                # the next one: off centre every time
+            raise RecordRefused("[off_centre] not recorded", spots=True)
+        assert np.max(np.abs(fake.true_spots())) < 4e-6       # only ever records an aimed pose
+        recorded.append(sp)
+
+    rep = aimer.run_campaign(cell.design, record, min_poses=3)
+    assert asked.count(points[2]) == 2 and points[2] in rep.recorded          # aimed again, then recorded
+    assert asked.count(points[4]) == 1 and asked.count(points[5]) == 2       # no second ask / only one more
+    assert [p.s_m for p in rep.skipped] == [points[4][0], points[5][0]]
+    assert "disk full" in rep.skipped[0].reason and "off_centre" in rep.skipped[1].reason
+    assert rep.recorded == recorded and rep.n_recorded == len(points) - 2
+    assert sum("aiming again" in m for m in said) == 2, said
+
+
 def test_cancel_stops_between_moves_and_keeps_what_was_recorded(cell):
     fake, _ = make(cell)
     stop = {"now": False}

@@ -102,6 +102,15 @@ class CampaignCancelled(AimingError):
     """A cancel request stopped the aim or campaign between two moves; the arm holds where it is."""
 
 
+class RecordRefused(AimingError):
+    """The recorder refused a pose; ``spots`` when it found the spots off centre or invalid (a NaN in its
+    window) that the aim had just found centred."""
+
+    def __init__(self, message: str, *, spots: bool = False):
+        super().__init__(message)
+        self.spots = spots
+
+
 @dataclass(frozen=True)
 class SkippedPoint:
     s_m: float
@@ -604,6 +613,20 @@ class Aimer:
         self._go(q_back)
         return None
 
+    def _record_aimed(self, point: tuple[float, float], record: Callable[[tuple[float, float]], None]) -> None:
+        """record(point); once more after aiming again when the recorder finds the spots off centre that the
+        aim found centred: its settle window can end before the aim's last correction (a recorder whose
+        streams lag on a loaded machine), or the arm crept after the aim. Seen under load: a pose skipped
+        for a spot 7-12 um off (tolerance 5 um) that the aim had within 2 um."""
+        try:
+            record(point)
+        except RecordRefused as exc:
+            if not exc.spots:
+                raise
+            self.log(f"{exc}: aiming again, and asking once more")
+            self.aim()
+            record(point)
+
     def run_campaign(self, design: PoseDesign, record: Callable[[tuple[float, float]], None],
                      progress: Callable[[int, int, tuple[float, float]], None] | None = None, *,
                      min_poses: int = 5, on_skip: Callable[[SkippedPoint], None] | None = None) -> CampaignReport:
@@ -629,7 +652,7 @@ class Aimer:
                 if (s, phi) != (s0, phi0):
                     e = self.move_to(s - s0, phi - phi0)
                 self.aim(spots_m=e)
-                record((s, phi))
+                self._record_aimed((s, phi), record)
                 if self.predictor is not None:
                     self.predictor.add(self.q)
             except CampaignCancelled:

@@ -38,7 +38,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.acquire import AcquireConfig
-from ..core.aiming import AimConfig, Aimer, CampaignCancelled
+from ..core.aiming import AimConfig, Aimer, CampaignCancelled, RecordRefused
 from ..core.design import AIMER_DESIGN, PoseDesign, check_design, optimise_design
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.model import load_model
@@ -435,8 +435,8 @@ class AimerNode(CalibNode):
             if code_of(res.message) not in TRANSIENT or attempt == 2:
                 break
             self._sleep_until(tb, tb.now_s() + self.p["record_settle_s"])
-        raise AimingError(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
-                          f"{res.message}")
+        raise RecordRefused(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
+                            f"{res.message}", spots=code_of(res.message) in (Refusal.OFF_CENTRE, Refusal.SPOT_INVALID))
 
     # -- services ---------------------------------------------------------------------------
 
