@@ -1,6 +1,7 @@
 """Issue 13: faults and bad input found by an adversarial run. One test (or more) per finding, named itemNN."""
 
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -453,6 +454,51 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
         for n in nodes:                              # what leaked (a node is its own process group)
             if _alive(n):
                 os.killpg(n, signal.SIGKILL)
+
+
+def test_item12_a_sigterm_dropped_in_a_finaliser_is_delivered_again(tmp_path):
+    """The interpreter drops what a signal handler raises while a __del__ runs (once a SIGTERM to demo was
+    lost so, in an rclpy Future's, and demo ran on): until the code that stops things takes it, the signal
+    comes again."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    script = tmp_path / "dropped.py"
+    script.write_text(textwrap.dedent("""
+        import time
+        from dual_psd_calib.cli.graph import Terminated, stop_on_termination, termination_taken
+        stop_on_termination()
+
+        class Slow:
+            def __del__(self):
+                print("finalising", flush=True)
+                time.sleep(2.0)                  # the SIGTERM comes here
+
+        try:
+            Slow()
+            print("went on", flush=True)
+            time.sleep(30.0)
+            print("never terminated", flush=True)
+        except Terminated as exc:
+            termination_taken()
+            print("terminated", exc.signum, flush=True)
+            time.sleep(2.5)                      # taken: nothing comes again
+            print("done", flush=True)
+    """))
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "finalising"
+        time.sleep(0.3)
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=20)
+        assert "Exception ignored in" in err and "Terminated: SIGTERM" in err, err     # the first was dropped
+        assert out.split() == ["went", "on", "terminated", str(int(signal.SIGTERM)), "done"], (out, err)
+        assert p.returncode == 0, err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 # -- 13. an unparsable --params-file or -p override: one line, exit 2, on every node ----------------------

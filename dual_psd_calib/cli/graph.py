@@ -28,6 +28,40 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+# The signal a Terminated was raised for, until the code that acts on it takes it (termination_taken). The
+# interpreter prints and drops an exception that a signal handler raises while a finaliser (__del__) runs
+# ("Exception ignored in ..."), and the program goes on as if no signal had come: seen once, a SIGTERM to
+# `demo` lost in an rclpy Future's __del__. Until taken, the signal is delivered again every second.
+_pending: list[int] = []
+_pending_lock = threading.Lock()
+REDELIVER_S = 1.0
+
+
+def _terminated(signum, _frame):
+    with _pending_lock:
+        first = not _pending
+        if first:
+            _pending.append(signum)
+    if first:
+        threading.Thread(target=_redeliver, args=(signum,), name="redeliver-signal", daemon=True).start()
+    raise Terminated(signum)
+
+
+def _redeliver(signum: int) -> None:
+    while True:
+        time.sleep(REDELIVER_S)
+        with _pending_lock:
+            if not _pending:
+                return
+            os.kill(os.getpid(), signum)
+
+
+def termination_taken() -> None:
+    """A Terminated reached the code that stops things (Graph.stop, the CLI's edge): deliver it no more."""
+    with _pending_lock:
+        _pending.clear()
+
+
 def stop_on_termination() -> None:
     """Make SIGTERM and SIGHUP raise :class:`Terminated` (in the main thread; elsewhere they cannot be caught).
 
@@ -36,11 +70,8 @@ def stop_on_termination() -> None:
     """
     if threading.current_thread() is not threading.main_thread():
         return
-
-    def terminated(signum, _frame):
-        raise Terminated(signum)
     for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, terminated)
+        signal.signal(sig, _terminated)
 
 
 DOMAIN_RANGE_ENV = "DUAL_PSD_CALIB_DOMAINS"
@@ -143,6 +174,7 @@ class Graph:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGHUP):
                 signal.signal(sig, signal.SIG_IGN)
+        termination_taken()
         try:
             return self._stop(grace_s)
         finally:

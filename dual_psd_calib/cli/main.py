@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import CalibError, InputError
+from .graph import termination_taken
 
 
 def _config(args, model):
@@ -548,6 +549,7 @@ def cmd_watch(args) -> int:
         try:
             return live(loop, Screen())
         except KeyboardInterrupt as exc:       # Ctrl-C is how one leaves a live view; a signal is not
+            termination_taken()
             signum = getattr(exc, "signum", 2)
             return 0 if signum == 2 else 128 + signum
     finally:
@@ -808,6 +810,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dual-psd-calib {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt as exc:
+        termination_taken()
         signum = getattr(exc, "signum", 2)          # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
         print(f"dual-psd-calib {args.command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
         return 128 + signum
