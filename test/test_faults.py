@@ -492,8 +492,9 @@ def test_item12_a_sigterm_dropped_in_a_finaliser_is_delivered_again(tmp_path):
         time.sleep(0.3)
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=20)
-        assert "Exception ignored in" in err and "Terminated: SIGTERM" in err, err     # the first was dropped
+        # The first was dropped ("went on"), silently: no "Exception ignored in" traceback for the user.
         assert out.split() == ["went", "on", "terminated", str(int(signal.SIGTERM)), "done"], (out, err)
+        assert err == "", err
         assert p.returncode == 0, err
     finally:
         if p.poll() is None:

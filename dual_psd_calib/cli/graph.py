@@ -72,6 +72,19 @@ def stop_on_termination() -> None:
         return
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _terminated)
+    global _unraisable_before
+    if sys.unraisablehook is not _quiet_when_terminated:
+        _unraisable_before, sys.unraisablehook = sys.unraisablehook, _quiet_when_terminated
+
+
+_unraisable_before = sys.__unraisablehook__
+
+
+def _quiet_when_terminated(unraisable) -> None:
+    """sys.unraisablehook: a dropped Terminated says nothing (it is delivered again); anything else as before."""
+    if isinstance(unraisable.exc_value, Terminated):
+        return
+    _unraisable_before(unraisable)
 
 
 DOMAIN_RANGE_ENV = "DUAL_PSD_CALIB_DOMAINS"
