@@ -454,5 +454,11 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
             if executor is not None:
                 executor.shutdown(timeout_sec=2.0)
             node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            rclpy.try_shutdown()
+        except _rclpy.RCLError as exc:
+            # rclpy's own SIGINT handling shut the context down between try_shutdown's check and its
+            # shutdown ("rcl_shutdown already called"): down is what was wanted. Anything else is ours.
+            if "already called" not in str(exc):
+                raise
     return code

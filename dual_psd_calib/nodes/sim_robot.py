@@ -109,11 +109,13 @@ class SimRobot(CalibNode):
         self.diagnostics = common.Diagnostics(self, 1.0)
         self.diagnostics.add("robot", self._check)
 
-        self._publish()
-        self.timer = self.create_timer(self.dt, self._tick)
+        # Said before the first joint state goes out: whoever hears the arm can read what it started from
+        # (a SIGINT right after the first message ended the node before this line, once).
         self.get_logger().info(
             f"{self.model.name}: {p['command_interface']} interface at {p['rate_hz']:g} Hz, start "
             f"[{', '.join(f'{v:.4f}' for v in self.follower.q)}] rad ({self._start_from})")
+        self._publish()
+        self.timer = self.create_timer(self.dt, self._tick)
 
     def _initial_positions(self, p: dict) -> np.ndarray:
         if len(p["initial_positions"]):
