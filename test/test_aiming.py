@@ -295,6 +295,7 @@ def test_campaign_aims_again_once_when_the_recorder_finds_the_spots_off_centre(c
     recorder refuses off centre; the campaign aims again and asks once more. Other refusals, or a second
     one, skip the pose as before."""
     from dual_psd_calib.core.aiming import RecordRefused
+    from dual_psd_calib.core.refusals import Refusal
     pl = cell.placements[0]
     fake, _ = make(cell, pl)
     said = []
@@ -309,11 +310,11 @@ def test_campaign_aims_again_once_when_the_recorder_finds_the_spots_off_centre(c
             fake.q = fake.q + np.array([0.0, 4e-5, -4e-5, 0.0, 0.0, 0.0])
             off = np.abs(fake.true_spots()).max()
             assert off > 5e-6, off
-            raise RecordRefused(f"[off_centre] not recorded: {off * 1e6:.1f} um off", spots=True)
+            raise RecordRefused(f"[off_centre] not recorded: {off * 1e6:.1f} um off", code=Refusal.OFF_CENTRE)
         if k == 4 and asked.count(sp) == 1:       # the fifth: the bag cannot be written, nothing to aim for
-            raise RecordRefused("[bag] not recorded: disk full", spots=False)
+            raise RecordRefused("[bag] not recorded: disk full", code=Refusal.BAG)
         if k == 5:                                # the next one: off centre every time
-            raise RecordRefused("[off_centre] not recorded", spots=True)
+            raise RecordRefused("[off_centre] not recorded", code=Refusal.OFF_CENTRE)
         assert np.max(np.abs(fake.true_spots())) < 4e-6       # only ever records an aimed pose
         recorded.append(sp)
 

@@ -31,6 +31,7 @@ from .kinematics import beam, beam_jacobians
 from .model import RobotModel
 from .motion import JointMove, MotionLimits
 from .predict import MovePredictor
+from .refusals import SPOTS, Refusal
 
 
 @dataclass(frozen=True)
@@ -103,12 +104,11 @@ class CampaignCancelled(AimingError):
 
 
 class RecordRefused(AimingError):
-    """The recorder refused a pose; ``spots`` when it found the spots off centre or invalid (a NaN in its
-    window) that the aim had just found centred."""
+    """The recorder refused a pose, with its refusal ``code`` (None: not one of ours)."""
 
-    def __init__(self, message: str, *, spots: bool = False):
+    def __init__(self, message: str, *, code: Refusal | None = None):
         super().__init__(message)
-        self.spots = spots
+        self.code = code
 
 
 @dataclass(frozen=True)
@@ -621,7 +621,7 @@ class Aimer:
         try:
             record(point)
         except RecordRefused as exc:
-            if not exc.spots:
+            if exc.code not in SPOTS:
                 raise
             self.log(f"{exc}: aiming again, and asking once more")
             self.aim()

@@ -42,6 +42,8 @@ class Refusal(str, Enum):
 
 # Refused by the recorder only because the arm or the data are not there yet: worth asking again.
 TRANSIENT = frozenset({Refusal.STALE, Refusal.MOVING, Refusal.WINDOW, Refusal.NO_DATA})
+# Refused by the recorder for the spots themselves (off centre, or a NaN in its window): worth aiming again.
+SPOTS = frozenset({Refusal.OFF_CENTRE, Refusal.SPOT_INVALID})
 
 _CODE = re.compile(r"^\[([a-z_]+)\]")
 

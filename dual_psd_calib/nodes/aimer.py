@@ -436,7 +436,7 @@ class AimerNode(CalibNode):
                 break
             self._sleep_until(tb, tb.now_s() + self.p["record_settle_s"])
         raise RecordRefused(f"the recorder refused at s = {point[0]:+.3f} m, phi = {np.degrees(point[1]):+.0f} deg: "
-                            f"{res.message}", spots=code_of(res.message) in (Refusal.OFF_CENTRE, Refusal.SPOT_INVALID))
+                            f"{res.message}", code=code_of(res.message))
 
     # -- services ---------------------------------------------------------------------------
 
