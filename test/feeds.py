@@ -9,6 +9,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
+from rclpy.duration import Duration
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -35,6 +36,7 @@ class Feeder:
         self.spot1 = np.zeros(2)
         self.spot2 = np.zeros(2)
         self.spots_on = True
+        self.stamp_lag_s = 0.0         # stamps this much before now: samples that queued on their way
         self.t0 = time.monotonic()
         self.js_pub = node.create_publisher(JointState, "/joint_states", STREAM)
         self.s1_pub = node.create_publisher(PointStamped, "/psd1/spot", STREAM)
@@ -42,13 +44,17 @@ class Feeder:
         node.create_timer(1 / 200, self.joints)
         node.create_timer(1 / 500, self.spots)
 
+    def _stamp(self):
+        t = self.node.get_clock().now()
+        return (t - Duration(nanoseconds=int(self.stamp_lag_s * 1e9))).to_msg() if self.stamp_lag_s else t.to_msg()
+
     def truth(self):
         return self.q + self.velocity * (time.monotonic() - self.t0)
 
     def joints(self):
         q = self.truth() + self.rng.normal(0, self.noise, 6)
         msg = JointState()
-        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.header.stamp = self._stamp()
         # Reversed order, plus an extra joint: the recorder must pick its six by name.
         order = [5, 4, 3, 2, 1, 0]
         msg.name = [self.names[i] for i in order] + ["gripper"]
@@ -58,7 +64,7 @@ class Feeder:
     def spots(self):
         if not self.spots_on:
             return
-        stamp = self.node.get_clock().now().to_msg()
+        stamp = self._stamp()
         for pub, s, frame in ((self.s1_pub, self.spot1, "psd1"), (self.s2_pub, self.spot2, "psd2")):
             m = PointStamped()
             m.header.stamp = stamp

@@ -57,12 +57,13 @@ def _point(t_s, frame, xy):
 
 def recorded_bag(directory, poses, read_joints, read_spots, *, rng, names=tuple(f"joint_{i}" for i in range(1, 7)),
                  joint_hz=250.0, spot_hz=1000.0, move_s=0.6, still_s=0.5, window_s=WINDOW_S, label="placement_1",
-                 custom=True, gap_s=0.0, storage="sqlite3"):
+                 custom=True, gap_s=0.0, storage="sqlite3", queued=None):
     """A recorder-like bag: the arm moves to each pose (``move_s``), stays ``still_s``, and a joint set (the
     mean of the readings over the last ``window_s``) is recorded. ``read_joints(q_true (n, 6), t (n,), moving)``
     -> readings; ``read_spots(q_true, t, moving)`` -> (spot1 (n, 2), spot2 (n, 2)). Messages arrive 0.2-3 ms
     after their stamp and are recorded at arrival, as the recorder does; none is sent in the last ``gap_s``
-    before a joint set."""
+    before a joint set. ``queued=(first_s, delay_s)``: those stamped in the first ``first_s`` of each move
+    arrive ``delay_s`` later (they queued behind a stalled recorder)."""
     store = typestore()
     meta = {"dual_psd_calib.recorder_parameters": json.dumps({"settle_window_s": window_s})} if custom else {}
     bag = LiveBag(directory, custom_data=meta, storage=storage)
@@ -87,7 +88,8 @@ def recorded_bag(directory, poses, read_joints, read_spots, *, rng, names=tuple(
         for ti, a, b in zip(ts, s1, s2):
             events.append((ti, "/psd1/spot", store.serialize_cdr(_point(ti, "psd1", a), PS)))
             events.append((ti, "/psd2/spot", store.serialize_cdr(_point(ti, "psd2", b), PS)))
-        arrivals = [(ti + rng.uniform(2e-4, 3e-3), topic, data) for ti, topic, data in events]
+        arrivals = [(ti + rng.uniform(2e-4, 3e-3) + (queued[1] if queued and ti - t < queued[0] else 0.0),
+                     topic, data) for ti, topic, data in events]
         for ta, topic, data in sorted(arrivals, key=lambda e: e[0]):
             if ta < t_rec - gap_s:
                 bag.write(topic, int(round(ta * NS)), data)
@@ -266,6 +268,18 @@ def test_drift_and_a_vibration_line_do_not_inflate_the_flat_sigma(tmp_path, rng)
             assert abs(axis.flat_sigma - sigma - lifted) < flat_tolerance(sigma, axis), (axis, lifted)
     assert est.sigma_psd_sample_m == pytest.approx(sigma, rel=0.08)
     assert any("drift or vibration" in n for n in est.notes)
+
+
+def test_samples_that_queued_keep_their_stamps_time_and_stay_out_of_the_still_windows(tmp_path):
+    """A recorder that stalled takes the queued samples of the moving arm (millimetres off centre) during
+    the still window: they are timed by their stamps, 3.2 s before, not by their arrival."""
+    def bag(name, queued):
+        rng = np.random.default_rng(41)
+        return recorded_bag(tmp_path / name, poses_of(rng, 4), encoder_reader(1e-5, seed=2),
+                            white_spots(((2e-6, 2e-6),) * 2, rng), rng=rng, move_s=3.0, queued=queued)
+    clean, late = (measure_noise(bag(n, q)).to_dict() for n, q in (("clean", None), ("late", (0.3, 3.2))))
+    clean.pop("bag"), late.pop("bag")
+    assert late == clean and late["windows"] == 4
 
 
 # ------------------------------------------------------------------ the command line

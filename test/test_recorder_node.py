@@ -1,6 +1,7 @@
 """The recorder node over real rclpy: refuses while moving / off-centre, records latched + to disk."""
 
 import os
+import re
 import time
 from pathlib import Path
 
@@ -111,6 +112,15 @@ def test_recorder(ros, tmp_path):
     r = record(tries=1)
     assert not r.success and r.message.startswith("[stale] "), r.message
     feeder.spots_on = True
+
+    # Streams that queued on their way (a recorder that stalled behind them): arriving now, stamped 3 s ago.
+    # They are 3 s old, not fresh: stale, where taking them at their arrival judged the arm of 3 s ago.
+    feeder.stamp_lag_s = 3.0
+    settle(ros, 0.5)
+    r = record(tries=1)
+    assert not r.success and r.message.startswith("[stale] "), r.message
+    assert re.search(r"joint_states stale \(3\.\d s old\); spots stale \(3\.\d s old\)", r.message), r.message
+    feeder.stamp_lag_s = 0.0
 
     # clear: says how many, keeps the log; the next set starts from 1 in a new run directory.
     r = ros.call(clients["clear"], Trigger.Request())

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from dual_psd_calib.core.recording import PlacementLabels, SpotMonitor, StillnessDetector
+from dual_psd_calib.core.recording import PlacementLabels, SampleClock, SpotMonitor, StillnessDetector
+from dual_psd_calib.core.refusals import Refusal
 from dual_psd_calib.errors import InputError
 
 NAMES = tuple(f"joint_{i}" for i in range(1, 7))
@@ -142,6 +143,52 @@ def test_one_psd_missing_or_stale():
     mon.add_one(2, 0.0, (0.0, 0.0))
     mon.add_one(1, 1.0, (0.0, 0.0))
     assert mon.centred(1.0).reason == "PSD2 spot stale (1.0 s old)"
+
+
+def test_sample_clock_times_a_stream_by_its_stamps_once_they_show_they_are_on_the_receivers_clock():
+    ns = 1_000_000_000
+    now = 1_800_000_000 * ns                    # the receiver's clock at arrival (wall time)
+    c = SampleClock()
+    assert c(now - ns // 100, now) == (now - ns // 100) * 1e-9       # 10 ms of transport: the stamp
+    # The receiver stalled (a slow disk): samples stamped 3 s ago arrive now. They are 3 s old, not fresh.
+    assert c(now - 3 * ns, now) == (now - 3 * ns) * 1e-9
+    assert c(now + ns, now) == now * 1e-9                            # a stamp from the future: its arrival
+    assert c(0, now) == now * 1e-9                                  # not stamped: its arrival
+    # A stream stamped on another clock (a device's time, sim time vs wall) is timed by its arrival.
+    other = SampleClock()
+    for k in range(3):
+        assert other(5_000 * ns + k * ns, now + k * ns) == (now + k * ns) * 1e-9
+    assert not other.on_clock and c.on_clock
+
+
+def test_a_recorder_that_fell_behind_its_streams_refuses_stale_not_off_centre_or_worse():
+    """Queued samples keep their times: the spot monitor and the stillness detector call them stale."""
+    ns = 1_000_000_000
+    t0 = 1_800_000_000 * ns
+    clock_j, clock_1, clock_2 = SampleClock(), SampleClock(), SampleClock()
+    det = StillnessDetector(0.2, 4e-5, joint_names=NAMES, max_age_s=1.0)
+    mon = SpotMonitor(5e-6, 1.0, window_s=0.2)
+    # 1 s of live streams, the spots centred; then the receiver stalls for 3 s and takes the queue: 0.5 s of
+    # samples from before the stall, stamped then, all arriving within 0.1 s after it.
+    for k in range(250):
+        t = t0 + k * ns // 250
+        det.add(clock_j(t, t + ns // 1000), Q0)
+        mon.add_one(1, clock_1(t, t + ns // 1000), (0.0, 0.0))
+        mon.add_one(2, clock_2(t, t + ns // 1000), (0.0, 0.0))
+    late = t0 + 4 * ns
+    for k in range(125):
+        t, arrival = t0 + ns + k * ns // 250, late + k * ns // 1250
+        det.add(clock_j(t, arrival), Q0)
+        mon.add_one(1, clock_1(t, arrival), (15e-6, 0.0))      # the arm before the aim's last correction
+        mon.add_one(2, clock_2(t, arrival), (15e-6, 0.0))
+    now = (late + ns // 10) * 1e-9
+    assert mon.centred(now).code is Refusal.STALE and det.still(now).code is Refusal.STALE
+    # Timed by their arrival, the same samples looked fresh: a still arm, 15 um off centre.
+    naive = SpotMonitor(5e-6, 1.0, window_s=0.2)
+    for k in range(125):
+        naive.add_one(1, (late + k * ns // 1250) * 1e-9, (15e-6, 0.0))
+        naive.add_one(2, (late + k * ns // 1250) * 1e-9, (15e-6, 0.0))
+    assert naive.centred(now).code is Refusal.OFF_CENTRE
 
 
 def test_placement_labels():

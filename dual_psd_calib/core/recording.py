@@ -23,22 +23,34 @@ from .refusals import Refusal
 # peak-to-peak of 60 samples is ~4.6 sigma of the encoder noise).
 STILL_BINS = 3
 _MAX_SAMPLES = 200_000          # a bound on memory whatever the rates and windows
-# A header.stamp within this much before the receiver's clock (or STAMP_AHEAD_S after it) is taken as
-# the sample time.
+# A header.stamp within this much before the receiver's clock (or STAMP_AHEAD_S after it) shows that a
+# stream is stamped on that clock.
 STAMP_WINDOW_S = 2.0
 STAMP_AHEAD_S = 0.05
 
 
-def sample_time_s(stamp_ns: int, arrival_ns: int) -> float:
-    """When a sample was taken [s]: its header.stamp if that is on the receiver's clock, else its arrival.
+class SampleClock:
+    """When the samples of one stream were taken [s], from their header.stamp and arrival [ns].
 
-    A receiver that falls behind (a loaded machine) must not take queued old samples for fresh
-    ones; a driver stamping with another clock (or zero) falls back to the arrival time. The
-    recorder times its monitors so, and reading a bag's still windows back does the same.
+    A stamp within [arrival - STAMP_WINDOW_S, arrival + STAMP_AHEAD_S] is on the receiver's clock: it is
+    the sample time. Once a stream has shown so, an older stamp is the time too: samples that queued
+    while the receiver stalled (a slow disk, a loaded machine) are as old as they are. Taken at their
+    arrival they looked fresh, and a recorder 2-3 s behind judged the spots of the arm before the aim's
+    last correction as now's (seen: a pose refused twice at 15 um that the aim had within 2 um; with the
+    previous pose's window it could have recorded a wrong joint set). A stream that has not shown it
+    (a driver stamping with another clock) and a zero stamp (not stamped) are timed by their arrival.
+    The recorder times its monitors so, and reading a bag's still windows back does the same.
     """
-    now = arrival_ns * 1e-9
-    t = stamp_ns * 1e-9
-    return t if now - STAMP_WINDOW_S <= t <= now + STAMP_AHEAD_S else now
+
+    def __init__(self) -> None:
+        self.on_clock = False          # a stamp of this stream has been on the receiver's clock
+
+    def __call__(self, stamp_ns: int, arrival_ns: int) -> float:
+        now, t = arrival_ns * 1e-9, stamp_ns * 1e-9
+        if stamp_ns and now - STAMP_WINDOW_S <= t <= now + STAMP_AHEAD_S:
+            self.on_clock = True
+            return t
+        return t if self.on_clock and 0 < t < now else now
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ The recorder (``record_streams``) writes every ``/joint_states`` and spot messag
 (record time = arrival on its clock) and, for each joint set, the average of the readings over its
 settle window, stamped when it was recorded: the window is ``[stamp - settle_window_s, stamp]``,
 ``settle_window_s`` from the bag's recorder parameters (custom data). A sample's time is its
-header.stamp when that is on the recorder's clock, else its arrival (core.recording.sample_time_s,
+header.stamp when its stream is stamped on the recorder's clock, else its arrival (core.recording.SampleClock,
 the rule the recorder's monitors use). Only these windows are returned: no moving data.
 """
 
@@ -21,7 +21,7 @@ from rosbags.serde import SerdeError
 
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.noise import NoiseEstimate, StillWindow, estimate
-from ..core.recording import STAMP_AHEAD_S, STAMP_WINDOW_S, sample_time_s
+from ..core.recording import STAMP_AHEAD_S, STAMP_WINDOW_S, SampleClock
 from ..errors import BagError, DataError, InputError
 from .bag import JOINT_STATE_TYPE, POINT_TYPE, SPOT_TOPICS, joint_sets_of, read_custom_data
 from .bagfile import decode_cdr, open_bag, read_problem
@@ -121,10 +121,12 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
                            f"{RECORDER_PARAMETERS_KEY}); give --window-s")
     w_ns = int(round(window_s * _NS))
     counts = dict.fromkeys(wanted, 0)
+    clocks = {t: SampleClock() for t in wanted}
     for topic, t_rec, data in bag.messages(sorted({t.name for t in present})):
         counts[topic.name] += 1
-        # A sample time is within [arrival - STAMP_WINDOW_S, arrival + STAMP_AHEAD_S]: skip, undecoded,
-        # what no window can hold.
+        # Only what arrived within [start - STAMP_AHEAD_S, end + STAMP_WINDOW_S] of a window is looked at
+        # (a sample that queued longer belongs to its stamp's time, but arrived after the recorder had
+        # judged that window): skip, undecoded, the rest.
         i = int(np.searchsorted(ends, t_rec - late, side="left"))
         if i >= len(ends) or t_rec < ends[i] - w_ns - early:
             continue
@@ -137,7 +139,7 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
             except (SerdeError, struct.error, IndexError, ValueError) as exc:
                 raise BagError(f"bag {p}: message {counts[topic.name]} on {topic.name}: cannot decode: "
                                f"{read_problem(exc)}") from exc
-            t = sample_time_s(stamp, t_rec)
+            t = clocks[topic.name](stamp, t_rec)
             k = window_of(int(round(t * _NS)))
             if k < 0:
                 continue
@@ -156,7 +158,7 @@ def _windows(p: Path, bag, sets, window_s: float | None) -> tuple[list[StillWind
             except CdrError as exc:
                 raise BagError(f"bag {p}: message {counts[topic.name]} on {topic.name}: cannot decode: "
                                f"{read_problem(exc)}") from exc
-            t = sample_time_s(stamp, t_rec)
+            t = clocks[topic.name](stamp, t_rec)
             k = window_of(int(round(t * _NS)))
             if k >= 0:
                 psd = SPOT_TOPICS.index(topic.name)

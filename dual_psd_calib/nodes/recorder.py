@@ -32,7 +32,7 @@ from ..core.checks import plain_name
 from ..core.joint_state import JointStateError, JointStateMap
 from ..core.jointsets import reading_problem
 from ..core.model import load_model
-from ..core.recording import PlacementLabels, SpotMonitor, StillnessDetector, sample_time_s
+from ..core.recording import PlacementLabels, SampleClock, SpotMonitor, StillnessDetector
 from ..core.refusals import Refusal
 from ..errors import CalibError, InputError
 from ..io.cdr import CdrError, point_stamped
@@ -166,6 +166,7 @@ class Recorder(CalibNode):
         # up the bag (directory, storage, streams, names, model) cannot.
         self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters)
         self._now_ns = self._make_now_ns()
+        self._sample_clocks = (SampleClock(), SampleClock(), SampleClock())   # joint_states, PSD1, PSD2
         self.before_clock = 0                        # stream messages not recorded: sim time, no /clock yet
         on_clock_change(self, self._clock_changed)
         self.bag: LiveBag | None = None
@@ -245,6 +246,8 @@ class Recorder(CalibNode):
     def _clock_changed(self) -> None:
         """use_sim_time set at run time: rclpy switched the node's clock; read the one now in force."""
         self._now_ns = self._make_now_ns()
+        # Which streams are stamped on the node's clock is to be seen again on the new one.
+        self._sample_clocks = (SampleClock(), SampleClock(), SampleClock())
 
     def _waiting_for_clock(self) -> bool:
         """Sim time, and no /clock yet: the node's clock reads 0, no time to put a message at."""
@@ -352,7 +355,7 @@ class Recorder(CalibNode):
                     self.get_logger().warning(f"PSD{psd} spot: undecodable message dropped",
                                               throttle_duration_sec=5.0)
                     continue
-                self.spots.add_one(psd, sample_time_s(stamp_ns, t_ns), (x, y))
+                self.spots.add_one(psd, self._sample_clocks[psd](stamp_ns, t_ns), (x, y))
 
     def _on_joint_states(self, msg: JointState, t_ns: int) -> None:
         try:
@@ -366,7 +369,7 @@ class Recorder(CalibNode):
         self.name_problem = ""
         v = self._joints.velocities(msg.name, msg.velocity)
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.still.add(sample_time_s(stamp_ns, t_ns), q, v)
+        self.still.add(self._sample_clocks[0](stamp_ns, t_ns), q, v)
 
     # ----------------------------------------------------------- services
 
