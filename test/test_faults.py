@@ -427,7 +427,8 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
     import sys
     import time
     bag = _raw_bag(tmp_path / "bag", cell, campaign_rows)
-    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"))
+    # TMPDIR: the work directory the command makes (and keeps, with its logs and bags) is the test's.
+    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"), TMPDIR=str(tmp_path))
     args = ["replay", str(bag), "--rate", "0.05"] if command == "replay" else ["demo"]
     n_nodes = 2 if command == "replay" else 5
     p = subprocess.Popen([sys.executable, "-m", "dual_psd_calib.cli.main", *args],
@@ -448,6 +449,7 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
         assert not any(_alive(n) for n in nodes), [n for n in nodes if _alive(n)]
         assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
         assert "terminated" in err and "Traceback" not in err, err
+        assert len(list(tmp_path.glob("dual_psd_calib_*"))) == 1
     finally:
         if p.poll() is None:
             p.kill()
