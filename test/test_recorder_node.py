@@ -115,11 +115,18 @@ def test_recorder(ros, tmp_path):
 
     # Streams that queued on their way (a recorder that stalled behind them): arriving now, stamped 3 s ago.
     # They are 3 s old, not fresh: stale, where taking them at their arrival judged the arm of 3 s ago.
+    from diagnostic_msgs.msg import DiagnosticArray
+    lag = []
+    ros.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: lag.extend(
+        v.value for st in m.status if st.name == "recorder: recording" for v in st.values
+        if v.key == "stream lag [s] (joint_states/psd1/psd2)"), 10)
     feeder.stamp_lag_s = 3.0
     settle(ros, 0.5)
     r = record(tries=1)
     assert not r.success and r.message.startswith("[stale] "), r.message
     assert re.search(r"joint_states stale \(3\.\d s old\); spots stale \(3\.\d s old\)", r.message), r.message
+    # /diagnostics show how far behind: each stream's arrival - stamp (the recorder warns: stale).
+    assert ros.spin_until(lambda: lag and re.fullmatch(r"(3\.\d{3}/){2}3\.\d{3}", lag[-1]), 5.0), lag[-3:]
     feeder.stamp_lag_s = 0.0
 
     # clear: says how many, keeps the log; the next set starts from 1 in a new run directory.

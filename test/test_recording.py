@@ -151,14 +151,14 @@ def test_sample_clock_times_a_stream_by_its_stamps_once_they_show_they_are_on_th
     c = SampleClock()
     assert c(now - ns // 100, now) == (now - ns // 100) * 1e-9       # 10 ms of transport: the stamp
     # The receiver stalled (a slow disk): samples stamped 3 s ago arrive now. They are 3 s old, not fresh.
-    assert c(now - 3 * ns, now) == (now - 3 * ns) * 1e-9
+    assert c(now - 3 * ns, now) == (now - 3 * ns) * 1e-9 and c.lag_s == 3.0
     assert c(now + ns, now) == now * 1e-9                            # a stamp from the future: its arrival
     assert c(0, now) == now * 1e-9                                  # not stamped: its arrival
     # A stream stamped on another clock (a device's time, sim time vs wall) is timed by its arrival.
     other = SampleClock()
     for k in range(3):
         assert other(5_000 * ns + k * ns, now + k * ns) == (now + k * ns) * 1e-9
-    assert not other.on_clock and c.on_clock
+    assert not other.on_clock and other.lag_s is None and c.on_clock and c.lag_s == 3.0
 
 
 def test_a_recorder_that_fell_behind_its_streams_refuses_stale_not_off_centre_or_worse():

@@ -40,17 +40,21 @@ class SampleClock:
     previous pose's window it could have recorded a wrong joint set). A stream that has not shown it
     (a driver stamping with another clock) and a zero stamp (not stamped) are timed by their arrival.
     The recorder times its monitors so, and reading a bag's still windows back does the same.
+    ``lag_s``: arrival - stamp of the newest sample timed by its stamp (how far behind the receiver is).
     """
 
     def __init__(self) -> None:
         self.on_clock = False          # a stamp of this stream has been on the receiver's clock
+        self.lag_s: float | None = None   # arrival - stamp of the newest sample timed by its stamp
 
     def __call__(self, stamp_ns: int, arrival_ns: int) -> float:
         now, t = arrival_ns * 1e-9, stamp_ns * 1e-9
         if stamp_ns and now - STAMP_WINDOW_S <= t <= now + STAMP_AHEAD_S:
             self.on_clock = True
-            return t
-        return t if self.on_clock and 0 < t < now else now
+        elif not (self.on_clock and 0 < t < now):
+            return now
+        self.lag_s = (arrival_ns - stamp_ns) * 1e-9
+        return t
 
 
 @dataclass(frozen=True)

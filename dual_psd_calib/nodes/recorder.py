@@ -482,6 +482,9 @@ class Recorder(CalibNode):
             "still": "yes" if still else f"no: {still.reason}",
             "centred": "yes" if centred else f"no: {centred.reason}",
             "spot offsets [um]": f"{r1 * 1e6:.1f}/{r2 * 1e6:.1f}",
+            # How far behind its streams the recorder is (arrival - stamp of the newest sample): a stall shows.
+            "stream lag [s] (joint_states/psd1/psd2)": "/".join(
+                "-" if c.lag_s is None else f"{c.lag_s:.3f}" for c in self._sample_clocks),
             "bag": str(self.bag.path) if self.bag is not None else "(none open)",
             "storage": self.storage,
         }
