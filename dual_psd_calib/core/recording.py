@@ -35,9 +35,9 @@ class SampleClock:
     A stamp within [arrival - STAMP_WINDOW_S, arrival + STAMP_AHEAD_S] is on the receiver's clock: it is
     the sample time. Once a stream has shown so, an older stamp is the time too: samples that queued
     while the receiver stalled (a slow disk, a loaded machine) are as old as they are. Taken at their
-    arrival they looked fresh, and a recorder 2-3 s behind judged the spots of the arm before the aim's
-    last correction as now's (seen: a pose refused twice at 15 um that the aim had within 2 um; with the
-    previous pose's window it could have recorded a wrong joint set). A stream that has not shown it
+    arrival they looked fresh: a recorder 3 s behind recorded the arm of 3 s ago as a joint set (a test),
+    and likely so refused a pose twice at 15 um that the aim had within 2 um, judging the spots from
+    before the aim's last correction. A stream that has not shown it
     (a driver stamping with another clock) and a zero stamp (not stamped) are timed by their arrival.
     The recorder times its monitors so, and reading a bag's still windows back does the same.
     ``lag_s``: arrival - stamp of the newest sample timed by its stamp (how far behind the receiver is).
