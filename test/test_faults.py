@@ -458,6 +458,28 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
                 os.killpg(n, signal.SIGKILL)
 
 
+def test_a_node_whose_shutdown_hangs_says_where_before_the_graph_kills_it(tmp_path):
+    """common.run arms watch_shutdown when its spin ends: a process still up after it (a thread stuck, also in
+    the interpreter's finalisation) writes each thread's stack to stderr, its log; a quick exit writes nothing."""
+    import subprocess
+    import sys
+    import textwrap
+    script = tmp_path / "stuck.py"
+    script.write_text(textwrap.dedent("""
+        import sys, threading, time
+        from dual_psd_calib.nodes.common import watch_shutdown
+        def stuck_in_publish():
+            time.sleep(float(sys.argv[1]))      # a thread the interpreter waits for at exit
+        threading.Thread(target=stuck_in_publish).start()
+        watch_shutdown(0.5)
+    """))
+    hung = subprocess.run([sys.executable, str(script), "2.0"], capture_output=True, text=True, timeout=30)
+    assert hung.returncode == 0 and "Timeout (0:00:00.500000)!" in hung.stderr, hung.stderr
+    assert "in stuck_in_publish" in hung.stderr, hung.stderr
+    quick = subprocess.run([sys.executable, str(script), "0.1"], capture_output=True, text=True, timeout=30)
+    assert quick.returncode == 0 and quick.stderr == "", quick.stderr
+
+
 def test_item12_a_sigterm_dropped_in_a_finaliser_is_delivered_again(tmp_path):
     """The interpreter drops what a signal handler raises while a __del__ runs (once a SIGTERM to demo was
     lost so, in an rclpy Future's, and demo ran on): until the code that stops things takes it, the signal

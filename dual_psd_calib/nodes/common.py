@@ -4,6 +4,7 @@ diagnostics, and a main() with a clean shutdown on SIGINT/SIGTERM."""
 from __future__ import annotations
 
 import array
+import faulthandler
 import math
 import os
 import re
@@ -395,6 +396,19 @@ def _init_quietly(args: list[str]) -> None:
         sys.stderr.flush()
 
 
+#: A node still shutting down this long after its spin ended writes where each of its threads is to stderr
+#: (its log): below the 5 s a graph gives before SIGKILL (once psd_driver was killed so, with no trace).
+SHUTDOWN_REPORT_S = 4.0
+
+
+def watch_shutdown(after_s: float = SHUTDOWN_REPORT_S) -> None:
+    """From now on: if this process has not ended within ``after_s``, dump every thread's stack to stderr.
+
+    faulthandler's own watchdog thread, in C: it also reports a hang in the interpreter's finalisation,
+    after run() has returned, where no Python thread runs any more."""
+    faulthandler.dump_traceback_later(after_s, exit=False)
+
+
 def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bool = False) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2.
 
@@ -447,6 +461,7 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
             print(f"[{name}] fatal: internal error: {one_line(exc)}", file=sys.stderr)
             code = 1
     finally:
+        watch_shutdown()
         code = code or int(getattr(node, "exit_code", 0) or 0)      # a node that failed while running
         if node is not None:
             if hasattr(node, "shutdown"):
