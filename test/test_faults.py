@@ -480,6 +480,20 @@ def test_a_node_whose_shutdown_hangs_says_where_before_the_graph_kills_it(tmp_pa
     assert quick.returncode == 0 and quick.stderr == "", quick.stderr
 
 
+def test_a_node_that_crashes_leaves_where_in_its_log(tmp_path):
+    """common.run calls report_crashes first: a segfault (in rclpy or DDS, say) still kills the process,
+    but the stacks of its threads are in stderr, its log, instead of nothing."""
+    import signal
+    import subprocess
+    import sys
+    script = tmp_path / "crash.py"
+    script.write_text("import ctypes\nfrom dual_psd_calib.nodes.common import report_crashes\n"
+                      "def in_a_callback():\n    ctypes.string_at(0)\nreport_crashes()\nin_a_callback()\n")
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=30)
+    assert out.returncode == -signal.SIGSEGV, out
+    assert "Fatal Python error: Segmentation fault" in out.stderr and "in in_a_callback" in out.stderr, out.stderr
+
+
 def test_item12_a_sigterm_dropped_in_a_finaliser_is_delivered_again(tmp_path):
     """The interpreter drops what a signal handler raises while a __del__ runs (once a SIGTERM to demo was
     lost so, in an rclpy Future's, and demo ran on): until the code that stops things takes it, the signal

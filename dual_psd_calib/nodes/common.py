@@ -409,6 +409,12 @@ def watch_shutdown(after_s: float = SHUTDOWN_REPORT_S) -> None:
     faulthandler.dump_traceback_later(after_s, exit=False)
 
 
+def report_crashes() -> None:
+    """A fatal signal (a segfault in rclpy or the middleware) writes where each thread was to stderr, the
+    node's log, before the process dies of it (once sim_robot on sim time died so at SIGINT, silently)."""
+    faulthandler.enable(all_threads=True)
+
+
 def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bool = False) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2.
 
@@ -417,6 +423,7 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
     recorder, which subscribes to every stream).
     """
     name = getattr(node_cls, "NODE_NAME", getattr(node_cls, "__name__", "node"))
+    report_crashes()
     try:
         _init_quietly(args if args is not None else sys.argv)
     except _rclpy.RCLError as exc:        # an unparsable --params-file or -p override
