@@ -45,8 +45,7 @@ class Feeder:
         node.create_timer(1 / 500, self.spots)
 
     def _stamp(self):
-        t = self.node.get_clock().now()
-        return (t - Duration(nanoseconds=int(self.stamp_lag_s * 1e9))).to_msg() if self.stamp_lag_s else t.to_msg()
+        return (self.node.get_clock().now() - Duration(nanoseconds=int(self.stamp_lag_s * 1e9))).to_msg()
 
     def truth(self):
         return self.q + self.velocity * (time.monotonic() - self.t0)

@@ -165,8 +165,7 @@ class Recorder(CalibNode):
         # The acceptance criteria can be changed at run time (from the next record on); what makes
         # up the bag (directory, storage, streams, names, model) cannot.
         self.parameters = RuntimeParameters(self, RUNTIME, apply=self._apply_parameters)
-        self._now_ns = self._make_now_ns()
-        self._sample_clocks = (SampleClock(), SampleClock(), SampleClock())   # joint_states, PSD1, PSD2
+        self._clock_changed()                        # _now_ns, and the streams' SampleClocks on that clock
         self.before_clock = 0                        # stream messages not recorded: sim time, no /clock yet
         on_clock_change(self, self._clock_changed)
         self.bag: LiveBag | None = None
@@ -244,10 +243,10 @@ class Recorder(CalibNode):
         return time.time_ns
 
     def _clock_changed(self) -> None:
-        """use_sim_time set at run time: rclpy switched the node's clock; read the one now in force."""
+        """At start, and after use_sim_time is set at run time (rclpy has switched the node's clock): read
+        the clock now in force, and see again which streams are stamped on it."""
         self._now_ns = self._make_now_ns()
-        # Which streams are stamped on the node's clock is to be seen again on the new one.
-        self._sample_clocks = (SampleClock(), SampleClock(), SampleClock())
+        self._sample_clocks = (SampleClock(), SampleClock(), SampleClock())   # joint_states, PSD1, PSD2
 
     def _waiting_for_clock(self) -> bool:
         """Sim time, and no /clock yet: the node's clock reads 0, no time to put a message at."""
