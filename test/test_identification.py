@@ -286,7 +286,8 @@ def test_scaled_decomposition_equals_svd(deficient):
 
 def test_line_deviation_axes_columns_equal_the_beam_jacobian_form():
     """Columns of turning the beam about axes (the triple product) equal PE (do + t dd) with do = z x (o - p),
-    dd = z x d written out, the form of the other columns; and they come first."""
+    dd = z x d written out, the form of the other columns; and they come first. Columns of sliding it along
+    axes (do = z, dd = 0) likewise, next."""
     from dual_psd_calib.core.geometry import line_deviation_cm, perpendicular_basis, unit
     rng = np.random.default_rng(5)
     n = 40
@@ -305,6 +306,15 @@ def test_line_deviation_axes_columns_equal_the_beam_jacobian_form():
     assert J.shape == (4, 8, n)
     np.testing.assert_allclose(J[:, :6], J_ref, rtol=0, atol=1e-13 * np.abs(J_ref).max())
     np.testing.assert_array_equal(J[:, 6:], J_ref[:, 4:])
+    # Slides along unit axes s (do = s, dd = 0) come after the turns, the same on both stations.
+    s = unit(rng.normal(size=(n, 3, 3))).transpose(2, 1, 0)
+    _, J_slid = line_deviation_cm(o, d, U, E, np.stack((Pa, Pb)), s, np.zeros_like(s))
+    f, J = line_deviation_cm(o, d, U, E, np.stack((Pa, Pb)), Jo[:, 4:], Jd[:, 4:], axes=(z, p), slides=s)
+    np.testing.assert_array_equal(f, f_ref)
+    assert J.shape == (4, 11, n)
+    np.testing.assert_allclose(J[:, 6:9], J_slid, rtol=0, atol=1e-13 * np.abs(J_slid).max())
+    np.testing.assert_array_equal(J[:2, 6:9], J[2:, 6:9])
+    np.testing.assert_array_equal(J[:, 9:], J_ref[:, 4:])
 
 
 @pytest.mark.parametrize("scope", ["offsets", "mount", "geometry"])
@@ -317,7 +327,8 @@ def test_residual_jacobian_matches_finite_differences(cell, scope):
     from dual_psd_calib.sim.simcell import load_cell
     if scope == "geometry":
         cell = load_cell(Path(__file__).resolve().parent.parent / "config" / "sim_cell_dh_errors.yaml")
-        names = OFFSET_PARAMETERS + ("b2", "oy", "a_3", "alpha_4", "d_4", "beta_2")
+        # Turns (alpha, beta; with beta_2 estimated the a and alpha axes tilt), slides (a, d), the mount.
+        names = OFFSET_PARAMETERS + ("b2", "oy", "a_3", "alpha_4", "d_4", "beta_2", "a_1", "alpha_2", "d_6")
     else:
         names = MOUNT_PARAMETERS if scope == "mount" else OFFSET_PARAMETERS
     data = simulated(cell, 3).joint_sets

@@ -107,7 +107,7 @@ def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, P
     return f.T, (None if Jf is None else Jf.transpose(2, 0, 1))
 
 
-def line_deviation_cm(o, d, U, E, P, Jo=None, Jd=None, axes=None):
+def line_deviation_cm(o, d, U, E, P, Jo=None, Jd=None, axes=None, slides=None):
     """:func:`line_deviation` component-major, the batch last: o, d, U (3, N), E (3, 2, N), the two
     stations' points P (2, 3, N), Jo, Jd (3, k, N) -> f (4, N) and Jf (4, m + k, N) (None without Jo and
     axes). Both stations in each numpy operation: at a few dozen joint sets its cost is per call.
@@ -115,27 +115,33 @@ def line_deviation_cm(o, d, U, E, P, Jo=None, Jd=None, axes=None):
     ``axes`` = (z, p) (3, m, N): the first m columns of Jf are those of turning the beam about the unit
     axes z through the points p (the joints of an arm: do = z x (o - p), dd = z x d), as the triple
     product (PE_c x z) . (x_s - p) with x_s where the beam crosses station s (one cross product for
-    both stations instead of two for do and dd).
+    both stations instead of two for do and dd). ``slides`` (3, m_s, N): the next m_s columns are those of
+    moving the beam along these unit axes without turning it (do = z, dd = 0): PE_c . z, the same on both
+    stations. Column order: axes, slides, then Jo/Jd's.
     """
     du = (d * U).sum(axis=0)
     t = ((P - o) * U).sum(axis=1) / du                             # (2, N): along the beam to each station
     xs = t[:, None] * d
     xs += o                                                        # the crossings (2, 3, N)
     f = (E * (xs - P)[:, :, None]).sum(axis=1).reshape((4,) + du.shape)
-    if Jo is None and axes is None:
+    if Jo is None and axes is None and slides is None:
         return f, None
     # (I - d u^T / (d.u)) projected on the plane axes, component-major: E - u (d^T E) / (d.u), (3, 2, N)
     PE = E - (U / du)[:, None] * (E * d[:, None]).sum(axis=0)
     m = 0 if axes is None else axes[0].shape[1]
+    ms = 0 if slides is None else slides.shape[1]
     k = 0 if Jo is None else Jo.shape[1]
-    Jf = np.empty((2, 2, m + k) + du.shape)                       # station, plane axis, column, N
+    Jf = np.empty((2, 2, m + ms + k) + du.shape)                  # station, plane axis, column, N
     if axes is not None:
         z, p = axes
         A = cross_cm(PE[:, :, None], z[:, None])                   # (3, 2, m, N)
         np.einsum("icjn,sijn->scjn", A, xs[:, :, None] - p, out=Jf[:, :, :m])
+    if slides is not None:
+        np.einsum("icn,ijn->cjn", PE, slides, out=Jf[0, :, m:m + ms])
+        Jf[1, :, m:m + ms] = Jf[0, :, m:m + ms]
     if Jo is not None:
-        np.einsum("icn,sikn->sckn", PE, Jo + t[:, None, None] * Jd, out=Jf[:, :, m:])
-    return f, Jf.reshape((4, m + k) + du.shape)
+        np.einsum("icn,sikn->sckn", PE, Jo + t[:, None, None] * Jd, out=Jf[:, :, m + ms:])
+    return f, Jf.reshape((4, m + ms + k) + du.shape)
 
 
 def cross_cm(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -300,6 +300,18 @@ class _Problem:
         # The geometry parameters among those: where they are, and their columns of the 30 DH parameters'.
         self._geometry_at = [j for j, e in enumerate(self._extra) if e >= _N_CORE]
         self._geometry_columns = [e - _N_CORE + 6 for e in self._extra if e >= _N_CORE]
+        self._mount_at = [j for j, e in enumerate(self._extra) if e < _N_CORE]
+        if self.geometric:
+            # The residual's Jacobian of a geometric fit from the parameters' motions (the joints are
+            # theta's turns): columns [turns | slides | mount]; each estimated parameter's column there.
+            self._motion_columns = tuple(range(6)) + tuple(self._geometry_columns)
+            lay = kinematics._motion_layout(self._motion_columns)
+            at = np.empty(len(self._motion_columns), dtype=int)
+            at[lay.turns] = np.arange(len(lay.turns))
+            at[lay.slides] = len(lay.turns) + np.arange(len(lay.slides))
+            mount_col = {e: len(self._motion_columns) + j for j, e in enumerate(e for e in est if 6 <= e < _N_CORE)}
+            self._motion_colmap = np.array([e if e < 6 else mount_col[e] if e < _N_CORE
+                                            else at[6 + self._geometry_columns.index(e - _N_CORE + 6)] for e in est])
         self._mount_cache = None
 
     def full(self, x: np.ndarray) -> np.ndarray:
@@ -352,21 +364,28 @@ class _Problem:
         return self._extra_jac
 
     def _jacobians(self, p, F, o, d, model):
-        n = F.shape[-1]
-        Xo = np.zeros((3, len(self._extra), n))
-        Xd = np.zeros((3, len(self._extra), n))
+        Xo = np.zeros((3, len(self._extra), F.shape[-1]))
+        Xd = np.zeros_like(Xo)
         # b and o act through the mount (the flange axes R), the geometry through the DH parameters.
-        for j, e in enumerate(self._extra):
+        Xo[:, self._mount_at], Xd[:, self._mount_at] = self._mount_jacobians(p, F)
+        if self.geometric:
+            Xo[:, self._geometry_at], Xd[:, self._geometry_at] = kinematics._beam_parameter_jacobians(
+                model, F, o, d, self._geometry_columns)
+        return Xo, Xd
+
+    def _mount_jacobians(self, p, F):
+        """d o / d x and d d / d x (3, n, N) of the estimated mount parameters (b1, b2, oy, oz, in est order)."""
+        mount = [e for e in self._extra if e < _N_CORE]
+        Xo = np.zeros((3, len(mount), F.shape[-1]))
+        Xd = np.zeros_like(Xo)
+        for j, e in enumerate(mount):
             if e in (6, 7):
                 v = np.array([1.0, p[6], p[7]])
                 nv = np.linalg.norm(v)
                 df = (np.eye(3) - np.outer(v, v) / nv ** 2) / nv     # d(v/|v|)/dv
                 Xd[:, j] = kinematics._combine(df[:, e - 5], F[6, :3])
-            elif e in (8, 9):
+            else:
                 Xo[:, j] = F[6, e - 7]
-        if self.geometric:
-            Xo[:, self._geometry_at], Xd[:, self._geometry_at] = kinematics._beam_parameter_jacobians(
-                model, F, o, d, self._geometry_columns)
         return Xo, Xd
 
     def beams_batch_first(self, x: np.ndarray, jac: bool = True):
@@ -471,9 +490,23 @@ class _Symmetric(_Problem):
             self._dev = (key, fr, f, None, None)
             return self._dev[2:]
         # One pass for both: the joint columns (the noise weights, and the offsets) and the others.
-        Jx = self._extra_jacobians() if self._extra else (None, None)
-        f, Jf = line_deviation_cm(o, d, *fr.per_set, *Jx, axes=self._joint_axes())
-        self._dev = (key, fr, f, Jf[:, :6], np.concatenate((f[:, None], Jf[:, self._colmap]), axis=1))
+        if self.geometric:
+            # The DH parameters as the turns and slides they are (the joints first): the turns share the
+            # joints' triple product, a slide moves both crossings alike; only the mount's columns go
+            # through the beam's Jacobians.
+            _, p, F, _, _, model = self._fk
+            z, at, slides, _ = kinematics._parameter_motions(model, F, self._motion_columns)
+            Jm = self._mount_jacobians(p, F) if self._mount_at else (None, None)
+            f, Jf = line_deviation_cm(o, d, *fr.per_set, *Jm, axes=(z, at), slides=slides)
+            colmap = self._motion_colmap
+        else:
+            Jx = self._extra_jacobians() if self._extra else (None, None)
+            f, Jf = line_deviation_cm(o, d, *fr.per_set, *Jx, axes=self._joint_axes())
+            colmap = self._colmap
+        X = np.empty((4, 1 + len(colmap)) + f.shape[1:])
+        X[:, 0] = f
+        np.take(Jf, colmap, axis=1, out=X[:, 1:])
+        self._dev = (key, fr, f, Jf[:, :6], X)
         return self._dev[2:]
 
     def weights(self, x: np.ndarray, frames):
@@ -504,13 +537,15 @@ class _Symmetric(_Problem):
         # each placement's line parameters, the others their derivatives.
         X = f[:, None] if X is None else X
         L = self._S[1] @ self._group_sum(np.einsum("ijn,jpn->ipn", Lam, X)).transpose(2, 0, 1)   # (K, 4, 1 + n_x)
-        D = X - L.transpose(1, 2, 0)[:, :, self.gi]
-        R = np.einsum("ijn,jpn->nip", W, D)
+        D = L.transpose(1, 2, 0).take(self.gi, axis=2)
+        np.subtract(X, D, out=D)
+        # The residual and J whitened apart: J then comes out in its rows' order, not as a copy.
+        r = np.einsum("ijn,jn->ni", W, D[:, 0]).reshape(-1)
         J = None
         if want_jac:
-            J = R[:, :, 1:].reshape(-1, len(x))
+            J = np.einsum("ijn,jpn->nip", W, D[:, 1:]).reshape(-1, len(x))
             self._derivatives = (D[:, 1:], L[:, :, 1:])
-        return R[:, :, 0].reshape(-1), J, D[:, 0].T, L[:, :, 0]
+        return r, J, D[:, 0].T, L[:, :, 0]
 
     def moved(self, at, J, dx):
         """The residual, deviations and lines of ``at`` (an evaluation with the last linearisation's frames

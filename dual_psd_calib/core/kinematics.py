@@ -7,6 +7,8 @@ Everything is vectorised over a leading batch axis: q has shape (N, 6) (or
 from __future__ import annotations
 
 import dataclasses
+import functools
+from typing import NamedTuple
 
 import numpy as np
 
@@ -185,44 +187,72 @@ def beam_jacobians(model: RobotModel, q: np.ndarray, delta: np.ndarray | None = 
 GEOMETRY_KINDS = ("delta", "a", "alpha", "d", "beta")
 
 
-def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d: np.ndarray,
-                              columns=range(30)):
-    """d o / d p and d d / d p for the DH parameters (theta_i, a_i, alpha_i, d_i, beta_i), component-major
-    (3, len(columns), N): ``columns`` index the 30 of them, grouped as GEOMETRY_KINDS x joints 1..6 (the
-    full scope asks for the ~15 it estimates; each kind's columns are computed together).
+class _MotionLayout(NamedTuple):
+    """Where the motions of DH-parameter columns come from in the frames F (see _parameter_motions)."""
+    turns: np.ndarray          # positions (in ``columns``) of the turns: theta, alpha, beta
+    turn_frames: np.ndarray    # the frame whose axis and origin each turn is about / through
+    turn_axes: np.ndarray      # that axis: 2 (z_(i-1)) for theta, 0 (x) for alpha, 1 (y) for beta
+    turn_tilted: np.ndarray    # rows of the turns whose axis is x of F_i (alpha): tilted by beta_i
+    slides: np.ndarray         # positions of the slides: a, d
+    slide_frames: np.ndarray
+    slide_axes: np.ndarray     # 0 (x of F_i) for a, 2 (z_(i-1)) for d
+    slide_tilted: np.ndarray   # rows of the slides along x of F_i (a)
+    tilt_joints: tuple         # the joints of the tilted turns and slides (for beta_i)
+
+
+@functools.lru_cache(maxsize=32)
+def _motion_layout(columns: tuple) -> _MotionLayout:
+    """The index arrays of _parameter_motions for ``columns``: computed once per column set (a fit asks
+    for the same columns every linearisation)."""
+    kinds, joints = np.divmod(np.asarray(columns, dtype=int), 6)
+    turn = np.isin(kinds, (0, 2, 4))
+    t, sl = np.flatnonzero(turn), np.flatnonzero(~turn)
+    # theta_i and d_i act about / along z_(i-1) (frame i-1, 0-based i), the others at F_i (frame i).
+    frame = np.where(np.isin(kinds, (0, 3)), joints, joints + 1)
+    axis = np.select([kinds == 1, kinds == 2, kinds == 4], [0, 0, 1], 2)
+    return _MotionLayout(t, frame[t], axis[t], np.flatnonzero(kinds[t] == 2), sl, frame[sl], axis[sl],
+                         np.flatnonzero(kinds[sl] == 1), (joints[t][kinds[t] == 2], joints[sl][kinds[sl] == 1]))
+
+
+def _parameter_motions(model: RobotModel, F: np.ndarray, columns=range(30)):
+    """How the DH parameters ``columns`` (indices of the 30, GEOMETRY_KINDS x joints 1..6) move the arm
+    beyond their link, component-major: the turns (theta, alpha, beta) as unit axes and points on them
+    (3, m_t, N) each, the slides (a, d) as unit axes (3, m_s, N); and the positions of each in
+    ``columns`` (``_motion_layout``).
 
     Link i is Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) Ry(beta_i): theta_i turns about z_(i-1),
     d_i slides along it, a_i slides along x of the link's DH frame F_i = T_i Ry(-beta_i), alpha_i
-    and beta_i turn about x and y of F_i through its origin.
+    and beta_i turn about x and y of F_i through its origin. The one home of that geometry: the beam's
+    Jacobians (_beam_parameter_jacobians) and the identification's residual Jacobian are built from it.
     """
-    columns = np.asarray(columns, dtype=int)
+    lay = _motion_layout(tuple(int(c) for c in columns))
+    turn_axes = F[lay.turn_frames, lay.turn_axes]                 # (m_t, 3, N)
+    slide_axes = F[lay.slide_frames, lay.slide_axes]
+    if model.has_beta:
+        # x of F_i = x of T_i Ry(-beta_i) = x cos(beta_i) + z sin(beta_i) of T_i
+        for axes, frame_of, rows, joints in ((turn_axes, lay.turn_frames, lay.turn_tilted, lay.tilt_joints[0]),
+                                             (slide_axes, lay.slide_frames, lay.slide_tilted, lay.tilt_joints[1])):
+            if rows.size:
+                b = model.beta_rad[joints][:, None, None]
+                fr = frame_of[rows]
+                axes[rows] = F[fr, 0] * np.cos(b) + F[fr, 2] * np.sin(b)
+    return (turn_axes.transpose(1, 0, 2), F[lay.turn_frames, 3].transpose(1, 0, 2),
+            slide_axes.transpose(1, 0, 2), lay)
+
+
+def _beam_parameter_jacobians(model: RobotModel, F: np.ndarray, o: np.ndarray, d: np.ndarray,
+                              columns=range(30)):
+    """d o / d p and d d / d p for the DH parameters (theta_i, a_i, alpha_i, d_i, beta_i), component-major
+    (3, len(columns), N): ``columns`` index the 30 of them, grouped as GEOMETRY_KINDS x joints 1..6.
+    From _parameter_motions: a turn about axis z through p moves o by z x (o - p) and d by z x d, a
+    slide along z moves o by z."""
+    z, p, s, lay = _parameter_motions(model, F, columns)
     n = F.shape[-1]
-    J_o = np.zeros((3, len(columns), n))
-    J_d = np.zeros((3, len(columns), n))
-    kinds, joints = np.divmod(columns, 6)
-    for kind in np.unique(kinds).tolist():
-        at = np.flatnonzero(kinds == kind)
-        i = joints[at]
-        if kind in (0, 3):                                # theta_i, d_i: about / along z_(i-1)
-            z_prev = F[i, 2].transpose(1, 0, 2)
-            if kind == 0:
-                J_o[:, at] = cross_cm(z_prev, o[:, None] - F[i, 3].transpose(1, 0, 2))
-                J_d[:, at] = cross_cm(z_prev, d[:, None])
-            else:
-                J_o[:, at] = z_prev
-            continue
-        if kind == 4:
-            axis = F[i + 1, 1].transpose(1, 0, 2)         # y of F_i (= y of T_i)
-        else:
-            axis = F[i + 1, 0].transpose(1, 0, 2)         # x of F_i: x of T_i Ry(-beta_i)
-            if model.has_beta:
-                b = model.beta_rad[i][:, None]
-                axis = axis * np.cos(b) + F[i + 1, 2].transpose(1, 0, 2) * np.sin(b)
-        if kind == 1:
-            J_o[:, at] = axis
-        else:                                             # alpha_i, beta_i: turns through F_i's origin
-            J_o[:, at] = cross_cm(axis, o[:, None] - F[i + 1, 3].transpose(1, 0, 2))
-            J_d[:, at] = cross_cm(axis, d[:, None])
+    J_o = np.zeros((3, len(lay.turns) + len(lay.slides), n))
+    J_d = np.zeros_like(J_o)
+    J_o[:, lay.turns] = cross_cm(z, o[:, None] - p)
+    J_d[:, lay.turns] = cross_cm(z, d[:, None])
+    J_o[:, lay.slides] = s
     return J_o, J_d
 
 
