@@ -26,6 +26,7 @@ from scipy.optimize import least_squares
 
 from dual_psd_calib.core.design import PoseDesign
 from dual_psd_calib.core.identification import identify, residual_functions
+from dual_psd_calib.process import HEAP_TOP_PAD_MIB, keep_heap_top
 from dual_psd_calib.sim.simcell import load_cell, simulate_campaign
 
 # What issue 15 asks of the solver: >= 20x scipy's FD on the 27-set campaign, <= 10 us per set at 10 000.
@@ -137,12 +138,19 @@ def bench_full_scope() -> list[dict]:
         start = identify_scope(cell.model, sub, None, "offsets")
         init = {p: start.value(p) for p in start.parameters}
         cfg = IdentificationConfig(parameters=res.parameters, initial=init)
-        t_gn, res_gn = median_time(lambda: identify(cell.model, sub, cfg), 5)
         x0 = np.array([init.get(p, 0.0) for p in res.parameters])
         reduced, full, n_lines = residual_functions(cell.model, sub, cfg, at=x0)
-        t_sp, sol = median_time(lambda: least_squares(reduced, x0, **opts), 3)
-        # Also the baseline of the 27-set figure: the lines as unknowns (4 per placement, from 0).
-        t_sp_lines, sol_lines = median_time(lambda: least_squares(full, np.r_[x0, np.zeros(n_lines)], **opts), 3)
+        # Paired like the 27-set figure (each round one scipy run, then ours): against the line-eliminated
+        # residual, and the 27-set figure's baseline, the lines as unknowns (4 per placement, from 0).
+        gn = lambda: identify(cell.model, sub, cfg)          # noqa: E731
+        pair = paired_ratios(gn, lambda: least_squares(reduced, x0, **opts), 7, 5)
+        pair_lines = paired_ratios(gn, lambda: least_squares(full, np.r_[x0, np.zeros(n_lines)], **opts), 7, 5)
+        t_gn, res_gn = statistics.median([pair["ours_s"], pair_lines["ours_s"]]), pair["ours_out"]
+        # The evaluations and solutions of a timed-like run, not of the warm-up: the first residual of x0 comes
+        # from the cached linearisation of residual_functions (the same to 1e-16), and at tolerances of 1e-15
+        # scipy's path there is another (124 vs 214 evaluations at 100 sets).
+        t_sp, sol = pair["baseline_s"], least_squares(reduced, x0, **opts)
+        t_sp_lines, sol_lines = pair_lines["baseline_s"], least_squares(full, np.r_[x0, np.zeros(n_lines)], **opts)
         # One residual evaluation as scipy makes them (a new x each time: nothing cached), the unit to count
         # ours in: scipy's FD fit costs nfev of them and its own overhead.
         moved = iter(range(1, 10 ** 6))
@@ -150,10 +158,13 @@ def bench_full_scope() -> list[dict]:
         rows.append({"n_joint_sets": len(sub), "n_parameters": len(res.parameters),
                      "ours_full_scope_s": t_all, "ours_gn_only_s": t_gn, "ours_iterations": res_gn.iterations,
                      "scipy_fd_s": t_sp, "scipy_fd_nfev": int(sol.nfev) + int(sol.njev) * len(x0),
-                     "ratio_vs_gn": t_sp / t_gn, "residual_evaluation_s": t_eval,
+                     "ratio_vs_gn": pair["ratio"], "ratio_vs_gn_min": pair["ratio_min"],
+                     "ratio_vs_gn_max": pair["ratio_max"], "ratio_rounds": pair["rounds"],
+                     "residual_evaluation_s": t_eval,
                      "scipy_fd_lines_s": t_sp_lines, "scipy_fd_lines_parameters": len(x0) + n_lines,
                      "scipy_fd_lines_nfev": int(sol_lines.nfev) + int(sol_lines.njev) * (len(x0) + n_lines),
-                     "ratio_vs_gn_lines": t_sp_lines / t_gn,
+                     "ratio_vs_gn_lines": pair_lines["ratio"], "ratio_vs_gn_lines_min": pair_lines["ratio_min"],
+                     "ratio_vs_gn_lines_max": pair_lines["ratio_max"],
                      "max_solution_diff_deg_lines":
                          float(np.degrees(np.abs(sol_lines.x[:5] - res_gn.values[:5]).max())),
                      "ours_gn_in_evaluations": t_gn / t_eval,
@@ -188,17 +199,19 @@ def _print_solver(s) -> None:
 
 
 def _print_full_scope(rows) -> None:
-    print("full model scope (DH-error cell, 21 base parameters; scipy least_squares FD on the same residual)")
+    print("full model scope (DH-error cell, 21 base parameters; scipy least_squares FD on the same residual; "
+          "ratios: medians of paired rounds, range)")
     for r in rows:
         print(f"  N = {r['n_joint_sets']:5d}  ours {r['ours_full_scope_s'] * 1e3:8.1f} ms all in "
               f"({r['ours_gn_only_s'] * 1e3:7.1f} ms GN alone, {r['ours_iterations']} iterations); scipy FD "
               f"{r['scipy_fd_s'] * 1e3:8.1f} ms ({r['scipy_fd_nfev']} residual evaluations), "
-              f"ratio {r['ratio_vs_gn']:5.1f}x "
+              f"ratio {r['ratio_vs_gn']:5.1f}x ({r['ratio_vs_gn_min']:.1f}-{r['ratio_vs_gn_max']:.1f}) "
               f"vs GN, {r['ratio_vs_full_scope']:5.1f}x vs all in; max |d delta| {r['max_solution_diff_deg']:.1e} deg, "
               f"max error {r['max_offset_error_deg']:.4f} deg")
         print(f"            scipy FD with the lines as unknowns ({r['scipy_fd_lines_parameters']} parameters, the "
               f"27-set figure's baseline) {r['scipy_fd_lines_s'] * 1e3:8.1f} ms ({r['scipy_fd_lines_nfev']} "
-              f"evaluations), ratio {r['ratio_vs_gn_lines']:5.1f}x vs GN; max |d delta| "
+              f"evaluations), ratio {r['ratio_vs_gn_lines']:5.1f}x ({r['ratio_vs_gn_lines_min']:.1f}-"
+              f"{r['ratio_vs_gn_lines_max']:.1f}) vs GN; max |d delta| "
               f"{r['max_solution_diff_deg_lines']:.1e} deg")
         print(f"            one residual evaluation {r['residual_evaluation_s'] * 1e3:.3f} ms: our GN costs "
               f"{r['ours_gn_in_evaluations']:.1f} of them, scipy's fit {r['scipy_fd_nfev']} and its overhead")
@@ -239,6 +252,10 @@ def _print_campaign(campaign) -> None:
 
 
 def main() -> int:
+    # What the package's programs do at their start (dual_psd_calib.process), for ours and scipy alike.
+    heap_pad = keep_heap_top()
+    print(f"[OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}, heap top pad "
+          f"{'%d MiB' % HEAP_TOP_PAD_MIB if heap_pad else 'not set (no glibc mallopt)'}]")
     if sys.argv[1:] == ["full-scope"]:          # this part alone (no ROS): python bench/run.py full-scope
         _print_full_scope(bench_full_scope())
         return 0
@@ -278,7 +295,8 @@ def main() -> int:
     serial_driver = [serial_bench.driver_rate(r) for r in (2000.0, 5000.0, 10000.0)]
     demo = graph_bench.demo_wall()
     out = {"machine": {"python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
-                       "platform": platform.platform(), "openblas_threads": os.environ["OPENBLAS_NUM_THREADS"]},
+                       "platform": platform.platform(), "openblas_threads": os.environ["OPENBLAS_NUM_THREADS"],
+                       "heap_top_pad_mib": HEAP_TOP_PAD_MIB if heap_pad else 0},
            "solver": solver, "scaling": scaling, "full_scope": full_scope, "aim_offline": aim_core, "aim_ros": aim_ros,
            "campaign": campaign, "acquire": acquire,
            "psd_driver": psd, "bag_write": bag_core, "recording": recording, "replay": replay,

@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import CalibError, InputError
+from ..process import keep_heap_top
 from .graph import termination_taken
 
 
@@ -804,6 +805,7 @@ def main(argv: list[str] | None = None) -> int:
     if ros_args and args.command not in ("fake-device", "watch"):
         parser.error(f"--ros-args: only for fake-device and watch, not {args.command}")
     args.ros_args = ros_args
+    keep_heap_top()
     try:
         return args.func(args)
     except CalibError as exc:

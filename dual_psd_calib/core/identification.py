@@ -378,12 +378,14 @@ class _Problem:
         mount = [e for e in self._extra if e < _N_CORE]
         Xo = np.zeros((3, len(mount), F.shape[-1]))
         Xd = np.zeros_like(Xo)
+        v = (1.0, float(p[6]), float(p[7]))          # the direction (1, b1, b2) in the flange frame
+        n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
         for j, e in enumerate(mount):
             if e in (6, 7):
-                v = np.array([1.0, p[6], p[7]])
-                nv = np.linalg.norm(v)
-                df = (np.eye(3) - np.outer(v, v) / nv ** 2) / nv     # d(v/|v|)/dv
-                Xd[:, j] = kinematics._combine(df[:, e - 5], F[6, :3])
+                # Column c of d(v/|v|)/dv = (I - v v^T / |v|^2) / |v|, in floats (a fit asks twice per linearisation).
+                c = e - 5
+                df = tuple(((k == c) - v[k] * v[c] / n2) / math.sqrt(n2) for k in range(3))
+                Xd[:, j] = kinematics._combine(df, F[6, :3])
             else:
                 Xo[:, j] = F[6, e - 7]
         return Xo, Xd
