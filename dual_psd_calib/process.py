@@ -15,8 +15,9 @@ MMAP_THRESHOLD_MIB = 32
 #: The heap top kept [MiB]. A fit of 1000 joint sets in the full model scope frees and allocates some
 #: 7 MB of temporaries per linearisation; with glibc's default pad (128 KiB) the freed top goes back to
 #: the system and every new temporary faults its pages in again: ~1 700 page faults a fit, 15-25 % of
-#: its time. Kept, the pages are reused. Virtual until touched: a process that never needs it never
-#: holds it.
+#: its time. Kept, the pages are reused. The price: a process keeps what its heap once held (up to the
+#: pad, plus freed chunks below its top), so only the programs that fit set it: the calibration
+#: service, the CLI and the bench; not the drivers, the recorder or the aimer.
 HEAP_TOP_PAD_MIB = 64
 
 
@@ -30,4 +31,6 @@ def keep_heap_top(mib: int = HEAP_TOP_PAD_MIB) -> bool:
     except (OSError, AttributeError, TypeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    # Both: the pad alone stops glibc raising its mmap threshold, and the fit's temporaries are then
+    # mappings of their own, faulted in every time (worse than the defaults).
     return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MIB << 20)) and bool(mallopt(_M_TOP_PAD, int(mib) << 20))

@@ -200,3 +200,36 @@ def test_samples_waiting_when_sim_time_goes_back_are_given_up(cell, rng):
     assert _shown(out[n:], spot) == ["b"] * 6
     stamps = [st for _, st in out]
     assert all(y > x for x, y in zip(stamps, stamps[1:]))
+
+
+def test_joint_states_kept_are_bounded_while_the_clock_stands(cell, rng):
+    """Sim time paused, a publisher going on: nothing ages, yet the source keeps at most _MAX_POSES joint
+    states (each message copies them), and the newest is the one shown."""
+    from dual_psd_calib.sim import spot_source
+    a, b, spot = _two_poses(cell, rng)
+    clocks = Clocks()
+    src, out = _source(cell, clocks, rate_hz=100.0)
+    names = cell.model.joint_names
+    for k in range(3 * spot_source._MAX_POSES):
+        src.on_joint_state(names, a if k % 2 else b, stamp_ns=clocks.at_ns(0.0))
+    assert len(src._poses) == spot_source._MAX_POSES
+    src.tick()
+    assert _shown(out, spot) == ["a"]
+
+
+def test_a_stamp_a_little_back_is_no_clock_reset(cell, rng):
+    """A joint state stamped 1 ms before the last one (a republished stamp, two clocks read apart): it holds
+    from where the last began, and the history stays; 2 s back (a simulator reset) the history goes."""
+    a, b, spot = _two_poses(cell, rng)
+    clocks = Clocks()
+    src, out = _source(cell, clocks, rate_hz=100.0)
+    names = cell.model.joint_names
+    clocks.dt = 3.0
+    src.on_joint_state(names, a, stamp_ns=clocks.at_ns(2.990))
+    src.on_joint_state(names, b, stamp_ns=clocks.at_ns(2.989))
+    assert len(src._poses) == 2 and src._poses[1].valid_s == src._poses[0].valid_s
+    src.tick()
+    assert _shown(out, spot) == ["b"]
+    clocks.dt = 1.0                                  # both clocks 2 s back
+    src.on_joint_state(names, a, stamp_ns=clocks.at_ns(0.99))
+    assert len(src._poses) == 1

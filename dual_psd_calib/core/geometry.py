@@ -109,8 +109,8 @@ def line_deviation(o: np.ndarray, d: np.ndarray, U: np.ndarray, E: np.ndarray, P
 
 def line_deviation_cm(o, d, U, E, P, Jo=None, Jd=None, axes=None, slides=None):
     """:func:`line_deviation` component-major, the batch last: o, d, U (3, N), E (3, 2, N), the two
-    stations' points P (2, 3, N), Jo, Jd (3, k, N) -> f (4, N) and Jf (4, m + k, N) (None without Jo and
-    axes). Both stations in each numpy operation: at a few dozen joint sets its cost is per call.
+    stations' points P (2, 3, N), Jo, Jd (3, k, N) -> f (4, N) and Jf (4, m + m_s + k, N) (None without
+    Jo, axes and slides). Both stations in each numpy operation: at a few dozen joint sets its cost is per call.
 
     ``axes`` = (z, p) (3, m, N): the first m columns of Jf are those of turning the beam about the unit
     axes z through the points p (the joints of an arm: do = z x (o - p), dd = z x d), as the triple

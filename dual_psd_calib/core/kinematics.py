@@ -210,8 +210,11 @@ def _motion_layout(columns: tuple) -> _MotionLayout:
     # theta_i and d_i act about / along z_(i-1) (frame i-1, 0-based i), the others at F_i (frame i).
     frame = np.where(np.isin(kinds, (0, 3)), joints, joints + 1)
     axis = np.select([kinds == 1, kinds == 2, kinds == 4], [0, 0, 1], 2)
-    return _MotionLayout(t, frame[t], axis[t], np.flatnonzero(kinds[t] == 2), sl, frame[sl], axis[sl],
-                         np.flatnonzero(kinds[sl] == 1), (joints[t][kinds[t] == 2], joints[sl][kinds[sl] == 1]))
+    lay = _MotionLayout(t, frame[t], axis[t], np.flatnonzero(kinds[t] == 2), sl, frame[sl], axis[sl],
+                        np.flatnonzero(kinds[sl] == 1), (joints[t][kinds[t] == 2], joints[sl][kinds[sl] == 1]))
+    for a in (*lay[:-1], *lay.tilt_joints):
+        a.flags.writeable = False          # shared by every caller (the cache)
+    return lay
 
 
 def _parameter_motions(model: RobotModel, F: np.ndarray, columns=range(30)):

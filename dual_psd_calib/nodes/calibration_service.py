@@ -32,6 +32,7 @@ from ..errors import CalibError, InputError
 from ..io.outputs import correction_table, urdf_fragment
 from ..io.results import dumps, result_dict, result_yaml, write_new
 from ..io.urdf import kinematics_yaml, robot_urdf
+from ..process import keep_heap_top
 from .common import (
     IDENTIFY,
     JOINT_SETS,
@@ -353,6 +354,7 @@ class CalibrationService(CalibNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    keep_heap_top()         # its fits' temporaries reuse their pages (dual_psd_calib.process)
     return run(CalibrationService, args)
 
 

@@ -25,7 +25,6 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..core.timebase import Timebase
 from ..errors import CalibError, InputError, one_line
-from ..process import keep_heap_top
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
 JOINT_STATES = "joint_states"
@@ -425,7 +424,6 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
     """
     name = getattr(node_cls, "NODE_NAME", getattr(node_cls, "__name__", "node"))
     report_crashes()
-    keep_heap_top()
     try:
         _init_quietly(args if args is not None else sys.argv)
     except _rclpy.RCLError as exc:        # an unparsable --params-file or -p override

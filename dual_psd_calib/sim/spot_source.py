@@ -39,6 +39,9 @@ _NAN2 = np.array([math.nan, math.nan])
 # Times this close are one [s]: a stamp and a sample of the same instant differ by the float rounding of
 # the timebase and by reading two clocks one after the other.
 _SAME_S = 1e-6
+# The most joint states kept: what the window a sample may still need (stale_timeout_s + the backlog,
+# 0.55 s by default) holds of a 1 kHz stream, with room.
+_MAX_POSES = 1024
 
 
 class _Pose(NamedTuple):
@@ -149,7 +152,12 @@ class SimSpotSource(SpotSource):
             pose = self._pose(q, now, int(stamp_ns))
             poses = self._poses
             if poses and pose.valid_s < poses[-1].valid_s:
-                poses = ()                       # back in time: a clock reset; what came before is of another run
+                if pose.valid_s < poses[-1].valid_s - self.stale_timeout_s:
+                    poses = ()                   # back in time: a clock reset; what came before is of another run
+                else:
+                    # A little back (a republished stamp, the skew of two clock reads, a late state timed by
+                    # its arrival before a timely one): it holds from where the last one began, not before.
+                    pose = pose._replace(valid_s=poses[-1].valid_s)
             self._poses = self._pruned(poses + (pose,))
         return True
 
@@ -168,7 +176,9 @@ class SimSpotSource(SpotSource):
         """Without the poses no sample can still need: those followed by one valid before the oldest
         time a sample may still have (a stale one's, held the backlog long)."""
         cut = poses[-1].arrival_s - self.stale_timeout_s - self.schedule.max_backlog_s
-        first = 0
+        # At most _MAX_POSES: while the timebase stands (sim time paused) nothing ages, and a publisher that
+        # goes on would grow the tuple, and each copy of it, without end.
+        first = max(len(poses) - _MAX_POSES, 0)
         while first + 1 < len(poses) and poses[first + 1].valid_s <= cut:
             first += 1
         return poses[first:]
@@ -239,7 +249,8 @@ class SimSpotSource(SpotSource):
         for theirs longer than the backlog (then the newest one is what there is). Without stamps
         nothing says one is overdue: none waits."""
         known = math.inf
-        if len(poses) >= 2 and poses[-1].stamped and poses[-2].stamped:
+        if len(poses) >= 2 and poses[-1].stamped and poses[-2].stamped and poses[-1].valid_s > poses[-2].valid_s:
+            # (two states of one time, a paused clock or a republished stamp, give no period: no wait)
             known = 2 * poses[-1].valid_s - poses[-2].valid_s
         waited = now - self.schedule.max_backlog_s
         n = 0
