@@ -41,8 +41,13 @@ class Driver:
         self.s1: list[PointStamped] = []
         self.s2: list[PointStamped] = []
         self.diag: list[DiagnosticStatus] = []
-        node.create_subscription(PointStamped, "psd1/spot", self.s1.append, DEEP)
-        self.sub2 = node.create_subscription(PointStamped, "psd2/spot", self.s2.append, DEEP)
+        # The stamps seen on each topic, and how many of them on both (kept as they come: O(1) per message).
+        self.k1: set[tuple[int, int]] = set()
+        self.k2: set[tuple[int, int]] = set()
+        self.n_both = 0
+        node.create_subscription(PointStamped, "psd1/spot", lambda m: self._took(m, self.s1, self.k1, self.k2), DEEP)
+        self.sub2 = node.create_subscription(PointStamped, "psd2/spot",
+                                             lambda m: self._took(m, self.s2, self.k2, self.k1), DEEP)
         node.create_subscription(DiagnosticArray, "/diagnostics",
                                  lambda m: self.diag.extend(s for s in m.status if s.name.startswith("psd_driver")),
                                  10)
@@ -51,6 +56,17 @@ class Driver:
         node.create_timer(0.02, self._feed)          # 50 Hz, well inside stale_timeout_s
         assert ros.spin_until(lambda: len(self.s1) > 0 and len(self.s2) > 0, 8.0), \
             "no spots from psd_driver:\n" + ros.procs.log("psd_driver")
+
+    def _took(self, m: PointStamped, buf: list, keys: set, other: set) -> None:
+        buf.append(m)
+        k = _key(m)
+        keys.add(k)
+        self.n_both += k in other
+
+    def clear(self) -> None:
+        for c in (self.s1, self.s2, self.k1, self.k2):
+            c.clear()
+        self.n_both = 0
 
     def _feed(self) -> None:
         if self.q is not None:
@@ -70,14 +86,16 @@ class Driver:
 
         # The wait looks at the newest spot of each stream only, in O(1): pairing the whole buffer after
         # every callback made the test fall behind a 500 Hz driver (CI saw 5 s of the previous pose's spots).
-        self.s1.clear()
-        self.s2.clear()
+        self.clear()
         assert self.ros.spin_until(lambda: bool(self.s1) and bool(self.s2) and matches(self.s1[-1], self.s2[-1]),
                                    timeout), \
             f"spots never became {e1}, {e2}; last {[_xy(m) for m in (self.s1[-1:] + self.s2[-1:])]}"
-        self.s1.clear()
-        self.s2.clear()
-        assert self.ros.spin_until(lambda: len(self.s1) > n and len(self.s2) > n, timeout)
+        self.clear()
+        # Until n samples have come on both topics: one topic's reader can still hold a backlog of older
+        # spots the other has already delivered (the wait above looks at the newest of each only), and the
+        # sim driver publishes in bursts when its joint states come late (a fresh clone's run saw 3 common
+        # stamps in 21 of each).
+        assert self.ros.spin_until(lambda: len(self.s1) > n and len(self.s2) > n and self.n_both > n, timeout)
         pairs = self.pairs()
         # Every psd1 spot has its psd2 twin with the same stamp (away from the edges of the window).
         k2 = sorted(_key(m) for m in self.s2)
