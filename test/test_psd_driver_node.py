@@ -92,9 +92,8 @@ class Driver:
             f"spots never became {e1}, {e2}; last {[_xy(m) for m in (self.s1[-1:] + self.s2[-1:])]}"
         self.clear()
         # Until n samples have come on both topics: one topic's reader can still hold a backlog of older
-        # spots the other has already delivered (the wait above looks at the newest of each only), and the
-        # sim driver publishes in bursts when its joint states come late (a fresh clone's run saw 3 common
-        # stamps in 21 of each).
+        # spots the other has already delivered (the wait above looks at the newest of each only; a fresh
+        # clone's run saw 3 common stamps in 21 of each).
         assert self.ros.spin_until(lambda: len(self.s1) > n and len(self.s2) > n and self.n_both > n, timeout)
         pairs = self.pairs()
         # Every psd1 spot has its psd2 twin with the same stamp (away from the edges of the window).

@@ -191,10 +191,8 @@ def sim_source(node: Node, emit: Emit, extra_runtime: frozenset[str] = frozenset
                            saturation_m=p["saturation_m"], clock_ns=node_clock_ns(node), timebase=tb,
                            log=node_log(node), topic=node.resolve_topic_name(p["joint_states_topic"]),
                            alive=node.context.ok)
-    # With its stamp: under load joint states come late, and a sample shows the arm as it was at its own
-    # time (the aimer takes spots stamped after a joint state as spots of the arm there).
-    node.create_subscription(JointState, p["joint_states_topic"], lambda m: source.on_joint_state(
-        m.name, m.position, m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec), STREAM_IN)
+    node.create_subscription(JointState, p["joint_states_topic"],
+                             lambda m: source.on_joint_state(m.name, m.position), STREAM_IN)
     ns = NodeSource(node, source, extra_runtime, time=tb)
 
     def clock_changed() -> None:
