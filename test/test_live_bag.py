@@ -258,3 +258,14 @@ def test_a_bag_read_while_it_is_written_gives_a_committed_prefix_every_time(tmp_
         p.stdin.close()
         p.kill()
         p.wait(10)
+
+
+def test_a_journal_deleted_between_listing_and_reading_is_no_journal(tmp_path, monkeypatch):
+    """A writer's commit deletes its -journal between the reader's listing and its stat (a fresh clone's run
+    saw FileNotFoundError escape there): no journal, no error."""
+    from dual_psd_calib.io import bagfile
+    (tmp_path / "b.db3").write_bytes(b"")
+    gone = tmp_path / "b.db3-journal"
+    monkeypatch.setattr(Path, "glob", lambda self, pat: iter([gone]) if pat == "*.db3-journal" else iter([]))
+    assert not gone.exists()
+    assert bagfile._has_journal(tmp_path) is False

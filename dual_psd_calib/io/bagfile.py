@@ -462,7 +462,14 @@ def _check_sqlite_pages(f: Path) -> None:
 # ---------------------------------------------------------------- sqlite3
 
 def _has_journal(p: Path) -> bool:
-    return any(f.stat().st_size > 0 for pat in ("*.db3-journal", "*.db3-wal") for f in p.glob(pat))
+    for pat in ("*.db3-journal", "*.db3-wal"):
+        for f in p.glob(pat):
+            try:
+                if f.stat().st_size > 0:
+                    return True
+            except FileNotFoundError:        # listed, then deleted by a commit: no journal now
+                pass
+    return False
 
 
 LIVE_S = 5.0            # a sqlite3 bag written to this recently may have a writer: read a snapshot
