@@ -1,4 +1,4 @@
-"""Process-wide settings of this package's programs (its nodes, its CLI and its benchmark)."""
+"""Process-wide settings of the package's programs that fit (the calibration service, the CLI, the bench)."""
 
 from __future__ import annotations
 

@@ -300,6 +300,8 @@ class _Problem:
         # The geometry parameters among those: where they are, and their columns of the 30 DH parameters'.
         self._geometry_at = [j for j, e in enumerate(self._extra) if e >= _N_CORE]
         self._geometry_columns = [e - _N_CORE + 6 for e in self._extra if e >= _N_CORE]
+        # The estimated mount parameters (b1, b2, oy, oz; est order) and where they are among the others.
+        self._mount_params = [e for e in self._extra if e < _N_CORE]
         self._mount_at = [j for j, e in enumerate(self._extra) if e < _N_CORE]
         if self.geometric:
             # The residual's Jacobian of a geometric fit from the parameters' motions (the joints are
@@ -309,7 +311,7 @@ class _Problem:
             at = np.empty(len(self._motion_columns), dtype=int)
             at[lay.turns] = np.arange(len(lay.turns))
             at[lay.slides] = len(lay.turns) + np.arange(len(lay.slides))
-            mount_col = {e: len(self._motion_columns) + j for j, e in enumerate(e for e in est if 6 <= e < _N_CORE)}
+            mount_col = {e: len(self._motion_columns) + j for j, e in enumerate(self._mount_params)}
             self._motion_colmap = np.array([e if e < 6 else mount_col[e] if e < _N_CORE
                                             else at[6 + self._geometry_columns.index(e - _N_CORE + 6)] for e in est])
         self._mount_cache = None
@@ -375,12 +377,11 @@ class _Problem:
 
     def _mount_jacobians(self, p, F):
         """d o / d x and d d / d x (3, n, N) of the estimated mount parameters (b1, b2, oy, oz, in est order)."""
-        mount = [e for e in self._extra if e < _N_CORE]
-        Xo = np.zeros((3, len(mount), F.shape[-1]))
+        Xo = np.zeros((3, len(self._mount_params), F.shape[-1]))
         Xd = np.zeros_like(Xo)
         v = (1.0, float(p[6]), float(p[7]))          # the direction (1, b1, b2) in the flange frame
         n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-        for j, e in enumerate(mount):
+        for j, e in enumerate(self._mount_params):
             if e in (6, 7):
                 # Column c of d(v/|v|)/dv = (I - v v^T / |v|^2) / |v|, in floats (a fit asks twice per linearisation).
                 c = e - 5
