@@ -458,6 +458,69 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
                 os.killpg(n, signal.SIGKILL)
 
 
+def test_item12_a_sigterm_that_rclpy_turns_into_a_runtimeerror_still_terminates(tmp_path):
+    """A SIGTERM while rclpy takes a message lands in the message's Python __init__, and pybind11 turns the
+    Terminated raised there into RuntimeError "Unable to convert call argument '0'" (once, to demo in CI:
+    exit 1, "internal error"). The CLI's edge knows the signal came: it is the termination, 128 + SIGTERM."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    from dual_psd_calib.cli.graph import pick_domain_id
+    script = tmp_path / "taken.py"
+    script.write_text(textwrap.dedent("""
+        import sys, time
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import String
+        from dual_psd_calib.cli.graph import stop_on_termination
+        from dual_psd_calib.cli.main import run_command
+
+        def take():
+            ctx = rclpy.context.Context()
+            rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
+            try:
+                node = rclpy.create_node("taker", context=ctx)
+                got = []
+                node.create_subscription(String, "t", got.append, 10)
+                node.create_publisher(String, "t", 10).publish(String(data="x"))
+                ex = SingleThreadedExecutor(context=ctx)
+                ex.add_node(node)
+                init = String.__init__
+                def slow_init(self, **kw):                   # rclpy's take builds the message here
+                    print("taking", flush=True)
+                    time.sleep(5.0)                          # the SIGTERM comes here
+                    init(self, **kw)
+                String.__init__ = slow_init
+                end = time.monotonic() + 10
+                while not got and time.monotonic() < end:
+                    ex.spin_once(timeout_sec=0.1)
+                print("taken" if got else "nothing came", flush=True)
+                return 0
+            finally:
+                ex.shutdown()
+                rclpy.try_shutdown(context=ctx)
+
+        stop_on_termination()
+        sys.exit(run_command("demo", take))
+    """))
+    env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    p = subprocess.Popen([sys.executable, str(script), str(pick_domain_id())], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert p.stdout.readline().strip() == "taking"
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 128 + signal.SIGTERM, (out, err)
+        assert err.strip() == "dual-psd-calib demo: terminated", err
+        assert out == "", out
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def test_a_node_whose_shutdown_hangs_says_where_before_the_graph_kills_it(tmp_path):
     """common.run arms watch_shutdown when its spin ends: a process still up after it (a thread stuck, also in
     the interpreter's finalisation) writes each thread's stack to stderr, its log; a quick exit writes nothing."""

@@ -35,6 +35,8 @@ class Terminated(KeyboardInterrupt):
 _pending: list[int] = []
 _pending_lock = threading.Lock()
 REDELIVER_S = 1.0
+# The first signal a Terminated was raised for, kept after it is taken: see termination_received.
+_received: list[int] = []
 
 
 def _terminated(signum, _frame):
@@ -42,6 +44,8 @@ def _terminated(signum, _frame):
         first = not _pending
         if first:
             _pending.append(signum)
+        if not _received:
+            _received.append(signum)
     if first:
         threading.Thread(target=_redeliver, args=(signum,), name="redeliver-signal", daemon=True).start()
     raise Terminated(signum)
@@ -60,6 +64,17 @@ def termination_taken() -> None:
     """A Terminated reached the code that stops things (Graph.stop, the CLI's edge): deliver it no more."""
     with _pending_lock:
         _pending.clear()
+
+
+def termination_received() -> int | None:
+    """The first SIGTERM/SIGHUP that raised :class:`Terminated` in this process (taken or not), else None.
+
+    C code that a Terminated is raised under can turn it into another error: rclpy's take of a message
+    runs the message's Python ``__init__``, and pybind11 makes what that raises a RuntimeError ("Unable
+    to convert call argument '0' to Python object"). The CLI's edge asks this to tell that from a bug.
+    """
+    with _pending_lock:
+        return _received[0] if _received else None
 
 
 def stop_on_termination() -> None:

@@ -10,6 +10,7 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ import numpy as np
 from .. import __version__
 from ..errors import CalibError, InputError
 from ..process import keep_heap_top
-from .graph import termination_taken
+from .graph import termination_received, termination_taken
 
 
 def _config(args, model):
@@ -806,23 +807,33 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--ros-args: only for fake-device and watch, not {args.command}")
     args.ros_args = ros_args
     keep_heap_top()
+    return run_command(args.command, lambda: args.func(args))
+
+
+def run_command(command: str, run: Callable[[], int]) -> int:
+    """Run one command: the one edge where what it raises becomes one line on stderr and an exit code."""
     try:
-        return args.func(args)
+        return run()
     except CalibError as exc:
-        print(f"dual-psd-calib {args.command}: error: {exc}", file=sys.stderr)
+        print(f"dual-psd-calib {command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt as exc:
-        termination_taken()
-        signum = getattr(exc, "signum", 2)          # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
-        print(f"dual-psd-calib {args.command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
-        return 128 + signum
+        return _stopped(command, getattr(exc, "signum", 2))   # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
     except Exception as exc:  # the one edge where a bug must not become a traceback (BLE001: it re-raises)
+        signum = termination_received()
+        if signum is not None:          # the signal's Terminated, turned into another error by C code
+            return _stopped(command, signum)
         if os.environ.get("DUAL_PSD_CALIB_DEBUG"):
             raise
-        print(f"dual-psd-calib {args.command}: internal error ({type(exc).__name__}: {exc}); "
+        print(f"dual-psd-calib {command}: internal error ({type(exc).__name__}: {exc}); "
               "set DUAL_PSD_CALIB_DEBUG=1 for the traceback and please report it", file=sys.stderr)
         return 1
 
+
+def _stopped(command: str, signum: int) -> int:
+    termination_taken()
+    print(f"dual-psd-calib {command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
+    return 128 + signum
 
 if __name__ == "__main__":
     sys.exit(main())
