@@ -420,7 +420,8 @@ def _alive(pid):
         return False
 
 
-@pytest.mark.parametrize("command, sig", [("replay", "SIGTERM"), ("replay", "SIGHUP"), ("demo", "SIGTERM")])
+@pytest.mark.parametrize("command, sig", [("replay", "SIGTERM"), ("replay", "SIGHUP"), ("demo", "SIGTERM"),
+                                          ("demo", "SIGINT")])
 def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, cell, campaign_rows, command, sig):
     import signal
     import subprocess
@@ -448,7 +449,7 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
             time.sleep(0.1)
         assert not any(_alive(n) for n in nodes), [n for n in nodes if _alive(n)]
         assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
-        assert "terminated" in err and "Traceback" not in err, err
+        assert ("interrupted" if sig == "SIGINT" else "terminated") in err and "Traceback" not in err, err
         assert len(list(tmp_path.glob("dual_psd_calib_*"))) == 1
     finally:
         if p.poll() is None:
@@ -458,10 +459,11 @@ def test_item12_sigterm_or_sighup_to_replay_or_demo_stops_its_nodes(tmp_path, ce
                 os.killpg(n, signal.SIGKILL)
 
 
-def test_item12_a_sigterm_that_rclpy_turns_into_a_runtimeerror_still_terminates(tmp_path):
-    """A SIGTERM while rclpy takes a message lands in the message's Python __init__, and pybind11 turns the
-    Terminated raised there into RuntimeError "Unable to convert call argument '0'" (once, to demo in CI:
-    exit 1, "internal error"). The CLI's edge knows the signal came: it is the termination, 128 + SIGTERM."""
+@pytest.mark.parametrize("sig, said", [("SIGTERM", "terminated"), ("SIGINT", "interrupted")])
+def test_item12_a_signal_that_rclpy_turns_into_a_runtimeerror_still_stops(tmp_path, sig, said):
+    """A SIGTERM (or Ctrl-C) while rclpy takes a message lands in the message's Python __init__, and pybind11
+    turns the Terminated raised there into RuntimeError "Unable to convert call argument '0'" (once, to demo
+    in CI: exit 1, "internal error"). The CLI's edge knows the signal came: it is the stop, 128 + signal."""
     import signal
     import subprocess
     import sys
@@ -478,6 +480,7 @@ def test_item12_a_sigterm_that_rclpy_turns_into_a_runtimeerror_still_terminates(
         from dual_psd_calib.cli.main import run_command
 
         def take():
+            stop_on_termination()                            # as Graph.create does, in the command
             ctx = rclpy.context.Context()
             rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
             try:
@@ -502,7 +505,6 @@ def test_item12_a_sigterm_that_rclpy_turns_into_a_runtimeerror_still_terminates(
                 ex.shutdown()
                 rclpy.try_shutdown(context=ctx)
 
-        stop_on_termination()
         sys.exit(run_command("demo", take))
     """))
     env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -510,10 +512,10 @@ def test_item12_a_sigterm_that_rclpy_turns_into_a_runtimeerror_still_terminates(
                          stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert p.stdout.readline().strip() == "taking"
-        p.send_signal(signal.SIGTERM)
+        p.send_signal(getattr(signal, sig))
         out, err = p.communicate(timeout=30)
-        assert p.returncode == 128 + signal.SIGTERM, (out, err)
-        assert err.strip() == "dual-psd-calib demo: terminated", err
+        assert p.returncode == 128 + getattr(signal, sig), (out, err)
+        assert err.strip() == f"dual-psd-calib demo: {said}", err
         assert out == "", out
     finally:
         if p.poll() is None:

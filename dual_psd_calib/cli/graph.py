@@ -21,7 +21,8 @@ NODES = ("sim_robot", "psd_driver", "recorder", "calibration_service", "aimer")
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP to the process that runs a graph: unwinds as Ctrl-C does, so the graph is stopped."""
+    """SIGTERM or SIGHUP (or, in a command line tool, SIGINT) to the process that runs a graph: unwinds as
+    Ctrl-C does, so the graph is stopped; ``signum`` says which."""
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
@@ -37,6 +38,9 @@ _pending_lock = threading.Lock()
 REDELIVER_S = 1.0
 # The first signal a Terminated was raised for, kept after it is taken: see termination_received.
 _received: list[int] = []
+# What stop_on_termination takes. A command line tool adds SIGINT (take_ctrl_c_too); a test harness that runs a
+# graph in its own process keeps its Ctrl-C.
+_taken_signals = [signal.SIGTERM, signal.SIGHUP]
 
 
 def _terminated(signum, _frame):
@@ -67,7 +71,7 @@ def termination_taken() -> None:
 
 
 def termination_received() -> int | None:
-    """The first SIGTERM/SIGHUP that raised :class:`Terminated` in this process (taken or not), else None.
+    """The first SIGINT/SIGTERM/SIGHUP that raised :class:`Terminated` in this process (taken or not), else None.
 
     C code that a Terminated is raised under can turn it into another error: rclpy's take of a message
     runs the message's Python ``__init__``, and pybind11 makes what that raises a RuntimeError ("Unable
@@ -77,15 +81,23 @@ def termination_received() -> int | None:
         return _received[0] if _received else None
 
 
+def take_ctrl_c_too() -> None:
+    """For a command line tool: stop_on_termination takes SIGINT as well (Ctrl-C, delivered again when it
+    is dropped, and known at the edge by termination_received)."""
+    if signal.SIGINT not in _taken_signals:
+        _taken_signals.insert(0, signal.SIGINT)
+
+
 def stop_on_termination() -> None:
-    """Make SIGTERM and SIGHUP raise :class:`Terminated` (in the main thread; elsewhere they cannot be caught).
+    """Make SIGTERM and SIGHUP (and SIGINT, see take_ctrl_c_too) raise :class:`Terminated` (in the main
+    thread; elsewhere they cannot be caught).
 
     The nodes run in sessions of their own (a Ctrl-C on the terminal must reach only the CLI, which
     stops them in order), so nothing else stops them when the CLI is terminated: its ``finally`` must run.
     """
     if threading.current_thread() is not threading.main_thread():
         return
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    for sig in _taken_signals:
         signal.signal(sig, _terminated)
     global _unraisable_before
     if sys.unraisablehook is not _quiet_when_terminated:
@@ -147,8 +159,8 @@ def _param(name: str, value) -> list[str]:
 class Graph:
     """The running processes of one graph; ``stop()`` is idempotent and always reaps.
 
-    ``handle_signals``: SIGTERM/SIGHUP to this process unwind it so that the graph is stopped (set by
-    :meth:`create`, for a command line tool; a test harness leaves its runner's handlers alone).
+    ``handle_signals``: SIGTERM/SIGHUP (and Ctrl-C, in a command line tool) to this process unwind it so
+    that the graph is stopped (set by :meth:`create`; a test harness keeps its runner's Ctrl-C).
     """
 
     workdir: Path
@@ -198,9 +210,10 @@ class Graph:
     def stop(self, grace_s: float = 5.0) -> dict[str, int]:
         if not self.handle_signals:
             return self._stop(grace_s)
-        # A second SIGTERM while stopping must not cut the stop short.
+        # A second Ctrl-C or SIGTERM while stopping must not cut the stop short (the nodes run in sessions
+        # of their own: nothing else would stop them). The stop takes at most grace_s and a SIGKILL.
         if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGHUP):
+            for sig in _taken_signals:
                 signal.signal(sig, signal.SIG_IGN)
         termination_taken()
         try:

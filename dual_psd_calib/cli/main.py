@@ -18,7 +18,7 @@ import numpy as np
 from .. import __version__
 from ..errors import CalibError, InputError
 from ..process import keep_heap_top
-from .graph import termination_received, termination_taken
+from .graph import take_ctrl_c_too, termination_received, termination_taken
 
 
 def _config(args, model):
@@ -812,13 +812,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def run_command(command: str, run: Callable[[], int]) -> int:
     """Run one command: the one edge where what it raises becomes one line on stderr and an exit code."""
+    take_ctrl_c_too()                   # a Ctrl-C that C code turns into another error is still a Ctrl-C
     try:
         return run()
     except CalibError as exc:
         print(f"dual-psd-calib {command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt as exc:
-        return _stopped(command, getattr(exc, "signum", 2))   # graph.Terminated: SIGTERM / SIGHUP, as Ctrl-C
+        return _stopped(command, getattr(exc, "signum", 2))   # graph.Terminated: its signal
     except Exception as exc:  # the one edge where a bug must not become a traceback (BLE001: it re-raises)
         signum = termination_received()
         if signum is not None:          # the signal's Terminated, turned into another error by C code
