@@ -125,7 +125,9 @@ def test_spot_reasons():
     mon = SpotMonitor(5e-6, 0.2)
     assert mon.centred(0.0).reason == "no spots yet"
     feed_spots(mon, 0, 1, 500, (12.3e-6, 0.0), (0.0, 0.0))
-    assert mon.centred(1.0).reason == "PSD1 spot 12.3 um off centre (tolerance 5.0 um)"
+    assert mon.centred(1.0).reason == "PSD1 spot 12.3 um off centre (tolerance 5.0 um; newest spot 2 ms old)"
+    # Judged late (still within max_age_s): the refusal says how old its window is.
+    assert mon.centred(1.15).reason == "PSD1 spot 12.3 um off centre (tolerance 5.0 um; newest spot 152 ms old)"
     assert mon.centred(1.8).reason == "spots stale (0.8 s old)"
     feed_spots(mon, 1, 2, 500, (0.0, 0.0), (np.nan, np.nan))
     assert mon.centred(2.0).reason == "PSD2 spot invalid (NaN)"

@@ -274,9 +274,11 @@ class SpotMonitor:
                 reasons.append(f"PSD{psd} spot invalid (NaN) within the last {self.window_s:.2f} s")
         if reasons:
             return Verdict(False, "; ".join(reasons), Refusal.SPOT_INVALID)
-        for psd, r in zip((1, 2), self.offsets(now)):
+        for psd, r, age in zip((1, 2), self.offsets(now), ages):
             if not r <= self.tol_m:
-                reasons.append(f"PSD{psd} spot {_short(r * 1e6)} um off centre (tolerance {self.tol_m * 1e6:.1f} um)")
+                # How old the window is: one ending well before now may predate the last small move (data late).
+                reasons.append(f"PSD{psd} spot {_short(r * 1e6)} um off centre (tolerance {self.tol_m * 1e6:.1f} um; "
+                               f"newest spot {age * 1e3:.0f} ms old)")
         return Verdict(not reasons, "; ".join(reasons), Refusal.OFF_CENTRE if reasons else None)
 
 
