@@ -476,7 +476,7 @@ def test_item12_a_signal_that_rclpy_turns_into_a_runtimeerror_still_stops(tmp_pa
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from std_msgs.msg import String
-        from dual_psd_calib.cli.graph import stop_on_termination
+        from dual_psd_calib.cli.graph import stop_on_termination, take_ctrl_c_too
         from dual_psd_calib.cli.main import run_command
 
         def take():
@@ -505,6 +505,7 @@ def test_item12_a_signal_that_rclpy_turns_into_a_runtimeerror_still_stops(tmp_pa
                 ex.shutdown()
                 rclpy.try_shutdown(context=ctx)
 
+        take_ctrl_c_too()                                    # as main() does for a program
         sys.exit(run_command("demo", take))
     """))
     env = dict(os.environ, ROS_LOG_DIR=str(tmp_path / "log"), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")

@@ -798,6 +798,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv_given = argv is not None
     argv = list(sys.argv[1:] if argv is None else argv)
     # fake-device and watch run a node: everything from --ros-args on is for rclpy (argparse would refuse it).
     ros_args = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
@@ -807,12 +808,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--ros-args: only for fake-device and watch, not {args.command}")
     args.ros_args = ros_args
     keep_heap_top()
+    if not argv_given:
+        # A program, not a test calling main(): Ctrl-C is taken like SIGTERM, so that one which C code turns
+        # into another error is still a Ctrl-C at the edge (graph.termination_received).
+        take_ctrl_c_too()
     return run_command(args.command, lambda: args.func(args))
 
 
 def run_command(command: str, run: Callable[[], int]) -> int:
     """Run one command: the one edge where what it raises becomes one line on stderr and an exit code."""
-    take_ctrl_c_too()                   # a Ctrl-C that C code turns into another error is still a Ctrl-C
     try:
         return run()
     except CalibError as exc:
@@ -835,6 +839,7 @@ def _stopped(command: str, signum: int) -> int:
     termination_taken()
     print(f"dual-psd-calib {command}: {'interrupted' if signum == 2 else 'terminated'}", file=sys.stderr)
     return 128 + signum
+
 
 if __name__ == "__main__":
     sys.exit(main())

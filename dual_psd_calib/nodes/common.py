@@ -463,8 +463,8 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
         # SIGINT shuts the context down under a running executor: taking a message at that moment can
         # fail inside rclpy ("Unable to convert call argument '0' ..." seen at shutdown under sim time:
         # the KeyboardInterrupt raised in the message's Python __init__, which pybind11 turns into a
-        # RuntimeError), and the context can still read as running for a moment after. A context that goes down within
-        # _SHUTDOWN_GRACE_S: the end of the spin; one that stays up: a fault of ours, in one line.
+        # RuntimeError), and the context can still read as running for a moment after. A context that
+        # goes down within _SHUTDOWN_GRACE_S: the end of the spin; one that stays up: a fault of ours.
         if _stays_running(_SHUTDOWN_GRACE_S):
             print(f"[{name}] fatal: internal error: {one_line(exc)}", file=sys.stderr)
             code = 1
