@@ -483,6 +483,7 @@ def test_item12_a_signal_that_rclpy_turns_into_a_runtimeerror_still_stops(tmp_pa
             stop_on_termination()                            # as Graph.create does, in the command
             ctx = rclpy.context.Context()
             rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
+            ex = None
             try:
                 node = rclpy.create_node("taker", context=ctx)
                 got = []
@@ -502,7 +503,8 @@ def test_item12_a_signal_that_rclpy_turns_into_a_runtimeerror_still_stops(tmp_pa
                 print("taken" if got else "nothing came", flush=True)
                 return 0
             finally:
-                ex.shutdown()
+                if ex is not None:                           # a failure before it must not hide behind a NameError
+                    ex.shutdown()
                 rclpy.try_shutdown(context=ctx)
 
         take_ctrl_c_too()                                    # as main() does for a program
