@@ -436,6 +436,54 @@ def test_serial_source_parses_frames_and_counts_bad_lines():
     assert h.values["frames_ok"] == 4 and h.values["lines_dropped"] == 6 and h.values["dropped_too_long"] == 1
 
 
+def test_serial_source_a_failing_publish_is_reported_once_and_reading_goes_on():
+    frames = [psd2(k, 0, 0, 10, 0, 0, 10) for k in range(1, 7)]
+    port = FakePort(frames)
+    out, logged = [], []
+
+    def emit(s1, s2, stamp):
+        out.append(stamp)
+        if len(out) in (2, 3):
+            raise RuntimeError("publisher busy")        # twice the same: one report
+
+    src = SerialSpotSource(DeviceConfig(), "/dev/fake", 115200, emit, opener=lambda p, b: port,
+                           clock_ns=lambda: 7, log=lambda level, text: logged.append((level, text)))
+    src.start()
+    try:
+        assert port.idle.wait(WAIT_S)
+    finally:
+        src.close()
+    assert len(out) == 6 and src.frames == 4 and src.link.line_errors == 2
+    assert src.health().values["lines_failed"] == 2
+    errors = [text for level, text in logged if level == "error"]
+    assert errors == ["handling a device line failed: RuntimeError: publisher busy (the next lines are read)"]
+
+
+def test_serial_source_ends_quietly_when_its_owner_is_shutting_down():
+    """rclpy's SIGINT handler takes the context down before the node stops the reader: a publish then
+    fails. That is the shutdown, not a fault: no report, no thread traceback, the reader ends."""
+    port = FakePort([psd2(k, 0, 0, 10, 0, 0, 10) for k in range(1, 5)])
+    alive, out, logged, hooked = [True], [], [], []
+
+    def emit(s1, s2, stamp):
+        out.append(stamp)
+        alive[0] = False
+        raise RuntimeError("Failed to publish: publisher's context is invalid")
+
+    before, threading.excepthook = threading.excepthook, hooked.append
+    try:
+        src = SerialSpotSource(DeviceConfig(), "/dev/fake", 115200, emit, opener=lambda p, b: port,
+                               clock_ns=lambda: 7, log=lambda level, text: logged.append((level, text)),
+                               alive=lambda: alive[0])
+        src.start()
+        src.link._thread.join(WAIT_S)
+        assert not src.link._thread.is_alive()
+        src.close()
+    finally:
+        threading.excepthook = before
+    assert len(out) == 1 and hooked == [] and not [t for lv, t in logged if lv == "error"]
+
+
 def test_serial_source_health_while_silent_and_without_a_port():
     port = FakePort([])
     steady = FakeSteady()

@@ -59,11 +59,16 @@ class SerialLink:
         retry_s: wait between open attempts (the contract asks for at least one per second).
         clock_ns: reception timestamps (default time.time_ns).
         opener: ``opener(port, baudrate)`` -> an object with read(n), in_waiting, close() (tests).
+        on_error: called with an exception ``on_line`` raised (once per distinct message); the reader
+            goes on with the next line. When ``alive()`` is false the reader ends instead, quietly: its
+            owner is shutting down (a node's context goes down at SIGINT before the node stops this
+            thread, and a publish then fails).
     """
 
     def __init__(self, port: str, baudrate: int, on_line: Callable[[bytes, int], None], *,
                  on_state: Callable[[str, str], None] | None = None, retry_s: float = 0.5,
-                 clock_ns: Callable[[], int] = time.time_ns, opener=_serial_open):
+                 clock_ns: Callable[[], int] = time.time_ns, opener=_serial_open,
+                 on_error: Callable[[BaseException], None] | None = None, alive: Callable[[], bool] = lambda: True):
         self.port = port
         self.baudrate = int(baudrate)
         self._on_line = on_line
@@ -71,6 +76,10 @@ class SerialLink:
         self.retry_s = float(retry_s)
         self._clock_ns = clock_ns
         self._opener = opener
+        self._on_error = on_error or (lambda exc: None)
+        self._alive = alive
+        self.line_errors = 0                   # lines whose handling raised (the reader went on)
+        self._last_error = ""
         self._errors = _port_errors()
         self._splitter = LineSplitter()
         self._stop = threading.Event()
@@ -138,9 +147,24 @@ class SerialLink:
             t_ns = self._clock_ns()
             self.bytes_read += len(data)
             for line in self._splitter.feed(data):
-                self._on_line(line, t_ns)
+                if not self._handle(line, t_ns):
+                    self._stop.set()
+                    break
         if port is not None:
             _close(port)
+
+    def _handle(self, line: bytes, t_ns: int) -> bool:
+        """on_line(line); False when it failed because the owner is going away (the reader then ends)."""
+        try:
+            self._on_line(line, t_ns)
+        except Exception as exc:            # noqa: BLE001 -- the reader thread must not die of one line
+            if self._stop.is_set() or not self._alive():
+                return False
+            self.line_errors += 1
+            if str(exc) != self._last_error:
+                self._last_error = str(exc)
+                self._on_error(exc)
+        return True
 
 
 def _close(port) -> None:

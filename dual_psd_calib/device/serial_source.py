@@ -12,6 +12,7 @@ import math
 import time
 from typing import Callable
 
+from ..errors import one_line
 from .protocol import CAUSES, FrameError, SequenceTracker, parse_line
 from .sampling import Emit, Health, Log, SpotSource, quiet
 from .serial_link import LinkStatus, SerialLink
@@ -33,6 +34,7 @@ class SerialSpotSource(SpotSource):
         steady: the steady clock [s] for silence and the warnings' period.
         log: ``log(level, text)``.
         opener: ``opener(port, baudrate)`` -> a port object (tests; default pyserial).
+        alive: false once the owner is shutting down (see :class:`~.serial_link.SerialLink`).
     """
 
     mode = "serial"
@@ -41,7 +43,8 @@ class SerialSpotSource(SpotSource):
 
     def __init__(self, config: DeviceConfig, port: str, baudrate: int, emit: Emit, *, retry_s: float = 0.5,
                  silence_timeout_s: float = 0.5, clock_ns: Callable[[], int] = time.time_ns,
-                 steady: Callable[[], float] = time.monotonic, log: Log = quiet, opener=None):
+                 steady: Callable[[], float] = time.monotonic, log: Log = quiet, opener=None,
+                 alive: Callable[[], bool] = lambda: True):
         self.config = config
         self.port = str(port)
         self._emit = emit
@@ -56,8 +59,8 @@ class SerialSpotSource(SpotSource):
         self._reported = (0, 0)                     # (drops, frames) at the last warning
         self._last_warning = 0.0
         self.link = SerialLink(self.port, int(baudrate), self.on_line, on_state=self._on_state,
-                               retry_s=float(retry_s), clock_ns=clock_ns,
-                               **({"opener": opener} if opener is not None else {}))
+                               retry_s=float(retry_s), clock_ns=clock_ns, alive=alive,
+                               on_error=self._emit_failed, **({"opener": opener} if opener is not None else {}))
 
     def on_line(self, line: bytes, t_ns: int) -> bool:
         """One line from the device, received at ``t_ns``: emitted if it is a valid frame (True)."""
@@ -78,6 +81,10 @@ class SerialSpotSource(SpotSource):
         self.frames += 1
         self._last_frame = self._steady()
         return True
+
+    def _emit_failed(self, exc: BaseException) -> None:
+        self._log("error", f"handling a device line failed: {type(exc).__name__}: {one_line(exc)} "
+                           "(the next lines are read)")
 
     def _on_state(self, state: str, message: str) -> None:
         if state == "open":
@@ -106,6 +113,8 @@ class SerialSpotSource(SpotSource):
         values.update({f"dropped_{c}": n for c, n in drops.items() if n})
         if self.before_clock:
             values["lines_before_clock"] = self.before_clock
+        if self.link.line_errors:
+            values["lines_failed"] = self.link.line_errors          # valid lines whose publishing raised
         self._warn_drops(drops)
         if st.state != "open":
             return Health(False, st.message, values)

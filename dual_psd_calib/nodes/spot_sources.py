@@ -216,7 +216,7 @@ def serial_source(node: Node, emit: Emit, p: dict) -> NodeSource:
         raise InputError("parameter port: empty (the serial device path, e.g. /dev/ttyUSB0)")
     source = SerialSpotSource(config, port, int(p["baudrate"]), emit, retry_s=float(p["reconnect_period_s"]),
                               silence_timeout_s=float(p["silence_timeout_s"]), clock_ns=node_clock_ns(node),
-                              log=node_log(node))
+                              log=node_log(node), alive=node.context.ok)
     return NodeSource(node, source)
 
 
