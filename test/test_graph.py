@@ -172,14 +172,25 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
 
 
 def _demo(cell, workdir, **kw):
-    """run_demo; when it fails, the failure says what the nodes logged last (CI keeps no workdir)."""
+    """run_demo; when it fails, the failure says what the nodes logged last (CI keeps no workdir), and
+    why it failed both before and after the logs (CI shows the head and the tail of a long output)."""
     from dual_psd_calib.cli.demo import DemoError, run_demo
     try:
         return run_demo(cell, workdir=workdir, **kw)
     except DemoError as exc:
         tails = [f"--- {log.name}:\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:])
                  for log in sorted(workdir.glob("*.log"))]
-        raise AssertionError(f"{exc}\n" + "\n".join(tails)) from exc
+        raise AssertionError(f"{exc}\n" + "\n".join(tails) + f"\n=== the demo failed: {exc}") from exc
+
+
+def _assert_clean_exits(codes: dict, workdir) -> None:
+    """Every node exited 0; if not, the failure holds the log tails of those that did not."""
+    bad = {name: code for name, code in codes.items() if code != 0}
+    if bad:
+        tails = [f"--- {name}.log:\n" + "\n".join(
+            (Path(workdir) / f"{name}.log").read_text(errors="replace").splitlines()[-15:]) for name in bad
+            if (Path(workdir) / f"{name}.log").exists()]
+        raise AssertionError(f"exit codes {codes}\n" + "\n".join(tails) + f"\n=== nodes that did not exit 0: {bad}")
 
 
 def _small_cell(tmp_path, cell):
@@ -207,7 +218,7 @@ def test_end_to_end_small_cell_through_the_serial_driver(tmp_path, cell):
     for j, err in doc["errors_deg"].items():
         assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
     assert set(doc["exit_codes"]) >= {"fake_psd_device", "psd_driver"}
-    assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
+    _assert_clean_exits(doc["exit_codes"], tmp_path / "run")
 
 
 def test_end_to_end_small_cell(tmp_path, cell):
@@ -220,7 +231,7 @@ def test_end_to_end_small_cell(tmp_path, cell):
     assert 0 < doc["largest_command_step_rad"] <= doc["command_step_limit_rad"] * (1 + 1e-6)
     for j, err in doc["errors_deg"].items():
         assert abs(err) < max(0.02, 5 * doc["predicted_std_deg"][j]), (j, err)
-    assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
+    _assert_clean_exits(doc["exit_codes"], tmp_path / "run")
     json.dumps(doc, allow_nan=False)
     live = doc["result"]
     # The demo subscribed to the markers and robot_description: the cell and the calibrated arm
@@ -254,7 +265,7 @@ def test_end_to_end_small_cell(tmp_path, cell):
     assert rep["result"]["n_joint_sets"] == 6
     for j, v in live["offsets_rad"].items():
         assert abs(rep["result"]["offsets_rad"][j] - v) <= 1e-12, (j, rep["result"]["offsets_rad"][j], v)
-    assert all(code == 0 for code in rep["exit_codes"].values()), rep["exit_codes"]
+    _assert_clean_exits(rep["exit_codes"], tmp_path / "replay")
 
 
 def test_end_to_end_small_dh_error_cell_full_scope(tmp_path, cell):
@@ -275,4 +286,4 @@ def test_end_to_end_small_dh_error_cell_full_scope(tmp_path, cell):
         assert abs(err) < 5 * doc["predicted_std_deg"][j], (j, err)
     off = doc["offsets_only"]
     assert off is not None and set(off["errors_deg"]) == set(doc["errors_deg"]) and "passed" in off["adequacy"]
-    assert all(code == 0 for code in doc["exit_codes"].values()), doc["exit_codes"]
+    _assert_clean_exits(doc["exit_codes"], tmp_path / "run")

@@ -151,10 +151,13 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         node.create_subscription(String, "/robot_description", lambda m: view.update(description=m.data), latched)
         # What the driver and the aimer say of the motion: rejected set points, the largest step sent.
         motion = {"rejected": None, "largest_step": None}
+        aimer_hears = {"spots_age_s": "inf", "joint_states_age_s": "inf"}
 
         def on_diag(msg):
             for st in msg.status:
                 kv = {v.key: v.value for v in st.values}
+                if st.name == "aimer: servo":
+                    aimer_hears.update((k, kv[k]) for k in aimer_hears if k in kv)
                 if "commands too far from the arm" in kv:
                     motion["rejected"] = int(kv["commands too far from the arm"])
                 if "largest_command_step_rad" in kv:
@@ -179,6 +182,11 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         node.create_subscription(PointStamped, "/psd1/spot",
                                  lambda m: spot.update(valid=bool(np.isfinite(m.point.x))), 10)
         spin_until(lambda: spot["valid"] and state["q"] is not None, "valid spots and joint states", 60.0)
+        # ... and once the aimer hears them too (its own diagnostics): discovery is pairwise, and on a loaded
+        # machine the aimer can match the PSD driver a second after this client does. A campaign asked for
+        # before that is refused (no_spots), as it should be; an operator waits for the aimer's status.
+        spin_until(lambda: all(float(v) < 0.5 for v in aimer_hears.values()),
+                   "the aimer's diagnostics to report fresh joint states and spots", 60.0)
         # The operator's rough start at each placement: the beam 9-27 mm from PSD1 and 0.6-2.4 deg off the
         # line (inside the aimer's acquire radius, 30 mm / 3 deg); the campaign acquires from there.
         rng = np.random.default_rng(cell.seed)
