@@ -548,6 +548,62 @@ def test_a_node_whose_shutdown_hangs_says_where_before_the_graph_kills_it(tmp_pa
     assert quick.returncode == 0 and quick.stderr == "", quick.stderr
 
 
+_BUSY_NODE = """
+import os, signal, sys, time
+from rclpy.node import Node
+from dual_psd_calib.nodes.common import run
+
+class Busy(Node):
+    def __init__(self):
+        super().__init__("busy_" + str(os.getpid()))
+        if sys.argv[1] == "signal_while_built":
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)                           # rclpy's handler takes the context down meanwhile
+        self.create_timer(0.02, self.work)            # (here on a context that is down)
+        print("spinning", flush=True)
+
+    def work(self):
+        t = time.monotonic()
+        while time.monotonic() - t < 0.018:           # the main thread is in a callback 90 % of the time
+            pass
+
+sys.exit(run(Busy, [], events=sys.argv[2] == "events"))
+"""
+
+
+@pytest.mark.parametrize("when, executor", [("signal_while_spinning", "events"), ("signal_while_spinning", "single"),
+                                            ("signal_while_built", "single")])
+def test_sigint_stops_a_node_without_a_word(tmp_path, when, executor):
+    """SIGINT (as a graph or a terminal sends it) to a node whose main thread is busy in a callback, or still
+    building the node: exit 0 and nothing in its log. Python's default handler, which rclpy's chains to,
+    raised KeyboardInterrupt inside the callback: the EventsExecutor logged it as FATAL with a traceback
+    (the recorder, at a graph's stop); a node still being built said 'fatal: ... context is invalid', exit 2."""
+    import signal
+    import subprocess
+    import sys
+    script = tmp_path / "busy.py"
+    script.write_text(_BUSY_NODE)
+    from dual_psd_calib.cli.graph import private_ros_env
+    (tmp_path / "log").mkdir()
+    env = private_ros_env(tmp_path / "log")
+    # SIGINT at its default, as from a terminal (a background job of a shell would start with it ignored).
+    p = subprocess.Popen([sys.executable, str(script), when, executor], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        if when == "signal_while_spinning":
+            assert p.stdout.readline().strip() == "spinning"
+            time.sleep(1.0)
+            p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, out
+    assert "Traceback" not in out and "FATAL" not in out and "Interrupt" not in out and "fatal" not in out, out
+
+
 def test_a_node_that_crashes_leaves_where_in_its_log(tmp_path):
     """common.run calls report_crashes first: a segfault (in rclpy or DDS, say) still kills the process,
     but the stacks of its threads are in stderr, its log, instead of nothing."""

@@ -8,7 +8,9 @@ import faulthandler
 import math
 import os
 import re
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from typing import Callable, Mapping, Sequence
@@ -415,6 +417,26 @@ def report_crashes() -> None:
     faulthandler.enable(all_threads=True)
 
 
+def _sigint_is_rclpys(_signum, _frame) -> None:
+    """SIGINT's Python handler in a node: nothing (see leave_sigint_to_rclpy)."""
+
+
+def leave_sigint_to_rclpy() -> None:
+    """Before rclpy.init: SIGINT stops the node by rclpy's handler alone.
+
+    rclpy's handler shuts the context down (the spin then ends) and also calls the handler it found when
+    it was installed. Python's default one raises KeyboardInterrupt wherever the main thread happens to
+    be: inside a callback (the EventsExecutor logs it as FATAL, with a traceback: seen in the recorder's
+    log at a graph's stop), inside rclpy's take of a message (which pybind11 turns into
+    "Unable to convert call argument ..."), half way through the work of a timer. Given this no-op
+    instead, SIGINT interrupts nothing. A SIGINT ignored on start (a background job of a shell) or a
+    handler of someone else's stays as it is; SIGTERM never raised anything (its default is not chained).
+    """
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _sigint_is_rclpys)
+
+
 def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bool = False) -> int:
     """Spin a node until SIGINT/SIGTERM; configuration errors become one log line and exit code 2.
 
@@ -424,6 +446,7 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
     """
     name = getattr(node_cls, "NODE_NAME", getattr(node_cls, "__name__", "node"))
     report_crashes()
+    leave_sigint_to_rclpy()
     try:
         _init_quietly(args if args is not None else sys.argv)
     except _rclpy.RCLError as exc:        # an unparsable --params-file or -p override
@@ -436,6 +459,10 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
         try:
             node = node_cls()
         except _rclpy.RCLError as exc:
+            if not rclpy.ok():
+                # A stop signal while the node was being built: its entities cannot be made on a context
+                # that is down ("rcl node's context is invalid"). That is the stop, not a configuration error.
+                raise ExternalShutdownException() from None
             raise InputError(_rcl_text(exc)) from None
         warn_unknown_parameters(node)
         # One thread: rclpy's multi-threaded executor costs several times more CPU per message (the aimer
@@ -447,7 +474,8 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
             executor = SingleThreadedExecutor()
         executor.add_node(node)
         # rclpy's own signal handlers (installed by rclpy.init) shut the context down on SIGINT and
-        # SIGTERM; spin() then ends with ExternalShutdownException (or KeyboardInterrupt).
+        # SIGTERM; spin() then ends, or raises ExternalShutdownException (KeyboardInterrupt: only where
+        # SIGINT's Python handler is not ours, see leave_sigint_to_rclpy).
         if events:
             # The EventsExecutor's spin() serves no services here (rclpy Jazzy): spin it in steps.
             while rclpy.ok():
