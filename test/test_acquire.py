@@ -102,3 +102,35 @@ def test_acquires_from_sixty_random_rough_poses(cell, seed):
         assert rep.found and np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6, (i, off, tilt)
         moves.append(rep.moves)
     assert np.median(moves) < 60
+
+
+def test_a_campaign_start_whose_spots_were_of_a_moment_ago_acquires(cell):
+    """The first samples the aimer gets show the arm where it was (aimed), but it was jogged to a rough pose
+    (a serial device's samples are stamped at reception; a simulated one can see the arm late): aim()
+    loses the spots, aim_or_acquire() acquires from there and ends aimed; from an aimed pose it only aims."""
+    from dual_psd_calib.core.aiming import SpotsLost
+    pl = cell.placements[0]
+    q_aimed = cell.start_pose(pl)
+    q0 = rough_pose(cell, pl, 0.015, np.radians(1.5), azimuth=0.4)
+
+    def started_late():
+        fake = Fake(cell, pl, q0)
+        before = Fake(cell, pl, q_aimed)
+        stale = [before.measure() for _ in range(2)]      # two samples of the arm before the jog
+        return fake, (lambda: stale.pop(0) if stale else fake.measure())
+
+    assert np.isfinite(Fake(cell, pl, q_aimed).true_spots()).all()
+    assert not np.isfinite(Fake(cell, pl, q0).true_spots()).all()
+    fake, measure = started_late()
+    with pytest.raises(SpotsLost):
+        Aimer(cell.model, AimConfig(), fake.move, measure, q0).aim()
+    fake, measure = started_late()
+    aimer = Aimer(cell.model, AimConfig(), fake.move, measure, q0)
+    rep = aimer.aim_or_acquire()
+    assert rep is not None and rep.found and rep.phase == "aimed"
+    assert np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6
+    # An aimed start: aiming is all it takes, no search.
+    fake = Fake(cell, pl, q_aimed)
+    aimer = Aimer(cell.model, AimConfig(), fake.move, fake.measure, q_aimed)
+    assert aimer.aim_or_acquire() is None
+    assert np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6

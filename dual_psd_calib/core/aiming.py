@@ -229,9 +229,13 @@ class DeviceSensitivity:
         self.S = broyden_update(self.S, dv, de)
 
 
+class SpotsLost(AimingError):
+    """A measurement found a PSD without the beam (a NaN spot) where the aimer needed both."""
+
+
 def _spots_lost() -> AimingError:
-    return AimingError("spots lost: the beam is not on both PSDs (a NaN spot); jog the robot back so the beam "
-                       "hits both sensors, then aim again")
+    return SpotsLost("spots lost: the beam is not on both PSDs (a NaN spot); jog the robot back so the beam "
+                     "hits both sensors, then aim again")
 
 
 class Aimer:
@@ -482,6 +486,23 @@ class Aimer:
         self.aim()
         rep.phase = "aimed"
         return rep
+
+    def aim_or_acquire(self, config=None):
+        """Aim from here; if that loses the spots, acquire from where the arm then is (the acquire
+        report, or None when aiming sufficed).
+
+        For the start of a campaign whose spots looked valid: a sample can be of a moment before (a serial
+        device's samples are stamped at reception; a simulated device can see the arm late), so the arm
+        may be off a sensor and the aim, or its probing, finds the spot missing. The aim's moves are a
+        few mm at most, well inside the acquire's search radius.
+        """
+        try:
+            self.aim()
+            return None
+        except SpotsLost:
+            pass
+        self.log("the first aim found a spot missing: acquiring from here")
+        return self.acquire(config)
 
     def move_along_beam(self, ds_m: float, dphi_rad: float) -> int:
         """Slide/roll the beam by (ds, dphi) in capped steps, compensating the drift as it goes.

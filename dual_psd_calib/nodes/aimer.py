@@ -114,7 +114,8 @@ PARAMETERS: ParameterTable = (
                   "the last placement's device sensitivity when the beam is near its line, else probe it by 4 moves "
                   "(aim, acquire and campaign); false: walk every move in drift-measuring steps and probe every "
                   "joint, 13 moves (the step-wise walk)"),
-    ParameterSpec("auto_acquire", True, "run_campaign acquires first when the spots are not valid at its start"),
+    ParameterSpec("auto_acquire", True, "run_campaign acquires first when the spots are not valid at its start "
+                  "(with design_optimise, also when its first aim finds one missing)"),
     ParameterSpec("acquire_radius_m", _ACQUIRE.radius_m, "acquire: the beam is within this of PSD1 at the start "
                   "[m]", lo=0.001, hi=0.2),
     ParameterSpec("acquire_angle_rad", float(_ACQUIRE.angle_rad), "acquire: and its direction within this of the "
@@ -572,8 +573,13 @@ class AimerNode(CalibNode):
                 self._acquire(aimer)
             design = self.design
             if self.p["design_optimise"]:
-                # Aim first: the design is chosen from this placement's first aimed pose.
-                aimer.aim()
+                # Aim first: the design is chosen from this placement's first aimed pose. Spots that looked
+                # valid above can be of a moment ago (samples stamped at reception): acquire if they were.
+                if self.p["auto_acquire"]:
+                    if (rep := aimer.aim_or_acquire(self.acquire_cfg)) is not None:
+                        self._say(f"acquire: {rep.summary()}; aimed")
+                else:
+                    aimer.aim()
                 try:
                     choice = optimise_design(self.model, aimer.q, levels=(len(design.s_m), len(design.phi_rad)),
                                              criterion=self.p["design_criterion"])
