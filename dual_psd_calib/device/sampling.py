@@ -21,7 +21,8 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["MAX_BACKLOG_S", "Emit", "Health", "Log", "SampleSchedule", "SampleTimer", "SpotSource", "quiet"]
+__all__ = ["MAX_BACKLOG_S", "CallbackFailures", "Emit", "Health", "Log", "SampleSchedule", "SampleTimer",
+           "SpotSource", "quiet"]
 
 #: emit(spot1 (2,), spot2 (2,), stamp_ns): one sample; stamp_ns its time on the caller's clock [ns]
 Emit = Callable[..., None]
@@ -131,6 +132,33 @@ class SampleSchedule:
         return times
 
 
+class CallbackFailures:
+    """What a device thread (the sampler, the serial reader) does with an exception its callback raised.
+
+    The thread must not die silently: the failure is counted and reported to ``on_error(exc)`` once per
+    distinct message, and the thread goes on. Unless it is stopping or ``alive()`` says the owner is
+    shutting down (what the callback used is gone, a node's context first): then nothing is said, and
+    the thread is to end.
+    """
+
+    def __init__(self, on_error: Callable[[BaseException], None] | None = None,
+                 alive: Callable[[], bool] = lambda: True):
+        self._on_error = on_error or (lambda exc: None)
+        self._alive = alive
+        self.count = 0
+        self._last: str | None = None
+
+    def take(self, exc: BaseException, stopping: bool) -> bool:
+        """True: counted (and reported if new), the thread goes on; False: it is to end, quietly."""
+        if stopping or not self._alive():
+            return False
+        self.count += 1
+        if str(exc) != self._last:
+            self._last = str(exc)
+            self._on_error(exc)
+        return True
+
+
 class SampleTimer:
     """Calls ``callback()`` in a thread of its own when it asks to be called.
 
@@ -149,29 +177,26 @@ class SampleTimer:
     def __init__(self, callback: Callable[[], float], name: str = "sampler", *,
                  on_error: Callable[[BaseException], None] | None = None, alive: Callable[[], bool] = lambda: True):
         self._callback = callback
-        self._on_error = on_error or (lambda exc: None)
-        self._alive = alive
+        self._failures = CallbackFailures(on_error, alive)
         self._stop = threading.Event()
-        self.n_errors = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> "SampleTimer":
         self._thread.start()
         return self
 
+    @property
+    def n_errors(self) -> int:
+        return self._failures.count
+
     def _run(self) -> None:
         wait_s = 0.0
-        last_error = None
         while not self._stop.wait(max(0.0, wait_s)):
             try:
                 wait_s = self._callback()
             except Exception as exc:            # noqa: BLE001 -- a sampling thread must not die silently
-                if self._stop.is_set() or not self._alive():
-                    return                      # shutting down: what the callback used is gone
-                self.n_errors += 1
-                if str(exc) != last_error:
-                    self._on_error(exc)
-                    last_error = str(exc)
+                if not self._failures.take(exc, self._stop.is_set()):
+                    return
                 wait_s = self.RETRY_S
 
     def running(self) -> bool:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from ..errors import one_line
 from .protocol import LineSplitter
+from .sampling import CallbackFailures
 
 __all__ = ["LinkStatus", "SerialLink"]
 
@@ -76,10 +77,7 @@ class SerialLink:
         self.retry_s = float(retry_s)
         self._clock_ns = clock_ns
         self._opener = opener
-        self._on_error = on_error or (lambda exc: None)
-        self._alive = alive
-        self.line_errors = 0                   # lines whose handling raised (the reader went on)
-        self._last_error = ""
+        self._failures = CallbackFailures(on_error, alive)
         self._errors = _port_errors()
         self._splitter = LineSplitter()
         self._stop = threading.Event()
@@ -153,17 +151,17 @@ class SerialLink:
         if port is not None:
             _close(port)
 
+    @property
+    def line_errors(self) -> int:
+        """Lines whose handling raised (the reader went on)."""
+        return self._failures.count
+
     def _handle(self, line: bytes, t_ns: int) -> bool:
         """on_line(line); False when it failed because the owner is going away (the reader then ends)."""
         try:
             self._on_line(line, t_ns)
         except Exception as exc:            # noqa: BLE001 -- the reader thread must not die of one line
-            if self._stop.is_set() or not self._alive():
-                return False
-            self.line_errors += 1
-            if str(exc) != self._last_error:
-                self._last_error = str(exc)
-                self._on_error(exc)
+            return self._failures.take(exc, self._stop.is_set())
         return True
 
 
