@@ -171,6 +171,12 @@ def test_aimer_converges_over_topics_and_refuses_without_spots(ros, cell):
     assert not res.success and "spots" in res.message
 
 
+def _log_tails(logs) -> str:
+    """The last 15 lines of each of these node logs (those that exist), under their names."""
+    return "\n".join(f"--- {log.name}:\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:])
+                     for log in logs if log.exists())
+
+
 def _demo(cell, workdir, **kw):
     """run_demo; when it fails, the failure says what the nodes logged last (CI keeps no workdir), and
     why it failed both before and after the logs (CI shows the head and the tail of a long output)."""
@@ -178,19 +184,16 @@ def _demo(cell, workdir, **kw):
     try:
         return run_demo(cell, workdir=workdir, **kw)
     except DemoError as exc:
-        tails = [f"--- {log.name}:\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:])
-                 for log in sorted(workdir.glob("*.log"))]
-        raise AssertionError(f"{exc}\n" + "\n".join(tails) + f"\n=== the demo failed: {exc}") from exc
+        tails = _log_tails(sorted(workdir.glob("*.log")))
+        raise AssertionError(f"{exc}\n{tails}\n=== the demo failed: {exc}") from exc
 
 
 def _assert_clean_exits(codes: dict, workdir) -> None:
     """Every node exited 0; if not, the failure holds the log tails of those that did not."""
     bad = {name: code for name, code in codes.items() if code != 0}
     if bad:
-        tails = [f"--- {name}.log:\n" + "\n".join(
-            (Path(workdir) / f"{name}.log").read_text(errors="replace").splitlines()[-15:]) for name in bad
-            if (Path(workdir) / f"{name}.log").exists()]
-        raise AssertionError(f"exit codes {codes}\n" + "\n".join(tails) + f"\n=== nodes that did not exit 0: {bad}")
+        tails = _log_tails(Path(workdir) / f"{name}.log" for name in bad)
+        raise AssertionError(f"exit codes {codes}\n{tails}\n=== nodes that did not exit 0: {bad}")
 
 
 def _small_cell(tmp_path, cell):
