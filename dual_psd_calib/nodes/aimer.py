@@ -552,7 +552,9 @@ class AimerNode(CalibNode):
         return await self._run("aim", go, response)
 
     def _acquire(self, aimer: Aimer) -> str:
-        rep = aimer.acquire(self.acquire_cfg)
+        return self._say_acquired(aimer.acquire(self.acquire_cfg))
+
+    def _say_acquired(self, rep) -> str:
         text = rep.summary() if rep.moves else "both spots already valid"
         self._say(f"acquire: {text}; aimed")
         return text
@@ -577,7 +579,7 @@ class AimerNode(CalibNode):
                 # valid above can be of a moment ago (samples stamped at reception): acquire if they were.
                 if self.p["auto_acquire"]:
                     if (rep := aimer.aim_or_acquire(self.acquire_cfg)) is not None:
-                        self._say(f"acquire: {rep.summary()}; aimed")
+                        self._say_acquired(rep)
                 else:
                     aimer.aim()
                 try:
