@@ -133,16 +133,17 @@ def wait_aimer_hears_its_streams(ros, timeout: float = 60.0) -> None:
     can hear the PSD driver seconds after the test does, and an aim called meanwhile is refused
     (no_spots), as it should be."""
     from diagnostic_msgs.msg import DiagnosticArray
+
+    from dual_psd_calib.cli.demo import AIMER_STATUS, aimer_hears_its_streams
     seen: dict = {}
 
     def diag(msg):
         for st in msg.status:
-            if st.name == "aimer: servo":
+            if st.name == AIMER_STATUS:
                 seen.update({v.key: v.value for v in st.values})
     sub = ros.node.create_subscription(DiagnosticArray, "/diagnostics", diag, 50)
     try:
-        assert ros.spin_until(lambda: float(seen.get("spots_age_s", "inf")) < 0.5
-                              and float(seen.get("joint_states_age_s", "inf")) < 0.5, timeout), seen
+        assert ros.spin_until(lambda: aimer_hears_its_streams(seen), timeout), seen
     finally:
         ros.node.destroy_subscription(sub)
 

@@ -34,6 +34,14 @@ class DemoError(CalibError):
 DEMO_VELOCITY_SCALE = 0.5
 DEMO_ACCELERATION_SCALE = 1.0
 DEMO_MAX_COMMAND_STEP_RAD = 0.1
+#: The aimer's status in /diagnostics (its node name and check).
+AIMER_STATUS = "aimer: servo"
+
+
+def aimer_hears_its_streams(values: dict) -> bool:
+    """Whether the values of the aimer's status say its joint states and spots (NaN ones too) are fresh:
+    discovery done on its side, not only on the caller's."""
+    return all(float(values.get(k, "inf")) < 0.5 for k in ("spots_age_s", "joint_states_age_s"))
 
 
 def ros_client(graph: Graph):
@@ -151,13 +159,13 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         node.create_subscription(String, "/robot_description", lambda m: view.update(description=m.data), latched)
         # What the driver and the aimer say of the motion: rejected set points, the largest step sent.
         motion = {"rejected": None, "largest_step": None}
-        aimer_hears = {"spots_age_s": "inf", "joint_states_age_s": "inf"}
+        aimer_status: dict = {}
 
         def on_diag(msg):
             for st in msg.status:
                 kv = {v.key: v.value for v in st.values}
-                if st.name == "aimer: servo":
-                    aimer_hears.update((k, kv[k]) for k in aimer_hears if k in kv)
+                if st.name == AIMER_STATUS:
+                    aimer_status.update(kv)
                 if "commands too far from the arm" in kv:
                     motion["rejected"] = int(kv["commands too far from the arm"])
                 if "largest_command_step_rad" in kv:
@@ -185,7 +193,7 @@ def run_demo(cell: SimCell, *, say=print, workdir=None, timeout_s: float = 600.0
         # ... and once the aimer hears them too (its own diagnostics): discovery is pairwise, and on a loaded
         # machine the aimer can match the PSD driver a second after this client does. A campaign asked for
         # before that is refused (no_spots), as it should be; an operator waits for the aimer's status.
-        spin_until(lambda: all(float(v) < 0.5 for v in aimer_hears.values()),
+        spin_until(lambda: aimer_hears_its_streams(aimer_status),
                    "the aimer's diagnostics to report fresh joint states and spots", 60.0)
         # The operator's rough start at each placement: the beam 9-27 mm from PSD1 and 0.6-2.4 deg off the
         # line (inside the aimer's acquire radius, 30 mm / 3 deg); the campaign acquires from there.
