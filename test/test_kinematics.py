@@ -251,6 +251,39 @@ def test_dh_parameter_jacobians_match_finite_differences(beta2_deg):
     np.testing.assert_array_equal(Sd, Jd[:, cols])
 
 
+def test_corrected_model_is_the_checked_constructors_model():
+    """corrected_model skips __post_init__ (a fit builds one per evaluation): its fields and the state the
+    kinematics reads (the DH basis, theta's zero, has_beta) are those of dataclasses.replace, which runs it;
+    and the mount's unchecked vectors are those of the LaserMount the same parameters make."""
+    from dual_psd_calib.core.kinematics import corrected_model
+    rng = np.random.default_rng(31)
+    for beta in (np.zeros(6), np.array([0.0, 0.3 * DEG, 0.0, 0.0, -0.1 * DEG, 0.0])):
+        model = dataclasses.replace(MODEL, beta_rad=beta)
+        c = rng.normal(size=(5, 6)) * 1e-3
+        fast = corrected_model(model, c)
+        slow = dataclasses.replace(model, zero_offsets_rad=model.zero_offsets_rad + c[0], a_m=model.a_m + c[1],
+                                   alpha_rad=model.alpha_rad + c[2], d_m=model.d_m + c[3],
+                                   beta_rad=model.beta_rad + c[4])
+        assert type(fast) is RobotModel and fast.has_beta and slow.has_beta
+        for f in dataclasses.fields(RobotModel):
+            a, b = getattr(fast, f.name), getattr(slow, f.name)
+            if isinstance(a, np.ndarray):
+                np.testing.assert_array_equal(a, b)
+                assert not a.flags.writeable
+            else:
+                assert a == b, f.name
+        for a, b in zip(fast._dh_basis, slow._dh_basis):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(fast._theta_zero_rad, slow._theta_zero_rad)
+        Q = random_q(rng, 5)
+        np.testing.assert_array_equal(fk(fast, Q), fk(slow, Q))
+        assert corrected_model(model, np.zeros(30)) is model
+    assert not corrected_model(MODEL, np.r_[np.ones(6), np.zeros(24)]).has_beta
+    for b1, b2, oy, oz in ((0.0, 0.0, 0.0, 0.0), (0.01, -0.02, 0.003, -0.002), (-0.3, 0.2, -0.04, 0.05)):
+        np.testing.assert_allclose(LaserMount.vectors_of_params(b1, b2, oy, oz),
+                                   LaserMount.from_params(b1, b2, oy, oz)._vectors, rtol=0, atol=1e-16)
+
+
 def test_beam_jacobians_consistent_with_flange_jacobian():
     """J_o = J_v - [o - p_e]x J_w and J_d = -[d]x J_w (rigid-body transport)."""
     rng = np.random.default_rng(8)

@@ -322,10 +322,15 @@ class _Problem:
         return p
 
     def _mount(self, p: np.ndarray) -> LaserMount:
-        """The mount of all parameters p; the last one is kept (with offsets only it never changes)."""
+        """The mount of all parameters p."""
+        return LaserMount.from_params(*p[6:_N_CORE].tolist())
+
+    def _mount_vectors(self, p: np.ndarray) -> np.ndarray:
+        """The mount's origin and unit direction (2, 3) of all parameters p; the last ones are kept (with
+        offsets only they never change)."""
         key = tuple(p[6:_N_CORE].tolist())
         if self._mount_cache is None or self._mount_cache[0] != key:
-            self._mount_cache = (key, LaserMount.from_params(*key))
+            self._mount_cache = (key, LaserMount.vectors_of_params(*key))
         return self._mount_cache[1]
 
     def _model_at(self, p: np.ndarray) -> RobotModel:
@@ -341,9 +346,9 @@ class _Problem:
         key = x.tobytes()
         if self._fk is None or self._fk[0] != key:
             p = self.full(x)
-            model = self._model_at(p)      # kept: the full scope's Jacobians need it, and it costs ~0.1 ms
+            model = self._model_at(p)      # kept: the full scope's Jacobians need it
             F = kinematics._chain(model, self.q, p[:6])
-            o, d = kinematics._beam_of(F, self._mount(p))
+            o, d = kinematics._beam_of_vectors(F, self._mount_vectors(p))
             self._fk, self._extra_jac = (key, p, F, o, d, model), None
         _, _, F, o, d, _ = self._fk
         if not jac:

@@ -125,8 +125,13 @@ def pose_beam_jacobian(model: RobotModel, q: np.ndarray, delta: np.ndarray | Non
 
 def _beam_of(F: np.ndarray, mount: LaserMount) -> tuple[np.ndarray, np.ndarray]:
     """Beam origin and direction (3, N) of component-major frames F (from _chain)."""
+    return _beam_of_vectors(F, mount._vectors)
+
+
+def _beam_of_vectors(F: np.ndarray, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """_beam_of for the mount's origin and unit direction in the flange frame, (2, 3)."""
     # Both vectors in one pass over the flange axes R (3 columns, 3, N).
-    od = np.einsum("vc,cin->vin", mount._vectors, F[6, :3])
+    od = np.einsum("vc,cin->vin", vectors, F[6, :3])
     od[0] += F[6, 3]
     return od[0], od[1]
 
@@ -264,9 +269,8 @@ def corrected_model(model: RobotModel, corrections: np.ndarray) -> RobotModel:
     c = np.asarray(corrections, dtype=float).reshape(5, 6)
     if not c.any():
         return model
-    return dataclasses.replace(model, zero_offsets_rad=model.zero_offsets_rad + c[0], a_m=model.a_m + c[1],
-                               alpha_rad=model.alpha_rad + c[2], d_m=model.d_m + c[3],
-                               beta_rad=model.beta_rad + c[4])
+    return model._with_geometry(model.zero_offsets_rad + c[0], model.a_m + c[1], model.alpha_rad + c[2],
+                                model.d_m + c[3], model.beta_rad + c[4])
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +71,14 @@ class LaserMount:
     def from_params(cls, b1: float = 0.0, b2: float = 0.0, oy_m: float = 0.0, oz_m: float = 0.0) -> "LaserMount":
         return cls(origin_m=np.array([0.0, oy_m, oz_m]), direction=np.array([1.0, b1, b2]))
 
+    @staticmethod
+    def vectors_of_params(b1: float, b2: float, oy_m: float, oz_m: float) -> np.ndarray:
+        """The origin and unit direction (2, 3) of ``from_params(b1, b2, oy_m, oz_m)``, in floats and
+        unchecked: a fit that estimates the mount needs them at every point it evaluates, where building
+        (and checking) a LaserMount cost 30 us of a 0.3 ms residual."""
+        n = math.sqrt(1.0 + b1 * b1 + b2 * b2)
+        return np.array(((0.0, oy_m, oz_m), (1.0 / n, b1 / n, b2 / n)))
+
     @property
     def params(self) -> dict[str, float]:
         """(b1, b2, oy, oz) of this mount; the origin is moved along the beam to x = 0."""
@@ -84,18 +93,27 @@ def _dh_basis(model: "RobotModel") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The link transforms' constant parts. Rows x and y of the top 3 x 4 of Rz(theta) Tz(d) Tx(a)
     Rx(alpha) Ry(beta) are cos(theta) Kc + sin(theta) Ks, row z does not depend on theta: Kc and Ks
     (6, 2, 4, 1) (rows x, y by columns; the last axis broadcasts over configurations), row z (6, 4, 1)."""
+    # Rz Tz Tx Rx has rows x, y of Kc = [1 0 0 a; 0 ca -sa 0], Ks = [0 -ca sa 0; 1 0 0 a] and row z
+    # [0 sa ca d]; Ry(beta) on the right turns columns x and z: x' = x cb - z sb, z' = x sb + z cb.
+    # Written out per entry (20 rows of 6 joints in one array): a fit builds a corrected model at every
+    # point it evaluates, and this was most of the 0.1 ms that cost.
     ca, sa, a, d = np.cos(model.alpha_rad), np.sin(model.alpha_rad), model.a_m, model.d_m
-    Kc, Ks, K0 = np.zeros((3, 6, 3, 4))
-    Kc[:, 0, 0], Kc[:, 0, 3], Kc[:, 1, 1], Kc[:, 1, 2] = 1.0, a, ca, -sa
-    Ks[:, 0, 1], Ks[:, 0, 2], Ks[:, 1, 0], Ks[:, 1, 3] = -ca, sa, 1.0, a
-    K0[:, 2, 1], K0[:, 2, 2], K0[:, 2, 3] = sa, ca, d
-    if model.has_beta:
-        # Hayati: A_i <- A_i Ry(beta_i), a constant rotation on the right: only columns x and z change.
-        cb, sb = np.cos(model.beta_rad)[:, None], np.sin(model.beta_rad)[:, None]
-        for K in (Kc, Ks, K0):
-            x, z = K[:, :, 0].copy(), K[:, :, 2].copy()
-            K[:, :, 0], K[:, :, 2] = x * cb - z * sb, x * sb + z * cb
-    return _frozen(Kc[:, :2, :, None]), _frozen(Ks[:, :2, :, None]), _frozen(K0[:, 2, :, None])
+    cb, sb = np.cos(model.beta_rad), np.sin(model.beta_rad)
+    B = np.zeros((5, 4, N_JOINTS))            # rows: Kc x, Kc y, Ks x, Ks y, row z; columns x, y, z, o
+    B[0, 0], B[0, 2], B[0, 3] = cb, sb, a
+    B[1, 0], B[1, 1], B[1, 2] = sa * sb, ca, -sa * cb
+    B[2, 0], B[2, 1], B[2, 2] = -B[1, 0], -ca, -B[1, 2]
+    B[3] = B[0]
+    B[4, 0], B[4, 1], B[4, 2], B[4, 3] = -ca * sb, sa, ca * cb, d
+    B = _frozen(B.transpose(2, 0, 1)[..., None])                       # (6, 5, 4, 1)
+    return B[:, :2], B[:, 2:4], B[:, 4]
+
+
+def _derived(model: "RobotModel") -> dict:
+    """What a model keeps beside its fields, for the kinematics: asked at every FK call."""
+    # The Hayati rotation is skipped (the fast path) when all are 0.
+    return {"_has_beta": bool(model.beta_rad.any()), "_dh_basis": _dh_basis(model),
+            "_theta_zero_rad": _frozen(model.theta_home_rad + model.zero_offsets_rad)}
 
 
 @dataclass(frozen=True)
@@ -132,10 +150,8 @@ class RobotModel:
             raise ModelError(f"model {self.name}: needs {N_JOINTS} distinct joint names")
         if not (self.lower_rad < self.upper_rad).all():
             raise ModelError(f"model {self.name}: every lower joint limit must be below its upper limit")
-        # Asked at every FK call: the Hayati rotation is skipped (the fast path) when all are 0.
-        object.__setattr__(self, "_has_beta", bool(np.any(self.beta_rad != 0.0)))
-        object.__setattr__(self, "_dh_basis", _dh_basis(self))
-        object.__setattr__(self, "_theta_zero_rad", _frozen(self.theta_home_rad + self.zero_offsets_rad))
+        for k, v in _derived(self).items():
+            object.__setattr__(self, k, v)
 
     def within_limits(self, q: np.ndarray, margin_rad: float = 0.0) -> np.ndarray:
         q = np.asarray(q, dtype=float)
@@ -194,6 +210,22 @@ class RobotModel:
     @property
     def has_beta(self) -> bool:
         return self._has_beta
+
+    def _with_geometry(self, zero_offsets_rad, a_m, alpha_rad, d_m, beta_rad) -> "RobotModel":
+        """This model with other zero offsets and DH geometry (6 values each): ``dataclasses.replace``
+        without ``__post_init__``'s checks, which only look at what this keeps (the shapes of six values,
+        the names, the limits). A fit builds one at every point it evaluates; the checks cost more than
+        the rest."""
+        new = object.__new__(RobotModel)
+        new.__dict__.update(self.__dict__)
+        for k, v in (("zero_offsets_rad", zero_offsets_rad), ("a_m", a_m), ("alpha_rad", alpha_rad),
+                     ("d_m", d_m), ("beta_rad", beta_rad)):
+            v = _frozen(v)
+            if v.shape != (N_JOINTS,):
+                raise ModelError(f"model {self.name}: '{k}' must have {N_JOINTS} values")
+            new.__dict__[k] = v
+        new.__dict__.update(_derived(new))
+        return new
 
     def to_dict(self) -> dict:
         """This model in the schema of ``config/irb120.yaml`` (what ``from_dict`` reads)."""
