@@ -604,6 +604,61 @@ def test_sigint_stops_a_node_without_a_word(tmp_path, when, executor):
     assert "Traceback" not in out and "FATAL" not in out and "Interrupt" not in out and "fatal" not in out, out
 
 
+@pytest.mark.parametrize("node, how", [("aimer", "console_script"), ("recorder", "graph"),
+                                       ("psd_driver", "console_script")])
+def test_sigint_while_a_node_imports_is_a_quiet_stop(tmp_path, node, how):
+    """SIGINT while a node still imports rclpy (a Ctrl-C just after `ros2 run`, a graph stopped as it
+    starts): exit 0 and nothing in its log. It raised KeyboardInterrupt inside an import: a traceback, and
+    the process died of the signal. Through the console script (what `ros2 run` starts) and the way
+    cli.graph starts nodes. The signal is sent once rclpy's extension is loaded (in /proc/<pid>/maps) and
+    lands before rclpy.init: rcl's log file, which init creates, is not there."""
+    import signal
+    import subprocess
+    import sys
+
+    from dual_psd_calib.cli.graph import private_ros_env
+    (tmp_path / "log").mkdir()
+    env = private_ros_env(tmp_path / "log")
+    argv = [str(Path(sys.executable).parent / node)] if how == "console_script" else \
+        [sys.executable, "-m", "dual_psd_calib.nodes.entry", node]
+    argv += ["--ros-args", "-p", f"output_dir:={tmp_path / 'out'}"] if node == "recorder" else []
+    p = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 30
+        while p.poll() is None and time.monotonic() < deadline:
+            try:
+                if "_rclpy_pybind11" in Path(f"/proc/{p.pid}/maps").read_text():
+                    break
+            except OSError:
+                pass
+            time.sleep(0.002)
+        assert p.poll() is None, p.communicate()[0]
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, out
+    assert out == "", out
+    assert not [f for f in (tmp_path / "log").rglob("*") if f.is_file()], "the SIGINT landed after rclpy.init"
+    assert not (tmp_path / "out").exists()
+
+
+def test_node_entry_points_are_setup_pys():
+    """setup.py's console scripts go through nodes.entry, one function per node there."""
+    import ast
+
+    from dual_psd_calib.nodes import entry
+    tree = ast.parse((Path(__file__).resolve().parent.parent / "setup.py").read_text())
+    nodes = next(ast.literal_eval(n.value) for n in ast.walk(tree)
+                 if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "NODES")
+    assert tuple(nodes) == entry.NODES
+    for n in nodes:
+        assert callable(getattr(entry, n)), n
+
+
 def test_a_node_that_crashes_leaves_where_in_its_log(tmp_path):
     """common.run calls report_crashes first: a segfault (in rclpy or DDS, say) still kills the process,
     but the stacks of its threads are in stderr, its log, instead of nothing."""

@@ -27,6 +27,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..core.timebase import Timebase
 from ..errors import CalibError, InputError, one_line
+from .entry import stop_requested
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
 JOINT_STATES = "joint_states"
@@ -452,6 +453,10 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
     except _rclpy.RCLError as exc:        # an unparsable --params-file or -p override
         print(f"[{name}] fatal: {_rcl_text(exc)}", file=sys.stderr)
         return 2
+    if stop_requested():
+        # A SIGINT while the node was still importing (nodes.entry kept it); rclpy's handler has SIGINT now.
+        rclpy.try_shutdown()
+        return 0
     node = None
     executor = None
     code = 0
