@@ -1,5 +1,6 @@
 """Issue 13: faults and bad input found by an adversarial run. One test (or more) per finding, named itemNN."""
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -571,6 +572,22 @@ sys.exit(run(Busy, [], events=sys.argv[2] == "events"))
 """
 
 
+@contextlib.contextmanager
+def _as_from_a_terminal(argv, env):
+    """A child process with SIGINT at its default, as a terminal or a graph starts it (a background job
+    of a shell would start with it ignored); output in p.stdout; killed and reaped if still running."""
+    import signal
+    import subprocess
+    p = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 @pytest.mark.parametrize("when, executor", [("signal_while_spinning", "events"), ("signal_while_spinning", "single"),
                                             ("signal_while_built", "single")])
 def test_sigint_stops_a_node_without_a_word(tmp_path, when, executor):
@@ -579,27 +596,18 @@ def test_sigint_stops_a_node_without_a_word(tmp_path, when, executor):
     raised KeyboardInterrupt inside the callback: the EventsExecutor logged it as FATAL with a traceback
     (the recorder, at a graph's stop); a node still being built said 'fatal: ... context is invalid', exit 2."""
     import signal
-    import subprocess
     import sys
     script = tmp_path / "busy.py"
     script.write_text(_BUSY_NODE)
     from dual_psd_calib.cli.graph import private_ros_env
     (tmp_path / "log").mkdir()
     env = private_ros_env(tmp_path / "log")
-    # SIGINT at its default, as from a terminal (a background job of a shell would start with it ignored).
-    p = subprocess.Popen([sys.executable, str(script), when, executor], env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    try:
+    with _as_from_a_terminal([sys.executable, str(script), when, executor], env) as p:
         if when == "signal_while_spinning":
             assert p.stdout.readline().strip() == "spinning"
             time.sleep(1.0)
             p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode == 0, out
     assert "Traceback" not in out and "FATAL" not in out and "Interrupt" not in out and "fatal" not in out, out
 
@@ -613,7 +621,6 @@ def test_sigint_while_a_node_imports_is_a_quiet_stop(tmp_path, node, how):
     cli.graph starts nodes. The signal is sent once rclpy's extension is loaded (in /proc/<pid>/maps) and
     lands before rclpy.init: rcl's log file, which init creates, is not there."""
     import signal
-    import subprocess
     import sys
 
     from dual_psd_calib.cli.graph import private_ros_env
@@ -622,9 +629,7 @@ def test_sigint_while_a_node_imports_is_a_quiet_stop(tmp_path, node, how):
     argv = [str(Path(sys.executable).parent / node)] if how == "console_script" else \
         [sys.executable, "-m", "dual_psd_calib.nodes.entry", node]
     argv += ["--ros-args", "-p", f"output_dir:={tmp_path / 'out'}"] if node == "recorder" else []
-    p = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    try:
+    with _as_from_a_terminal(argv, env) as p:
         deadline = time.monotonic() + 30
         while p.poll() is None and time.monotonic() < deadline:
             try:
@@ -636,10 +641,6 @@ def test_sigint_while_a_node_imports_is_a_quiet_stop(tmp_path, node, how):
         assert p.poll() is None, p.communicate()[0]
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
     assert p.returncode == 0, out
     assert out == "", out
     assert not [f for f in (tmp_path / "log").rglob("*") if f.is_file()], "the SIGINT landed after rclpy.init"
