@@ -71,8 +71,8 @@
     # false: walk every move in drift-measuring steps and probe every joint, 13 moves (the step-wise
     # walk).
     predict_moves: true
-    # run_campaign acquires first when the spots are not valid at its start (with design_optimise, also
-    # when its first aim finds one missing).
+    # run_campaign acquires first when the spots are not valid at its start, and also when its first aim
+    # finds one missing.
     auto_acquire: true
     # acquire: the beam is within this of PSD1 at the start [m]. Range 0.001 .. 0.2.
     acquire_radius_m: 0.03

@@ -134,3 +134,39 @@ def test_a_campaign_start_whose_spots_were_of_a_moment_ago_acquires(cell):
     aimer = Aimer(cell.model, AimConfig(), fake.move, fake.measure, q_aimed)
     assert aimer.aim_or_acquire() is None
     assert np.max(np.abs(fake.true_spots())) < 2e-6 + 3 * 0.6e-6
+
+
+def test_a_campaign_without_design_optimisation_acquires_at_a_stale_start(cell):
+    """The same stale start through run_campaign (its first pose is where the arm is): without auto_acquire
+    the campaign fails at its first pose, spots lost; with it, the first aim acquires (reported once) and
+    the campaign records every pose, each aimed. From an aimed start auto_acquire changes nothing: the
+    same moves and servo iterations as without it, and no acquire."""
+    from dual_psd_calib.core.design import PoseDesign
+    pl = cell.placements[0]
+    q_aimed = cell.start_pose(pl)
+    q0 = rough_pose(cell, pl, 0.015, np.radians(1.5), azimuth=0.4)
+    design = PoseDesign(s_m=(-0.06, 0.0, 0.06), phi_rad=(-np.pi / 4, 0.0, np.pi / 4))
+
+    def campaign(q_start, stale_of, **kw):
+        fake = Fake(cell, pl, q_start)
+        stale = [Fake(cell, pl, stale_of).measure() for _ in range(2)] if stale_of is not None else []
+        aimer = Aimer(cell.model, AimConfig(), fake.move, lambda: stale.pop(0) if stale else fake.measure(), q_start)
+        recorded = []
+
+        def record(_sp):
+            assert np.max(np.abs(fake.true_spots())) < 4e-6          # only ever an aimed pose
+            recorded.append(fake.q.copy())
+
+        acquired = []
+        rep = aimer.run_campaign(design, record, on_acquired=acquired.append, **kw)
+        return rep, recorded, acquired
+
+    with pytest.raises(AimingError, match="the first of the campaign: spots lost"):
+        campaign(q0, q_aimed)
+    rep, recorded, acquired = campaign(q0, q_aimed, auto_acquire=True)
+    assert rep.n_recorded == 9 and not rep.skipped and len(recorded) == 9
+    assert len(acquired) == 1 and acquired[0].found and acquired[0].moves > 0
+    plain, _, none = campaign(q_aimed, None)
+    auto, _, none_either = campaign(q_aimed, None, auto_acquire=True)
+    assert plain.n_recorded == auto.n_recorded == 9 and none == none_either == []
+    assert (plain.moves, plain.iterations, plain.probes) == (auto.moves, auto.iterations, auto.probes)

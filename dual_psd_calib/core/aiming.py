@@ -650,7 +650,9 @@ class Aimer:
 
     def run_campaign(self, design: PoseDesign, record: Callable[[tuple[float, float]], None],
                      progress: Callable[[int, int, tuple[float, float]], None] | None = None, *,
-                     min_poses: int = 5, on_skip: Callable[[SkippedPoint], None] | None = None) -> CampaignReport:
+                     min_poses: int = 5, on_skip: Callable[[SkippedPoint], None] | None = None,
+                     auto_acquire: bool = False, acquire_config=None,
+                     on_acquired: Callable[[object], None] | None = None) -> CampaignReport:
         """Aim, record, and walk the (s, phi) design from the current pose.
 
         A point that cannot be done (a limit ahead, out of reach, aiming not
@@ -659,6 +661,11 @@ class Aimer:
         the next point. It fails (AimingError) when the first pose cannot be
         aimed, or when fewer than ``min_poses`` were recorded; a cancel ends it
         between two moves with what was recorded.
+
+        ``auto_acquire``: the first pose's aim is :meth:`aim_or_acquire` (with ``acquire_config``): spots
+        that looked valid at the start can be of a moment ago, and a first aim that finds one missing then
+        acquires from where the arm is instead of failing the campaign. ``on_acquired`` gets that
+        acquire's report.
         """
         points = design.grid()
         rep = CampaignReport(total=len(points))
@@ -672,7 +679,11 @@ class Aimer:
                 e = None
                 if (s, phi) != (s0, phi0):
                     e = self.move_to(s - s0, phi - phi0)
-                self.aim(spots_m=e)
+                if k == 0 and auto_acquire:          # the first pose is where the arm is, (0, 0)
+                    if (acquired := self.aim_or_acquire(acquire_config)) is not None and on_acquired is not None:
+                        on_acquired(acquired)
+                else:
+                    self.aim(spots_m=e)
                 self._record_aimed((s, phi), record)
                 if self.predictor is not None:
                     self.predictor.add(self.q)

@@ -114,8 +114,8 @@ PARAMETERS: ParameterTable = (
                   "the last placement's device sensitivity when the beam is near its line, else probe it by 4 moves "
                   "(aim, acquire and campaign); false: walk every move in drift-measuring steps and probe every "
                   "joint, 13 moves (the step-wise walk)"),
-    ParameterSpec("auto_acquire", True, "run_campaign acquires first when the spots are not valid at its start "
-                  "(with design_optimise, also when its first aim finds one missing)"),
+    ParameterSpec("auto_acquire", True, "run_campaign acquires first when the spots are not valid at its start, "
+                  "and also when its first aim finds one missing"),
     ParameterSpec("acquire_radius_m", _ACQUIRE.radius_m, "acquire: the beam is within this of PSD1 at the start "
                   "[m]", lo=0.001, hi=0.2),
     ParameterSpec("acquire_angle_rad", float(_ACQUIRE.angle_rad), "acquire: and its direction within this of the "
@@ -613,7 +613,9 @@ class AimerNode(CalibNode):
 
             try:
                 rep = aimer.run_campaign(design, self._record_now, progress=progress, on_skip=skipped,
-                                         min_poses=self.p["min_poses_per_placement"])
+                                         min_poses=self.p["min_poses_per_placement"],
+                                         auto_acquire=self.p["auto_acquire"], acquire_config=self.acquire_cfg,
+                                         on_acquired=self._say_acquired)
             except AimingError as exc:
                 run["stopped"] = str(exc)
                 raise
