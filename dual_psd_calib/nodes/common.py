@@ -431,7 +431,9 @@ def leave_sigint_to_rclpy() -> None:
     log at a graph's stop), inside rclpy's take of a message (which pybind11 turns into
     "Unable to convert call argument ..."), half way through the work of a timer. Given this no-op
     instead, SIGINT interrupts nothing. A SIGINT ignored on start (a background job of a shell) or a
-    handler of someone else's stays as it is; SIGTERM never raised anything (its default is not chained).
+    handler of someone else's stays as it is, and so does nodes.entry's (it only remembers a stop that
+    came while the node imported; run asks it after rclpy.init); SIGTERM never raised anything (its
+    default is not chained).
     """
     if threading.current_thread() is threading.main_thread() and \
             signal.getsignal(signal.SIGINT) is signal.default_int_handler:

@@ -4,7 +4,7 @@
 A node spends up to a second importing rclpy, numpy and its own modules before ``rclpy.init``. A SIGINT
 then (a Ctrl-C just after ``ros2 run``, a graph stopped while it starts) raised KeyboardInterrupt inside
 some import: a traceback in the node's log and no exit code of ours. Here SIGINT's Python handler is
-first one that only remembers the stop; the node's ``run`` (nodes.common) asks ``stop_requested`` once
+at first one that only remembers the stop; the node's ``run`` (nodes.common) asks ``stop_requested`` once
 rclpy is up and stops there, quietly, with exit code 0, as for a SIGINT at any later moment.
 
 No rclpy, numpy or node module is imported at this module's top: that is its point.
