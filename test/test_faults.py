@@ -660,6 +660,53 @@ def test_node_entry_points_are_setup_pys():
         assert callable(getattr(entry, n)), n
 
 
+_STUCK_NODE = """
+import os, signal, sys, time
+from rclpy.node import Node
+from dual_psd_calib.nodes import entry
+from dual_psd_calib.nodes.common import run
+
+entry.SHUTDOWN_REPORT_S = 0.5
+if sys.argv[1] == "entry":                # as nodes.entry leaves SIGINT's Python handler
+    signal.signal(signal.SIGINT, entry._remember_stop)
+
+class Stuck(Node):
+    def __init__(self):
+        super().__init__("stuck_" + str(os.getpid()))
+        self.create_timer(0.05, self.never_returns)
+
+    def never_returns(self):
+        print("stuck", flush=True)
+        while True:                       # e.g. a wait on a clock that stands still
+            time.sleep(0.05)
+
+sys.exit(run(Stuck, []))
+"""
+
+
+@pytest.mark.parametrize("handler", ["common", "entry"])
+def test_a_node_whose_spin_does_not_end_at_sigint_leaves_where_in_its_log(tmp_path, handler):
+    """The shutdown report is armed by the SIGINT itself, not only when the spin ends: a node stuck in a
+    callback after a stop writes its threads' stacks before a graph's SIGKILL (psd_driver was killed so
+    twice, with no trace: the report came only after the spin, which never ended)."""
+    import signal
+    import sys
+
+    from dual_psd_calib.cli.graph import private_ros_env
+    script = tmp_path / "stuck.py"
+    script.write_text(_STUCK_NODE)
+    (tmp_path / "log").mkdir()
+    with _as_from_a_terminal([sys.executable, str(script), handler], private_ros_env(tmp_path / "log")) as p:
+        assert p.stdout.readline().strip() == "stuck"
+        p.send_signal(signal.SIGINT)
+        time.sleep(2.0)
+        assert p.poll() is None                       # still stuck: the graph would kill it now
+        p.kill()
+        out, _ = p.communicate(timeout=30)
+    assert "Timeout (0:00:00.500000)!" in out, out
+    assert "in never_returns" in out, out
+
+
 def test_a_node_that_crashes_leaves_where_in_its_log(tmp_path):
     """common.run calls report_crashes first: a segfault (in rclpy or DDS, say) still kills the process,
     but the stacks of its threads are in stderr, its log, instead of nothing."""

@@ -27,7 +27,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..core.timebase import Timebase
 from ..errors import CalibError, InputError, one_line
-from .entry import stop_requested
+from .entry import stop_requested, watch_shutdown
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
 JOINT_STATES = "joint_states"
@@ -399,19 +399,6 @@ def _init_quietly(args: list[str]) -> None:
         sys.stderr.flush()
 
 
-#: A node still shutting down this long after its spin ended writes where each of its threads is to stderr
-#: (its log): below the 5 s a graph gives before SIGKILL (once psd_driver was killed so, with no trace).
-SHUTDOWN_REPORT_S = 4.0
-
-
-def watch_shutdown(after_s: float = SHUTDOWN_REPORT_S) -> None:
-    """From now on: if this process has not ended within ``after_s``, dump every thread's stack to stderr.
-
-    faulthandler's own watchdog thread, in C: it also reports a hang in the interpreter's finalisation,
-    after run() has returned, where no Python thread runs any more."""
-    faulthandler.dump_traceback_later(after_s, exit=False)
-
-
 def report_crashes() -> None:
     """A fatal signal (a segfault in rclpy or the middleware) writes where each thread was to stderr, the
     node's log, before the process dies of it (once sim_robot on sim time died so at SIGINT, silently)."""
@@ -419,7 +406,9 @@ def report_crashes() -> None:
 
 
 def _sigint_is_rclpys(_signum, _frame) -> None:
-    """SIGINT's Python handler in a node: nothing (see leave_sigint_to_rclpy)."""
+    """SIGINT's Python handler in a node: it raises nothing (see leave_sigint_to_rclpy) and arms the
+    shutdown report, which run arms again when the spin ends."""
+    watch_shutdown()
 
 
 def leave_sigint_to_rclpy() -> None:

@@ -12,6 +12,7 @@ No rclpy, numpy or node module is imported at this module's top: that is its poi
 
 from __future__ import annotations
 
+import faulthandler
 import importlib
 import signal
 import sys
@@ -20,12 +21,29 @@ import threading
 #: The node executables (setup.py installs one console script each, calling the function of that name here).
 NODES = ("sim_robot", "psd_driver", "aimer", "recorder", "calibration_service", "bag_replay", "fake_psd_device")
 
+#: A node still running this long after a SIGINT, or after its spin ended, writes where each of its threads
+#: is to stderr (its log): below the 5 s a graph gives before SIGKILL. Armed at the signal too, not only
+#: when the spin ends: twice psd_driver was killed with no trace, its spin not ended.
+SHUTDOWN_REPORT_S = 4.0
+
 _stop = threading.Event()
 
 
+def watch_shutdown(after_s: float | None = None) -> None:
+    """From now on: if this process has not ended within ``after_s`` (default SHUTDOWN_REPORT_S), dump every
+    thread's stack to stderr.
+
+    faulthandler's own watchdog thread, in C: it also reports a hang where the main thread holds the GIL
+    in the middleware (seen in rclpy's destroy_node), or in the interpreter's finalisation, after run()
+    has returned, where no Python thread runs any more."""
+    faulthandler.dump_traceback_later(SHUTDOWN_REPORT_S if after_s is None else after_s, exit=False)
+
+
 def _remember_stop(_signum, _frame) -> None:
-    """SIGINT's Python handler while the node imports: the stop is kept for ``run`` to act on."""
+    """SIGINT's Python handler of a node started here: the stop is kept for ``run`` to act on (while the
+    node imports), and the shutdown report armed. rclpy's handler chains to it once rclpy is up."""
     _stop.set()
+    watch_shutdown()
 
 
 def stop_requested() -> bool:
