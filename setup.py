@@ -7,7 +7,7 @@ from setuptools import find_packages, setup
 PACKAGE = "dual_psd_calib"
 
 # ROS executables; setup.cfg installs them to lib/dual_psd_calib so that
-# `ros2 run dual_psd_calib <name>` finds them after `colcon build`. The same as nodes.entry.NODES (a test).
+# `ros2 run dual_psd_calib <name>` finds them after `colcon build`.
 NODES = ("sim_robot", "psd_driver", "aimer", "recorder", "calibration_service", "bag_replay", "fake_psd_device")
 
 setup(
@@ -31,8 +31,7 @@ setup(
     entry_points={
         "console_scripts": [
             "dual-psd-calib = dual_psd_calib.cli.main:main",
-            # Through nodes.entry: a SIGINT while the node still imports is a quiet stop (see there).
-            *(f"{n} = dual_psd_calib.nodes.entry:{n}" for n in NODES),
+            *(f"{n} = dual_psd_calib.nodes.{n}:main" for n in NODES),
         ],
     },
 )

@@ -612,63 +612,13 @@ def test_sigint_stops_a_node_without_a_word(tmp_path, when, executor):
     assert "Traceback" not in out and "FATAL" not in out and "Interrupt" not in out and "fatal" not in out, out
 
 
-@pytest.mark.parametrize("node, how", [("aimer", "console_script"), ("recorder", "graph"),
-                                       ("psd_driver", "console_script")])
-def test_sigint_while_a_node_imports_is_a_quiet_stop(tmp_path, node, how):
-    """SIGINT while a node still imports rclpy (a Ctrl-C just after `ros2 run`, a graph stopped as it
-    starts): exit 0 and nothing in its log. It raised KeyboardInterrupt inside an import: a traceback, and
-    the process died of the signal. Through the console script (what `ros2 run` starts) and the way
-    cli.graph starts nodes. The signal is sent once rclpy's extension is loaded (in /proc/<pid>/maps) and
-    lands before rclpy.init: rcl's log file, which init creates, is not there."""
-    import signal
-    import sys
-
-    from dual_psd_calib.cli.graph import private_ros_env
-    (tmp_path / "log").mkdir()
-    env = private_ros_env(tmp_path / "log")
-    argv = [str(Path(sys.executable).parent / node)] if how == "console_script" else \
-        [sys.executable, "-m", "dual_psd_calib.nodes.entry", node]
-    argv += ["--ros-args", "-p", f"output_dir:={tmp_path / 'out'}"] if node == "recorder" else []
-    with _as_from_a_terminal(argv, env) as p:
-        deadline = time.monotonic() + 30
-        while p.poll() is None and time.monotonic() < deadline:
-            try:
-                if "_rclpy_pybind11" in Path(f"/proc/{p.pid}/maps").read_text():
-                    break
-            except OSError:
-                pass
-            time.sleep(0.002)
-        assert p.poll() is None, p.communicate()[0]
-        p.send_signal(signal.SIGINT)
-        out, _ = p.communicate(timeout=30)
-    assert p.returncode == 0, out
-    assert out == "", out
-    assert not [f for f in (tmp_path / "log").rglob("*") if f.is_file()], "the SIGINT landed after rclpy.init"
-    assert not (tmp_path / "out").exists()
-
-
-def test_node_entry_points_are_setup_pys():
-    """setup.py's console scripts go through nodes.entry, one function per node there."""
-    import ast
-
-    from dual_psd_calib.nodes import entry
-    tree = ast.parse((Path(__file__).resolve().parent.parent / "setup.py").read_text())
-    nodes = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                 if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "NODES")
-    assert tuple(nodes) == entry.NODES
-    for n in nodes:
-        assert callable(getattr(entry, n)), n
-
-
 _STUCK_NODE = """
 import os, signal, sys, time
 from rclpy.node import Node
-from dual_psd_calib.nodes import entry
+from dual_psd_calib.nodes import common
 from dual_psd_calib.nodes.common import run
 
-entry.SHUTDOWN_REPORT_S = 0.5
-if sys.argv[1] == "entry":                # as nodes.entry leaves SIGINT's Python handler
-    signal.signal(signal.SIGINT, entry._remember_stop)
+common.SHUTDOWN_REPORT_S = 0.5
 
 class Stuck(Node):
     def __init__(self):
@@ -684,8 +634,7 @@ sys.exit(run(Stuck, []))
 """
 
 
-@pytest.mark.parametrize("handler", ["common", "entry"])
-def test_a_node_whose_spin_does_not_end_at_sigint_leaves_where_in_its_log(tmp_path, handler):
+def test_a_node_whose_spin_does_not_end_at_sigint_leaves_where_in_its_log(tmp_path):
     """The shutdown report is armed by the SIGINT itself, not only when the spin ends: a node stuck in a
     callback after a stop writes its threads' stacks before a graph's SIGKILL (psd_driver was killed so
     twice, with no trace: the report came only after the spin, which never ended)."""
@@ -696,7 +645,7 @@ def test_a_node_whose_spin_does_not_end_at_sigint_leaves_where_in_its_log(tmp_pa
     script = tmp_path / "stuck.py"
     script.write_text(_STUCK_NODE)
     (tmp_path / "log").mkdir()
-    with _as_from_a_terminal([sys.executable, str(script), handler], private_ros_env(tmp_path / "log")) as p:
+    with _as_from_a_terminal([sys.executable, str(script)], private_ros_env(tmp_path / "log")) as p:
         assert p.stdout.readline().strip() == "stuck"
         p.send_signal(signal.SIGINT)
         time.sleep(2.0)

@@ -104,7 +104,7 @@ def test_colcon_build_and_ros2_run_resolution(colcon_install, tmp_path):
             with open(tmp_path / f"{exe}.log", "w") as log:
                 procs[exe] = subprocess.Popen([str(prefix / "lib" / "dual_psd_calib" / exe), *args], env=env,
                                               stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        # Up when it has logged its start line (a SIGINT before rclpy.init would stop it quietly, exit 0).
+        # Up when it has logged its start line (SIGINT before rclpy.init would be a KeyboardInterrupt).
         deadline = time.monotonic() + 60
         for exe, p in procs.items():
             while "[INFO]" not in (tmp_path / f"{exe}.log").read_text() and p.poll() is None \

@@ -191,8 +191,7 @@ class Graph:
         for a, b in (remaps or {}).items():
             ros_args += ["-r", f"{a}:={b}"]
         log = open(self.log_path(name), "w")
-        # Through nodes.entry, as the console scripts: a stop while the node still imports is a quiet one.
-        cmd = [sys.executable, "-m", "dual_psd_calib.nodes.entry", node, "--ros-args", *ros_args, *args]
+        cmd = [sys.executable, "-m", f"dual_psd_calib.nodes.{node}", "--ros-args", *ros_args, *args]
         p = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         log.close()
         self.procs[name] = p

@@ -27,7 +27,6 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..core.timebase import Timebase
 from ..errors import CalibError, InputError, one_line
-from .entry import stop_requested, watch_shutdown
 
 # Default names of the contract. Relative, so that a namespace or a remap moves them.
 JOINT_STATES = "joint_states"
@@ -405,6 +404,22 @@ def report_crashes() -> None:
     faulthandler.enable(all_threads=True)
 
 
+#: A node still running this long after a SIGINT, or after its spin ended, writes where each of its threads
+#: is to stderr (its log): below the 5 s a graph gives before SIGKILL. Armed at the signal too, not only
+#: when the spin ends: twice psd_driver was killed with no trace, its spin not ended.
+SHUTDOWN_REPORT_S = 4.0
+
+
+def watch_shutdown(after_s: float | None = None) -> None:
+    """From now on: if this process has not ended within ``after_s`` (default SHUTDOWN_REPORT_S), dump every
+    thread's stack to stderr.
+
+    faulthandler's own watchdog thread, in C: it also reports a hang where the main thread holds the GIL
+    in the middleware (seen in rclpy's destroy_node), or in the interpreter's finalisation, after run()
+    has returned, where no Python thread runs any more."""
+    faulthandler.dump_traceback_later(SHUTDOWN_REPORT_S if after_s is None else after_s, exit=False)
+
+
 def _sigint_is_rclpys(_signum, _frame) -> None:
     """SIGINT's Python handler in a node: it raises nothing (see leave_sigint_to_rclpy) and arms the
     shutdown report, which run arms again when the spin ends."""
@@ -420,9 +435,7 @@ def leave_sigint_to_rclpy() -> None:
     log at a graph's stop), inside rclpy's take of a message (which pybind11 turns into
     "Unable to convert call argument ..."), half way through the work of a timer. Given this no-op
     instead, SIGINT interrupts nothing. A SIGINT ignored on start (a background job of a shell) or a
-    handler of someone else's stays as it is, and so does nodes.entry's (it only remembers a stop that
-    came while the node imported; run asks it after rclpy.init); SIGTERM never raised anything (its
-    default is not chained).
+    handler of someone else's stays as it is; SIGTERM never raised anything (its default is not chained).
     """
     if threading.current_thread() is threading.main_thread() and \
             signal.getsignal(signal.SIGINT) is signal.default_int_handler:
@@ -444,10 +457,6 @@ def run(node_cls: Callable[..., Node], args: list[str] | None = None, events: bo
     except _rclpy.RCLError as exc:        # an unparsable --params-file or -p override
         print(f"[{name}] fatal: {_rcl_text(exc)}", file=sys.stderr)
         return 2
-    if stop_requested():
-        # A SIGINT while the node was still importing (nodes.entry kept it); rclpy's handler has SIGINT now.
-        rclpy.try_shutdown()
-        return 0
     node = None
     executor = None
     code = 0
