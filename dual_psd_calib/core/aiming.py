@@ -487,9 +487,9 @@ class Aimer:
         rep.phase = "aimed"
         return rep
 
-    def aim_or_acquire(self, config=None):
+    def aim_or_acquire(self, config=None, on_acquired: Callable[[object], None] | None = None):
         """Aim from here; if that loses the spots, acquire from where the arm then is (the acquire
-        report, or None when aiming sufficed).
+        report, also given to ``on_acquired``, or None when aiming sufficed).
 
         For the start of a campaign whose spots looked valid: a sample can be of a moment before (a serial
         device's samples are stamped at reception; a simulated device can see the arm late), so the arm
@@ -502,7 +502,10 @@ class Aimer:
         except SpotsLost:
             pass
         self.log("the first aim found a spot missing: acquiring from here")
-        return self.acquire(config)
+        rep = self.acquire(config)
+        if on_acquired is not None:
+            on_acquired(rep)
+        return rep
 
     def move_along_beam(self, ds_m: float, dphi_rad: float) -> int:
         """Slide/roll the beam by (ds, dphi) in capped steps, compensating the drift as it goes.
@@ -679,9 +682,8 @@ class Aimer:
                 e = None
                 if (s, phi) != (s0, phi0):
                     e = self.move_to(s - s0, phi - phi0)
-                if k == 0 and auto_acquire:          # the first pose is where the arm is, (0, 0)
-                    if (acquired := self.aim_or_acquire(acquire_config)) is not None and on_acquired is not None:
-                        on_acquired(acquired)
+                if k == 0 and auto_acquire:          # the first pose: the spots seen so far may be stale
+                    self.aim_or_acquire(acquire_config, on_acquired)
                 else:
                     self.aim(spots_m=e)
                 self._record_aimed((s, phi), record)

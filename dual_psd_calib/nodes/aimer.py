@@ -578,8 +578,7 @@ class AimerNode(CalibNode):
                 # Aim first: the design is chosen from this placement's first aimed pose. Spots that looked
                 # valid above can be of a moment ago (samples stamped at reception): acquire if they were.
                 if self.p["auto_acquire"]:
-                    if (rep := aimer.aim_or_acquire(self.acquire_cfg)) is not None:
-                        self._say_acquired(rep)
+                    aimer.aim_or_acquire(self.acquire_cfg, self._say_acquired)
                 else:
                     aimer.aim()
                 try:
