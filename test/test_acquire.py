@@ -104,6 +104,14 @@ def test_acquires_from_sixty_random_rough_poses(cell, seed):
     assert np.median(moves) < 60
 
 
+def _started_late(cell, pl, q_now, q_before):
+    """A fake device at q_now whose first two samples are of the arm at q_before (none if q_before is None),
+    and the measure() that gives them."""
+    fake = Fake(cell, pl, q_now)
+    stale = [Fake(cell, pl, q_before).measure() for _ in range(2)] if q_before is not None else []
+    return fake, (lambda: stale.pop(0) if stale else fake.measure())
+
+
 def test_a_campaign_start_whose_spots_were_of_a_moment_ago_acquires(cell):
     """The first samples the aimer gets show the arm where it was (aimed), but it was jogged to a rough pose
     (a serial device's samples are stamped at reception; a simulated one can see the arm late): aim()
@@ -113,18 +121,12 @@ def test_a_campaign_start_whose_spots_were_of_a_moment_ago_acquires(cell):
     q_aimed = cell.start_pose(pl)
     q0 = rough_pose(cell, pl, 0.015, np.radians(1.5), azimuth=0.4)
 
-    def started_late():
-        fake = Fake(cell, pl, q0)
-        before = Fake(cell, pl, q_aimed)
-        stale = [before.measure() for _ in range(2)]      # two samples of the arm before the jog
-        return fake, (lambda: stale.pop(0) if stale else fake.measure())
-
     assert np.isfinite(Fake(cell, pl, q_aimed).true_spots()).all()
     assert not np.isfinite(Fake(cell, pl, q0).true_spots()).all()
-    fake, measure = started_late()
+    fake, measure = _started_late(cell, pl, q0, q_aimed)       # two samples of the arm before the jog
     with pytest.raises(SpotsLost):
         Aimer(cell.model, AimConfig(), fake.move, measure, q0).aim()
-    fake, measure = started_late()
+    fake, measure = _started_late(cell, pl, q0, q_aimed)
     aimer = Aimer(cell.model, AimConfig(), fake.move, measure, q0)
     rep = aimer.aim_or_acquire()
     assert rep is not None and rep.found and rep.phase == "aimed"
@@ -148,9 +150,8 @@ def test_a_campaign_without_design_optimisation_acquires_at_a_stale_start(cell):
     design = PoseDesign(s_m=(-0.06, 0.0, 0.06), phi_rad=(-np.pi / 4, 0.0, np.pi / 4))
 
     def campaign(q_start, stale_of, **kw):
-        fake = Fake(cell, pl, q_start)
-        stale = [Fake(cell, pl, stale_of).measure() for _ in range(2)] if stale_of is not None else []
-        aimer = Aimer(cell.model, AimConfig(), fake.move, lambda: stale.pop(0) if stale else fake.measure(), q_start)
+        fake, measure = _started_late(cell, pl, q_start, stale_of)
+        aimer = Aimer(cell.model, AimConfig(), fake.move, measure, q_start)
         recorded = []
 
         def record(_sp):
